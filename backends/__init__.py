@@ -1,0 +1,1 @@
+"""cablegrad.backends: built-in plugins (see docs/plugins.md)."""

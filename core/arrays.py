@@ -1,0 +1,96 @@
+"""Moving arrays between frameworks through DLPack, importing each framework only when used."""
+
+from __future__ import annotations
+
+import sys
+from typing import Any
+
+import numpy as np
+
+FRAMEWORKS = ("numpy", "torch", "jax", "warp")
+
+
+def framework_of(x: Any) -> str:
+    """The framework an array belongs to: ``"numpy"``, ``"torch"``, ``"jax"`` or ``"warp"``.
+
+    Looks only at modules already imported, so it never imports a framework itself.
+    """
+    if isinstance(x, np.ndarray | np.generic):
+        return "numpy"
+    torch = sys.modules.get("torch")
+    if torch is not None and isinstance(x, torch.Tensor):
+        return "torch"
+    jax = sys.modules.get("jax")
+    if jax is not None and isinstance(x, jax.Array):
+        return "jax"
+    wp = sys.modules.get("warp")
+    if wp is not None and isinstance(x, wp.array):
+        return "warp"
+    if hasattr(x, "__dlpack__") or hasattr(x, "__array__"):
+        return "other"
+    raise TypeError(f"expected an array (numpy or DLPack-capable), got {type(x).__name__}")
+
+
+def to_numpy(x: Any) -> np.ndarray:
+    """Any supported array as a numpy array (a copy from GPU memory, a view where possible)."""
+    kind = framework_of(x)
+    if kind == "numpy":
+        return np.asarray(x)
+    if kind == "torch":
+        return x.detach().cpu().numpy()
+    if kind == "warp":
+        return x.numpy()
+    return np.asarray(x)
+
+
+def to_framework(x: Any, framework: str, device: str = "cpu") -> Any:
+    """Hand an array to `framework` on `device`, through DLPack where both sides support it.
+
+    **Arguments:**
+
+    - `x`: a numpy, torch, jax or warp array (or anything with ``__dlpack__``).
+    - `framework`: the framework the result belongs to.
+    - `device`: ``"cpu"`` or ``"cuda"`` / ``"cuda:N"``.
+
+    **Returns:** the array in the target framework; no copy when source and target share a device.
+    """
+    source = framework_of(x)
+    if framework == "numpy":
+        return to_numpy(x)
+    on_cpu = device == "cpu"
+    if framework == "torch":
+        import torch
+
+        if source == "torch":
+            return x.to(device)
+        if source == "numpy" or (source == "warp" and on_cpu and not x.device.is_cuda):
+            return torch.from_numpy(np.ascontiguousarray(to_numpy(x))).to(device)
+        return torch.utils.dlpack.from_dlpack(x).to(device)
+    if framework == "jax":
+        import jax
+
+        target = jax.devices("cpu" if on_cpu else "gpu")[_index(device)]
+        if source == "jax":
+            return jax.device_put(x, target)
+        if source in ("numpy", "other"):
+            return jax.device_put(np.asarray(x), target)
+        if source == "torch":
+            x = x.detach().contiguous()
+            if x.device.type == "cpu" and on_cpu:
+                return jax.device_put(x.numpy(), target)
+        return jax.device_put(jax.dlpack.from_dlpack(x), target)
+    if framework == "warp":
+        import warp as wp
+
+        if source == "warp":
+            return x.to(device)
+        if source == "numpy":
+            return wp.array(np.ascontiguousarray(x), device=device)
+        if source == "torch":
+            return wp.from_torch(x.detach().contiguous().to(device))
+        return wp.from_dlpack(x)
+    raise ValueError(f"framework {framework!r} is not one of {', '.join(FRAMEWORKS)}")
+
+
+def _index(device: str) -> int:
+    return int(device.split(":")[1]) if ":" in device else 0

@@ -1,0 +1,233 @@
+"""The three stage interfaces every backend implements: Simulator, Renderer, Objective.
+
+Each stage is a differentiable function with a forward pass and a vector-Jacobian product (VJP):
+
+```
+p --Simulator--> X --Renderer--> depth images --Objective--> loss
+dl/dp <--vjp-- dl/dX <--vjp-- dl/dI <--vjp-- 1
+```
+
+The classes here are abstract; concrete backends are final (subclass the abstract class, never a
+concrete backend). Each class states its ``framework`` (``"warp"``, ``"torch"``, ``"jax"``,
+``"numpy"``, or ``"any"`` for code written against the Python array API), the pip extra that
+installs it, and the devices it supports. A backend imports its framework inside ``__init__``,
+never at module import, so that listing plugins needs no framework.
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, ClassVar
+
+import numpy as np
+
+from .errors import InputError
+
+if TYPE_CHECKING:
+    from .cameras import Cameras
+    from .scene import Scene
+
+
+def check_device(cls: type, device: str) -> str:
+    """Validate a device string against the devices a backend class supports.
+
+    **Arguments:**
+
+    - `cls`: the backend class (its ``devices`` attribute lists device kinds, e.g. ``("cpu",
+      "cuda")``).
+    - `device`: ``"cpu"``, ``"cuda"`` or ``"cuda:N"``.
+
+    **Returns:** the device string, normalised (``"cuda"`` becomes ``"cuda:0"``).
+    """
+    if not isinstance(device, str) or not device:
+        raise InputError(f"device must be a string such as 'cpu' or 'cuda:0', got {device!r}")
+    kind = device.split(":")[0]
+    if kind not in cls.devices:
+        raise InputError(
+            f"{cls.__name__} runs on {', '.join(cls.devices)}, not on {device!r}; "
+            f"pass device= one of those"
+        )
+    if kind == "cuda" and ":" not in device:
+        device = "cuda:0"
+    return device
+
+
+class Simulator(abc.ABC):
+    """A differentiable simulator of the scene's soft robot.
+
+    **Arguments:**
+
+    - `scene`: the :class:`cablegrad.Scene` to simulate (mesh, material, cables, objects,
+      time step and frame times).
+    - `device`: where the rollout runs, ``"cpu"`` or ``"cuda:N"`` (see ``devices``).
+    - `**options`: backend-specific options (each backend documents its own).
+
+    A rollout starts from the rest shape at rest and integrates the scene's duration with the
+    scene's time step. Pull ratios ``p`` are ``(C,)`` (constant in time) or ``(K, C)``
+    (keyframes at K evenly spaced times from 0 to the duration, interpolated linearly).
+
+    Memory for a gradient over S steps must not grow like S: backends checkpoint segments and
+    recompute them in the backward pass.
+    """
+
+    framework: ClassVar[str] = "numpy"
+    extra: ClassVar[str | None] = None
+    devices: ClassVar[tuple[str, ...]] = ("cpu",)
+
+    def __init__(self, scene: Scene, *, device: str = "cpu", **options: Any):
+        self.scene = scene
+        self.device = check_device(type(self), device)
+        self.options = options
+
+    @property
+    def frame_times(self) -> np.ndarray:
+        """The times (s) at which :meth:`forward` returns node positions, shape ``(T,)``."""
+        return self.scene.simulation.frame_times
+
+    def check_pull_ratios(self, p: Any) -> np.ndarray:
+        """Validate pull ratios and return them as a float64 numpy array ``(C,)`` or ``(K, C)``."""
+        from .arrays import to_numpy
+
+        arr = np.asarray(to_numpy(p), dtype=np.float64)
+        n_cables = len(self.scene.cables)
+        if arr.ndim not in (1, 2) or arr.shape[-1] != n_cables or (arr.ndim == 2 and
+                                                                   arr.shape[0] < 2):
+            raise InputError(
+                f"pull ratios have shape {arr.shape}; expected ({n_cables},) for constant pull "
+                f"ratios or (K, {n_cables}) with K >= 2 keyframes for this scene's {n_cables} "
+                f"cable(s)"
+            )
+        if not np.all(np.isfinite(arr)):
+            raise InputError(f"pull ratios must be finite, got {arr.tolist()}")
+        if np.any(arr < 0):
+            raise InputError(
+                f"pull ratios must be >= 0 (a cable can only pull), got {arr.tolist()}; "
+                f"clip them at 0"
+            )
+        return arr
+
+    @abc.abstractmethod
+    def forward(self, p: Any) -> Any:
+        """Simulate with pull ratios `p`.
+
+        **Arguments:**
+
+        - `p`: pull ratios, ``(C,)`` or ``(K, C)``, numpy or any DLPack-capable array.
+
+        **Returns:** node positions ``X`` at the scene's frame times, shape ``(T, N, 3)``, as an
+        array of this backend's framework on its device.
+        """
+
+    @abc.abstractmethod
+    def vjp(self, dX: Any) -> Any:
+        """The vector-Jacobian product of the last :meth:`forward`.
+
+        **Arguments:**
+
+        - `dX`: the gradient of a scalar loss with respect to ``X``, shape ``(T, N, 3)``.
+
+        **Returns:** ``dl/dp`` with the shape of the `p` given to the last :meth:`forward`.
+        """
+
+
+class Renderer(abc.ABC):
+    """A differentiable depth rasterizer.
+
+    **Arguments:**
+
+    - `device`: ``"cpu"`` or ``"cuda:N"`` (see ``devices``).
+    - `**options`: backend-specific options.
+
+    Depth is the view-space z of the nearest surface along each pixel's ray (perspective
+    correct), with a boolean mask of covered pixels; uncovered pixels hold depth 0. There is no
+    back-face culling: interior cameras look at the inside of closed meshes.
+    """
+
+    framework: ClassVar[str] = "numpy"
+    extra: ClassVar[str | None] = None
+    devices: ClassVar[tuple[str, ...]] = ("cpu",)
+
+    def __init__(self, *, device: str = "cpu", **options: Any):
+        self.device = check_device(type(self), device)
+        self.options = options
+
+    @abc.abstractmethod
+    def forward(self, vertices: Any, faces: Any, cameras: Cameras) -> tuple[Any, Any]:
+        """Render depth images of a batch of meshes sharing one face list.
+
+        **Arguments:**
+
+        - `vertices`: ``(B, Nv, 3)`` vertex positions in world coordinates (metres).
+        - `faces`: ``(F, 3)`` integer vertex indices.
+        - `cameras`: a :class:`cablegrad.Cameras` with ``V`` views of one resolution.
+
+        **Returns:** ``(depth, mask)``: ``(B, V, H, W)`` float depth and ``(B, V, H, W)``
+        boolean coverage, arrays of this backend's framework.
+        """
+
+    @abc.abstractmethod
+    def vjp(self, d_depth: Any) -> Any:
+        """The vector-Jacobian product of the last :meth:`forward`.
+
+        **Arguments:**
+
+        - `d_depth`: ``(B, V, H, W)`` gradient of a scalar with respect to the depth.
+
+        **Returns:** ``(B, Nv, 3)`` gradient with respect to the vertices.
+        """
+
+
+@dataclass
+class ObjectImages:
+    """The depth images an objective sees for one scene object's interior camera rig.
+
+    **Fields:**
+
+    - `name`, `role`: the object's name and role (``"target"`` or ``"obstacle"``).
+    - `robot_depth`, `robot_mask`: ``(T, V, H, W)`` the robot's depth and coverage per frame.
+    - `object_depth`, `object_mask`: ``(V, H, W)`` the object's own depth and coverage (the object
+      does not move, so one set serves every frame).
+    """
+
+    name: str
+    role: str
+    robot_depth: Any
+    robot_mask: Any
+    object_depth: Any
+    object_mask: Any
+
+
+class Objective(abc.ABC):
+    """A scalar loss on depth images, with an explicit VJP.
+
+    **Arguments:**
+
+    - `**options`: objective-specific options (e.g. ``alpha`` for ``combined``).
+    """
+
+    framework: ClassVar[str] = "any"
+    extra: ClassVar[str | None] = None
+    devices: ClassVar[tuple[str, ...]] = ("cpu", "cuda")
+
+    def __init__(self, **options: Any):
+        self.options = options
+
+    @abc.abstractmethod
+    def forward(self, images: Mapping[str, ObjectImages]) -> Any:
+        """The loss.
+
+        **Arguments:**
+
+        - `images`: ``{object name: ObjectImages}`` for every object with a camera rig.
+
+        **Returns:** a scalar (0-d array of the images' framework).
+        """
+
+    @abc.abstractmethod
+    def vjp(self, g: Any = 1.0) -> dict[str, Any]:
+        """The gradient of ``g * loss`` with respect to each object's ``robot_depth``.
+
+        **Returns:** ``{object name: (T, V, H, W) array}``.
+        """

@@ -1,0 +1,292 @@
+"""The scene model: robot mesh, material, fixed region, cables, objects and settings (numpy only)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .cables import Cable, CableModel, build_cable_model
+from .errors import SceneError
+from .mesh import TetMesh
+from .objects import SceneObject
+
+
+@dataclass(frozen=True)
+class Material:
+    """A homogeneous hyperelastic material (SI units).
+
+    **Fields:**
+
+    - `youngs_modulus`: E (Pa).
+    - `poisson_ratio`: nu, in [0, 0.5).
+    - `density`: rho (kg/m^3).
+    - `damping`: k_d, the factor of the damping stress k_d dF/dt (Pa s).
+    """
+
+    youngs_modulus: float = 149e3
+    poisson_ratio: float = 0.40
+    density: float = 1080.0
+    damping: float = 0.40
+
+    def __post_init__(self):
+        if not (np.isfinite(self.youngs_modulus) and self.youngs_modulus > 0):
+            raise SceneError(f"material youngs_modulus must be > 0 Pa, got {self.youngs_modulus}")
+        if not 0 <= self.poisson_ratio < 0.5:
+            raise SceneError(f"material poisson_ratio must be in [0, 0.5), got "
+                             f"{self.poisson_ratio} (0.5 is incompressible: lambda is infinite)")
+        if not (np.isfinite(self.density) and self.density > 0):
+            raise SceneError(f"material density must be > 0 kg/m^3, got {self.density}")
+        if not (np.isfinite(self.damping) and self.damping >= 0):
+            raise SceneError(f"material damping must be >= 0, got {self.damping}")
+
+    @property
+    def mu(self) -> float:
+        """Lame's second parameter (shear modulus) E / (2 (1 + nu))."""
+        return self.youngs_modulus / (2 * (1 + self.poisson_ratio))
+
+    @property
+    def lam(self) -> float:
+        """Lame's first parameter E nu / ((1 + nu) (1 - 2 nu))."""
+        nu = self.poisson_ratio
+        return self.youngs_modulus * nu / ((1 + nu) * (1 - 2 * nu))
+
+    def wave_speed(self) -> float:
+        """The dilatational (P-wave) speed sqrt((lambda + 2 mu) / rho), in m/s."""
+        return float(np.sqrt((self.lam + 2 * self.mu) / self.density))
+
+
+@dataclass(frozen=True)
+class FixedRegion:
+    """The nodes held in place: those inside an axis-aligned box, or an explicit node list."""
+
+    box_min: np.ndarray | None = None
+    box_max: np.ndarray | None = None
+    nodes: np.ndarray | None = None
+
+    def mask(self, mesh: TetMesh, tol: float = 1e-9) -> np.ndarray:
+        """``(N,)`` boolean mask of the fixed nodes of `mesh`."""
+        m = np.zeros(mesh.num_nodes, dtype=bool)
+        if self.nodes is not None:
+            idx = np.asarray(self.nodes, dtype=np.int64)
+            if idx.size and (idx.min() < 0 or idx.max() >= mesh.num_nodes):
+                raise SceneError(f"fixed nodes must be in 0..{mesh.num_nodes - 1}, got "
+                                 f"{idx.min()}..{idx.max()}")
+            m[idx] = True
+        if self.box_min is not None:
+            lo, hi = np.asarray(self.box_min), np.asarray(self.box_max)
+            m |= np.all((mesh.nodes >= lo - tol) & (mesh.nodes <= hi + tol), axis=1)
+        return m
+
+
+@dataclass(frozen=True)
+class SimulationSettings:
+    """Time stepping and output frames.
+
+    **Fields:**
+
+    - `dt`: time step (s).
+    - `duration`: simulated time (s).
+    - `frame_times`: ``(T,)`` times (s) at which node positions are returned, in (0, duration].
+    - `gravity`: ``(3,)`` acceleration (m/s^2).
+    - `cable_mapping`: ``"pinv"`` or ``"transpose"`` (see :mod:`cablegrad.cables`).
+    """
+
+    dt: float = 5e-5
+    duration: float = 1.0
+    frame_times: np.ndarray = field(default_factory=lambda: np.array([1.0]))
+    gravity: np.ndarray = field(default_factory=lambda: np.array([0.0, -9.8, 0.0]))
+    cable_mapping: str = "pinv"
+
+    def __post_init__(self):
+        if not (np.isfinite(self.dt) and self.dt > 0):
+            raise SceneError(f"simulation dt must be > 0 s, got {self.dt}")
+        if not (np.isfinite(self.duration) and self.duration >= self.dt):
+            raise SceneError(f"simulation duration must be >= dt ({self.dt} s), got "
+                             f"{self.duration}")
+        ft = np.atleast_1d(np.asarray(self.frame_times, dtype=np.float64))
+        if ft.size == 0 or np.any(ft <= 0) or np.any(ft > self.duration * (1 + 1e-9)) or \
+                np.any(np.diff(ft) <= 0):
+            raise SceneError(f"frame times must be increasing, in (0, duration={self.duration}] "
+                             f"s; got {ft.tolist()}")
+        steps = ft / self.dt
+        if np.any(np.abs(steps - np.round(steps)) > 1e-6 * np.maximum(steps, 1)):
+            raise SceneError(f"frame times {ft.tolist()} must be whole multiples of dt={self.dt}")
+        object.__setattr__(self, "frame_times", ft)
+        object.__setattr__(self, "gravity", np.asarray(self.gravity, dtype=np.float64))
+
+    @property
+    def num_steps(self) -> int:
+        """Steps in the whole rollout: round(duration / dt)."""
+        return int(round(self.duration / self.dt))
+
+    @property
+    def frame_steps(self) -> np.ndarray:
+        """``(T,)`` step counts at which frames are taken (frame t is the state after that many
+        steps)."""
+        return np.round(self.frame_times / self.dt).astype(np.int64)
+
+
+@dataclass(frozen=True)
+class RenderSettings:
+    """Default camera settings of the scene's interior rigs."""
+
+    resolution: int = 64
+    fov: float = 90.0
+    near: float = 1e-3
+    far: float = 10.0
+
+
+@dataclass(frozen=True)
+class ObjectiveSettings:
+    """Which objective to optimise and its options (``alpha`` for ``combined``)."""
+
+    name: str = "grip"
+    alpha: float = 0.7
+    options: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class OptimizerSettings:
+    """Gradient descent settings (the paper: plain gradient descent from p = 0, clipped at 0).
+
+    **Fields:**
+
+    - `method`: ``"gd"`` or ``"adam"``.
+    - `lr`: learning rate.
+    - `iterations`: maximum number of iterations.
+    - `tolerance`: stop when the loss changes by less than this between iterations (0: never).
+    - `upper`: optional upper bound on every pull ratio (a number or one per cable).
+    - `keyframes`: 1 for constant pull ratios, K >= 2 for K keyframes in time.
+    """
+
+    method: str = "gd"
+    lr: float = 0.1
+    iterations: int = 50
+    tolerance: float = 0.0
+    upper: object = None
+    keyframes: int = 1
+
+
+@dataclass(frozen=True)
+class BackendSettings:
+    """Which plugins a run uses: names as listed by ``cablegrad plugins`` (``auto`` picks the first
+    installed built-in)."""
+
+    simulator: str = "auto"
+    renderer: str = "auto"
+    device: str = "cpu"
+
+
+@dataclass
+class Scene:
+    """A whole task: the robot, its cables and fixed region, the objects and every setting.
+
+    Build it from a scene file with :func:`cablegrad.load_scene`, or directly; ``__post_init__``
+    derives the fixed mask and embeds the cables.
+    """
+
+    robot: TetMesh
+    material: Material = field(default_factory=Material)
+    fixed: FixedRegion = field(default_factory=FixedRegion)
+    cables: list[Cable] = field(default_factory=list)
+    objects: list[SceneObject] = field(default_factory=list)
+    simulation: SimulationSettings = field(default_factory=SimulationSettings)
+    render: RenderSettings = field(default_factory=RenderSettings)
+    objective: ObjectiveSettings = field(default_factory=ObjectiveSettings)
+    optimizer: OptimizerSettings = field(default_factory=OptimizerSettings)
+    backends: BackendSettings = field(default_factory=BackendSettings)
+    name: str = "scene"
+    source: Path | None = None
+    source_text: str | None = None
+    fixed_mask: np.ndarray = field(init=False, repr=False)
+    cable_model: CableModel = field(init=False, repr=False)
+
+    def __post_init__(self):
+        self.fixed_mask = self.fixed.mask(self.robot)
+        if not self.fixed_mask.any():
+            raise SceneError(
+                f"scene {self.name!r}: the fixed region holds no node of the robot, so it would "
+                f"fall freely; widen [fixed] box_min/box_max (robot spans "
+                f"{self.robot.nodes.min(0).round(4).tolist()} to "
+                f"{self.robot.nodes.max(0).round(4).tolist()} m)")
+        names = [c.name for c in self.cables]
+        if len(set(names)) != len(names):
+            raise SceneError(f"scene {self.name!r}: cable names must be unique, got {names}")
+        onames = [o.name for o in self.objects]
+        if len(set(onames)) != len(onames):
+            raise SceneError(f"scene {self.name!r}: object names must be unique, got {onames}")
+        self.cable_model = build_cable_model(self.robot, self.cables,
+                                             self.simulation.cable_mapping)
+
+    @property
+    def num_cables(self) -> int:
+        return len(self.cables)
+
+    def node_masses(self) -> np.ndarray:
+        """``(N,)`` lumped masses: rho V / 4 from every element to each of its nodes."""
+        m = np.zeros(self.robot.num_nodes)
+        np.add.at(m, self.robot.tets, np.repeat(
+            (self.material.density * self.robot.rest_volumes / 4)[:, None], 4, axis=1))
+        return m
+
+    def stable_dt(self) -> float:
+        """An estimate of the largest stable explicit time step: the smallest element's
+        characteristic length (its volume over its largest face area, the tetrahedron's height
+        over three) divided by the dilatational wave speed."""
+        x = self.robot.nodes[self.robot.tets]
+        faces = [(0, 1, 2), (0, 1, 3), (0, 2, 3), (1, 2, 3)]
+        areas = np.stack([np.linalg.norm(np.cross(x[:, b] - x[:, a], x[:, c] - x[:, a]), axis=1) / 2
+                          for a, b, c in faces], 1)
+        height = 3 * self.robot.rest_volumes / areas.max(1)
+        return float(height.min() / self.material.wave_speed())
+
+    def targets(self) -> list[SceneObject]:
+        return [o for o in self.objects if o.role == "target"]
+
+    def obstacles(self) -> list[SceneObject]:
+        return [o for o in self.objects if o.role == "obstacle"]
+
+    def summary(self) -> dict:
+        """A JSON-ready summary (what ``cablegrad scene check`` prints)."""
+        sim = self.simulation
+        mesh = self.robot
+        return {
+            "name": self.name,
+            "source": str(self.source) if self.source else None,
+            "robot": {
+                "source": mesh.source,
+                "nodes": mesh.num_nodes,
+                "tetrahedra": mesh.num_tets,
+                "surface_triangles": len(mesh.boundary_faces),
+                "surface_nodes": len(mesh.surface_nodes),
+                "fixed_nodes": int(self.fixed_mask.sum()),
+                "bounds": [mesh.nodes.min(0).round(6).tolist(), mesh.nodes.max(0).round(6).tolist()],
+                "volume_m3": float(mesh.rest_volumes.sum()),
+                "mass_kg": float(self.node_masses().sum()),
+                "min_dihedral_deg": round(mesh.min_dihedral_angle(), 3),
+                "notes": list(mesh.notes),
+            },
+            "material": {"youngs_modulus": self.material.youngs_modulus,
+                         "poisson_ratio": self.material.poisson_ratio,
+                         "density": self.material.density, "damping": self.material.damping,
+                         "mu": self.material.mu, "lambda": self.material.lam},
+            "cables": [{"name": c.name, "via_points": len(c.via_points), "stiffness": c.stiffness,
+                        "damping": c.damping} for c in self.cables],
+            "cable_mapping": sim.cable_mapping,
+            "objects": [{"name": o.name, "shape": o.shape.kind, "role": o.role,
+                         "contact": o.contact.enabled,
+                         "cameras": 6 if o.rig.enabled else 0,
+                         "resolution": o.rig.resolution if o.rig.enabled else None}
+                        for o in self.objects],
+            "simulation": {"dt": sim.dt, "duration": sim.duration, "steps": sim.num_steps,
+                           "frames": len(sim.frame_times),
+                           "frame_times": sim.frame_times.round(9).tolist(),
+                           "stable_dt_estimate": self.stable_dt()},
+            "objective": {"name": self.objective.name, "alpha": self.objective.alpha},
+            "optimizer": {"method": self.optimizer.method, "lr": self.optimizer.lr,
+                          "iterations": self.optimizer.iterations},
+            "backends": {"simulator": self.backends.simulator, "renderer": self.backends.renderer,
+                         "device": self.backends.device},
+        }

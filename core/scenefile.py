@@ -1,0 +1,403 @@
+"""Scene files (TOML) describing a whole task, and the shipped scenes.
+
+Every key is listed in :data:`SCHEMA` with its type, default and meaning; ``docs/scene-format.md``
+documents the same keys (a test keeps the two in step). Unknown keys are errors that name the key
+and the valid ones; values of the wrong type or sign are errors that name the key and the
+expected value.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+from .cables import MAPPINGS, Cable
+from .errors import SceneError
+from .mesh import TetMesh
+from .objects import (ROLES, SHAPES, ContactSettings, RigSettings, SceneObject, Shape,
+                      axis_rotation, euler_rotation)
+from .scene import (BackendSettings, FixedRegion, Material, ObjectiveSettings, OptimizerSettings,
+                    RenderSettings, Scene, SimulationSettings)
+
+
+@dataclass(frozen=True)
+class Key:
+    kind: str          # see _CHECKS
+    default: Any
+    doc: str
+
+
+def _is_num(v):
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _vec3(v):
+    return isinstance(v, list) and len(v) == 3 and all(_is_num(x) for x in v)
+
+
+_CHECKS: dict[str, tuple[Callable[[Any], bool], str]] = {
+    "number": (_is_num, "a finite number"),
+    "positive": (lambda v: _is_num(v) and v > 0, "a number > 0"),
+    "nonneg": (lambda v: _is_num(v) and v >= 0, "a number >= 0"),
+    "fraction": (lambda v: _is_num(v) and 0 <= v <= 1, "a number in [0, 1]"),
+    "posint": (lambda v: isinstance(v, int) and not isinstance(v, bool) and v > 0,
+               "an integer > 0"),
+    "bool": (lambda v: isinstance(v, bool), "true or false"),
+    "str": (lambda v: isinstance(v, str) and v != "", "a non-empty string"),
+    "vec3": (_vec3, "a list of three numbers [x, y, z]"),
+    "points": (lambda v: isinstance(v, list) and all(_vec3(p) for p in v),
+               "a list of [x, y, z] points"),
+    "times": (lambda v: isinstance(v, list) and len(v) > 0 and all(_is_num(x) for x in v),
+              "a non-empty list of numbers"),
+    "nodes": (lambda v: isinstance(v, list) and all(isinstance(x, int) and x >= 0 for x in v),
+              "a list of node indices >= 0"),
+    "bound": (lambda v: (_is_num(v) and v > 0) or (isinstance(v, list) and len(v) > 0 and
+                                                   all(_is_num(x) and x > 0 for x in v)),
+              "a number > 0 or a list of numbers > 0, one per cable"),
+    "table": (lambda v: isinstance(v, dict), "a table"),
+    "list[number]": (lambda v: isinstance(v, list) and all(_is_num(x) for x in v),
+                     "a list of numbers"),
+}
+
+REQUIRED = object()
+
+# section name -> {key: Key}. "objects.contact" and "objects.camera" are sub-tables of each
+# [[objects]] entry; "cables" and "objects" are arrays of tables.
+SCHEMA: dict[str, dict[str, Key]] = {
+    "": {
+        "name": Key("str", None, "scene name (default: the file's stem)"),
+        "description": Key("str", "", "free text shown by `cablegrad scene check`"),
+        "robot": Key("table", REQUIRED, "the [robot] table"),
+        "material": Key("table", {}, "the [material] table"),
+        "fixed": Key("table", None, "the [fixed] table (optional with a generator)"),
+        "cables": Key("table", [], "the [[cables]] array of tables"),
+        "objects": Key("table", [], "the [[objects]] array of tables"),
+        "simulation": Key("table", {}, "the [simulation] table"),
+        "render": Key("table", {}, "the [render] table"),
+        "objective": Key("table", {}, "the [objective] table"),
+        "optimizer": Key("table", {}, "the [optimizer] table"),
+        "backends": Key("table", {}, "the [backends] table"),
+    },
+    "robot": {
+        "mesh": Key("str", None, "tetrahedral mesh file read by meshio (.msh, .vtk, .vtu); "
+                    "relative to the scene file"),
+        "generator": Key("str", None, "name of a registered robot generator (instead of mesh)"),
+        "params": Key("table", {}, "keyword parameters of the generator"),
+        "scale": Key("positive", 1.0, "factor from the mesh's units to metres (0.001 for mm)"),
+        "rotation": Key("vec3", [0.0, 0.0, 0.0], "X, Y, Z Euler angles in degrees, after scale"),
+        "translation": Key("vec3", [0.0, 0.0, 0.0], "metres, applied last"),
+    },
+    "material": {
+        "youngs_modulus": Key("positive", 149e3, "Young's modulus E (Pa)"),
+        "poisson_ratio": Key("nonneg", 0.40, "Poisson's ratio nu, in [0, 0.5)"),
+        "density": Key("positive", 1080.0, "density rho (kg/m^3)"),
+        "damping": Key("nonneg", 0.40, "damping factor k_d of the stress k_d dF/dt"),
+    },
+    "fixed": {
+        "box_min": Key("vec3", None, "lower corner (m, world) of the box of fixed nodes"),
+        "box_max": Key("vec3", None, "upper corner (m, world) of the box of fixed nodes"),
+        "nodes": Key("nodes", None, "explicit fixed node indices (with or instead of a box)"),
+    },
+    "cables": {
+        "name": Key("str", None, "label (default cable0, cable1, ...)"),
+        "via_points": Key("points", REQUIRED, "via points (m, world, rest shape), base to tip, "
+                          "at least two"),
+        "stiffness": Key("positive", 100.0, "spring stiffness k per interval at p = 1 (N/m)"),
+        "damping": Key("nonneg", 0.01, "via-point damping b (kg/s)"),
+    },
+    "objects": {
+        "name": Key("str", None, "unique label (default object0, ...)"),
+        "shape": Key("str", REQUIRED, f"one of {', '.join(SHAPES)}"),
+        "role": Key("str", "target", f"one of {', '.join(ROLES)}"),
+        "center": Key("vec3", [0.0, 0.0, 0.0], "translation (m); the centre of a primitive"),
+        "rotation": Key("vec3", [0.0, 0.0, 0.0], "X, Y, Z Euler angles in degrees"),
+        "axis": Key("vec3", None, "cylinder or capsule axis (overrides rotation)"),
+        "radius": Key("positive", None, "sphere, cylinder, capsule radius (m)"),
+        "length": Key("positive", None, "cylinder or capsule length along its axis (m)"),
+        "extents": Key("vec3", None, "box side lengths (m)"),
+        "radii": Key("vec3", None, "ellipsoid semi-axes (m)"),
+        "path": Key("str", None, "mesh file read by trimesh (.stl, .obj, .ply), relative to the "
+                    "scene file"),
+        "scale": Key("positive", 1.0, "mesh file's factor to metres"),
+        "contact": Key("table", {}, "the [objects.contact] sub-table"),
+        "camera": Key("table", {}, "the [objects.camera] sub-table"),
+    },
+    "objects.contact": {
+        "enabled": Key("bool", False, "whether the object pushes robot nodes out of itself"),
+        "stiffness": Key("positive", 1000.0, "normal penalty stiffness per node (N/m)"),
+        "damping": Key("nonneg", 0.5, "normal damping per node (N s/m)"),
+        "friction": Key("nonneg", 0.5, "Coulomb friction coefficient"),
+        "friction_velocity": Key("positive", 0.01, "slip speed (m/s) of full friction "
+                                 "(regularisation)"),
+        "margin": Key("nonneg", 0.0, "distance (m) outside the surface where contact starts"),
+    },
+    "objects.camera": {
+        "enabled": Key("bool", True, "whether the object carries six interior cameras"),
+        "center": Key("vec3", None, "camera centre (default: the object's centroid)"),
+        "resolution": Key("posint", None, "image side in pixels (default: [render] resolution)"),
+        "fov": Key("positive", None, "field of view in degrees (default: [render] fov)"),
+        "near": Key("positive", None, "near clip (m) (default: [render] near)"),
+        "far": Key("positive", None, "far clip (m) (default: [render] far)"),
+    },
+    "simulation": {
+        "dt": Key("positive", 5e-5, "time step (s)"),
+        "duration": Key("positive", 1.0, "simulated time (s)"),
+        "frames": Key("posint", 1, "number of frames, evenly spaced, the last at the end"),
+        "frame_times": Key("times", None, "explicit frame times (s), instead of frames"),
+        "gravity": Key("vec3", [0.0, -9.8, 0.0], "gravitational acceleration (m/s^2)"),
+        "cable_mapping": Key("str", "pinv", f"via-point to node forces: {' or '.join(MAPPINGS)}"),
+    },
+    "render": {
+        "resolution": Key("posint", 64, "default image side of every interior camera (pixels)"),
+        "fov": Key("positive", 90.0, "default field of view (degrees)"),
+        "near": Key("positive", 1e-3, "default near clip (m)"),
+        "far": Key("positive", 10.0, "default far clip (m)"),
+    },
+    "objective": {
+        "name": Key("str", "grip", "registered objective: grip, avoid, reach, combined, ..."),
+        "alpha": Key("fraction", 0.7, "weight of grip against avoid in combined (paper's eq. 7)"),
+        "options": Key("table", {}, "further keyword options passed to the objective"),
+    },
+    "optimizer": {
+        "method": Key("str", "gd", "gd (plain gradient descent, as the paper) or adam"),
+        "lr": Key("positive", 0.1, "learning rate"),
+        "iterations": Key("posint", 50, "maximum iterations"),
+        "tolerance": Key("nonneg", 0.0, "stop when the loss changes by less (0: never)"),
+        "upper": Key("bound", None, "upper bound on pull ratios (one number or one per cable)"),
+        "keyframes": Key("posint", 1, "1: constant pull ratios; K >= 2: K keyframes in time"),
+    },
+    "backends": {
+        "simulator": Key("str", "auto", "simulator plugin name (auto: first installed built-in)"),
+        "renderer": Key("str", "auto", "renderer plugin name (auto: first installed built-in)"),
+        "device": Key("str", "cpu", "cpu or cuda:N"),
+    },
+}
+
+
+def _section(table: Any, section: str, where: str) -> dict[str, Any]:
+    """Check a table against SCHEMA[section]; return every key with defaults filled in."""
+    spec = SCHEMA[section]
+    label = f"[{section}]" if section else "the top level"
+    if not isinstance(table, dict):
+        raise SceneError(f"{where}: {label} must be a table, got {type(table).__name__}")
+    unknown = sorted(set(table) - set(spec))
+    if unknown:
+        raise SceneError(
+            f"{where}: unknown key {unknown[0]!r} in {label}; valid keys are "
+            f"{', '.join(sorted(spec))} (see docs/scene-format.md)")
+    out = {}
+    for key, k in spec.items():
+        if key not in table:
+            if k.default is REQUIRED:
+                raise SceneError(f"{where}: {label} needs the key {key!r} ({k.doc})")
+            out[key] = k.default
+            continue
+        value = table[key]
+        if section == "" and key in ("cables", "objects"):
+            ok, expected = isinstance(value, list) and all(isinstance(v, dict) for v in value), \
+                f"an array of tables [[{key}]]"
+        else:
+            check, expected = _CHECKS[k.kind]
+            ok = check(value)
+        if not ok:
+            raise SceneError(f"{where}: {label} {key} must be {expected}, got {value!r}")
+        out[key] = value
+    return out
+
+
+def _resolve(path: str, base: Path) -> Path:
+    p = Path(path).expanduser()
+    return p if p.is_absolute() else base / p
+
+
+def _build_robot(r: dict, base: Path, where: str):
+    from .registry import registered
+
+    if (r["mesh"] is None) == (r["generator"] is None):
+        raise SceneError(f"{where}: [robot] needs exactly one of 'mesh' (a file) or 'generator' "
+                         f"(a name)")
+    transform = dict(scale=r["scale"], rotation=r["rotation"], translation=r["translation"])
+    if r["mesh"] is not None:
+        if r["params"]:
+            raise SceneError(f"{where}: [robot] params belong to a generator, not to a mesh file")
+        return TetMesh.load(_resolve(r["mesh"], base), **transform), [], None
+    gens = registered("generators")
+    if r["generator"] not in gens:
+        raise SceneError(f"{where}: unknown robot generator {r['generator']!r}; registered: "
+                         f"{', '.join(gens) or '(none)'}")
+    try:
+        gen = gens[r["generator"]](**r["params"])
+    except TypeError as exc:
+        raise SceneError(f"{where}: [robot] params do not fit generator {r['generator']!r}: "
+                         f"{exc}") from exc
+    mesh = gen.mesh.transformed(**transform)
+    R = euler_rotation(r["rotation"])
+    t = np.asarray(r["translation"], dtype=np.float64)
+    cables = [Cable(c.name, (c.via_points * r["scale"]) @ R.T + t, c.stiffness, c.damping)
+              for c in gen.cables]
+    fixed = None
+    if gen.fixed is not None:
+        if gen.fixed.box_min is not None and (np.any(R != np.eye(3)) or r["scale"] != 1):
+            # A box does not survive rotation; fix by node indices, which do.
+            fixed = FixedRegion(nodes=np.flatnonzero(gen.fixed.mask(gen.mesh)))
+        elif gen.fixed.box_min is not None:
+            fixed = FixedRegion(gen.fixed.box_min + t, gen.fixed.box_max + t, gen.fixed.nodes)
+        else:
+            fixed = gen.fixed
+    return mesh, cables, fixed
+
+
+def _build_object(o: dict, i: int, render: RenderSettings, base: Path, where: str) -> SceneObject:
+    name = o["name"] or f"object{i}"
+    w = f"{where}: object {name!r}"
+    kind = o["shape"]
+    if kind not in SHAPES:
+        raise SceneError(f"{w}: shape {kind!r} is not one of {', '.join(SHAPES)}")
+    if o["role"] not in ROLES:
+        raise SceneError(f"{w}: role {o['role']!r} is not one of {', '.join(ROLES)}")
+    need = {"sphere": ["radius"], "cylinder": ["radius", "length"], "capsule": ["radius", "length"],
+            "box": ["extents"], "ellipsoid": ["radii"], "mesh": ["path"]}[kind]
+    for key in need:
+        if o[key] is None:
+            raise SceneError(f"{w}: a {kind} needs the key {key!r}")
+    if kind in ("box", "ellipsoid") and any(v <= 0 for v in o[need[0]]):
+        raise SceneError(f"{w}: {need[0]} must all be > 0, got {o[need[0]]}")
+    rotation = axis_rotation(o["axis"]) if o["axis"] is not None else euler_rotation(o["rotation"])
+    shape = Shape(kind, center=np.asarray(o["center"], float), rotation=rotation,
+                  radius=o["radius"] or 0.0, length=o["length"] or 0.0,
+                  extents=np.asarray(o["extents"] or [0, 0, 0], float),
+                  radii=np.asarray(o["radii"] or [0, 0, 0], float),
+                  path=str(_resolve(o["path"], base)) if o["path"] else None, scale=o["scale"])
+    c = _section(o["contact"], "objects.contact", w)
+    cam = _section(o["camera"], "objects.camera", w)
+    rig = RigSettings(
+        enabled=cam["enabled"],
+        center=None if cam["center"] is None else np.asarray(cam["center"], float),
+        resolution=cam["resolution"] or render.resolution, fov=cam["fov"] or render.fov,
+        near=cam["near"] or render.near, far=cam["far"] or render.far)
+    obj = SceneObject(name, shape, o["role"], ContactSettings(**c), rig)
+    if kind == "mesh":
+        obj.mesh()  # reads the file now, so errors and the watertight warning come at load
+    return obj
+
+
+def parse_scene(data: dict, *, source: Path | None = None, text: str | None = None) -> Scene:
+    """Build a :class:`Scene` from a parsed TOML document.
+
+    **Arguments:**
+
+    - `data`: the TOML document as a dict.
+    - `source`: the file it came from (relative paths are taken from its folder).
+    - `text`: the file's text, kept so a run folder can store the scene as run.
+    """
+    where = f"scene file {source}" if source else "scene"
+    base = source.parent if source else Path.cwd()
+    top = _section(data, "", where)
+    robot = _section(top["robot"], "robot", where)
+    mesh, gen_cables, gen_fixed = _build_robot(robot, base, where)
+
+    material = Material(**_section(top["material"], "material", where))
+    if top["fixed"] is not None:
+        f = _section(top["fixed"], "fixed", where)
+        if (f["box_min"] is None) != (f["box_max"] is None):
+            raise SceneError(f"{where}: [fixed] needs both box_min and box_max, or neither")
+        if f["box_min"] is None and f["nodes"] is None:
+            raise SceneError(f"{where}: [fixed] needs box_min and box_max, or nodes")
+        if f["box_min"] is not None and np.any(np.asarray(f["box_min"]) > f["box_max"]):
+            raise SceneError(f"{where}: [fixed] box_min {f['box_min']} must be <= box_max "
+                             f"{f['box_max']} in every coordinate")
+        fixed = FixedRegion(None if f["box_min"] is None else np.asarray(f["box_min"], float),
+                            None if f["box_max"] is None else np.asarray(f["box_max"], float),
+                            None if f["nodes"] is None else np.asarray(f["nodes"], np.int64))
+    elif gen_fixed is not None:
+        fixed = gen_fixed
+    else:
+        raise SceneError(f"{where}: the robot needs a [fixed] table (box_min/box_max or nodes): "
+                         f"the robot hangs from it")
+
+    if top["cables"]:
+        cables = []
+        for i, c in enumerate(top["cables"]):
+            c = _section(c, "cables", f"{where}: cable {i}")
+            cables.append(Cable(c["name"] or f"cable{i}", np.asarray(c["via_points"], float),
+                                c["stiffness"], c["damping"]))
+    else:
+        cables = gen_cables
+    if not cables:
+        raise SceneError(f"{where}: the robot has no cables; add [[cables]] with via_points")
+
+    s = _section(top["simulation"], "simulation", where)
+    if s["frame_times"] is not None and "frames" in top["simulation"]:
+        raise SceneError(f"{where}: [simulation] takes frames or frame_times, not both")
+    if s["cable_mapping"] not in MAPPINGS:
+        raise SceneError(f"{where}: [simulation] cable_mapping must be one of "
+                         f"{', '.join(MAPPINGS)}, got {s['cable_mapping']!r}")
+    dt, duration = s["dt"], s["duration"]
+    if s["frame_times"] is not None:
+        frame_times = np.asarray(s["frame_times"], float)
+    else:
+        steps = int(round(duration / dt))
+        frame_times = np.round(np.linspace(0, steps, s["frames"] + 1)[1:]) * dt
+    sim = SimulationSettings(dt, duration, frame_times, np.asarray(s["gravity"], float),
+                             s["cable_mapping"])
+
+    render = RenderSettings(**_section(top["render"], "render", where))
+    objects = [_build_object(_section(o, "objects", f"{where}: object {i}"), i, render, base,
+                             where) for i, o in enumerate(top["objects"])]
+    objective = ObjectiveSettings(**_section(top["objective"], "objective", where))
+    opt = _section(top["optimizer"], "optimizer", where)
+    if opt["method"] not in ("gd", "adam"):
+        raise SceneError(f"{where}: [optimizer] method must be gd or adam, got {opt['method']!r}")
+    if isinstance(opt["upper"], list) and len(opt["upper"]) != len(cables):
+        raise SceneError(f"{where}: [optimizer] upper has {len(opt['upper'])} values for "
+                         f"{len(cables)} cables")
+    optimizer = OptimizerSettings(**opt)
+    backends = BackendSettings(**_section(top["backends"], "backends", where))
+    name = top["name"] or (source.stem if source else "scene")
+    return Scene(robot=mesh, material=material, fixed=fixed, cables=cables, objects=objects,
+                 simulation=sim, render=render, objective=objective, optimizer=optimizer,
+                 backends=backends, name=name, source=source, source_text=text)
+
+
+def shipped_scenes() -> list[str]:
+    """Names of the scenes shipped inside the package (``cablegrad.data.scenes``)."""
+    folder = resources.files("cablegrad.data.scenes")
+    return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
+
+
+def load_scene(name_or_path: str | Path) -> Scene:
+    """Load a scene from a TOML file, or a shipped scene by name.
+
+    **Arguments:**
+
+    - `name_or_path`: a path to a ``.toml`` scene file, or the name of a shipped scene (see
+      :func:`shipped_scenes`), e.g. ``"example"``.
+
+    **Returns:** the validated :class:`Scene`.
+    """
+    path = Path(name_or_path)
+    if not path.is_file():
+        shipped = shipped_scenes()
+        if str(name_or_path) in shipped:
+            path = Path(str(resources.files("cablegrad.data.scenes") / f"{name_or_path}.toml"))
+        else:
+            raise SceneError(f"scene {str(name_or_path)!r} is neither a file nor a shipped scene; "
+                             f"shipped scenes: {', '.join(shipped)}")
+    text = path.read_text()
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise SceneError(f"scene file {path} is not valid TOML: {exc}") from exc
+    return parse_scene(data, source=path.resolve(), text=text)

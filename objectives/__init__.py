@@ -1,0 +1,1 @@
+"""cablegrad.objectives: built-in plugins (see docs/plugins.md)."""

@@ -1,0 +1,1 @@
+"""cablegrad.renderers: built-in plugins (see docs/plugins.md)."""

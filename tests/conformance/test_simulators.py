@@ -1,0 +1,84 @@
+"""Conformance suite: every registered simulator honours the Simulator contract."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import cablegrad as cg
+from cablegrad.arrays import to_numpy
+from cablegrad.testing import beam_scene
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return beam_scene(steps=100, frames=2)
+
+
+def test_declares_framework_and_devices(simulator_name):
+    cls = cg.registry.lookup("simulators", simulator_name)
+    assert issubclass(cls, cg.Simulator)
+    assert cls.framework in ("warp", "torch", "jax", "numpy")
+    assert "cpu" in cls.devices
+
+
+def test_forward_shape_and_vjp_shape(simulator_name, scene):
+    sim = cg.simulator(simulator_name, scene)
+    X = to_numpy(sim.forward(np.array([0.5, 0.0])))
+    assert X.shape == (2, scene.robot.num_nodes, 3)
+    assert np.all(np.isfinite(X))
+    dp = to_numpy(sim.vjp(np.ones_like(X)))
+    assert dp.shape == (2,)
+    Xk = to_numpy(sim.forward(np.array([[0.0, 0.0], [0.5, 0.2]])))
+    assert Xk.shape == X.shape
+    assert to_numpy(sim.vjp(np.ones_like(Xk))).shape == (2, 2)
+
+
+def test_rest_shape_is_force_free(simulator_name):
+    scene = beam_scene(steps=100, frames=1, gravity=(0.0, 0.0, 0.0))
+    sim = cg.simulator(simulator_name, scene)
+    X = to_numpy(sim.forward(np.zeros(2)))
+    assert np.abs(X[-1] - scene.robot.nodes).max() < 1e-7
+
+
+def test_fixed_nodes_never_move(simulator_name, scene):
+    sim = cg.simulator(simulator_name, scene)
+    X = to_numpy(sim.forward(np.array([1.0, 0.3])))
+    fixed = scene.fixed_mask
+    assert np.array_equal(X[:, fixed], np.broadcast_to(scene.robot.nodes[fixed].astype(X.dtype),
+                                                       X[:, fixed].shape))
+
+
+def test_pulling_cable_bends_toward_its_side(simulator_name, scene):
+    sim = cg.simulator(simulator_name, scene)
+    tip = scene.robot.nodes[:, 1].argmin()
+    x0 = to_numpy(sim.forward(np.zeros(2)))[-1, tip, 0]
+    x1 = to_numpy(sim.forward(np.array([2.0, 0.0])))[-1, tip, 0]
+    x2 = to_numpy(sim.forward(np.array([4.0, 0.0])))[-1, tip, 0]
+    assert x0 < x1 < x2  # cable0 runs on the +x side
+
+
+def test_gradient_matches_finite_differences(simulator_name, scene):
+    sim = cg.simulator(simulator_name, scene)
+    rng = np.random.default_rng(0)
+    w = rng.standard_normal((2, scene.robot.num_nodes, 3))
+    p = np.array([1.0, 0.5])
+
+    def loss(q):
+        return float(np.sum(w * to_numpy(sim.forward(q)).astype(np.float64)))
+
+    loss(p)
+    g = to_numpy(sim.vjp(w.astype(np.float32))).astype(np.float64)
+    h = 0.05
+    fd = np.array([(loss(p + h * e) - loss(p - h * e)) / (2 * h) for e in np.eye(2)])
+    assert np.allclose(g, fd, rtol=2e-2, atol=2e-2 * np.abs(fd).max())
+
+
+@pytest.mark.parametrize("bad, match", [
+    (np.zeros(3), "shape"), (np.zeros((1, 2)), "shape"), (np.array([-0.1, 0.0]), ">= 0"),
+    (np.array([np.nan, 0.0]), "finite"),
+])
+def test_rejects_bad_pull_ratios(simulator_name, scene, bad, match):
+    sim = cg.simulator(simulator_name, scene)
+    with pytest.raises(cg.InputError, match=match):
+        sim.forward(bad)
