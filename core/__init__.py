@@ -21,6 +21,8 @@ from .errors import (CablegradError, InputError, MissingFrameworkError, PluginEr
 from .hookspecs import hookimpl
 from .interfaces import ObjectImages, Objective, Renderer, Simulator
 from .mesh import TetMesh
+from .optimize import OptimizeResult, optimize, resume
+from .pipeline import Evaluation, Pipeline
 from .objects import ContactSettings, RigSettings, SceneObject, Shape
 from .registry import register, unregister
 from .scene import (BackendSettings, FixedRegion, Material, ObjectiveSettings, OptimizerSettings,
@@ -89,7 +91,7 @@ def objective(name: str, **options: Any) -> Objective:
 
 
 __all__ = [
-    "BackendSettings", "Cable", "CableModel", "CablegradError", "Cameras", "ContactSettings",
+    "BackendSettings", "Cable", "Evaluation", "OptimizeResult", "Pipeline", "optimize", "resume", "CableModel", "CablegradError", "Cameras", "ContactSettings",
     "FixedRegion", "InputError", "Material", "MissingFrameworkError", "ObjectImages", "Objective",
     "ObjectiveSettings", "OptimizerSettings", "PluginError", "RenderSettings", "Renderer",
     "RigSettings", "Scene", "SceneError", "SceneObject", "SceneWarning", "Shape",

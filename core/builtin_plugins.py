@@ -22,7 +22,9 @@ def cablegrad_renderers():
 
 @hookimpl
 def cablegrad_objectives():
-    return {}
+    from cablegrad.objectives.depth import Avoid, Combined, Grip, Reach
+
+    return {"grip": Grip, "avoid": Avoid, "reach": Reach, "combined": Combined}
 
 
 @hookimpl

@@ -85,8 +85,9 @@ def registered(kind: str) -> dict[str, Any]:
 
 def framework_available(framework: str) -> bool:
     """Whether a framework's Python package can be imported here, without importing it."""
-    module = {"warp": "warp", "torch": "torch", "jax": "jax", "numpy": "numpy"}.get(framework,
-                                                                                    framework)
+    # "any": code written against the Python array API, which needs only array-api-compat.
+    module = {"warp": "warp", "torch": "torch", "jax": "jax", "numpy": "numpy",
+              "any": "array_api_compat"}.get(framework, framework)
     return importlib.util.find_spec(module) is not None
 
 

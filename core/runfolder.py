@@ -1,0 +1,230 @@
+"""What a run leaves at its end besides the log: plots, distance maps, snapshots, GIF, ParaView.
+
+All figures use matplotlib's object API on the Agg canvas (no pyplot, no global state).
+Snapshots and GIF frames are depth renders of the pipeline's own renderer from an exterior
+look-at camera, shaded by the normals of the depth image, so they need no extra dependency.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from .arrays import to_framework, to_numpy
+from .cameras import look_at
+
+ROBOT_COLOR = np.array([0.95, 0.55, 0.2])
+ROLE_COLORS = {"target": np.array([0.3, 0.75, 0.35]), "obstacle": np.array([0.85, 0.25, 0.25])}
+
+
+def _figure(rows=1, cols=1, size=(6, 4)):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=size, dpi=100)
+    FigureCanvasAgg(fig)
+    return fig, fig.subplots(rows, cols, squeeze=False)
+
+
+def write_convergence_plots(out: Path, history: list[dict], cable_names: list[str]) -> list[str]:
+    """``plots/loss.png``, ``plots/pull_ratios.png`` and ``plots/gradients.png`` (one line per
+    cable, and per keyframe when p has keyframes)."""
+    folder = out / "plots"
+    folder.mkdir(exist_ok=True)
+    it = [r["iteration"] for r in history]
+    files = []
+    fig, ax = _figure()
+    ax[0, 0].plot(it, [r["loss"] for r in history], marker="o", ms=3)
+    ax[0, 0].set(xlabel="iteration", ylabel="loss", title="loss")
+    ax[0, 0].grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(folder / "loss.png")
+    files.append("plots/loss.png")
+    for key, label, name in (("p", "pull ratio", "pull_ratios"), ("grad", "dl/dp", "gradients")):
+        fig, ax = _figure()
+        values = np.array([np.ravel(r[key]) for r in history])
+        shape = np.shape(history[0][key])
+        for j in range(values.shape[1]):
+            if len(shape) == 1:
+                lab = cable_names[j]
+            else:
+                lab = f"{cable_names[j % shape[1]]} key {j // shape[1]}"
+            ax[0, 0].plot(it, values[:, j], marker="o", ms=3, label=lab)
+        ax[0, 0].set(xlabel="iteration", ylabel=label, title=f"{label} per cable")
+        ax[0, 0].grid(alpha=0.3)
+        ax[0, 0].legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(folder / f"{name}.png")
+        files.append(f"plots/{name}.png")
+    return files
+
+
+def write_distance_maps(out: Path, before: dict, after: dict) -> list[str]:
+    """``distance_maps/<object>.png``: the six views of equation 4's gap (mm) at the last frame,
+    before (top row) and after (bottom row) optimisation; grey where robot or object is not
+    seen."""
+    folder = out / "distance_maps"
+    folder.mkdir(exist_ok=True)
+    files = []
+    for name, im_after in after.items():
+        rows = []
+        for im in (before[name], im_after):
+            rd, rm = np.asarray(im.robot_depth[-1]), np.asarray(im.robot_mask[-1])
+            both = rm & np.asarray(im.object_mask)
+            rows.append(np.where(both, np.maximum(rd - np.asarray(im.object_depth), 0), np.nan))
+        stack = np.stack(rows) * 1e3
+        vmax = float(np.nanmax(stack)) if np.isfinite(stack).any() else 1.0
+        fig, ax = _figure(2, stack.shape[1], size=(2.0 * stack.shape[1], 4.4))
+        views = ("+x", "-x", "+y", "-y", "+z", "-z")
+        for r, label in enumerate(("before", "after")):
+            for v in range(stack.shape[1]):
+                a = ax[r, v]
+                a.set_facecolor("0.85")
+                img = a.imshow(stack[r, v], vmin=0, vmax=max(vmax, 1e-6), cmap="viridis")
+                a.set_xticks([])
+                a.set_yticks([])
+                if r == 0:
+                    a.set_title(views[v] if v < len(views) else f"view {v}")
+            ax[r, 0].set_ylabel(label)
+        fig.colorbar(img, ax=ax, shrink=0.8, label="gap (mm)")
+        fig.suptitle(f"{name}: robot-to-object gap seen from inside (last frame)")
+        fig.savefig(folder / f"{name}.png")
+        files.append(f"distance_maps/{name}.png")
+    return files
+
+
+def exterior_camera(scene, positions: np.ndarray, resolution: int):
+    """A look-at camera seeing the robot (at every frame given) and every object."""
+    pts = [np.asarray(positions).reshape(-1, 3)]
+    for obj in scene.objects:
+        pts.append(np.asarray(obj.mesh().bounds))
+    pts = np.concatenate(pts)
+    lo, hi = pts.min(0), pts.max(0)
+    center = (lo + hi) / 2
+    radius = max(float(np.linalg.norm(hi - lo)) / 2, 1e-3)
+    direction = np.array([0.55, 0.35, 1.0])
+    direction /= np.linalg.norm(direction)
+    fov = 40.0
+    distance = radius / np.sin(np.radians(fov / 2)) * 1.05
+    return look_at(center + distance * direction, center, resolution=resolution, fov=fov,
+                   near=max(1e-4, distance - 3 * radius), far=distance + 3 * radius)
+
+
+def shaded_frames(pipe, positions: np.ndarray, camera) -> np.ndarray:
+    """Shaded RGB renders ``(F, H, W, 3)`` uint8 of the robot at each frame of
+    ``positions (F, N, 3)`` with every scene object, seen through `camera`."""
+    ren = pipe.new_renderer()
+    fw, dev = pipe.render_framework, pipe.device
+    res = camera.resolution
+    # Static objects: rendered once.
+    layers = []
+    for obj in pipe.scene.objects:
+        m = obj.mesh()
+        d, k = ren.forward(to_framework(np.asarray(m.vertices, np.float32)[None], fw, dev),
+                           to_framework(np.asarray(m.faces, np.int64), fw, dev), camera)
+        layers.append((to_numpy(d)[0, 0], to_numpy(k)[0, 0], ROLE_COLORS[obj.role]))
+    surf = np.asarray(positions, np.float32)[:, pipe.surface_nodes]
+    d, k = ren.forward(to_framework(surf, fw, dev),
+                       to_framework(pipe.surface_triangles, fw, dev), camera)
+    d, k = to_numpy(d)[:, 0], to_numpy(k)[:, 0]
+    rays = camera.pixel_rays()
+    frames = []
+    for f in range(len(surf)):
+        zbuf = np.full((res, res), np.inf)
+        color = np.ones((res, res, 3))
+        for depth, mask, c in layers + [(d[f], k[f], ROBOT_COLOR)]:
+            closer = mask & (depth < zbuf)
+            zbuf[closer] = depth[closer]
+            color[closer] = c
+        covered = np.isfinite(zbuf)
+        pts = np.where(covered, zbuf, 0)[..., None] * rays
+        gy, gx = np.gradient(pts, axis=(0, 1))
+        n = np.cross(gx, gy)
+        n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-30)
+        light = np.array([0.4, 0.6, -1.0])
+        light /= np.linalg.norm(light)
+        shade = 0.3 + 0.7 * np.abs(n @ light)
+        img = np.where(covered[..., None], color * shade[..., None], 1.0)
+        frames.append((np.clip(img, 0, 1) * 255).astype(np.uint8))
+    return np.stack(frames)
+
+
+def _save_png(path: Path, rgb: np.ndarray) -> None:
+    import imageio.v3 as iio
+
+    iio.imwrite(path, rgb)
+
+
+def write_paraview_series(out: Path, scene, times: np.ndarray, positions: np.ndarray) -> list[str]:
+    """``trajectory/trajectory.pvd`` with one ``.vtu`` per frame (tetrahedra, displacement)."""
+    import meshio
+
+    folder = out / "trajectory"
+    folder.mkdir(exist_ok=True)
+    rest = scene.robot.nodes
+    entries, files = [], []
+    for i, (t, x) in enumerate(zip(times, positions, strict=True)):
+        name = f"frame_{i:04d}.vtu"
+        meshio.write(folder / name, meshio.Mesh(np.asarray(x, np.float64),
+                                                [("tetra", scene.robot.tets)],
+                                                point_data={"displacement": x - rest}))
+        entries.append(f'    <DataSet timestep="{t:.9g}" part="0" file="{name}"/>')
+        files.append(f"trajectory/{name}")
+    (folder / "trajectory.pvd").write_text(
+        '<?xml version="1.0"?>\n<VTKFile type="Collection" version="0.1">\n  <Collection>\n'
+        + "\n".join(entries) + "\n  </Collection>\n</VTKFile>\n")
+    return ["trajectory/trajectory.pvd"] + files
+
+
+def dense_rollout(pipe, p: np.ndarray, frames: int) -> tuple[np.ndarray, np.ndarray]:
+    """Node positions at `frames` evenly spaced times (plus the rest state at t = 0), from a
+    second simulator of the pipeline's kind (the pipeline's own keeps its frames).
+
+    **Returns:** ``(times (F + 1,), positions (F + 1, N, 3))``.
+    """
+    scene = pipe.scene
+    sim = scene.simulation
+    steps = sim.num_steps
+    frames = max(1, min(frames, steps))
+    times = np.unique(np.round(np.linspace(0, steps, frames + 1)[1:]).astype(np.int64)) * sim.dt
+    dense = dataclasses.replace(scene, simulation=dataclasses.replace(sim, frame_times=times))
+    simulator = type(pipe.simulator)(dense, device=pipe.device, **pipe.simulator.options)
+    X = to_numpy(simulator.forward(p)).astype(np.float64)
+    return np.concatenate([[0.0], times]), np.concatenate([scene.robot.nodes[None], X])
+
+
+def write_artifacts(pipe, out: Path, history: list[dict], p0: np.ndarray, p: np.ndarray,
+                    outputs: dict) -> tuple[dict, list[str]]:
+    """Every end-of-run output; returns ``(metrics, files written)``."""
+    import imageio
+
+    from .metrics import task_metrics
+
+    scene = pipe.scene
+    files = write_convergence_plots(out, history, [c.name for c in scene.cables])
+    pipe.forward(p0)
+    before = pipe.images()
+    pipe.forward(p)
+    after = pipe.images()
+    last = pipe.positions()[-1]
+    files += write_distance_maps(out, before, after)
+
+    times, traj = dense_rollout(pipe, p, outputs["trajectory_frames"])
+    all_frames = np.concatenate([traj, pipe.positions()])
+    metrics = task_metrics(scene, last, all_frames, before, after)
+
+    camera = exterior_camera(scene, traj, outputs["render_resolution"])
+    rgb = shaded_frames(pipe, traj, camera)
+    snap = out / "snapshots"
+    snap.mkdir(exist_ok=True)
+    for t in outputs["snapshot_times"]:
+        i = int(np.argmin(np.abs(times - t)))
+        name = f"snapshots/t{times[i]:.4f}s.png"
+        _save_png(out / name, rgb[i])
+        files.append(name)
+    imageio.mimsave(out / "trajectory.gif", list(rgb), duration=0.1, loop=0)
+    files.append("trajectory.gif")
+    files += write_paraview_series(out, scene, times, traj)
+    return metrics, files

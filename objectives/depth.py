@@ -1,0 +1,211 @@
+"""The paper's depth-image objectives (equations 4 to 7), written once over the Python array API.
+
+For an object with an interior camera rig, the robot's depth ``I_r`` (``(T, V, H, W)``) and the
+object's own depth ``I_s`` (``(V, H, W)``) give the distance measure (equation 4)
+
+    Delta = max(I_r - I_s, 0)   where both robot and object cover the pixel, else 0,
+
+the gap between the robot and the object's surface along each pixel's ray. Then
+
+- ``grip(r, s) = 1 / (|T| |V|) sum_t sum_v mean_pixels Delta(r, s, t, v)`` (equation 5),
+- ``avoid(r, q) = -grip(r, q)`` for an obstacle ``q`` (equation 6),
+- ``combined = alpha grip(r, s) + (1 - alpha) / |Q| sum_q avoid(r, q)`` (equation 7),
+- ``reach`` is grip on the target (the paper's Reach task, a ball to touch).
+
+The paper has one target; with several targets, the target term is their mean. ``combined``
+with no obstacle is ``alpha grip`` (the paper's sum over an empty Q is taken as 0), and
+``avoid`` alone averages over every obstacle.
+
+The code uses ``array_api_compat.array_namespace`` on the images, so one implementation serves
+numpy, PyTorch and JAX arrays on any device; the loss comes back as a 0-d array of the images'
+framework and the VJP as arrays of that framework. Where ``I_r == I_s`` exactly, the VJP takes
+the subgradient 0. The masks carry no gradient.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+from cablegrad.errors import InputError
+from cablegrad.interfaces import ObjectImages, Objective
+
+
+def _namespace(*arrays):
+    import array_api_compat
+
+    return array_api_compat.array_namespace(*arrays)
+
+
+class _DepthGapObjective(Objective):
+    """Shared machinery: a weighted sum of per-object mean gaps, with its explicit VJP.
+
+    Subclasses say which objects enter and with which weight in :meth:`weights`.
+    """
+
+    framework = "any"
+    name = "depth-gap"
+
+    def __init__(self, **options: Any):
+        unknown = sorted(set(options) - set(self._accepted_options()))
+        if unknown:
+            accepted = ", ".join(self._accepted_options()) or "none"
+            raise InputError(f"objective {self.name!r} takes no option {unknown[0]!r}; "
+                             f"its options: {accepted}")
+        super().__init__(**options)
+        self._saved: dict[str, tuple[Any, float]] = {}
+
+    @classmethod
+    def _accepted_options(cls) -> tuple[str, ...]:
+        return ()
+
+    def weights(self, images: Mapping[str, ObjectImages]) -> dict[str, float]:
+        """``{object name: weight}`` of each object's mean gap in the loss (signs included)."""
+        raise NotImplementedError
+
+    @staticmethod
+    def _need(images, role: str, objective: str) -> list[str]:
+        names = [n for n, im in images.items() if im.role == role]
+        if not names:
+            held = ", ".join(f"{n} ({im.role})" for n, im in images.items()) or "no object"
+            raise InputError(
+                f"objective {objective!r} needs at least one object with role = {role!r} and a "
+                f"camera rig, but the images hold {held}; add an [[objects]] entry with "
+                f"role = \"{role}\" to the scene (or pick another objective)")
+        return names
+
+    def _check(self, images: Mapping[str, ObjectImages]) -> None:
+        if not isinstance(images, Mapping) or not images:
+            raise InputError(f"objective {self.name!r} expects a non-empty mapping "
+                             f"{{object name: ObjectImages}}, got {type(images).__name__}")
+        for name, im in images.items():
+            if not isinstance(im, ObjectImages):
+                raise InputError(f"images[{name!r}] must be a cablegrad.ObjectImages, got "
+                                 f"{type(im).__name__}")
+            rd, rm, od, om = im.robot_depth, im.robot_mask, im.object_depth, im.object_mask
+            if len(rd.shape) != 4 or tuple(rm.shape) != tuple(rd.shape) or \
+                    tuple(od.shape) != tuple(rd.shape[1:]) or tuple(om.shape) != tuple(od.shape):
+                raise InputError(
+                    f"images[{name!r}]: expected robot depth and mask (T, V, H, W) and object "
+                    f"depth and mask (V, H, W); got robot {tuple(rd.shape)}, {tuple(rm.shape)} "
+                    f"and object {tuple(od.shape)}, {tuple(om.shape)}")
+
+    @staticmethod
+    def gap(im: ObjectImages):
+        """``(Delta, positive)``: equation 4's distance measure ``(T, V, H, W)`` and the boolean
+        set of pixels where it is > 0 (where its derivative in the robot's depth is 1)."""
+        rd = im.robot_depth
+        xp = _namespace(rd)
+        od = xp.astype(im.object_depth, rd.dtype)
+        diff = rd - od[None, ...]
+        positive = xp.logical_and(xp.logical_and(im.robot_mask, im.object_mask[None, ...]),
+                                  diff > 0)
+        return xp.where(positive, diff, xp.zeros_like(diff)), positive
+
+    @classmethod
+    def mean_gap(cls, im: ObjectImages):
+        """``1 / (|T| |V|) sum_t sum_v mean_pixels Delta``: the mean over every pixel of every
+        view and frame, as a 0-d array."""
+        delta, _ = cls.gap(im)
+        xp = _namespace(delta)
+        return xp.sum(delta) / _count(delta)
+
+    def forward(self, images: Mapping[str, ObjectImages]) -> Any:
+        """The loss, a 0-d array of the images' framework (see the module docstring)."""
+        self._check(images)
+        weights = self.weights(images)
+        loss = None
+        self._saved = {}
+        for name, w in weights.items():
+            delta, positive = self.gap(images[name])
+            xp = _namespace(delta)
+            term = xp.sum(delta) * (w / _count(delta))
+            loss = term if loss is None else loss + term
+            self._saved[name] = (positive, w / _count(delta), delta.dtype)
+        return loss
+
+    def vjp(self, g: Any = 1.0) -> dict[str, Any]:
+        """The gradient of ``g * loss`` with respect to each contributing object's robot depth.
+
+        **Arguments:**
+
+        - `g`: the incoming scalar cotangent (a number or a 0-d array).
+
+        **Returns:** ``{object name: (T, V, H, W) array}`` for each object that enters the loss;
+        objects left out have zero gradient.
+        """
+        if not self._saved:
+            raise InputError(f"objective {self.name!r}: call forward before vjp")
+        g = float(g)
+        out = {}
+        for name, (positive, scale, dtype) in self._saved.items():
+            xp = _namespace(positive)
+            out[name] = xp.astype(positive, dtype) * (g * scale)
+        return out
+
+
+def _count(a) -> int:
+    n = 1
+    for s in a.shape:
+        n *= int(s)
+    return n
+
+
+class Grip(_DepthGapObjective):
+    """Grip the target: the mean gap between the robot and each target (equation 5).
+
+    **Arguments:** none. Several targets enter with equal weight (their mean).
+    """
+
+    name = "grip"
+
+    def weights(self, images):
+        targets = self._need(images, "target", self.name)
+        return {n: 1.0 / len(targets) for n in targets}
+
+
+class Reach(Grip):
+    """Reach the target: grip on the target ball (the paper's Reach task, equation 5)."""
+
+    name = "reach"
+
+
+class Avoid(_DepthGapObjective):
+    """Avoid the obstacles: minus the mean gap to each obstacle, averaged over obstacles
+    (equation 6)."""
+
+    name = "avoid"
+
+    def weights(self, images):
+        obstacles = self._need(images, "obstacle", self.name)
+        return {n: -1.0 / len(obstacles) for n in obstacles}
+
+
+class Combined(_DepthGapObjective):
+    """Grip the target while avoiding the obstacles (equation 7).
+
+    **Arguments:**
+
+    - `alpha`: the weight of the grip term, in [0, 1]; ``1 - alpha`` weighs the mean avoid term.
+    """
+
+    name = "combined"
+
+    def __init__(self, alpha: float = 0.7, **options: Any):
+        try:
+            ok = 0.0 <= float(alpha) <= 1.0
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            raise InputError(f"objective 'combined': alpha must be a number in [0, 1] (the weight "
+                             f"of grip against avoid, equation 7), got {alpha!r}")
+        super().__init__(**options)
+        self.alpha = float(alpha)
+        self.options["alpha"] = self.alpha
+
+    def weights(self, images):
+        targets = self._need(images, "target", self.name)
+        obstacles = [n for n, im in images.items() if im.role == "obstacle"]
+        w = {n: self.alpha / len(targets) for n in targets}
+        w.update({n: -(1.0 - self.alpha) / len(obstacles) for n in obstacles})
+        return w
