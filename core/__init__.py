@@ -16,15 +16,30 @@ from typing import Any
 
 from .cables import Cable, CableModel
 from .cameras import Cameras, cube_rig, look_at
-from .errors import (CablegradError, InputError, MissingFrameworkError, PluginError, SceneError,
-                     SceneWarning, SimulationError)
+from .errors import (
+    CablegradError,
+    InputError,
+    MissingFrameworkError,
+    PluginError,
+    SceneError,
+    SceneWarning,
+    SimulationError,
+)
 from .hookspecs import hookimpl
 from .interfaces import ObjectImages, Objective, Renderer, Simulator
 from .mesh import TetMesh
 from .objects import ContactSettings, RigSettings, SceneObject, Shape
 from .registry import register, unregister
-from .scene import (BackendSettings, FixedRegion, Material, ObjectiveSettings, OptimizerSettings,
-                    RenderSettings, Scene, SimulationSettings)
+from .scene import (
+    BackendSettings,
+    FixedRegion,
+    Material,
+    ObjectiveSettings,
+    OptimizerSettings,
+    RenderSettings,
+    Scene,
+    SimulationSettings,
+)
 from .scenefile import load_scene, parse_scene, shipped_scenes
 
 __version__ = "0.1.0"

@@ -22,7 +22,8 @@ def _cmd_plugins(args) -> int:
         if not rows:
             print("  (none registered)")
         for r in rows:
-            state = "available" if r["available"] else f"missing: pip install 'cablegrad[{r['extra']}]'"
+            state = ("available" if r["available"]
+                     else f"missing: pip install 'cablegrad[{r['extra']}]'")
             print(f"  {r['name']:<12} {r['framework']:<6} devices {','.join(r['devices']):<9} "
                   f"{state}")
     return 0

@@ -149,7 +149,7 @@ class TetMesh:
 
     def transformed(self, *, scale: float = 1.0, rotation=(0.0, 0.0, 0.0),
                     translation=(0.0, 0.0, 0.0)) -> TetMesh:
-        """The mesh scaled, then rotated (degrees XYZ), then translated (a rigid map after scale)."""
+        """The mesh scaled, then rotated (degrees XYZ), then translated."""
         if not scale > 0:
             raise SceneError(f"mesh scale must be > 0, got {scale}")
         R = rotation_matrix(rotation)
@@ -207,7 +207,8 @@ class TetMesh:
 
     def edge_lengths(self) -> np.ndarray:
         """``(M, 6)`` lengths of every element's edges."""
-        e = self.nodes[self.tets[:, [1, 2, 3, 2, 3, 3]]] - self.nodes[self.tets[:, [0, 0, 0, 1, 1, 2]]]
+        x = self.nodes
+        e = x[self.tets[:, [1, 2, 3, 2, 3, 3]]] - x[self.tets[:, [0, 0, 0, 1, 1, 2]]]
         return np.linalg.norm(e, axis=-1)
 
     def min_dihedral_angle(self) -> float:

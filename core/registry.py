@@ -79,7 +79,8 @@ def registered(kind: str) -> dict[str, Any]:
     **Returns:** ``{name: class or callable}``, sorted by name.
     """
     if kind not in KINDS:
-        raise PluginError(f"plugin kind {kind!r} does not exist; expected one of {', '.join(KINDS)}")
+        raise PluginError(f"plugin kind {kind!r} does not exist; expected one of "
+                          f"{', '.join(KINDS)}")
     return dict(sorted(_collect(kind).items()))
 
 

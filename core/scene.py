@@ -1,4 +1,4 @@
-"""The scene model: robot mesh, material, fixed region, cables, objects and settings (numpy only)."""
+"""The scene model: robot mesh, material, fixed region, cables, objects, settings (numpy only)."""
 
 from __future__ import annotations
 
@@ -262,7 +262,8 @@ class Scene:
                 "surface_triangles": len(mesh.boundary_faces),
                 "surface_nodes": len(mesh.surface_nodes),
                 "fixed_nodes": int(self.fixed_mask.sum()),
-                "bounds": [mesh.nodes.min(0).round(6).tolist(), mesh.nodes.max(0).round(6).tolist()],
+                "bounds": [mesh.nodes.min(0).round(6).tolist(),
+                           mesh.nodes.max(0).round(6).tolist()],
                 "volume_m3": float(mesh.rest_volumes.sum()),
                 "mass_kg": float(self.node_masses().sum()),
                 "min_dihedral_deg": round(mesh.min_dihedral_angle(), 3),

@@ -26,10 +26,26 @@ else:  # pragma: no cover
 from .cables import MAPPINGS, Cable
 from .errors import SceneError
 from .mesh import TetMesh
-from .objects import (ROLES, SHAPES, ContactSettings, RigSettings, SceneObject, Shape,
-                      axis_rotation, euler_rotation)
-from .scene import (BackendSettings, FixedRegion, Material, ObjectiveSettings, OptimizerSettings,
-                    RenderSettings, Scene, SimulationSettings)
+from .objects import (
+    ROLES,
+    SHAPES,
+    ContactSettings,
+    RigSettings,
+    SceneObject,
+    Shape,
+    axis_rotation,
+    euler_rotation,
+)
+from .scene import (
+    BackendSettings,
+    FixedRegion,
+    Material,
+    ObjectiveSettings,
+    OptimizerSettings,
+    RenderSettings,
+    Scene,
+    SimulationSettings,
+)
 
 
 @dataclass(frozen=True)

@@ -3,8 +3,6 @@ framework is installed here, so a new backend joins them by being registered."""
 
 from __future__ import annotations
 
-import pytest
-
 from cablegrad.registry import framework_available, registered
 
 
