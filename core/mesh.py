@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -133,8 +135,11 @@ class TetMesh:
             raise SceneError(f"mesh file {path} does not exist; check the path in the scene file "
                              f"(relative paths are taken from the scene file's folder)")
         try:
-            m = meshio.read(path)
-        except Exception as exc:  # meshio raises many kinds; all mean the same to the user
+            # meshio prints and calls sys.exit on some unreadable files; keep both in here.
+            with contextlib.redirect_stdout(io.StringIO()), \
+                    contextlib.redirect_stderr(io.StringIO()):
+                m = meshio.read(path)
+        except (Exception, SystemExit) as exc:
             raise SceneError(
                 f"mesh file {path} could not be read by meshio ({type(exc).__name__}: {exc}); "
                 f"expected a tetrahedral mesh in .msh, .vtk or .vtu"

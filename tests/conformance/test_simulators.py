@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-import cablegrad as cg
 import numpy as np
 import pytest
+
+import cablegrad as cg
 from cablegrad.arrays import to_numpy
 from cablegrad.testing import beam_scene
 

@@ -1,0 +1,71 @@
+"""The command line: plugins, scene check, --help everywhere, errors as messages."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from cablegrad.cli import build_parser, main
+
+
+def run(*args):
+    return subprocess.run([sys.executable, "-m", "cablegrad", *args], capture_output=True,
+                          text=True)
+
+
+def test_plugins_json_has_the_three_groups():
+    out = run("plugins", "--json")
+    assert out.returncode == 0, out.stderr
+    info = json.loads(out.stdout)
+    assert set(info) == {"simulators", "renderers", "objectives"}
+    for rows in info.values():
+        for row in rows:
+            assert {"name", "framework", "available"} <= set(row)
+
+
+def test_plugins_table(capsys):
+    assert main(["plugins"]) == 0
+    out = capsys.readouterr().out
+    assert "simulators:" in out and "renderers:" in out and "objectives:" in out
+
+
+def test_scene_check_summarises_the_example(capsys):
+    assert main(["scene", "check", "example"]) == 0
+    out = capsys.readouterr().out
+    for word in ("nodes", "tetrahedra", "surface triangles", "cable0: 6 via points",
+                 "ball: sphere, target", "6 cameras", "5000 steps", "1 frame"):
+        assert word in out
+
+
+def test_scene_check_json(capsys):
+    assert main(["scene", "check", "example", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["robot"]["tetrahedra"] > 0 and summary["simulation"]["steps"] == 5000
+    assert summary["cables"][0]["via_points"] == 6
+
+
+def test_scene_check_rejects_bad_input_with_a_message(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[robot]\ngenerator = "beam"\nspeed = 3\n')
+    out = run("scene", "check", str(bad))
+    assert out.returncode == 2
+    assert "unknown key 'speed' in [robot]" in out.stderr and "Traceback" not in out.stderr
+
+
+def _commands(parser, prefix=()):
+    yield prefix
+    for action in parser._actions:
+        if action.__class__.__name__ == "_SubParsersAction":
+            for name, sub in action.choices.items():
+                yield from _commands(sub, (*prefix, name))
+
+
+@pytest.mark.parametrize("command", list(_commands(build_parser())))
+def test_every_command_has_help(command, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main([*command, "--help"])
+    assert exc.value.code == 0
+    assert "usage: cablegrad" in capsys.readouterr().out

@@ -1,0 +1,161 @@
+"""Scene model: mesh orientation and boundary, material, fixed region, cable embedding."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import cablegrad as cg
+from cablegrad.cables import build_cable_model
+from cablegrad.generators import box_tet_mesh
+from cablegrad.mesh import signed_volumes
+
+UNIT_TET = (np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float), np.array([[0, 1, 2, 3]]))
+
+
+def test_inverted_tetrahedra_are_reordered_with_a_note():
+    nodes, tets = UNIT_TET
+    mesh = cg.TetMesh.from_arrays(nodes, tets[:, [1, 0, 2, 3]])
+    assert mesh.rest_volumes[0] == pytest.approx(1 / 6)
+    assert "inverted" in mesh.notes[0]
+
+
+def test_degenerate_tetrahedron_is_an_error_with_index_and_volume():
+    nodes, _ = UNIT_TET
+    nodes = np.vstack([nodes, [0.5, 0.5, 0.0]])
+    with pytest.raises(cg.SceneError, match=r"tetrahedron 1 is degenerate \(volume 0"):
+        cg.TetMesh.from_arrays(nodes, [[0, 1, 2, 3], [0, 1, 2, 4]], source="robot.msh")
+
+
+def test_node_index_out_of_range():
+    nodes, _ = UNIT_TET
+    with pytest.raises(cg.SceneError, match="indexes node"):
+        cg.TetMesh.from_arrays(nodes, [[0, 1, 2, 7]])
+
+
+def test_box_mesh_volume_boundary_and_outward_normals():
+    mesh = box_tet_mesh([0, 0, 0], [0.02, 0.03, 0.01], (2, 3, 1))
+    assert mesh.num_tets == 6 * 6
+    assert np.all(signed_volumes(mesh.nodes, mesh.tets) > 0)
+    assert mesh.rest_volumes.sum() == pytest.approx(0.02 * 0.03 * 0.01)
+    surf = mesh.surface()
+    assert surf.is_watertight
+    assert surf.volume == pytest.approx(0.02 * 0.03 * 0.01)  # positive: normals point out
+    # Every face's normal points away from the box centre.
+    x = mesh.nodes[mesh.boundary_faces]
+    n = np.cross(x[:, 1] - x[:, 0], x[:, 2] - x[:, 0])
+    assert np.all(np.einsum("ij,ij->i", n, x.mean(1) - [0.01, 0.015, 0.005]) > 0)
+    # 2 triangles per boundary cube face: 2 (2*3 + 2*1 + 3*1) = 22 squares.
+    assert len(mesh.boundary_faces) == 2 * 22
+    assert np.array_equal(mesh.surface_nodes[mesh.surface_triangles], mesh.boundary_faces)
+
+
+def test_material_lame_parameters_and_validation():
+    m = cg.Material(youngs_modulus=149e3, poisson_ratio=0.4)
+    assert m.mu == pytest.approx(149e3 / 2.8)
+    assert m.lam == pytest.approx(149e3 * 0.4 / (1.4 * 0.2))
+    with pytest.raises(cg.SceneError, match="poisson_ratio"):
+        cg.Material(poisson_ratio=0.5)
+    with pytest.raises(cg.SceneError, match="youngs_modulus"):
+        cg.Material(youngs_modulus=-1)
+
+
+def test_fixed_region_box_and_nodes():
+    mesh = box_tet_mesh([0, -0.1, 0], [0.01, 0, 0.01], (1, 10, 1))
+    box = cg.FixedRegion(box_min=np.array([-1, -0.01, -1]), box_max=np.array([1, 1, 1]))
+    assert box.mask(mesh).sum() == 8  # the top two layers of four nodes
+    assert cg.FixedRegion(nodes=np.array([0, 5])).mask(mesh).sum() == 2
+    with pytest.raises(cg.SceneError, match="fixed nodes"):
+        cg.FixedRegion(nodes=np.array([10_000])).mask(mesh)
+
+
+def _beam():
+    return box_tet_mesh([-0.01, -0.1, -0.01], [0.01, 0, 0.01], (2, 10, 2))
+
+
+def test_barycentric_W_reproduces_via_points_and_rows_sum_to_one():
+    mesh = _beam()
+    pts = np.array([[0.003, -0.012, 0.0011], [0.004, -0.05, -0.002], [0.002, -0.09, 0.0031]])
+    model = build_cable_model(mesh, [cg.Cable("c", pts)])
+    W = model.W()
+    assert np.allclose(W.sum(1), 1.0)
+    assert np.allclose(W @ mesh.nodes, pts, atol=1e-12)
+    # W displaced with the mesh: an affine map of the nodes moves the via points alike.
+    A = np.array([[1.1, 0.1, 0], [0, 0.9, 0.2], [0.05, 0, 1.0]])
+    assert np.allclose(W @ (mesh.nodes @ A.T), pts @ A.T, atol=1e-12)
+
+
+@pytest.mark.parametrize("mapping", ["pinv", "transpose"])
+def test_force_map(mapping):
+    mesh = _beam()
+    pts = np.array([[0.003, -0.012, 0.0011], [0.004, -0.05, -0.002], [0.002, -0.09, 0.0031]])
+    model = build_cable_model(mesh, [cg.Cable("c", pts)], mapping)
+    W, M = model.W().toarray(), model.force_map().toarray()
+    f = np.random.default_rng(1).standard_normal((3, 3))
+    F = M @ f
+    if mapping == "pinv":
+        assert np.allclose(W @ F, f)                           # W F = f exactly
+        assert np.allclose(M, np.linalg.pinv(W), atol=1e-10)   # and the minimum-norm solution
+    else:
+        assert np.allclose(F.sum(0), f.sum(0))                  # conserves total force
+        assert np.allclose(M, W.T)
+
+
+def test_no_pull_no_force_and_equal_opposite_intervals():
+    mesh = _beam()
+    pts = np.array([[0.003, -0.012, 0.0011], [0.004, -0.05, -0.002], [0.002, -0.09, 0.0031]])
+    model = build_cable_model(mesh, [cg.Cable("c", pts, stiffness=100.0, damping=0.0)])
+    x, v = mesh.nodes, np.zeros_like(mesh.nodes)
+    assert np.array_equal(model.via_forces(x, v, np.zeros(1)), np.zeros((3, 3)))
+    f = model.via_forces(x, v, np.array([0.5]))
+    assert np.allclose(f.sum(0), 0)  # internal springs: equal and opposite
+    assert np.allclose(f[0], 0.5 * 100 * (pts[1] - pts[0]))
+    assert np.allclose(f[2], -0.5 * 100 * (pts[2] - pts[1]))
+
+
+def test_via_point_outside_the_mesh_names_cable_point_and_distance():
+    mesh = _beam()
+    pts = np.array([[0.003, -0.012, 0.001], [0.02, -0.05, 0.0]])
+    with pytest.raises(cg.SceneError, match=r"cable 'left': via point 1 .* outside every "
+                                            r"tetrahedron .*10 mm from its surface"):
+        build_cable_model(mesh, [cg.Cable("left", pts)])
+
+
+def test_cable_needs_two_via_points():
+    with pytest.raises(cg.SceneError, match="at least two"):
+        cg.Cable("c", np.array([[0.0, -0.05, 0.0]]))
+
+
+def test_coincident_via_points_make_W_rank_deficient():
+    mesh = _beam()
+    pts = np.array([[0.003, -0.012, 0.0011], [0.003, -0.012, 0.0011], [0.002, -0.09, 0.003]])
+    with pytest.raises(cg.SceneError, match="via points 0 and 1 coincide.*transpose"):
+        build_cable_model(mesh, [cg.Cable("c", pts)])
+    build_cable_model(mesh, [cg.Cable("c", pts)], "transpose")  # the transpose is defined
+
+
+def test_bad_cable_parameters():
+    pts = np.array([[0.0, -0.01, 0.0], [0.0, -0.05, 0.0]])
+    with pytest.raises(cg.SceneError, match="stiffness"):
+        cg.Cable("c", pts, stiffness=0)
+    with pytest.raises(cg.SceneError, match="damping"):
+        cg.Cable("c", pts, damping=-1)
+
+
+def test_scene_masses_and_stable_dt():
+    from cablegrad.testing import beam_scene
+
+    scene = beam_scene()
+    assert scene.node_masses().sum() == pytest.approx(1080 * 0.02 * 0.08 * 0.02)
+    # The estimate scales with element size: halve the cells, halve the stable dt.
+    fine = beam_scene(cells=(4, 16, 4), size=(0.02, 0.08, 0.02))
+    assert fine.stable_dt() == pytest.approx(scene.stable_dt() / 2)
+
+
+def test_scene_without_fixed_nodes_is_an_error():
+    from cablegrad.testing import beam_scene
+
+    scene = beam_scene()
+    with pytest.raises(cg.SceneError, match="fixed region holds no node"):
+        cg.Scene(robot=scene.robot, fixed=cg.FixedRegion(nodes=np.zeros(0, int)),
+                 cables=scene.cables)
