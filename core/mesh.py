@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -133,8 +135,11 @@ class TetMesh:
             raise SceneError(f"mesh file {path} does not exist; check the path in the scene file "
                              f"(relative paths are taken from the scene file's folder)")
         try:
-            m = meshio.read(path)
-        except Exception as exc:  # meshio raises many kinds; all mean the same to the user
+            # meshio prints and calls sys.exit on some unreadable files; keep both in here.
+            with contextlib.redirect_stdout(io.StringIO()), \
+                    contextlib.redirect_stderr(io.StringIO()):
+                m = meshio.read(path)
+        except (Exception, SystemExit) as exc:
             raise SceneError(
                 f"mesh file {path} could not be read by meshio ({type(exc).__name__}: {exc}); "
                 f"expected a tetrahedral mesh in .msh, .vtk or .vtu"
@@ -149,7 +154,7 @@ class TetMesh:
 
     def transformed(self, *, scale: float = 1.0, rotation=(0.0, 0.0, 0.0),
                     translation=(0.0, 0.0, 0.0)) -> TetMesh:
-        """The mesh scaled, then rotated (degrees XYZ), then translated (a rigid map after scale)."""
+        """The mesh scaled, then rotated (degrees XYZ), then translated."""
         if not scale > 0:
             raise SceneError(f"mesh scale must be > 0, got {scale}")
         R = rotation_matrix(rotation)
@@ -207,7 +212,8 @@ class TetMesh:
 
     def edge_lengths(self) -> np.ndarray:
         """``(M, 6)`` lengths of every element's edges."""
-        e = self.nodes[self.tets[:, [1, 2, 3, 2, 3, 3]]] - self.nodes[self.tets[:, [0, 0, 0, 1, 1, 2]]]
+        x = self.nodes
+        e = x[self.tets[:, [1, 2, 3, 2, 3, 3]]] - x[self.tets[:, [0, 0, 0, 1, 1, 2]]]
         return np.linalg.norm(e, axis=-1)
 
     def min_dihedral_angle(self) -> float:
