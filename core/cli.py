@@ -94,6 +94,10 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("scene", help="a scene file, or a shipped scene's name such as 'example'")
     c.add_argument("--json", action="store_true", help="print the summary as JSON")
     c.set_defaults(func=_cmd_scene_check)
+
+    from .cli_run import add_run_parsers
+
+    add_run_parsers(sub)
     return parser
 
 

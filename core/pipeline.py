@@ -135,6 +135,7 @@ class Pipeline:
         self._faces = to_framework(self.surface_triangles, fw, self.device)
         self._gather_index = to_framework(self.surface_nodes, fw, self.device)
         self.object_images = self._render_objects()
+        self._check_objective()
 
         fusable = (self.sim_framework == "torch" and self.render_framework == "torch"
                    and obj_fw in ("any", "torch"))
@@ -169,6 +170,21 @@ class Pipeline:
                     f"the camera centre is outside it")
             out[obj.name] = (depth[0], mask[0])
         return out
+
+    def _check_objective(self) -> None:
+        """Run the objective once on empty robot images, so a scene it cannot score (no target,
+        say) fails here with the objective's message, before any simulation."""
+        from .arrays import device_of
+
+        images = {}
+        for obj, _ in self.rigs:
+            od, om = self.object_images[obj.name]
+            fw, dev = self.render_framework, device_of(od)
+            shape = (len(self.scene.simulation.frame_times),) + tuple(od.shape)
+            zeros = to_framework(np.zeros(shape, np.float32), fw, dev)
+            empty = to_framework(np.zeros(shape, bool), fw, dev)
+            images[obj.name] = ObjectImages(obj.name, obj.role, zeros, empty, od, om)
+        self.objective.forward(self._objective_images(images))
 
     def new_renderer(self) -> Renderer:
         """A fresh instance of this pipeline's renderer (for snapshots and other extra renders,

@@ -1,0 +1,123 @@
+"""The ``cablegrad run`` and ``cablegrad gradcheck`` subcommands (added to the parser by
+:func:`add_run_parsers`, so they stay self-contained)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from .errors import InputError
+
+
+def _cmd_run(args) -> int:
+    from .optimize import optimize, resume
+    from .pipeline import Pipeline
+    from .scenefile import load_scene
+
+    progress = not args.no_progress
+    if args.resume:
+        if args.scene:
+            print(f"cablegrad: resuming {args.resume} with the scene as run there "
+                  f"(scene.toml); {args.scene} is not read")
+        given = [f for f in ("simulator", "renderer", "lr", "device", "method", "objective")
+                 if getattr(args, f) is not None]
+        if given:
+            raise InputError(f"--resume continues a run with its own settings; drop "
+                             f"{', '.join('--' + g for g in given)} (only --iterations may "
+                             f"extend it)")
+        result = resume(args.resume, progress=progress, iterations=args.iterations)
+    else:
+        if not args.scene:
+            raise InputError("cablegrad run needs a SCENE (a scene file or a shipped scene's "
+                             "name, e.g. 'example') or --resume DIR")
+        scene = load_scene(args.scene)
+        pipe = Pipeline(scene, simulator=args.simulator, renderer=args.renderer,
+                        objective=args.objective, device=args.device)
+        result = optimize(pipe, iterations=args.iterations, lr=args.lr, method=args.method,
+                          out=args.out, progress=progress, artifacts=not args.no_artifacts)
+    s = result.summary
+    print(f"run folder: {result.out}")
+    print(f"  {s['simulator']} simulator, {s['renderer']} renderer, {s['objective']} objective;"
+          f" {s['iterations']} iterations ({result.stopped})")
+    print(f"  loss {s['loss'][0]:.6g} -> {result.loss:.6g}; pull ratios "
+          f"{[round(v, 6) for v in result.p.ravel().tolist()]}")
+    for name, m in s.get("metrics", {}).items():
+        print(f"  {name}: " + ", ".join(f"{k} {v}" for k, v in m.items()))
+    return 0
+
+
+def _parse_list(text):
+    return [t.strip() for t in text.split(",") if t.strip()] if text else None
+
+
+def _cmd_gradcheck(args) -> int:
+    import numpy as np
+
+    from .gradcheck import gradcheck
+    from .scenefile import load_scene
+
+    scene = load_scene(args.scene)
+    p = None
+    if args.p:
+        p = np.array([float(v) for v in args.p.split(",")])
+    result = gradcheck(scene, simulators=_parse_list(args.simulators),
+                       renderers=_parse_list(args.renderers), fd=args.fd, p=p, eps=args.eps,
+                       device=args.device)
+    if args.json:
+        print(json.dumps(result, indent=1))
+        return 0
+    print(f"dl/dp on {scene.name} at p = {result['p']}")
+    for q in result["pairs"]:
+        print(f"  {q['simulator']:>12} + {q['renderer']:<12} loss {q['loss']:.8g}  grad "
+              f"{np.array2string(np.asarray(q['grad']), precision=6)}")
+    if result["fd"] is not None:
+        print(f"  {'finite differences':>27} grad "
+              f"{np.array2string(np.asarray(result['fd']), precision=6)}")
+    print(f"  largest relative difference between pairs: {result['pair_rel_diff']:.3g}")
+    if result["fd_rel_diff"] is not None:
+        print(f"  largest relative difference from finite differences: "
+              f"{result['fd_rel_diff']:.3g}")
+    print(f"  max_rel_diff {result['max_rel_diff']:.3g}")
+    return 0
+
+
+def add_run_parsers(sub) -> None:
+    """Add ``run`` and ``gradcheck`` to the ``cablegrad`` subparsers `sub`."""
+    p = sub.add_parser(
+        "run", help="optimise a scene's pull ratios and write a run folder",
+        description="Optimise the pull ratios of SCENE (a scene file or a shipped scene's "
+                    "name) by gradient descent through the chosen simulator, renderer and "
+                    "objective, writing a run folder complete after every iteration "
+                    "(docs/running.md). Settings default to the scene file's.")
+    p.add_argument("scene", nargs="?", help="scene file or shipped scene name, e.g. 'example'")
+    p.add_argument("--simulator", help="simulator plugin (default: the scene's, or auto)")
+    p.add_argument("--renderer", help="renderer plugin (default: the scene's, or auto)")
+    p.add_argument("--objective", help="objective plugin (default: the scene's)")
+    p.add_argument("--iterations", type=int, help="number of iterations")
+    p.add_argument("--lr", type=float, help="learning rate")
+    p.add_argument("--method", choices=("gd", "adam"), help="gd (the paper) or adam")
+    p.add_argument("--device", help="cpu or cuda:N")
+    p.add_argument("--out", type=Path, help="run folder (default runs/<scene>-<date>-<time>)")
+    p.add_argument("--resume", type=Path, metavar="DIR",
+                   help="continue the interrupted run in DIR with its own settings")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-artifacts", action="store_true",
+                   help="skip plots, maps, snapshots, GIF and ParaView output")
+    p.set_defaults(func=_cmd_run)
+
+    g = sub.add_parser(
+        "gradcheck", help="compare dl/dp across simulator-renderer pairs and finite differences",
+        description="Compute dl/dp of SCENE with every requested simulator-renderer pair "
+                    "(default: all installed) and, with --fd, central finite differences; "
+                    "print them with the largest relative difference. The shipped scene "
+                    "'gradcheck' is smooth enough for finite differences.")
+    g.add_argument("scene", help="scene file or shipped scene name, e.g. 'gradcheck'")
+    g.add_argument("--simulators", help="comma-separated simulator names")
+    g.add_argument("--renderers", help="comma-separated renderer names")
+    g.add_argument("--fd", action="store_true", help="also central finite differences")
+    g.add_argument("--eps", type=float, default=5e-3, help="finite-difference step in p")
+    g.add_argument("--p", help="comma-separated pull ratios to check at (default 0.3 each)")
+    g.add_argument("--device", help="cpu or cuda:N")
+    g.add_argument("--json", action="store_true",
+                   help='print {"pairs": [...], "fd": [...], "max_rel_diff": x} as JSON')
+    g.set_defaults(func=_cmd_gradcheck)

@@ -1,0 +1,84 @@
+"""``dl/dp`` from several simulator-renderer pairs (and central finite differences), compared.
+
+Hard rasterization has no silhouette gradient (DESIGN.md), so finite differences agree with the
+analytic gradient only where the robot's outline does not sweep over pixels where it matters:
+the shipped ``gradcheck`` scene places the target inside the robot, so every pixel of its rig
+sees the robot and the loss is smooth in p.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import InputError
+
+
+def relative_difference(a, b) -> float:
+    """``max_i |a_i - b_i| / max_i |b_i|`` (norm-wise, so near-zero components do not blow up)."""
+    a, b = np.ravel(a), np.ravel(b)
+    scale = float(np.max(np.abs(b))) if b.size else 0.0
+    return float(np.max(np.abs(a - b)) / max(scale, 1e-30)) if a.size else 0.0
+
+
+def gradcheck(scene, *, simulators=None, renderers=None, fd: bool = False, p=None,
+              eps: float = 5e-3, objective: str | None = None, device: str | None = None,
+              pipeline_options: dict | None = None) -> dict:
+    """The gradient with every requested pair, and with ``fd`` central finite differences.
+
+    **Arguments:**
+
+    - `scene`: the :class:`cablegrad.Scene`.
+    - `simulators`, `renderers`: lists of registered names (default: every one whose framework
+      is installed).
+    - `fd`: also compute central differences of the first pair's loss, step `eps`.
+    - `p`: the pull ratios to check at (default 0.3 for every cable; ``(C,)`` or ``(K, C)``).
+    - `objective`, `device`: as for :class:`cablegrad.Pipeline`.
+
+    **Returns:** ``{"p", "pairs": [{"simulator", "renderer", "loss", "grad"}...], "fd",
+    "reference", "pair_rel_diff", "fd_rel_diff", "max_rel_diff"}``; the relative differences
+    are :func:`relative_difference` against the first pair.
+    """
+    from .pipeline import Pipeline
+    from .registry import framework_available, lookup, registered
+
+    def names(kind, given):
+        if given:
+            for n in given:
+                lookup(kind, n)  # unknown names list the known ones
+            return list(given)
+        found = [n for n, cls in registered(kind).items()
+                 if framework_available(getattr(cls, "framework", "numpy"))]
+        if not found:
+            raise InputError(f"no {kind} with an installed framework is registered; "
+                             f"`cablegrad plugins` lists them")
+        return found
+
+    sims, rens = names("simulators", simulators), names("renderers", renderers)
+    if not (np.isfinite(eps) and eps > 0):
+        raise InputError(f"finite-difference step must be > 0, got {eps!r}")
+    p = np.full(scene.num_cables, 0.3) if p is None else np.asarray(p, dtype=np.float64)
+    pairs, first = [], None
+    for s in sims:
+        for r in rens:
+            pipe = Pipeline(scene, simulator=s, renderer=r, objective=objective, device=device,
+                            **(pipeline_options or {}))
+            loss, grad = pipe.value_and_grad(p)
+            pairs.append({"simulator": s, "renderer": r, "loss": loss, "grad": grad.tolist()})
+            first = first or pipe
+    ref = np.asarray(pairs[0]["grad"])
+    pair_diff = max([relative_difference(q["grad"], ref) for q in pairs[1:]], default=0.0)
+    out = {"p": p.tolist(), "pairs": pairs, "fd": None,
+           "reference": {"simulator": pairs[0]["simulator"], "renderer": pairs[0]["renderer"]},
+           "pair_rel_diff": pair_diff, "fd_rel_diff": None}
+    if fd:
+        g = np.zeros_like(p)
+        for i in np.ndindex(p.shape):
+            step = np.zeros_like(p)
+            step[i] = eps
+            lo = np.maximum(p - step, 0.0)  # p stays >= 0: one-sided near 0
+            hi = p + step
+            g[i] = (first.forward(hi) - first.forward(lo)) / float((hi - lo)[i])
+        out["fd"] = g.tolist()
+        out["fd_rel_diff"] = max(relative_difference(q["grad"], g) for q in pairs)
+    out["max_rel_diff"] = max(pair_diff, out["fd_rel_diff"] or 0.0)
+    return out

@@ -1,0 +1,80 @@
+"""The built-in objectives against hand-computable cases of equations 4 to 7."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import cablegrad as cg
+from cablegrad.arrays import to_numpy
+
+
+def flat(name, role, robot, obj, T=2, V=6, H=4, robot_mask=True):
+    rd = np.full((T, V, H, H), robot, np.float64)
+    rm = np.full((T, V, H, H), robot_mask)
+    return cg.ObjectImages(name, role, rd * rm, rm, np.full((V, H, H), obj, np.float64),
+                           np.ones((V, H, H), bool))
+
+
+def test_grip_is_the_mean_gap():
+    images = {"ball": flat("ball", "target", 0.05, 0.01)}
+    assert float(cg.objective("grip").forward(images)) == pytest.approx(0.04)
+    assert float(cg.objective("reach").forward(images)) == pytest.approx(0.04)
+
+
+def test_gap_is_zero_when_penetrating_or_uncovered():
+    inside = {"ball": flat("ball", "target", 0.005, 0.01)}
+    assert float(cg.objective("grip").forward(inside)) == 0.0
+    half = flat("ball", "target", 0.05, 0.01)
+    half.robot_mask[:, :3] = False   # half of the views see no robot
+    half.robot_depth[:, :3] = 0
+    obj = cg.objective("grip")
+    assert float(obj.forward({"ball": half})) == pytest.approx(0.02)
+    g = to_numpy(obj.vjp()["ball"])
+    assert np.all(g[:, :3] == 0) and np.allclose(g[:, 3:], 1 / g.size)
+
+
+def test_avoid_and_combined_weights():
+    images = {"ball": flat("ball", "target", 0.05, 0.01), "w1": flat("w1", "obstacle", 0.03, 0.02),
+              "w2": flat("w2", "obstacle", 0.05, 0.02)}
+    assert float(cg.objective("avoid").forward(images)) == pytest.approx(-(0.01 + 0.03) / 2)
+    alpha = 0.25
+    comb = cg.objective("combined", alpha=alpha)
+    expected = alpha * 0.04 + (1 - alpha) * -(0.01 + 0.03) / 2
+    assert float(comb.forward(images)) == pytest.approx(expected)
+    g = {n: to_numpy(v) for n, v in comb.vjp().items()}
+    n_pix = g["ball"].size
+    assert np.allclose(g["ball"], alpha / n_pix)
+    assert np.allclose(g["w1"], -(1 - alpha) / 2 / n_pix)
+
+
+def test_combined_without_obstacles_is_alpha_grip():
+    images = {"ball": flat("ball", "target", 0.05, 0.01)}
+    assert float(cg.objective("combined", alpha=0.6).forward(images)) == pytest.approx(0.024)
+
+
+@pytest.mark.parametrize("alpha", [-0.1, 1.5, float("nan"), "x"])
+def test_alpha_outside_unit_interval(alpha):
+    with pytest.raises(cg.InputError, match=r"alpha must be a number in \[0, 1\]"):
+        cg.objective("combined", alpha=alpha)
+
+
+@pytest.mark.parametrize("name", ["grip", "reach", "combined"])
+def test_no_target_is_a_clear_error(name):
+    images = {"wall": flat("wall", "obstacle", 0.05, 0.01)}
+    with pytest.raises(cg.InputError, match="role = 'target'"):
+        cg.objective(name).forward(images)
+
+
+def test_avoid_needs_an_obstacle():
+    with pytest.raises(cg.InputError, match="role = 'obstacle'"):
+        cg.objective("avoid").forward({"ball": flat("ball", "target", 0.05, 0.01)})
+
+
+def test_unknown_option_and_bad_shapes():
+    with pytest.raises(cg.InputError, match="no option 'alpha'"):
+        cg.objective("grip", alpha=0.5)
+    bad = flat("ball", "target", 0.05, 0.01)
+    bad.object_depth = bad.object_depth[:, :2]
+    with pytest.raises(cg.InputError, match="expected robot depth"):
+        cg.objective("grip").forward({"ball": bad})
