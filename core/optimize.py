@@ -221,9 +221,13 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
             try:
                 ev = pipe.evaluate(p)
             except CablegradError as exc:
-                _fail(out, info, history, f"{exc}", k)
-                raise type(exc)(f"{exc} (at iteration {k}, p = {np.round(p, 6).tolist()}); the "
-                                f"run folder {out} keeps the {k} iterations before it") from exc
+                hint = (f" The learning rate {lr:g} is probably too large for this scene; "
+                        f"lower it (e.g. --lr {lr / 10:g})." if isinstance(exc, SimulationError)
+                        and k > 0 else "")
+                msg = (f"{exc} (at iteration {k}, p = {np.round(p, 6).tolist()}).{hint} The "
+                       f"run folder {out} keeps the {k} iterations before it")
+                _fail(out, info, history, msg, k)
+                raise type(exc)(msg) from exc
             if not (np.isfinite(ev.loss) and np.all(np.isfinite(ev.grad))):
                 msg = (f"the loss became non-finite at iteration {k} (loss {ev.loss}, gradient "
                        f"{np.asarray(ev.grad).tolist()}, p = {np.round(p, 6).tolist()}): the "

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from .arrays import scatter_rows, synchronize, take_rows, to_framework, to_numpy
-from .errors import InputError, SceneError
+from .errors import InputError, SceneError, SimulationError
 from .interfaces import ObjectImages, Objective, Renderer, Simulator
 
 STAGES = ("simulate", "render", "objective", "backward")
@@ -219,6 +219,7 @@ class Pipeline:
         synchronize(X)
         t1 = time.perf_counter()
         timings["simulate"] = t1 - t0
+        self._check_finite(X, p)
         images = self._render(to_framework(X, self.render_framework, self.device))
         t2 = time.perf_counter()
         timings["render"] = t2 - t1
@@ -228,6 +229,22 @@ class Pipeline:
         self._X, self._images = X, images
         self.last = Evaluation(loss_value, None, p, timings, "generic")
         return loss_value
+
+    def _check_finite(self, X, p) -> None:
+        from .arrays import framework_of
+
+        kind = framework_of(X)
+        if kind in ("numpy", "torch", "jax"):
+            xp = _namespace(X)
+            ok = bool(xp.all(xp.isfinite(X)))
+        else:
+            ok = bool(np.all(np.isfinite(to_numpy(X))))
+        if not ok:
+            raise SimulationError(
+                f"simulator {self.simulator_name!r} returned non-finite node positions for "
+                f"pull ratios {np.round(p, 6).tolist()}: the rollout blew up (pull ratios too "
+                f"large for the time step {self.scene.simulation.dt:g} s); use smaller pull "
+                f"ratios (a lower learning rate, or [optimizer] upper) or a smaller dt")
 
     def _render(self, X) -> dict[str, ObjectImages]:
         V = take_rows(X, self._gather_index, axis=1)
@@ -323,6 +340,7 @@ class Pipeline:
         X = simulate_fn(self.simulator, p_t)
         synchronize(X)
         t1 = time.perf_counter()
+        self._check_finite(X, p_np)
         V = X.index_select(1, self._gather_index)
         images = {}
         for obj, cams in self.rigs:
@@ -361,6 +379,12 @@ class Pipeline:
                                                     in (im.robot_depth, im.robot_mask,
                                                         im.object_depth, im.object_mask)))
                 for n, im in self._images.items()}
+
+
+def _namespace(x):
+    import array_api_compat
+
+    return array_api_compat.array_namespace(x)
 
 
 def _astype_like(x, like):

@@ -114,38 +114,44 @@ def raycast_depth(vertices, faces, cameras):
     vertices = np.asarray(vertices, np.float64)
     B = vertices.shape[0]
     n_views, res = cameras.num_views, cameras.resolution
-    rays = cameras.pixel_rays().reshape(-1, 3)                          # (P, 3) view space
+    rays_all = cameras.pixel_rays().reshape(-1, 3)                      # (P, 3) view space
     depth = np.zeros((B, n_views, res * res))
     winner = -np.ones((B, n_views, res * res), np.int64)
     bary = np.zeros((B, n_views, res * res, 3))
+    chunk = max(1, 1_000_000 // max(len(faces), 1))                       # bounded memory
     for b in range(B):
         view_pts = cameras.world_to_view(vertices[b])                   # (V, Nv, 3)
         for v in range(n_views):
             tri = view_pts[v][faces]                                    # (F, 3, 3)
             a, e1, e2 = tri[:, 0], tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
-            # Moller-Trumbore for all rays x triangles (origin at the camera).
-            pvec = np.cross(rays[:, None], e2[None])                     # (P, F, 3)
-            det = np.einsum("fk,pfk->pf", e1, pvec)
-            ok = np.abs(det) > 1e-18
-            inv = np.where(ok, 1 / np.where(ok, det, 1), 0)
-            tvec = -a[None]
-            u = np.einsum("pfk,pfk->pf", np.broadcast_to(tvec, pvec.shape), pvec) * inv
-            qvec = np.cross(np.broadcast_to(tvec, pvec.shape), e1[None])
-            w = np.einsum("pk,pfk->pf", rays, qvec) * inv
-            z = np.einsum("fk,pfk->pf", e2, qvec) * inv                  # ray param = view z
-            hit = ok & (u >= 0) & (w >= 0) & (u + w <= 1) & (z > cameras.near) & \
-                (z < cameras.far)
-            zz = np.where(hit, z, np.inf)
-            best = np.argmin(zz, axis=1)
-            pix = np.arange(len(rays))
-            covered = np.isfinite(zz[pix, best])
-            depth[b, v] = np.where(covered, zz[pix, best], 0)
-            winner[b, v] = np.where(covered, best, -1)
-            bu, bw = u[pix, best], w[pix, best]
-            bary[b, v] = np.stack([1 - bu - bw, bu, bw], 1) * covered[:, None]
+            for start in range(0, len(rays_all), chunk):
+                rays = rays_all[start:start + chunk]
+                sl = slice(start, start + len(rays))
+                # Moller-Trumbore for all rays x triangles (origin at the camera).
+                pvec = np.cross(rays[:, None], e2[None])                 # (P, F, 3)
+                det = np.einsum("fk,pfk->pf", e1, pvec)
+                ok = np.abs(det) > 1e-18
+                inv = np.where(ok, 1 / np.where(ok, det, 1), 0)
+                u = np.einsum("fk,pfk->pf", -a, pvec) * inv
+                qvec = np.cross(-a, e1)                                  # (F, 3): origin 0
+                w = (rays @ qvec.T) * inv
+                z = (e2 * qvec).sum(1)[None] * inv                       # ray param = view z
+                hit = ok & (u >= 0) & (w >= 0) & (u + w <= 1) & (z > cameras.near) & \
+                    (z < cameras.far)
+                zz = np.where(hit, z, np.inf)
+                best = np.argmin(zz, axis=1)
+                pix = np.arange(len(rays))
+                covered = np.isfinite(zz[pix, best])
+                depth[b, v, sl] = np.where(covered, zz[pix, best], 0)
+                winner[b, v, sl] = np.where(covered, best, -1)
+                bu, bw = u[pix, best], w[pix, best]
+                bary[b, v, sl] = np.stack([1 - bu - bw, bu, bw], 1) * covered[:, None]
     shape = (B, n_views, res, res)
     return (depth.reshape(shape), winner.reshape(shape) >= 0, winner.reshape(shape),
             bary.reshape(shape + (3,)))
+
+
+_CACHE: dict = {}
 
 
 class RaycastRenderer(cg.Renderer):
@@ -159,7 +165,13 @@ class RaycastRenderer(cg.Renderer):
         f = np.asarray(to_numpy(faces), np.int64)
         if f.max() >= v.shape[1]:
             raise cg.InputError("face index past the vertices")
-        depth, mask, winner, bary = raycast_depth(v, f, cameras)
+        key = (v.tobytes(), f.tobytes(), cameras.rotations.tobytes(), cameras.centers.tobytes(),
+               cameras.resolution, cameras.fov)
+        if key not in _CACHE:  # static objects are rendered again by every new pipeline
+            if len(_CACHE) > 64:
+                _CACHE.clear()
+            _CACHE[key] = raycast_depth(v, f, cameras)
+        depth, mask, winner, bary = _CACHE[key]
         self._saved = (v, f, cameras, winner, bary)
         return depth.astype(np.float32), mask
 

@@ -1,0 +1,182 @@
+"""The optimizer and its run folder: a run lowers the loss and writes every file, a run killed by
+a real signal resumes to the same result, bad settings fail clearly and keep the folder."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import cablegrad as cg
+from cablegrad.cli import main
+from cablegrad.optimize import _step
+from cablegrad.registry import framework_available, registered
+
+HERE = Path(__file__).parent
+sys.path.insert(0, str(HERE))
+import pipeline_doubles as doubles  # noqa: E402
+
+doubles.register_doubles()
+
+
+def real(kind):
+    return [n for n, c in registered(kind).items() if not n.startswith("test-")
+            and framework_available(getattr(c, "framework", "numpy"))]
+
+
+# The real backends once they are registered; the test doubles until then.
+SIM = (real("simulators") or ["test-linear"])[0]
+REN = (real("renderers") or ["test-raycast"])[0]
+USING_DOUBLES = SIM.startswith("test-")
+
+
+def example_scene():
+    scene = cg.load_scene("example")
+    if USING_DOUBLES:  # the brute-force double renderer wants small images
+        scene.objects = [dataclasses.replace(o, rig=dataclasses.replace(o.rig, resolution=12),
+                                             _cache={}) for o in scene.objects]
+    return scene
+
+
+EXPECTED_FILES = ["scene.toml", "run.json", "log.jsonl", "state.json", "summary.json",
+                  "plots/loss.png", "plots/pull_ratios.png", "plots/gradients.png",
+                  "distance_maps/ball.png", "trajectory.gif", "trajectory/trajectory.pvd"]
+
+
+def test_example_run_lowers_the_loss_and_writes_every_file(tmp_path):
+    pipe = cg.Pipeline(example_scene(), simulator=SIM, renderer=REN)
+    lr = 5.0 if USING_DOUBLES else None
+    result = cg.optimize(pipe, iterations=4, lr=lr, out=tmp_path / "run", progress=False,
+                         render_resolution=32, trajectory_frames=3)
+    out = tmp_path / "run"
+    s = json.loads((out / "summary.json").read_text())
+    assert s["status"] == "complete"
+    assert min(s["loss"][1:] + [s["final"]["loss"]]) < s["loss"][0]
+    for name in EXPECTED_FILES:
+        assert (out / name).is_file(), name
+    assert len(list((out / "snapshots").glob("*.png"))) == 3
+    assert len(list((out / "trajectory").glob("*.vtu"))) == 4  # rest state + 3 frames
+    assert len((out / "log.jsonl").read_text().splitlines()) == 4
+    for key in ("loss", "pull_ratios", "gradients", "metrics", "timings", "scene", "simulator",
+                "renderer", "objective"):
+        assert key in s, key
+    assert len(s["pull_ratios"]) == 4 and len(s["pull_ratios"][0]) == 1
+    assert set(s["timings"]) >= {"simulate", "render", "objective", "backward"}
+    m = s["metrics"]["ball"]
+    assert m["target_distance"] >= 0 and set(m["contact_fraction"]) == {"before", "after"}
+    assert np.all(result.p >= 0)
+    assert (out / "scene.toml").read_text() == pipe.scene.source_text
+    import meshio
+
+    series = meshio.read(out / "trajectory" / "frame_0003.vtu")
+    assert series.points.shape == (pipe.scene.robot.num_nodes, 3)
+
+
+def test_step_rules():
+    p, _ = _step("gd", np.array([0.1, 0.5]), np.array([1.0, -1.0]), 0.2, None, None)
+    np.testing.assert_allclose(p, [0.0, 0.7])  # clipped at 0
+    p, _ = _step("gd", np.array([0.1, 0.5]), np.array([1.0, -1.0]), 0.2, None, 0.6)
+    np.testing.assert_allclose(p, [0.0, 0.6])  # and at the upper bound
+    adam = {"t": 0, "m": [0.0, 0.0], "v": [0.0, 0.0]}
+    p, adam = _step("adam", np.array([0.5, 0.5]), np.array([2.0, -0.01]), 0.1, adam, None)
+    np.testing.assert_allclose(p, [0.4, 0.6], rtol=1e-6)  # Adam's first step is lr * sign
+    assert adam["t"] == 1
+
+
+def test_adam_tolerance_and_bad_settings(tmp_path):
+    scene = cg.load_scene("gradcheck")
+    pipe = cg.Pipeline(scene, simulator="test-linear", renderer="test-raycast")
+    r = cg.optimize(pipe, iterations=30, lr=0.05, method="adam", tolerance=1.0,
+                    out=tmp_path / "a", progress=False, artifacts=False)
+    assert r.stopped == "tolerance" and len(r.history) == 2
+    with pytest.raises(cg.InputError, match="method must be one of gd, adam"):
+        cg.optimize(pipe, method="sgd", out=tmp_path / "b")
+    with pytest.raises(cg.InputError, match="learning rate"):
+        cg.optimize(pipe, lr=-1.0, out=tmp_path / "b")
+    with pytest.raises(cg.InputError, match="already holds files"):
+        cg.optimize(pipe, out=tmp_path / "a")
+
+
+def test_non_finite_loss_stops_clearly_and_keeps_the_folder(tmp_path):
+    pipe = cg.Pipeline(cg.load_scene("gradcheck"), simulator="test-linear",
+                       renderer="test-raycast", simulator_options={"nan_above": 1.0})
+    out = tmp_path / "run"
+    with pytest.raises(cg.SimulationError, match="non-finite.*learning rate 1000 is probably "
+                                                   "too large.*keeps the"):
+        cg.optimize(pipe, iterations=5, lr=1000.0, out=out, progress=False)
+    assert (out / "scene.toml").is_file() and (out / "state.json").is_file()
+    s = json.loads((out / "summary.json").read_text())
+    assert s["status"] == "failed" and "non-finite" in s["error"]
+    assert len(s["loss"]) >= 1 and all(np.isfinite(s["loss"]))
+
+
+SCRIPT = textwrap.dedent("""
+    import sys
+    sys.path.insert(0, {here!r})
+    import pipeline_doubles
+    pipeline_doubles.register_doubles()
+    pipeline_doubles.LinearSimulator.delay = {delay}
+    from cablegrad.cli import main
+    sys.exit(main(sys.argv[1:]))
+""")
+
+
+def _cli(args, delay=0.0):
+    code = SCRIPT.format(here=str(HERE), delay=delay)
+    return [sys.executable, "-c", code, *map(str, args)]
+
+
+def test_killed_run_resumes_to_the_same_result(tmp_path):
+    args = ["run", "gradcheck", "--simulator", SIM if not USING_DOUBLES else "test-linear",
+            "--renderer", REN if not USING_DOUBLES else "test-raycast", "--iterations", 6,
+            "--lr", 0.05, "--no-progress", "--no-artifacts"]
+    full, part = tmp_path / "full", tmp_path / "part"
+    subprocess.run(_cli(args + ["--out", full]), check=True, capture_output=True, timeout=300)
+    proc = subprocess.Popen(_cli(args + ["--out", part], delay=0.3 if USING_DOUBLES else 0.0),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        log = part / "log.jsonl"
+        if log.is_file() and len(log.read_text().splitlines()) >= 2:
+            break
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    state = json.loads((part / "state.json").read_text())
+    assert 1 <= state["iteration"] < 6  # a kill between log line and state is fine too
+    assert not (part / "summary.json").is_file() or \
+        json.loads((part / "summary.json").read_text())["status"] == "running"
+    done = subprocess.run(_cli(["run", "--resume", part, "--no-progress"]), capture_output=True,
+                          text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    a = json.loads((full / "summary.json").read_text())
+    b = json.loads((part / "summary.json").read_text())
+    assert b["status"] == "complete" and b["iterations"] == 6
+    np.testing.assert_allclose(b["final"]["p"], a["final"]["p"], rtol=1e-6, atol=1e-12)
+    np.testing.assert_allclose(b["loss"], a["loss"], rtol=1e-6)
+    assert len((part / "log.jsonl").read_text().splitlines()) == 6
+
+
+def test_cli_gradcheck_json_and_errors(capsys):
+    rc = main(["gradcheck", "gradcheck", "--simulators", "test-linear,test-linear-torch",
+               "--renderers", "test-raycast", "--fd", "--eps", "2e-3", "--json"])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    assert {"pairs", "fd", "max_rel_diff"} <= set(out)
+    assert [q["simulator"] for q in out["pairs"]] == ["test-linear", "test-linear-torch"]
+    assert len(out["fd"]) == 2 and out["max_rel_diff"] < 1e-2
+    rc = main(["run", "gradcheck", "--simulator", "nope", "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "unknown simulator 'nope'" in err and "test-linear" in err
+    rc = main(["run", "--no-progress"])
+    assert rc == 2 and "needs a SCENE" in capsys.readouterr().err
