@@ -25,12 +25,13 @@ from .errors import (
     SceneWarning,
     SimulationError,
 )
+from .gradcheck import gradcheck
 from .hookspecs import hookimpl
 from .interfaces import ObjectImages, Objective, Renderer, Simulator
 from .mesh import TetMesh
+from .objects import ContactSettings, RigSettings, SceneObject, Shape
 from .optimize import OptimizeResult, optimize, resume
 from .pipeline import Evaluation, Pipeline
-from .objects import ContactSettings, RigSettings, SceneObject, Shape
 from .registry import register, unregister
 from .scene import (
     BackendSettings,
@@ -106,7 +107,8 @@ def objective(name: str, **options: Any) -> Objective:
 
 
 __all__ = [
-    "BackendSettings", "Cable", "Evaluation", "OptimizeResult", "Pipeline", "optimize", "resume", "CableModel", "CablegradError", "Cameras", "ContactSettings",
+    "BackendSettings", "Cable", "Evaluation", "OptimizeResult", "Pipeline", "optimize", "resume",
+    "gradcheck", "CableModel", "CablegradError", "Cameras", "ContactSettings",
     "FixedRegion", "InputError", "Material", "MissingFrameworkError", "ObjectImages", "Objective",
     "ObjectiveSettings", "OptimizerSettings", "PluginError", "RenderSettings", "Renderer",
     "RigSettings", "Scene", "SceneError", "SceneObject", "SceneWarning", "Shape",

@@ -25,7 +25,13 @@ HERE = Path(__file__).parent
 sys.path.insert(0, str(HERE))
 import pipeline_doubles as doubles  # noqa: E402
 
-doubles.register_doubles()
+
+@pytest.fixture(autouse=True, scope="module")
+def _doubles():
+    """The test doubles are registered only while this module's tests run."""
+    name = doubles.register_doubles()
+    yield
+    cg.unregister(name)
 
 
 def real(kind):

@@ -22,7 +22,13 @@ from cablegrad.registry import framework_available, registered
 sys.path.insert(0, str(Path(__file__).parent))
 import pipeline_doubles as doubles  # noqa: E402
 
-doubles.register_doubles()
+
+@pytest.fixture(autouse=True, scope="module")
+def _doubles():
+    """The test doubles are registered only while this module's tests run."""
+    name = doubles.register_doubles()
+    yield
+    cg.unregister(name)
 
 HAVE = {f: importlib.util.find_spec(f) is not None for f in ("torch", "jax")}
 DOUBLE_SIMS = [n for n, c in doubles.DOUBLE_SIMULATORS.items()
