@@ -88,3 +88,298 @@ def beam(size=(0.02, 0.1, 0.02), cells=(4, 20, 4), cable_offset=0.006, cable_via
     fixed = FixedRegion(box_min=np.array([-sx, -fixed_length, -sz]),
                         box_max=np.array([sx, 1.0, sz]))
     return GeneratedRobot(mesh, [cable], fixed, {"size": [sx, sy, sz], "cells": list(cells)})
+
+
+# --------------------------------------------------------------------------------------------
+# Layered prism meshes: a planar triangulation extruded through z layers, every prism split into
+# three tetrahedra. The split of each prism follows its triangle's vertex numbering (the
+# diagonal of every side quad runs from the lower-numbered vertex's bottom node to the
+# higher-numbered vertex's top node), so neighbouring prisms always agree on the shared quad and
+# the mesh is conforming whatever the triangulation (Dompierre et al. 1999).
+
+
+def _loft(inner: np.ndarray, inner_angle: np.ndarray, outer: np.ndarray,
+          outer_angle: np.ndarray) -> list:
+    """Triangles joining two closed rings of vertex ids, merged by increasing angle."""
+    tris = []
+    ni, no = len(inner), len(outer)
+    i = j = 0
+    # Walk once round both rings; each step adds a triangle on the ring whose next vertex comes
+    # first by angle (angles are unwrapped so the walk never jumps at 2 pi).
+    ai = np.append(inner_angle, inner_angle[0] + 2 * np.pi)
+    ao = np.append(outer_angle, outer_angle[0] + 2 * np.pi)
+    while i < ni or j < no:
+        if j < no and (i >= ni or ao[j + 1] <= ai[i + 1]):
+            tris.append([inner[i % ni], outer[j % no], outer[(j + 1) % no]])
+            j += 1
+        else:
+            tris.append([inner[i % ni], outer[j % no], inner[(i + 1) % ni]])
+            i += 1
+    return tris
+
+
+def _polar_disk(ring_counts) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A unit disk triangulated by a centre vertex and concentric rings.
+
+    **Returns:** ``(points (P, 2), triangles (T, 3), ring (P,))``; ring k has
+    ``ring_counts[k - 1]`` vertices at angles ``2 pi m / n`` (m = 0..n-1) on radius
+    ``k / len(ring_counts)``; ``ring`` is each vertex's ring (0 for the centre).
+    """
+    pts, ring, tris = [[0.0, 0.0]], [0], []
+    prev_ids, prev_ang = None, None
+    nr = len(ring_counts)
+    for k, n in enumerate(ring_counts, start=1):
+        ang = 2 * np.pi * np.arange(n) / n
+        ids = np.arange(len(pts), len(pts) + n)
+        pts.extend(np.stack([np.cos(ang), np.sin(ang)], 1) * (k / nr))
+        ring.extend([k] * n)
+        if prev_ids is None:
+            tris.extend([[0, ids[m], ids[(m + 1) % n]] for m in range(n)])
+        else:
+            tris.extend(_loft(prev_ids, prev_ang, ids, ang))
+        prev_ids, prev_ang = ids, ang
+    return np.asarray(pts), np.asarray(tris, dtype=np.int64), np.asarray(ring)
+
+
+def _extrude(layer_points, z_layers, triangles, active=None, rank=None):
+    """Prisms over a planar triangulation between consecutive z layers, split into tetrahedra.
+
+    **Arguments:**
+
+    - `layer_points`: ``(L, P, 2)`` the planar vertices' x, y at each of the L layers.
+    - `z_layers`: ``(L,)`` increasing heights.
+    - `triangles`: ``(T, 3)`` planar triangles.
+    - `active`: ``(T, L - 1)`` which prisms exist (default: all).
+    - `rank`: ``(L - 1, P)`` an ordering of the planar vertices per layer interval (default:
+      their index). Each side quad of a prism gets the diagonal from the bottom node of its
+      lower-ranked vertex to the top node of the other; a prism's three diagonals then never
+      form a cycle, and neighbours in one interval share their quads' diagonals, so any ranking
+      gives a conforming mesh. It picks the short diagonals where the cross-section grows or
+      shrinks.
+
+    **Returns:** ``(nodes (N, 3), tets (M, 4), node_vertex (N,), node_layer (N,))``, positively
+    oriented, with unused nodes dropped.
+    """
+    L, P = len(z_layers), layer_points.shape[1]
+    T = len(triangles)
+    active = np.ones((T, L - 1), bool) if active is None else np.asarray(active, bool)
+    rank = np.tile(np.arange(P), (L - 1, 1)) if rank is None else np.asarray(rank)
+    t_idx, l_idx = np.nonzero(active)
+    tri = triangles[t_idx]
+    order = np.argsort(rank[l_idx[:, None], tri], axis=1, kind="stable")
+    tri = np.take_along_axis(tri, order, axis=1)
+    lo, hi = l_idx * P, (l_idx + 1) * P
+    A, B, C = tri[:, 0], tri[:, 1], tri[:, 2]
+    tets = np.stack([
+        np.stack([A + lo, B + lo, C + lo, C + hi], 1),
+        np.stack([A + lo, B + lo, B + hi, C + hi], 1),
+        np.stack([A + lo, A + hi, B + hi, C + hi], 1)], 1).reshape(-1, 4)
+    used = np.zeros(L * P, bool)
+    used[tets.ravel()] = True
+    new_id = np.cumsum(used) - 1
+    layer = np.repeat(np.arange(L), P)
+    vertex = np.tile(np.arange(P), L)
+    xy = layer_points.reshape(L * P, 2)
+    nodes = np.column_stack([xy, np.asarray(z_layers, float)[layer]])[used]
+    tets = new_id[tets]
+    flip = signed_volumes(nodes, tets) < 0
+    tets[flip] = tets[flip][:, [0, 2, 1, 3]]
+    return nodes, tets, vertex[used], layer[used]
+
+
+def _subdivide(knots, spacing: float) -> np.ndarray:
+    """Heights through every knot, each interval cut into equal parts no longer than `spacing`."""
+    out = [knots[0]]
+    for z0, z1 in zip(knots[:-1], knots[1:], strict=True):
+        n = max(1, int(np.ceil((z1 - z0) / spacing - 1e-9)))
+        out.extend(z0 + (z1 - z0) * np.arange(1, n + 1) / n)
+    return np.asarray(out)
+
+
+def _design_to_world(points: np.ndarray) -> np.ndarray:
+    """Millimetres along +z to the world frame: scale by 0.001, then +90 degrees about x."""
+    p = np.asarray(points, float) * 1e-3
+    return np.column_stack([p[:, 0], -p[:, 2], p[:, 1]])
+
+
+def _quality(mesh: TetMesh) -> dict:
+    from .scene import Material
+
+    x = mesh.nodes[mesh.tets]
+    faces = [(0, 1, 2), (0, 1, 3), (0, 2, 3), (1, 2, 3)]
+    areas = np.stack([np.linalg.norm(np.cross(x[:, q] - x[:, p], x[:, r] - x[:, p]), axis=1) / 2
+                      for p, q, r in faces], 1)
+    height = float((3 * mesh.rest_volumes / areas.max(1)).min())
+    return {"vertices": mesh.num_nodes, "tetrahedra": mesh.num_tets,
+            "min_dihedral_deg": round(mesh.min_dihedral_angle(), 3),
+            "min_height": height,
+            # Scene.stable_dt for the paper's material (E 149 kPa, nu 0.4, rho 1080).
+            "stable_dt_paper_material": height / Material().wave_speed()}
+
+
+_TRUNK_VARIANTS = {
+    # Short trunk (Reach, Avoidance): 9 blocks, 300 mm, 3 cables ending at different heights.
+    "short": dict(diameters=[35, 32.5, 30, 27.5, 25, 25, 25, 25, 25],
+                  heights=[20, 20, 20, 20, 20, 20, 15, 15, 15],
+                  cables_per_block=[3, 3, 3, 3, 3, 2, 2, 1, 1],
+                  ring_vertices=[9, 18], axial_spacing=4.0, cone_layers=3),
+    # Long trunk (Cylinder): 15 blocks, 480 mm, 5 cables through every block.
+    "long": dict(diameters=[35, 32.5, 30, 27.5, 25, 25, 25, 25, 25, 20, 20, 20, 20, 20, 20],
+                 heights=[20] * 6 + [15] * 9, cables_per_block=[5] * 15,
+                 ring_vertices=[5, 15], axial_spacing=4.0, cone_layers=2),
+}
+
+
+def _ring_counts(default, resolution: float, multiple: int) -> list[int]:
+    """Ring vertex counts at a resolution: ``ceil(len(default) resolution)`` rings, counts
+    interpolated over the radius fraction (0 at the centre) times the resolution, each a
+    multiple of `multiple` so the outer ring passes through every cable's angle."""
+    n = max(1, int(np.ceil(len(default) * resolution - 1e-9)))
+    frac = np.arange(1, len(default) + 1) / len(default)
+    want = np.interp(np.arange(1, n + 1) / n, np.r_[0.0, frac], np.r_[0.0, default]) * resolution
+    return [int(multiple * max(1, round(w / multiple))) for w in want]
+
+
+def trunk(variant: str = "short", *, diameters=None, heights=None, cables_per_block=None,
+          resolution: float = 1.0, ring_vertices=None, axial_spacing: float | None = None,
+          cone_layers: int | None = None, neck_diameter: float = 10.0, cone_height: float = 7.5,
+          cable_inset: float = 2.5, via_inset: float = 0.5, fixed_height: float = 10.0,
+          frame: str = "world", cable_stiffness: float = 100.0,
+          cable_damping: float = 0.01) -> GeneratedRobot:
+    """The paper's trunk ("caterpillar"): a stack of blocks bent by cables (EXPERIMENTS.md).
+
+    Block i is a cylinder of diameter ``D_i`` and height ``H_i`` with a cone of height
+    `cone_height` below and above it tapering to a neck of `neck_diameter`; block i starts at
+    ``z_i = sum_{j<i} (H_j + 2 cone_height)``. Cable j of n (n = cables in the first block) runs at
+    angle ``2 j 360 / n`` degrees and radius ``r_i = D_i / 2 - cable_inset``, with two via points
+    per block it passes where it meets the cones (`via_inset` inside), ordered base to tip.
+
+    The mesh is a body of revolution: a polar disk (a centre vertex and concentric rings, the
+    outer ring through every cable's angle) scaled to the profile radius at each z layer (layers
+    at every cone/cylinder kink; `cone_layers` per cone, cylinders cut to at most
+    `axial_spacing`), extruded into prisms of three tetrahedra. In a cone the prisms' side
+    diagonals run the short way (from the outer bottom node where the trunk widens upward, from
+    the inner one where it narrows), which keeps the cone elements well shaped.
+
+    **Arguments:**
+
+    - `variant`: ``"short"`` (Reach, Avoidance: 9 blocks, 3 cables) or ``"long"`` (Cylinder: 15
+      blocks, 5 cables); supplies every default below that is None.
+    - `diameters`, `heights`, `cables_per_block`: per-block D_i, H_i (mm) and how many cables
+      pass block i (non-increasing; cable j passes the blocks whose count exceeds j).
+    - `resolution`: mesh density factor (> 0): rings and ring vertices scale with it, layers per
+      cone become ``ceil(cone_layers x resolution)``, the cylinder spacing
+      ``axial_spacing / resolution``; vertex and element counts grow monotonically with it.
+    - `ring_vertices`: vertices of each ring of the cross-section at resolution 1, inner to
+      outer (the outer count a multiple of the cable count).
+    - `axial_spacing`: the largest layer spacing in the cylinders (mm) at resolution 1.
+    - `cone_layers`: layers per cone at resolution 1.
+    - `neck_diameter`, `cone_height`, `cable_inset`, `via_inset`: the geometry above (mm).
+    - `fixed_height`: nodes with design z <= this (mm) are fixed (world y >= -fixed_height/1000).
+    - `frame`: ``"world"`` (default): metres, hanging along -y from y = 0, so the scene file needs
+      no transform; ``"design"``: millimetres along +z from z = 0 (the scene then needs
+      ``scale = 0.001`` and ``rotation = [90, 0, 0]`` to hang the same way).
+    - `cable_stiffness`, `cable_damping`: every cable's k (N/m) and b (kg/s).
+
+    **Returns:** a :class:`GeneratedRobot` with cables ``cable0..``; ``info`` holds the counts,
+    the smallest dihedral angle, the smallest element height (m) and the stable time step for
+    the paper's material (``Scene.stable_dt``'s estimate).
+    """
+    if variant not in _TRUNK_VARIANTS:
+        raise SceneError(f"trunk variant {variant!r} is not one of "
+                         f"{', '.join(_TRUNK_VARIANTS)}")
+    base = _TRUNK_VARIANTS[variant]
+    D = np.asarray(base["diameters"] if diameters is None else diameters, float)
+    H = np.asarray(base["heights"] if heights is None else heights, float)
+    counts = np.asarray(base["cables_per_block"] if cables_per_block is None
+                        else cables_per_block)
+    ring_vertices = base["ring_vertices"] if ring_vertices is None else ring_vertices
+    axial_spacing = base["axial_spacing"] if axial_spacing is None else axial_spacing
+    cone_layers = base["cone_layers"] if cone_layers is None else cone_layers
+    nb = len(D)
+    if D.ndim != 1 or nb == 0 or H.shape != (nb,) or counts.shape != (nb,):
+        raise SceneError(f"trunk diameters, heights and cables_per_block must be lists of the same "
+                         f"non-zero length, got {D.size}, {H.size}, {counts.size}")
+    if not np.issubdtype(counts.dtype, np.integer):
+        raise SceneError(f"trunk cables_per_block must be integers, got {counts.tolist()}")
+    if np.any(H <= 0) or not cone_height > 0 or not neck_diameter > 0:
+        raise SceneError("trunk heights, cone_height and neck_diameter must all be > 0 mm")
+    if np.any(D - 2 * cable_inset <= neck_diameter):
+        i = int(np.argmax(D - 2 * cable_inset <= neck_diameter))
+        raise SceneError(f"trunk block {i}: diameter {D[i]} mm leaves its cable (radius "
+                         f"{D[i] / 2 - cable_inset} mm) inside the {neck_diameter} mm neck; "
+                         f"diameters must exceed neck_diameter + 2 cable_inset")
+    if counts[0] < 1 or np.any(counts < 0) or np.any(np.diff(counts) > 0):
+        raise SceneError(f"trunk cables_per_block must start >= 1 and never increase, got "
+                         f"{counts.tolist()}")
+    if not (resolution > 0 and axial_spacing > 0 and int(cone_layers) >= 1):
+        raise SceneError(f"trunk resolution and axial_spacing must be > 0 and cone_layers >= 1, "
+                         f"got {resolution}, {axial_spacing}, {cone_layers}")
+    if len(ring_vertices) == 0 or min(ring_vertices) < 3:
+        raise SceneError(f"trunk ring_vertices must list at least one ring of >= 3 vertices, got "
+                         f"{ring_vertices!r}")
+    if frame not in ("world", "design"):
+        raise SceneError(f"trunk frame must be 'world' or 'design', got {frame!r}")
+    ncab = int(counts[0])
+    rings = _ring_counts(ring_vertices, resolution, ncab)
+    spacing = axial_spacing / resolution
+    ncone = max(1, int(np.ceil(int(cone_layers) * resolution - 1e-9)))
+
+    # Profile radius R(z): piecewise linear through the kinks of every block.
+    hc, rn = float(cone_height), neck_diameter / 2
+    z0 = np.concatenate([[0.0], np.cumsum(H + 2 * hc)])[:-1]
+    kz = np.concatenate([[0.0], np.column_stack([z0 + hc, z0 + hc + H, z0 + 2 * hc + H]).ravel()])
+    kr = np.concatenate([[rn], np.column_stack([D / 2, D / 2, np.full(nb, rn)]).ravel()])
+    parts = [kz[:1]]
+    for k in range(len(kz) - 1):
+        n = ncone if k % 3 != 1 else max(1, int(np.ceil((kz[k + 1] - kz[k]) / spacing - 1e-9)))
+        parts.append(kz[k] + (kz[k + 1] - kz[k]) * np.arange(1, n + 1) / n)
+    z_layers = np.concatenate(parts)
+    radius = np.interp(z_layers, kz, kr)
+
+    disk, tris, ring = _polar_disk(rings)
+    # Rank outer rings first where the trunk widens upward, inner rings first where it narrows.
+    P = len(disk)
+    grows = (np.diff(radius) > 0)[:, None]
+    rank = np.where(grows, ring.max() - ring, ring) * P + np.arange(P)
+    nodes, tets, _, _ = _extrude(disk[None] * radius[:, None, None], z_layers, tris, rank=rank)
+
+    cables = []
+    r_cab = D / 2 - cable_inset
+    c = hc * (D - 2 * r_cab) / (D - neck_diameter)
+    for j in range(ncab):
+        theta = np.radians(2 * j * 360.0 / ncab)
+        blocks = np.flatnonzero(counts > j)
+        z = np.column_stack([z0 + hc - c + via_inset, z0 + hc + H + c - via_inset])[blocks].ravel()
+        r = np.repeat(r_cab[blocks], 2)
+        pts = np.column_stack([r * np.cos(theta), r * np.sin(theta), z])
+        cables.append(Cable(f"cable{j}", pts, cable_stiffness, cable_damping))
+
+    if frame == "world":
+        nodes = _design_to_world(nodes)
+        cables = [Cable(cb.name, _design_to_world(cb.via_points), cb.stiffness, cb.damping)
+                  for cb in cables]
+        fixed = FixedRegion(box_min=np.array([-1.0, -fixed_height * 1e-3, -1.0]),
+                            box_max=np.array([1.0, 1.0, 1.0]))
+    else:
+        fixed = FixedRegion(box_min=np.array([-1e3, -1e3, -1e3]),
+                            box_max=np.array([1e3, 1e3, float(fixed_height)]))
+    mesh = TetMesh.from_arrays(nodes, tets, source=f"generator:trunk({variant})")
+    _check_cables(mesh, cables, "trunk")
+    world = mesh if frame == "world" else mesh.transformed(scale=1e-3, rotation=(90, 0, 0))
+    info = {"variant": variant, "frame": frame, "length_mm": float(kz[-1]), "blocks": nb,
+            "cables_per_block": counts.tolist(), "ring_vertices": rings,
+            "layers": len(z_layers), "axial_spacing_mm": spacing, "cone_layers": ncone,
+            **_quality(world)}
+    return GeneratedRobot(mesh, cables, fixed, info)
+
+
+def _check_cables(mesh: TetMesh, cables, generator: str) -> None:
+    """Every via point inside an element (the cable model needs it): a generator bug otherwise."""
+    for cb in cables:
+        idx, _ = mesh.locate(cb.via_points)
+        if np.any(idx < 0):
+            k = int(np.argmax(idx < 0))
+            raise SceneError(f"{generator}: via point {k} of {cb.name} at "
+                             f"{cb.via_points[k].round(6).tolist()} lies outside the mesh; "
+                             f"raise the resolution or the ring count")
