@@ -383,3 +383,185 @@ def _check_cables(mesh: TetMesh, cables, generator: str) -> None:
             raise SceneError(f"{generator}: via point {k} of {cb.name} at "
                              f"{cb.via_points[k].round(6).tolist()} lies outside the mesh; "
                              f"raise the resolution or the ring count")
+
+
+def _ring_loft_disk(boundary: np.ndarray, rings: int) -> tuple[np.ndarray, np.ndarray]:
+    """Triangulate a star-shaped polygon (``boundary`` (B, 2), counter-clockwise round the
+    origin) by a centre vertex and ``rings - 1`` inner rings at uniform angles, each at the
+    fraction k / rings of the boundary's radius in its direction, lofted by angle."""
+    ang_b = np.mod(np.arctan2(boundary[:, 1], boundary[:, 0]), 2 * np.pi)
+    start = int(np.argmin(ang_b))
+    boundary, ang_b = np.roll(boundary, -start, 0), np.roll(ang_b, -start)
+    rad_b = np.linalg.norm(boundary, axis=1)
+    pts, tris = [np.zeros((1, 2))], []
+    prev_ids, prev_ang, count = None, None, 1
+    nb = len(boundary)
+    for k in range(1, rings + 1):
+        if k == rings:
+            p, ang = boundary, ang_b
+        else:
+            n = max(3, int(round(nb * k / rings)))
+            ang = ang_b[0] + 2 * np.pi * np.arange(n) / n
+            r = np.interp(np.mod(ang, 2 * np.pi), ang_b, rad_b, period=2 * np.pi) * k / rings
+            p = np.stack([r * np.cos(ang), r * np.sin(ang)], 1)
+            ang = np.mod(ang, 2 * np.pi)
+        ids = np.arange(count, count + len(p))
+        if prev_ids is None:
+            tris.extend([[0, ids[m], ids[(m + 1) % len(p)]] for m in range(len(p))])
+        else:
+            tris.extend(_loft(prev_ids, prev_ang, ids, ang))
+        pts.append(p)
+        count += len(p)
+        prev_ids, prev_ang = ids, ang
+    return np.concatenate(pts), np.asarray(tris, dtype=np.int64)
+
+
+def starfish(*, fingers: int = 5, resolution: float = 1.0, finger_length: float = 400.0,
+             finger_width: float = 30.0, slab_height: float = 20.0, tooth_height: float = 20.0,
+             teeth: int = 6, body_radius: float = 50.0, body_box=(10.0, 30.0, 40.0),
+             cable_height: float = 36.0, via_inset: float = 0.5, frame: str = "world",
+             fixed_box=((-0.04, 0.0, -0.0291), (0.0495, 0.0, 0.0471)),
+             cable_stiffness: float = 100.0, cable_damping: float = 0.01) -> GeneratedRobot:
+    """The paper's starfish gripper (Egg experiment; EXPERIMENTS.md): a body and five toothed
+    fingers, one cable per finger.
+
+    Design frame (mm, along +z from z = 0): the body is the convex hull of `fingers` boxes
+    `body_box` (radial x tangential x z) centred at `body_radius` and angles ``i 360 / fingers``;
+    finger i (same angle) is a slab `finger_length` long from radius `body_radius`,
+    `finger_width` wide, z in [0, slab_height], with `teeth` teeth of length
+    ``finger_length / (2 teeth)`` on top (z up to slab_height + tooth_height) at radial offsets
+    ``1, 3, 5, ...`` tooth lengths. Finger i's cable runs at `cable_height` through the teeth:
+    a via point at radius ``body_radius - via_inset``, then at both ends of every tooth,
+    `via_inset` inside it (``2 teeth + 1`` via points), ordered from the body outward.
+
+    The mesh is one planar triangulation of the star-shaped footprint (the body's polygon by
+    rings, each finger by a grid of quads) extruded through z layers, the upper layers only over
+    the body and the teeth; every prism is three tetrahedra.
+
+    **Arguments:**
+
+    - `fingers`, `finger_length`, `finger_width`, `slab_height`, `tooth_height`, `teeth`,
+      `body_radius`, `body_box`, `cable_height`, `via_inset`: the geometry above (mm).
+    - `resolution`: mesh density factor (> 0). At 1: two cells across a finger, one per tooth
+      length along it, two slab layers, one tooth layer, two body rings; each count becomes
+      ``ceil(count x resolution)``, so vertex and element counts grow monotonically with it.
+    - `frame`: ``"world"`` (default): metres, top face at y = 0 and the teeth below it (the
+      design frame scaled by 0.001 and turned +90 degrees about x); ``"design"``: millimetres.
+    - `fixed_box`: ``(min, max)`` corners (m, world frame) of the fixed nodes: by default the
+      paper's region of the top face.
+    - `cable_stiffness`, `cable_damping`: every cable's k (N/m) and b (kg/s).
+
+    **Returns:** a :class:`GeneratedRobot` with cables ``finger0..``; ``info`` as for
+    :func:`trunk`.
+    """
+    if frame not in ("world", "design"):
+        raise SceneError(f"starfish frame must be 'world' or 'design', got {frame!r}")
+    if not resolution > 0:
+        raise SceneError(f"starfish resolution must be > 0, got {resolution}")
+    if int(fingers) < 3 or int(teeth) < 1:
+        raise SceneError(f"starfish needs fingers >= 3 and teeth >= 1, got {fingers}, {teeth}")
+    bx, bw, bh = (float(v) for v in body_box)
+    if not (0 < slab_height < bh and abs(slab_height + tooth_height - bh) < 1e-9):
+        raise SceneError(f"starfish slab_height + tooth_height ({slab_height} + {tooth_height}) "
+                         f"must equal the body height {bh} mm, with 0 < slab_height < {bh}")
+    if not slab_height < cable_height < bh:
+        raise SceneError(f"starfish cable_height {cable_height} mm must run through the teeth "
+                         f"(between {slab_height} and {bh})")
+    if abs(bw - finger_width) > 1e-9:
+        raise SceneError(f"starfish body_box width {bw} must equal finger_width {finger_width}: "
+                         f"the fingers join the body's faces")
+
+    def up(n):
+        return max(1, int(np.ceil(n * resolution - 1e-9)))
+
+    nf, w, s = int(fingers), up(2), up(1)
+    seg = finger_length / (2 * teeth)               # tooth length
+    u_face = body_radius + bx / 2                   # the body's outer face, where fingers leave
+    t = np.linspace(-finger_width / 2, finger_width / 2, w + 1)
+    # Radial node positions along a finger: the body face, then every tooth end, each interval
+    # cut into s cells.
+    knots = np.r_[u_face, body_radius + seg * np.arange(1, 2 * teeth + 1)]
+    u = np.concatenate([knots[:1]] + [knots[k] + (knots[k + 1] - knots[k]) *
+                                      np.arange(1, s + 1) / s for k in range(len(knots) - 1)])
+    in_tooth = np.zeros(len(u) - 1, bool)
+    for k in range(teeth):
+        lo, hi = body_radius + (2 * k + 1) * seg, body_radius + (2 * k + 2) * seg
+        in_tooth |= (u[:-1] >= lo - 1e-9) & (u[1:] <= hi + 1e-9)
+
+    # Body polygon: each face (w cells) and the hull edges between faces (up(2) cells).
+    gap = up(2)
+    rot = [np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+           for a in 2 * np.pi * np.arange(nf) / nf]
+    boundary = []
+    for i in range(nf):
+        face = np.column_stack([np.full(w + 1, u_face), t]) @ rot[i].T
+        nxt = np.array([u_face, t[0]]) @ rot[(i + 1) % nf].T
+        edge = face[-1] + (nxt - face[-1]) * (np.arange(1, gap) / gap)[:, None]
+        boundary.extend([face, edge])
+    boundary = np.concatenate(boundary)
+    body_pts, body_tris = _ring_loft_disk(boundary, up(2))
+
+    pts, tris, top = [body_pts], [body_tris], [np.ones(len(body_tris), bool)]
+    count = len(body_pts)
+    key = {tuple(np.round(p, 6)): i for i, p in enumerate(body_pts)}
+    for i in range(nf):
+        grid = np.stack(np.meshgrid(u, t, indexing="ij"), -1) @ rot[i].T   # (nu, nt, 2)
+        ids = np.empty(grid.shape[:2], np.int64)
+        new = []
+        for a in range(grid.shape[0]):
+            for b in range(grid.shape[1]):
+                k = tuple(np.round(grid[a, b], 6))
+                if k not in key:
+                    key[k] = count
+                    count += 1
+                    new.append(grid[a, b])
+                ids[a, b] = key[k]
+        pts.append(np.asarray(new).reshape(-1, 2))
+        for a in range(len(u) - 1):
+            for b in range(w):
+                p00, p10, p01, p11 = ids[a, b], ids[a + 1, b], ids[a, b + 1], ids[a + 1, b + 1]
+                # Alternate the quads' diagonals so the finger is symmetric about its axis.
+                if (b < w / 2) == (a % 2 == 0):
+                    tris.append([[p00, p10, p11], [p00, p11, p01]])
+                else:
+                    tris.append([[p00, p10, p01], [p10, p11, p01]])
+                top.append(np.full(2, in_tooth[a]))
+    pts = np.concatenate(pts)
+    tris = np.concatenate([np.asarray(x).reshape(-1, 3) for x in tris])
+    top = np.concatenate(top)
+
+    z_layers = np.r_[np.linspace(0, slab_height, up(2) + 1),
+                     np.linspace(slab_height, bh, up(1) + 1)[1:]]
+    upper = z_layers[1:] > slab_height + 1e-9
+    active = np.where(upper[None, :], top[:, None], True)
+    L = len(z_layers)
+    nodes, tets, _, _ = _extrude(np.broadcast_to(pts, (L, *pts.shape)), z_layers, tris, active)
+
+    cables = []
+    u_via = [body_radius - via_inset]
+    for k in range(teeth):
+        u_via += [body_radius + (2 * k + 1) * seg + via_inset,
+                  body_radius + (2 * k + 2) * seg - via_inset]
+    for i in range(nf):
+        xy = np.column_stack([u_via, np.zeros(len(u_via))]) @ rot[i].T
+        cables.append(Cable(f"finger{i}", np.column_stack([xy, np.full(len(xy), cable_height)]),
+                            cable_stiffness, cable_damping))
+    lo, hi = (np.asarray(v, float) for v in fixed_box)
+    if frame == "world":
+        nodes = _design_to_world(nodes)
+        cables = [Cable(cb.name, _design_to_world(cb.via_points), cb.stiffness, cb.damping)
+                  for cb in cables]
+        fixed = FixedRegion(box_min=lo, box_max=hi)
+    else:
+        # World (x, y, z) is design (x, -z, y) / 1000.
+        fixed = FixedRegion(box_min=np.array([lo[0], lo[2], -hi[1]]) * 1e3,
+                            box_max=np.array([hi[0], hi[2], -lo[1]]) * 1e3)
+    mesh = TetMesh.from_arrays(nodes, tets, source="generator:starfish")
+    _check_cables(mesh, cables, "starfish")
+    if not fixed.mask(mesh).any():
+        raise SceneError(f"starfish fixed_box {fixed_box} holds no node; widen it")
+    world = mesh if frame == "world" else mesh.transformed(scale=1e-3, rotation=(90, 0, 0))
+    info = {"frame": frame, "fingers": nf, "teeth": teeth, "cells_across": w,
+            "cells_per_tooth": s, "layers": L, "fixed_nodes": int(fixed.mask(mesh).sum()),
+            **_quality(world)}
+    return GeneratedRobot(mesh, cables, fixed, info)

@@ -13,7 +13,10 @@ from .errors import SceneError, SceneWarning
 from .mesh import rotation_matrix
 
 ROLES = ("target", "obstacle")
-SHAPES = ("sphere", "cylinder", "box", "capsule", "ellipsoid", "mesh")
+SHAPES = ("sphere", "cylinder", "box", "capsule", "ellipsoid", "egg", "mesh")
+# Shapes whose SDF simulators evaluate in closed form; the others (a mesh file, the egg) go
+# through SceneObject.sdf_grid (docs/physics.md).
+ANALYTIC_SDF_SHAPES = ("sphere", "cylinder", "box", "capsule", "ellipsoid")
 
 
 @dataclass(frozen=True)
@@ -44,10 +47,13 @@ class Shape:
 
     **Fields:**
 
-    - `kind`: one of ``sphere, cylinder, box, capsule, ellipsoid, mesh``.
+    - `kind`: one of ``sphere, cylinder, box, capsule, ellipsoid, egg, mesh``.
     - `center`: ``(3,)`` translation (m); for meshes, added after `scale` and `rotation`.
     - `rotation`: ``(3, 3)`` local-to-world rotation (cylinders and capsules run along local z).
-    - `radius`, `length`, `extents`, `radii`: primitive sizes (m).
+    - `radius`, `length`, `extents`, `radii`: primitive sizes (m). An egg runs along local z:
+      `length` is its long axis, `radius` its largest cross-section's radius.
+    - `shift`: the egg's Hugelschaffer parameter w (m): its widest section lies at local
+      z = -shift, so the blunt end points to -z for shift > 0 (0 gives a spheroid).
     - `path`, `scale`: a mesh file (.stl, .obj, .ply) and its factor to metres.
     """
 
@@ -60,6 +66,87 @@ class Shape:
     radii: np.ndarray = field(default_factory=lambda: np.zeros(3))
     path: str | None = None
     scale: float = 1.0
+    shift: float = 0.0
+
+    def __post_init__(self):
+        if self.kind == "egg" and not (self.length > 0 and self.radius > 0
+                                       and abs(self.shift) < self.length / 2):
+            raise SceneError(f"an egg needs length > 0, radius > 0 and |shift| < length / 2, got "
+                             f"length {self.length}, radius {self.radius}, shift {self.shift}")
+
+    @property
+    def analytic_sdf(self) -> bool:
+        """Whether simulators evaluate this shape's SDF in closed form (else: ``sdf_grid``)."""
+        return self.kind in ANALYTIC_SDF_SHAPES
+
+    def egg_radius(self, z: np.ndarray) -> np.ndarray:
+        """The egg's profile: cross-section radius at local heights `z` (0 outside the egg).
+
+        Hugelschaffer's egg as written by Narushin, Romanov and Griffin (2021):
+        ``r(z) = (B / 2) sqrt((L^2 - 4 z^2) / (L^2 + 8 w z + 4 w^2))`` with length L, breadth
+        B = 2 radius and shift w; its maximum B / 2 lies at z = -w.
+        """
+        L, R, w = self.length, self.radius, self.shift
+        z = np.asarray(z, dtype=np.float64)
+        num = np.maximum(L * L - 4 * z * z, 0.0)
+        return R * np.sqrt(num / (L * L + 8 * w * z + 4 * w * w))
+
+    def _egg_curve(self, theta: np.ndarray):
+        z = -0.5 * self.length * np.cos(theta)
+        return self.egg_radius(z), z
+
+    def _egg_sdf(self, q: np.ndarray, samples: int = 96, iterations: int = 24) -> np.ndarray:
+        # Axisymmetric: the distance from (rho, z) to the profile curve, parametrised by
+        # theta in [0, pi] (z = -L cos(theta) / 2, smooth at both tips). The nearest of
+        # `samples` curve points brackets the closest point; golden-section search refines it
+        # to within ~1e-7 m of the exact distance (at worst on the surface itself).
+        rho, z = np.hypot(q[:, 0], q[:, 1]), q[:, 2]
+        grid = np.linspace(0.0, np.pi, samples)
+        cr, cz = self._egg_curve(grid)
+        k = np.concatenate([np.argmin((rho[i:i + 16384, None] - cr) ** 2 +
+                                      (z[i:i + 16384, None] - cz) ** 2, axis=1)
+                            for i in range(0, len(q), 16384)] or [np.zeros(0, np.int64)])
+        a, b = grid[np.maximum(k - 1, 0)], grid[np.minimum(k + 1, samples - 1)]
+
+        def d2(t):
+            pr, pz = self._egg_curve(t)
+            return (rho - pr) ** 2 + (z - pz) ** 2
+
+        g = (np.sqrt(5.0) - 1) / 2
+        c, d = b - g * (b - a), a + g * (b - a)
+        fc, fd = d2(c), d2(d)
+        for _ in range(iterations):
+            left = fc < fd            # the minimum lies in [a, d]: drop (d, b], else [a, c)
+            a, b = np.where(left, a, c), np.where(left, d, b)
+            c, d = np.where(left, b - g * (b - a), d), np.where(left, c, a + g * (b - a))
+            fresh = d2(np.where(left, c, d))     # one new evaluation per point
+            fc, fd = np.where(left, fresh, fd), np.where(left, fc, fresh)
+        dist = np.sqrt(np.minimum(np.minimum(fc, fd), d2(grid[k])))
+        inside = (np.abs(z) < self.length / 2) & (rho < self.egg_radius(z))
+        return np.where(inside, -dist, dist)
+
+    def _egg_trimesh(self, sections: int = 64, rings: int = 48):
+        import trimesh
+
+        theta = np.linspace(0.0, np.pi, rings + 1)[1:-1]
+        r, z = self._egg_curve(theta)
+        phi = 2 * np.pi * np.arange(sections) / sections
+        ring_pts = np.stack([r[:, None] * np.cos(phi), r[:, None] * np.sin(phi),
+                             np.repeat(z[:, None], sections, 1)], -1).reshape(-1, 3)
+        L = self.length
+        verts = np.concatenate([[[0.0, 0.0, -L / 2]], ring_pts, [[0.0, 0.0, L / 2]]])
+        top = len(verts) - 1
+        m = np.arange(sections)
+        faces = [np.stack([np.zeros(sections, int), 1 + (m + 1) % sections, 1 + m], 1)]
+        for k in range(rings - 2):
+            a, b = 1 + k * sections + m, 1 + k * sections + (m + 1) % sections
+            faces += [np.stack([a, b, b + sections], 1), np.stack([a, b + sections, a + sections], 1)]
+        last = 1 + (rings - 2) * sections
+        faces.append(np.stack([last + m, last + (m + 1) % sections, np.full(sections, top)], 1))
+        mesh = trimesh.Trimesh(verts, np.concatenate(faces), process=False)
+        if mesh.volume < 0:
+            mesh.invert()
+        return mesh
 
     def to_local(self, points: np.ndarray) -> np.ndarray:
         return (np.asarray(points, dtype=np.float64) - self.center) @ self.rotation
@@ -67,7 +154,8 @@ class Shape:
     def sdf(self, points: np.ndarray) -> np.ndarray:
         """Signed distance (m, negative inside) of world points ``(P, 3)``.
 
-        Exact for sphere, cylinder, box and capsule; for an ellipsoid the usual first-order
+        Exact for sphere, cylinder, box and capsule, and for the egg (its profile curve's nearest
+        point, found numerically to ~1e-9 m); for an ellipsoid the usual first-order
         approximation (exact on the surface, sign always right); for meshes trimesh's exact
         signed distance (slow: backends precompute a grid).
         """
@@ -84,6 +172,8 @@ class Shape:
         if self.kind == "capsule":
             z = np.clip(q[:, 2], -self.length / 2, self.length / 2)
             return np.linalg.norm(q - np.stack([0 * z, 0 * z, z], 1), axis=1) - self.radius
+        if self.kind == "egg":
+            return self._egg_sdf(q)
         if self.kind == "ellipsoid":
             k0 = np.linalg.norm(q / self.radii, axis=1)
             k1 = np.linalg.norm(q / self.radii**2, axis=1)
@@ -112,6 +202,8 @@ class Shape:
         elif self.kind == "ellipsoid":
             m = trimesh.creation.icosphere(subdivisions=4, radius=1.0)
             m.apply_scale(self.radii)
+        elif self.kind == "egg":
+            m = self._egg_trimesh(sections=max(sections, 64))
         else:
             return _load_object_mesh(self.path, self.scale, self.rotation, self.center)
         m.apply_transform(T)
