@@ -27,6 +27,6 @@ def cablegrad_objectives():
 
 @hookimpl
 def cablegrad_generators():
-    from .generators import beam
+    from .generators import beam, starfish, trunk
 
-    return {"beam": beam}
+    return {"beam": beam, "trunk": trunk, "starfish": starfish}

@@ -271,7 +271,8 @@ def trunk(variant: str = "short", *, diameters=None, heights=None, cables_per_bl
       cone become ``ceil(cone_layers x resolution)``, the cylinder spacing
       ``axial_spacing / resolution``; vertex and element counts grow monotonically with it.
     - `ring_vertices`: vertices of each ring of the cross-section at resolution 1, inner to
-      outer (the outer count a multiple of the cable count).
+      outer (each rounded to a multiple of the cable count, so every cable runs under ring
+      vertices).
     - `axial_spacing`: the largest layer spacing in the cylinders (mm) at resolution 1.
     - `cone_layers`: layers per cone at resolution 1.
     - `neck_diameter`, `cone_height`, `cable_inset`, `via_inset`: the geometry above (mm).

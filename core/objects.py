@@ -140,7 +140,8 @@ class Shape:
         faces = [np.stack([np.zeros(sections, int), 1 + (m + 1) % sections, 1 + m], 1)]
         for k in range(rings - 2):
             a, b = 1 + k * sections + m, 1 + k * sections + (m + 1) % sections
-            faces += [np.stack([a, b, b + sections], 1), np.stack([a, b + sections, a + sections], 1)]
+            faces += [np.stack([a, b, b + sections], 1),
+                      np.stack([a, b + sections, a + sections], 1)]
         last = 1 + (rings - 2) * sections
         faces.append(np.stack([last + m, last + (m + 1) % sections, np.full(sections, top)], 1))
         mesh = trimesh.Trimesh(verts, np.concatenate(faces), process=False)

@@ -124,8 +124,11 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "center": Key("vec3", [0.0, 0.0, 0.0], "translation (m); the centre of a primitive"),
         "rotation": Key("vec3", [0.0, 0.0, 0.0], "X, Y, Z Euler angles in degrees"),
         "axis": Key("vec3", None, "cylinder or capsule axis (overrides rotation)"),
-        "radius": Key("positive", None, "sphere, cylinder, capsule radius (m)"),
-        "length": Key("positive", None, "cylinder or capsule length along its axis (m)"),
+        "radius": Key("positive", None, "sphere, cylinder, capsule radius; egg: half its "
+                      "breadth (m)"),
+        "length": Key("positive", None, "cylinder, capsule or egg length along its axis (m)"),
+        "shift": Key("number", 0.0, "egg: Hugelschaffer shift w (m); the widest section lies "
+                     "w below the centre along the axis (0: a spheroid)"),
         "extents": Key("vec3", None, "box side lengths (m)"),
         "radii": Key("vec3", None, "ellipsoid semi-axes (m)"),
         "path": Key("str", None, "mesh file read by trimesh (.stl, .obj, .ply), relative to the "
@@ -268,7 +271,8 @@ def _build_object(o: dict, i: int, render: RenderSettings, base: Path, where: st
     if o["role"] not in ROLES:
         raise SceneError(f"{w}: role {o['role']!r} is not one of {', '.join(ROLES)}")
     need = {"sphere": ["radius"], "cylinder": ["radius", "length"], "capsule": ["radius", "length"],
-            "box": ["extents"], "ellipsoid": ["radii"], "mesh": ["path"]}[kind]
+            "egg": ["radius", "length"], "box": ["extents"], "ellipsoid": ["radii"],
+            "mesh": ["path"]}[kind]
     for key in need:
         if o[key] is None:
             raise SceneError(f"{w}: a {kind} needs the key {key!r}")
@@ -279,7 +283,8 @@ def _build_object(o: dict, i: int, render: RenderSettings, base: Path, where: st
                   radius=o["radius"] or 0.0, length=o["length"] or 0.0,
                   extents=np.asarray(o["extents"] or [0, 0, 0], float),
                   radii=np.asarray(o["radii"] or [0, 0, 0], float),
-                  path=str(_resolve(o["path"], base)) if o["path"] else None, scale=o["scale"])
+                  path=str(_resolve(o["path"], base)) if o["path"] else None, scale=o["scale"],
+                  shift=o["shift"])
     c = _section(o["contact"], "objects.contact", w)
     cam = _section(o["camera"], "objects.camera", w)
     rig = RigSettings(
