@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-import cablegrad
 import numpy as np
 import pytest
+
+import cablegrad
 from cablegrad.generators import starfish, trunk
 from cablegrad.objects import SceneObject, Shape, axis_rotation
 
