@@ -1,0 +1,346 @@
+"""Newton and Warp code of the ``newton`` simulator (imported only when it is constructed)."""
+
+from __future__ import annotations
+
+import numpy as np
+import warp as wp
+
+import newton
+
+from ..arrays import framework_of, to_framework, to_numpy
+from ..errors import InputError, SceneError, SimulationError
+
+wp.config.quiet = True
+
+
+@wp.func
+def _embed(x: wp.array[wp.vec3], nodes: wp.array2d[wp.int32], weights: wp.array2d[wp.float32],
+           i: int):
+    """h_i = sum_j W_ij x_j over the four nodes of via point i's rest tetrahedron."""
+    return (weights[i, 0] * x[nodes[i, 0]] + weights[i, 1] * x[nodes[i, 1]]
+            + weights[i, 2] * x[nodes[i, 2]] + weights[i, 3] * x[nodes[i, 3]])
+
+
+@wp.kernel
+def cable_forces(
+    x: wp.array[wp.vec3],
+    v: wp.array[wp.vec3],
+    pull: wp.array2d[wp.float32],
+    step_base: wp.array[wp.int32],
+    step_local: int,
+    dt: wp.float64,
+    key_interval: wp.float64,
+    num_keys: int,
+    via_nodes: wp.array2d[wp.int32],
+    via_weights: wp.array2d[wp.float32],
+    via_cable: wp.array[wp.int32],
+    via_prev: wp.array[wp.int32],
+    via_next: wp.array[wp.int32],
+    stiffness: wp.array[wp.float32],
+    damping: wp.array[wp.float32],
+    map_nodes: wp.array[wp.int32],
+    map_vias: wp.array[wp.int32],
+    map_weights: wp.array[wp.float32],
+    f: wp.array[wp.vec3],
+):
+    """One thread per entry of the force map M: the via-point force f_i of docs/physics.md
+    "Cables", recomputed from the (at most two) intervals touching via point i, times M's
+    weight, added to the node's force. One launch per step and no intermediate arrays: the map
+    has a few hundred entries, so recomputing f_i per entry is cheaper than extra launches."""
+    e = wp.tid()
+    i = map_vias[e]
+    c = via_cable[i]
+    # Pull ratio at t_n = n dt, linear between keyframes t_k = k key_interval.
+    p = pull[0, c]
+    if num_keys > 1:
+        u = wp.float64(step_base[0] + step_local) * dt / key_interval
+        k = wp.min(int(wp.floor(u)), num_keys - 2)
+        w = wp.float32(u - wp.float64(k))
+        p = (1.0 - w) * pull[k, c] + w * pull[k + 1, c]
+    pk = p * stiffness[c]
+    h = _embed(x, via_nodes, via_weights, i)
+    fi = -damping[c] * _embed(v, via_nodes, via_weights, i)
+    b = via_next[i]
+    if b >= 0:
+        fi = fi + pk * (_embed(x, via_nodes, via_weights, b) - h)
+    a = via_prev[i]
+    if a >= 0:
+        fi = fi - pk * (h - _embed(x, via_nodes, via_weights, a))
+    wp.atomic_add(f, map_nodes[e], map_weights[e] * fi)
+
+
+@wp.kernel
+def segment_speed(v: wp.array[wp.vec3], seg: int, out: wp.array[wp.float32]):
+    """out[seg] = the largest node speed, +inf if any velocity is NaN or inf."""
+    i = wp.tid()
+    s = wp.length(v[i])
+    if not wp.isfinite(s):
+        s = wp.inf
+    wp.atomic_max(out, seg, s)
+
+
+def build_model(scene, device: str):
+    """The Newton ``Model`` of the scene's robot: particles with the scene's lumped masses (0 for
+    fixed nodes) and one soft tetrahedron per element, with k_mu = mu, k_lambda = lambda,
+    k_damp = k_d."""
+    mesh, mat = scene.robot, scene.material
+    masses = scene.node_masses()
+    masses[scene.fixed_mask] = 0.0
+    builder = newton.ModelBuilder(gravity=tuple(float(g) for g in scene.simulation.gravity))
+    n = mesh.num_nodes
+    # Radius 0: no particle hash grid, so no particle-particle contact (not part of the physics).
+    builder.add_particles([tuple(map(float, x)) for x in mesh.nodes], [(0.0, 0.0, 0.0)] * n,
+                          masses.tolist(), radius=[0.0] * n)
+    # add_tetrahedron rather than add_soft_mesh: add_soft_mesh also adds zero-stiffness surface
+    # triangles and edges (for Newton's collision), which cost a kernel per step and do nothing.
+    for tet in mesh.tets:
+        builder.add_tetrahedron(int(tet[0]), int(tet[1]), int(tet[2]), int(tet[3]),
+                                k_mu=mat.mu, k_lambda=mat.lam, k_damp=mat.damping)
+    if builder.tet_count != mesh.num_tets:
+        raise SceneError(f"Newton dropped {mesh.num_tets - builder.tet_count} of "
+                         f"{mesh.num_tets} tetrahedra of the robot as inverted or degenerate; "
+                         f"fix the mesh's orientation")
+    model = builder.finalize(device=device, requires_grad=False)
+    model.particle_grid = None
+    return model
+
+
+class NewtonRollout:
+    """Forward rollouts with checkpoints, and their VJP by segment recomputation on a tape."""
+
+    def __init__(self, scene, device: str, *, checkpoint_every: int = 200,
+                 max_speed: float = 50.0, cuda_graph: bool = True):
+        if any(o.contact.enabled for o in scene.objects):
+            names = [o.name for o in scene.objects if o.contact.enabled]
+            raise InputError(
+                f"simulator 'newton' does not model contact, but scene {scene.name!r} enables "
+                f"it for object(s) {names}; set contact.enabled = false for them or use the "
+                f"'warp' or 'torch' simulator")
+        if not (isinstance(checkpoint_every, int) and checkpoint_every >= 1):
+            raise InputError(f"checkpoint_every must be an integer >= 1, got {checkpoint_every!r}")
+        if not (np.isfinite(max_speed) and max_speed > 0):
+            raise InputError(f"max_speed must be > 0 m/s, got {max_speed!r}")
+        sim = scene.simulation
+        stable = scene.stable_dt()
+        if sim.dt > stable:
+            raise SceneError(f"time step {sim.dt:.3g} s exceeds the stable time step estimate "
+                             f"{stable:.3g} s of scene {scene.name!r}; set simulation.dt at "
+                             f"most {stable:.3g}")
+        self.scene, self.device = scene, device
+        self.dt = float(sim.dt)
+        self.max_speed = float(max_speed)
+        self.num_nodes = scene.robot.num_nodes
+        self.frame_steps = sim.frame_steps.astype(np.int64)
+        self.last_step = int(self.frame_steps[-1])
+        self.duration = float(sim.duration)
+        self.use_graph = bool(cuda_graph) and wp.get_device(device).is_cuda
+        self._graphs = {}
+        with wp.ScopedDevice(device):
+            self.model = build_model(scene, device)
+            self.solver = newton.solvers.SolverSemiImplicit(self.model, enable_tri_contact=False)
+            self.control = self.model.control()
+            self._upload_cables(scene.cable_model)
+            self.step_base = wp.zeros(1, dtype=wp.int32)
+        # Segment boundaries: every checkpoint_every steps and every frame step.
+        bounds = set(range(0, self.last_step, checkpoint_every)) | {0, self.last_step}
+        bounds |= set(int(s) for s in self.frame_steps)
+        self.bounds = np.array(sorted(bounds), dtype=np.int64)
+        self.segment_len = int(np.diff(self.bounds).max())
+        self._fwd_states = None
+        self._tape_states = None
+        self._last = None
+
+    # -- setup -----------------------------------------------------------------------------
+
+    def _upload_cables(self, cm):
+        H = cm.num_vias
+        prev = np.full(H, -1, np.int32)
+        nxt = np.full(H, -1, np.int32)
+        for a, b in zip(cm.interval_a, cm.interval_b, strict=True):
+            if nxt[a] >= 0 or prev[b] >= 0:
+                raise SceneError("newton simulator: a via point belongs to more than one interval "
+                                 "on one side; cables must be simple chains of via points")
+            nxt[a], prev[b] = b, a
+        i32, f32 = np.int32, np.float32
+        self.num_cables = cm.num_cables
+        self.num_map = len(cm.map_nodes)
+        self.cable_arrays = [
+            wp.array(cm.via_nodes.astype(i32), dtype=wp.int32),
+            wp.array(cm.via_weights.astype(f32), dtype=wp.float32),
+            wp.array(cm.via_cable.astype(i32), dtype=wp.int32),
+            wp.array(prev, dtype=wp.int32), wp.array(nxt, dtype=wp.int32),
+            wp.array(cm.stiffness.astype(f32), dtype=wp.float32),
+            wp.array(cm.damping.astype(f32), dtype=wp.float32),
+            wp.array(cm.map_nodes.astype(i32), dtype=wp.int32),
+            wp.array(cm.map_vias.astype(i32), dtype=wp.int32),
+            wp.array(cm.map_weights.astype(f32), dtype=wp.float32),
+        ]
+
+    def _states(self, count: int, requires_grad: bool):
+        return [self.model.state(requires_grad=requires_grad) for _ in range(count)]
+
+    # -- one step --------------------------------------------------------------------------
+
+    def _step(self, s_in, s_out, pull, step_local: int):
+        """Zero s_in's forces, add the cable forces at step base + step_local, then Newton's
+        elastic forces and semi-implicit Euler into s_out."""
+        s_in.particle_f.zero_()
+        if self.num_map:
+            wp.launch(cable_forces, dim=self.num_map,
+                      inputs=[s_in.particle_q, s_in.particle_qd, pull, self.step_base,
+                              step_local, wp.float64(self.dt), wp.float64(self._key_interval),
+                              self._num_keys, *self.cable_arrays],
+                      outputs=[s_in.particle_f], device=self.device)
+        self.solver.step(s_in, s_out, self.control, None, self.dt)
+
+    def _advance(self, pull, steps: int):
+        """`steps` steps from self._fwd_states[0] (no tape). Returns the state holding the end."""
+        a, b = self._fwd_states
+        for j in range(steps):
+            self._step(a, b, pull, j)
+            a, b = b, a
+        return a
+
+    def _advance_segment(self, pull, steps: int):
+        if not self.use_graph:
+            return self._advance(pull, steps)
+        key = (steps, pull.ptr, self._num_keys)
+        if key not in self._graphs:
+            with wp.ScopedCapture(device=self.device) as capture:
+                end = self._advance(pull, steps)
+            self._graphs[key] = (capture.graph, end)
+        graph, end = self._graphs[key]
+        wp.capture_launch(graph)
+        return end
+
+    # -- forward ---------------------------------------------------------------------------
+
+    def _set_pull(self, p: np.ndarray):
+        keys = p[None, :] if p.ndim == 1 else p
+        self._num_keys = int(keys.shape[0])
+        self._key_interval = self.duration / (self._num_keys - 1) if self._num_keys > 1 else 1.0
+        keys32 = np.ascontiguousarray(keys, dtype=np.float32)
+        if getattr(self, "_pull", None) is None or self._pull.shape != keys32.shape:
+            self._pull = wp.array(keys32, dtype=wp.float32, device=self.device,
+                                  requires_grad=True)
+        else:
+            self._pull.assign(keys32)
+        return self._pull
+
+    def forward(self, p: np.ndarray):
+        N, dev = self.num_nodes, self.device
+        with wp.ScopedDevice(dev):
+            pull = self._set_pull(p)
+            if self._fwd_states is None:
+                self._fwd_states = self._states(2, requires_grad=False)
+            s0 = self._fwd_states[0]
+            wp.copy(s0.particle_q, self.model.particle_q)
+            wp.copy(s0.particle_qd, self.model.particle_qd)
+            n_seg = len(self.bounds) - 1
+            ckpt_q = wp.empty(n_seg * N, dtype=wp.vec3)
+            ckpt_qd = wp.empty(n_seg * N, dtype=wp.vec3)
+            T = len(self.frame_steps)
+            frames = wp.empty(T * N, dtype=wp.vec3)
+            speeds = wp.zeros(n_seg, dtype=wp.float32)
+            frame_of = {int(s): k for k, s in enumerate(self.frame_steps)}
+            for seg in range(n_seg):
+                n0, n1 = int(self.bounds[seg]), int(self.bounds[seg + 1])
+                wp.copy(ckpt_q, self._fwd_states[0].particle_q, dest_offset=seg * N, count=N)
+                wp.copy(ckpt_qd, self._fwd_states[0].particle_qd, dest_offset=seg * N, count=N)
+                self.step_base.fill_(n0)
+                end = self._advance_segment(pull, n1 - n0)
+                if end is not self._fwd_states[0]:
+                    # Keep the segment's end in slot 0, where the next segment (and its graph)
+                    # starts.
+                    wp.copy(self._fwd_states[0].particle_q, end.particle_q)
+                    wp.copy(self._fwd_states[0].particle_qd, end.particle_qd)
+                s = self._fwd_states[0]
+                wp.launch(segment_speed, dim=N, inputs=[s.particle_qd, seg, speeds])
+                if n1 in frame_of:
+                    wp.copy(frames, s.particle_q, dest_offset=frame_of[n1] * N, count=N)
+            self._check_speeds(speeds.numpy())
+        self._last = {"shape": p.shape, "ckpt_q": ckpt_q, "ckpt_qd": ckpt_qd, "pull": pull}
+        return frames.reshape((T, N)).view(wp.float32)
+
+    def _check_speeds(self, speeds: np.ndarray):
+        bad = np.nonzero(~(speeds <= self.max_speed))[0]
+        if len(bad):
+            seg = int(bad[0])
+            step = int(self.bounds[seg + 1])
+            what = ("NaN or inf" if not np.isfinite(speeds[seg])
+                    else f"a node speed of {speeds[seg]:.3g} m/s (max_speed {self.max_speed})")
+            raise SimulationError(
+                f"newton simulation of scene {self.scene.name!r} became unstable by step {step} "
+                f"(t = {step * self.dt:.6g} s): {what}; the stable time step estimate is "
+                f"{self.scene.stable_dt():.3g} s (dt = {self.dt:.3g} s): lower dt, stiffen "
+                f"nothing, or lower the pull ratios")
+
+    # -- backward --------------------------------------------------------------------------
+
+    def _as_dX(self, dX):
+        T, N = len(self.frame_steps), self.num_nodes
+        if framework_of(dX) == "warp" and dX.dtype == wp.float32 and \
+                str(dX.device) == str(wp.get_device(self.device)) and dX.is_contiguous:
+            arr = dX
+        elif framework_of(dX) in ("numpy", "other"):
+            arr = wp.array(np.ascontiguousarray(to_numpy(dX), dtype=np.float32),
+                           device=self.device)
+        else:
+            arr = to_framework(dX, "warp", self.device)
+            if arr.dtype != wp.float32 or not arr.is_contiguous:
+                arr = wp.array(np.ascontiguousarray(arr.numpy(), dtype=np.float32),
+                               device=self.device)
+        if tuple(arr.shape) != (T, N, 3):
+            raise InputError(f"dX has shape {tuple(arr.shape)}; expected ({T}, {N}, 3), the "
+                             f"shape of the last forward's X")
+        return arr.reshape((T * N, 3)).view(wp.vec3)
+
+    def vjp(self, dX):
+        if self._last is None:
+            raise InputError("vjp called before forward; call forward(p) first")
+        N, dev = self.num_nodes, self.device
+        last = self._last
+        with wp.ScopedDevice(dev):
+            dframes = self._as_dX(dX)
+            L = self.segment_len
+            if self._tape_states is None:
+                self._tape_states = self._states(L + 1, requires_grad=True)
+            states = self._tape_states
+            pull = last["pull"]
+            pull.grad.zero_()
+            dp = np.zeros(pull.shape, dtype=np.float64)
+            adj_q = wp.zeros(N, dtype=wp.vec3)
+            adj_qd = wp.zeros(N, dtype=wp.vec3)
+            frame_of = {int(s): k for k, s in enumerate(self.frame_steps)}
+            for seg in range(len(self.bounds) - 2, -1, -1):
+                n0, n1 = int(self.bounds[seg]), int(self.bounds[seg + 1])
+                steps = n1 - n0
+                if n1 in frame_of:
+                    k = frame_of[n1]
+                    wp.launch(_add_vec3, dim=N, inputs=[dframes, k * N, adj_q])
+                wp.copy(states[0].particle_q, last["ckpt_q"], src_offset=seg * N, count=N)
+                wp.copy(states[0].particle_qd, last["ckpt_qd"], src_offset=seg * N, count=N)
+                self.step_base.fill_(n0)
+                tape = wp.Tape()
+                with tape:
+                    for j in range(steps):
+                        self._step(states[j], states[j + 1], pull, j)
+                end = states[steps]
+                tape.backward(grads={end.particle_q: adj_q, end.particle_qd: adj_qd})
+                wp.copy(adj_q, states[0].particle_q.grad)
+                wp.copy(adj_qd, states[0].particle_qd.grad)
+                dp += pull.grad.numpy()
+                tape.zero()
+                pull.grad.zero_()
+                for s in states[:steps + 1]:
+                    s.particle_q.grad.zero_()
+                    s.particle_qd.grad.zero_()
+                    s.particle_f.grad.zero_()
+        out = dp.reshape(last["shape"]).astype(np.float32)
+        return wp.array(out, dtype=wp.float32, device=dev)
+
+
+@wp.kernel
+def _add_vec3(src: wp.array[wp.vec3], offset: int, dst: wp.array[wp.vec3]):
+    i = wp.tid()
+    dst[i] = dst[i] + src[offset + i]
