@@ -213,6 +213,24 @@ class NewtonRollout:
         wp.capture_launch(graph)
         return end
 
+    def cable_node_forces(self, x: np.ndarray, v: np.ndarray, p: np.ndarray, step: int = 0):
+        """The cable kernel alone: node forces ``(N, 3)`` at positions `x`, velocities `v` and
+        pull ratios `p` (``(C,)`` or ``(K, C)``, evaluated at time ``step * dt``)."""
+        with wp.ScopedDevice(self.device):
+            pull = self._set_pull(np.asarray(p, dtype=np.float64))
+            state = self.model.state()
+            state.particle_q.assign(np.asarray(x, dtype=np.float32))
+            state.particle_qd.assign(np.asarray(v, dtype=np.float32))
+            state.particle_f.zero_()
+            self.step_base.fill_(int(step))
+            if self.num_map:
+                wp.launch(cable_forces, dim=self.num_map,
+                          inputs=[state.particle_q, state.particle_qd, pull, self.step_base, 0,
+                                  wp.float64(self.dt), wp.float64(self._key_interval),
+                                  self._num_keys, *self.cable_arrays],
+                          outputs=[state.particle_f])
+            return state.particle_f.numpy()
+
     # -- forward ---------------------------------------------------------------------------
 
     def _set_pull(self, p: np.ndarray):

@@ -34,8 +34,9 @@ class NewtonSimulator(Simulator):
     - Newton adds a *volumetric damping* force ``-V k_d (dJ/dt)~ dJ/dx_i`` with ``(dJ/dt)~ =
       sum_{i=1..3} dJ/dx_i . v_i``: it omits node 0's velocity, so it is not the true ``dJ/dt``
       and it damps some rigid motions. physics.md has only the deviatoric damping ``k_d dF``.
-      This is why ``newton`` agrees with the ``warp`` and ``torch`` backends only to a few
-      per cent of the displacement while the material damps, not to rounding.
+      So ``newton`` matches the ``warp`` and ``torch`` backends to float32 rounding only when
+      ``k_d = 0``; at the default k_d = 0.4 Pa s the term moved a 200-step beam by 0.08 % of its
+      displacement (tests/test_newton_sim.py measures it against a numpy reference).
     - Newton clamps every particle speed at ``model.particle_max_velocity`` (1e5 m/s); the
       stability guard (``max_speed``, 50 m/s) stops the rollout long before that matters.
     - The activation term ``(J - alpha + a)`` is used with ``a = 0``, so it matches physics.md.
