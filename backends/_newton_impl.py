@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
+import newton
 import numpy as np
 import warp as wp
 
-import newton
-
-from ..arrays import framework_of, to_framework, to_numpy
-from ..errors import InputError, SceneError, SimulationError
+from cablegrad.arrays import framework_of, to_framework, to_numpy
+from cablegrad.errors import InputError, SceneError, SimulationError
 
 wp.config.quiet = True
 
@@ -206,7 +205,12 @@ class NewtonRollout:
             return self._advance(pull, steps)
         key = (steps, pull.ptr, self._num_keys)
         if key not in self._graphs:
-            with wp.ScopedCapture(device=self.device) as capture:
+            if not self._graphs:
+                # One uncaptured step on scratch states loads every module the step needs, so the
+                # capture need not force-load all of Newton's modules.
+                scratch = self._states(2, requires_grad=False)
+                self._step(scratch[0], scratch[1], pull, 0)
+            with wp.ScopedCapture(device=self.device, force_module_load=False) as capture:
                 end = self._advance(pull, steps)
             self._graphs[key] = (capture.graph, end)
         graph, end = self._graphs[key]
@@ -325,8 +329,9 @@ class NewtonRollout:
                 self._tape_states = self._states(L + 1, requires_grad=True)
             states = self._tape_states
             pull = last["pull"]
+            # pull.grad accumulates over all segments: only the states' gradients are reset
+            # between segments (no tape.zero(), which would reset pull.grad too).
             pull.grad.zero_()
-            dp = np.zeros(pull.shape, dtype=np.float64)
             adj_q = wp.zeros(N, dtype=wp.vec3)
             adj_qd = wp.zeros(N, dtype=wp.vec3)
             frame_of = {int(s): k for k, s in enumerate(self.frame_steps)}
@@ -347,15 +352,12 @@ class NewtonRollout:
                 tape.backward(grads={end.particle_q: adj_q, end.particle_qd: adj_qd})
                 wp.copy(adj_q, states[0].particle_q.grad)
                 wp.copy(adj_qd, states[0].particle_qd.grad)
-                dp += pull.grad.numpy()
-                tape.zero()
-                pull.grad.zero_()
                 for s in states[:steps + 1]:
                     s.particle_q.grad.zero_()
                     s.particle_qd.grad.zero_()
                     s.particle_f.grad.zero_()
-        out = dp.reshape(last["shape"]).astype(np.float32)
-        return wp.array(out, dtype=wp.float32, device=dev)
+            out = pull.grad if len(last["shape"]) == 2 else pull.grad.reshape(last["shape"])
+            return wp.clone(out)
 
 
 @wp.kernel

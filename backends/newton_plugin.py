@@ -12,9 +12,9 @@ from __future__ import annotations
 
 from typing import Any
 
-from ..errors import InputError, MissingFrameworkError
-from ..hookspecs import hookimpl
-from ..interfaces import Simulator
+from cablegrad.errors import InputError, MissingFrameworkError
+from cablegrad.hookspecs import hookimpl
+from cablegrad.interfaces import Simulator
 
 
 class NewtonSimulator(Simulator):
@@ -67,7 +67,7 @@ class NewtonSimulator(Simulator):
             raise InputError(f"newton simulator: unknown option(s) {unknown}; it takes "
                              f"{sorted(known)}")
         try:
-            from . import _newton_impl
+            from cablegrad.backends import _newton_impl
         except ImportError as err:
             raise MissingFrameworkError(
                 f"simulator 'newton' needs the Newton physics engine and Warp ({err}); install "
