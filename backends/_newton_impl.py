@@ -9,8 +9,6 @@ import warp as wp
 from cablegrad.arrays import framework_of, to_framework, to_numpy
 from cablegrad.errors import InputError, SceneError, SimulationError
 
-wp.config.quiet = True
-
 
 @wp.func
 def _embed(x: wp.array[wp.vec3], nodes: wp.array2d[wp.int32], weights: wp.array2d[wp.float32],
@@ -294,8 +292,8 @@ class NewtonRollout:
             raise SimulationError(
                 f"newton simulation of scene {self.scene.name!r} became unstable by step {step} "
                 f"(t = {step * self.dt:.6g} s): {what}; the stable time step estimate is "
-                f"{self.scene.stable_dt():.3g} s (dt = {self.dt:.3g} s): lower dt, stiffen "
-                f"nothing, or lower the pull ratios")
+                f"{self.scene.stable_dt():.3g} s (dt = {self.dt:.3g} s): lower dt or the pull "
+                f"ratios")
 
     # -- backward --------------------------------------------------------------------------
 
