@@ -41,6 +41,8 @@ class NewtonSimulator(Simulator):
       stability guard (``max_speed``, 50 m/s) stops the rollout long before that matters.
     - The activation term ``(J - alpha + a)`` is used with ``a = 0``, so it matches physics.md.
 
+    The rollout stops at the last frame time: later steps cannot change ``X``.
+
     Contact is not supported: a scene with an object whose ``contact.enabled`` is true is
     rejected with :class:`cablegrad.InputError`.
 
