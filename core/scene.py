@@ -200,6 +200,7 @@ class Scene:
     name: str = "scene"
     source: Path | None = None
     source_text: str | None = None
+    variant: str | None = None
     fixed_mask: np.ndarray = field(init=False, repr=False)
     cable_model: CableModel = field(init=False, repr=False)
 

@@ -105,6 +105,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "objective": Key("table", {}, "the [objective] table"),
         "optimizer": Key("table", {}, "the [optimizer] table"),
         "backends": Key("table", {}, "the [backends] table"),
+        "variants": Key("table", {}, "named overrides, e.g. [variants.quick.simulation]; "
+                        "`load_scene(name, variant=\"quick\")` or `cablegrad run NAME --quick` "
+                        "merges them over the file"),
     },
     "robot": {
         "mesh": Key("str", None, "tetrahedral mesh file read by meshio (.msh, .vtk, .vtu); "
@@ -314,7 +317,37 @@ def _build_object(o: dict, i: int, render: RenderSettings, base: Path, where: st
     return obj
 
 
-def parse_scene(data: dict, *, source: Path | None = None, text: str | None = None) -> Scene:
+def _merged(base: dict, override: dict) -> dict:
+    """`base` with `override` merged in: tables merge key by key, anything else is replaced."""
+    out = dict(base)
+    for key, value in override.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _merged(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def apply_variant(data: dict, variant: str | None, where: str = "scene") -> dict:
+    """The document with the named ``[variants.NAME]`` overrides merged in (None: unchanged).
+
+    **Raises:** :class:`SceneError` naming the variants that exist when `variant` is not one.
+    """
+    variants = data.get("variants", {})
+    if variant is None:
+        return data
+    if not isinstance(variants, dict) or variant not in variants:
+        known = ", ".join(variants) if isinstance(variants, dict) and variants else "(none)"
+        raise SceneError(f"{where} has no variant {variant!r}; its variants: {known}")
+    merged = _merged({k: v for k, v in data.items() if k != "variants"}, variants[variant])
+    merged["variants"] = variants
+    if "name" in data:
+        merged["name"] = f"{data['name']}-{variant}"
+    return merged
+
+
+def parse_scene(data: dict, *, source: Path | None = None, text: str | None = None,
+                variant: str | None = None) -> Scene:
     """Build a :class:`Scene` from a parsed TOML document.
 
     **Arguments:**
@@ -322,10 +355,15 @@ def parse_scene(data: dict, *, source: Path | None = None, text: str | None = No
     - `data`: the TOML document as a dict.
     - `source`: the file it came from (relative paths are taken from its folder).
     - `text`: the file's text, kept so a run folder can store the scene as run.
+    - `variant`: the name of a ``[variants.NAME]`` table to merge over the document.
     """
     where = f"scene file {source}" if source else "scene"
+    data = apply_variant(data, variant, where)
     base = source.parent if source else Path.cwd()
     top = _section(data, "", where)
+    for name, override in top["variants"].items():
+        if not isinstance(override, dict):
+            raise SceneError(f"{where}: [variants.{name}] must be a table of overrides")
     robot = _section(top["robot"], "robot", where)
     mesh, gen_cables, gen_fixed = _build_robot(robot, base, where)
 
@@ -389,7 +427,7 @@ def parse_scene(data: dict, *, source: Path | None = None, text: str | None = No
     name = top["name"] or (source.stem if source else "scene")
     return Scene(robot=mesh, material=material, fixed=fixed, cables=cables, objects=objects,
                  simulation=sim, render=render, objective=objective, optimizer=optimizer,
-                 backends=backends, name=name, source=source, source_text=text)
+                 backends=backends, name=name, source=source, source_text=text, variant=variant)
 
 
 def shipped_scenes() -> list[str]:
@@ -398,13 +436,14 @@ def shipped_scenes() -> list[str]:
     return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
 
 
-def load_scene(name_or_path: str | Path) -> Scene:
+def load_scene(name_or_path: str | Path, variant: str | None = None) -> Scene:
     """Load a scene from a TOML file, or a shipped scene by name.
 
     **Arguments:**
 
     - `name_or_path`: a path to a ``.toml`` scene file, or the name of a shipped scene (see
       :func:`shipped_scenes`), e.g. ``"example"``.
+    - `variant`: a ``[variants.NAME]`` of the file to apply, e.g. ``"quick"``.
 
     **Returns:** the validated :class:`Scene`.
     """
@@ -421,4 +460,4 @@ def load_scene(name_or_path: str | Path) -> Scene:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise SceneError(f"scene file {path} is not valid TOML: {exc}") from exc
-    return parse_scene(data, source=path.resolve(), text=text)
+    return parse_scene(data, source=path.resolve(), text=text, variant=variant)

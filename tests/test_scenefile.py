@@ -239,3 +239,23 @@ def test_example_has_no_warnings():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         cg.load_scene("example")
+
+
+def test_variants_merge_over_the_file(tmp_path):
+    text = BASE + """
+[render]
+resolution = 48
+[variants.quick.simulation]
+duration = 0.005
+[variants.quick.robot.params]
+cells = [1, 5, 1]
+"""
+    path = write(tmp_path, text)
+    full = cg.load_scene(path)
+    quick = cg.load_scene(path, variant="quick")
+    assert full.simulation.duration == 0.01 and quick.simulation.duration == 0.005
+    assert quick.robot.num_tets == 6 * 5 < full.robot.num_tets
+    assert quick.render.resolution == 48          # untouched keys survive the merge
+    assert quick.name == "scene" and quick.variant == "quick"
+    with pytest.raises(cg.SceneError, match="no variant 'fast'; its variants: quick"):
+        cg.load_scene(path, variant="fast")
