@@ -19,8 +19,9 @@ def _cmd_run(args) -> int:
         if args.scene:
             print(f"cablegrad: resuming {args.resume} with the scene as run there "
                   f"(scene.toml); {args.scene} is not read")
-        given = [f for f in ("simulator", "renderer", "lr", "device", "method", "objective")
-                 if getattr(args, f) is not None]
+        given = [f for f in ("simulator", "renderer", "lr", "device", "method", "objective",
+                             "variant") if getattr(args, f) is not None]
+        given += ["quick"] if args.quick else []
         if given:
             raise InputError(f"--resume continues a run with its own settings; drop "
                              f"{', '.join('--' + g for g in given)} (only --iterations may "
@@ -30,7 +31,8 @@ def _cmd_run(args) -> int:
         if not args.scene:
             raise InputError("cablegrad run needs a SCENE (a scene file or a shipped scene's "
                              "name, e.g. 'example') or --resume DIR")
-        scene = load_scene(args.scene)
+        variant = "quick" if args.quick else args.variant
+        scene = load_scene(args.scene, variant=variant)
         pipe = Pipeline(scene, simulator=args.simulator, renderer=args.renderer,
                         objective=args.objective, device=args.device)
         result = optimize(pipe, iterations=args.iterations, lr=args.lr, method=args.method,
@@ -56,7 +58,7 @@ def _cmd_gradcheck(args) -> int:
     from .gradcheck import gradcheck
     from .scenefile import load_scene
 
-    scene = load_scene(args.scene)
+    scene = load_scene(args.scene, variant="quick" if args.quick else None)
     p = None
     if args.p:
         p = np.array([float(v) for v in args.p.split(",")])
@@ -90,6 +92,9 @@ def add_run_parsers(sub) -> None:
                     "objective, writing a run folder complete after every iteration "
                     "(docs/running.md). Settings default to the scene file's.")
     p.add_argument("scene", nargs="?", help="scene file or shipped scene name, e.g. 'example'")
+    p.add_argument("--quick", action="store_true",
+                   help="use the scene's quick variant ([variants.quick]) for a 2-core CPU")
+    p.add_argument("--variant", help="use the scene's [variants.NAME] overrides")
     p.add_argument("--simulator", help="simulator plugin (default: the scene's, or auto)")
     p.add_argument("--renderer", help="renderer plugin (default: the scene's, or auto)")
     p.add_argument("--objective", help="objective plugin (default: the scene's)")
@@ -112,6 +117,7 @@ def add_run_parsers(sub) -> None:
                     "print them with the largest relative difference. The shipped scene "
                     "'gradcheck' is smooth enough for finite differences.")
     g.add_argument("scene", help="scene file or shipped scene name, e.g. 'gradcheck'")
+    g.add_argument("--quick", action="store_true", help="use the scene's quick variant")
     g.add_argument("--simulators", help="comma-separated simulator names")
     g.add_argument("--renderers", help="comma-separated renderer names")
     g.add_argument("--fd", action="store_true", help="also central finite differences")

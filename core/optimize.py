@@ -179,6 +179,7 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
             "scene": scene.name,
             "scene_source": str(scene.source) if scene.source else None,
             "scene_file": "scene.toml" if scene.source_text is not None else None,
+            "variant": getattr(scene, "variant", None),
             **pipe.names, "device": pipe.device,
             "objective_options": dict(pipe.objective.options),
             "simulator_options": _jsonable(pipe.simulator.options),
@@ -352,9 +353,10 @@ def resume(out: str | Path, *, progress: bool = True, iterations: int | None = N
         text = (out / info["scene_file"]).read_text()
         # Parse the scene as run, with relative paths taken from where it was run.
         source = Path(info["scene_source"]) if info.get("scene_source") else out / "scene.toml"
-        scene = parse_scene(tomllib.loads(text), source=source, text=text)
+        scene = parse_scene(tomllib.loads(text), source=source, text=text,
+                            variant=info.get("variant"))
     elif info.get("scene_source"):
-        scene = load_scene(info["scene_source"])
+        scene = load_scene(info["scene_source"], variant=info.get("variant"))
     else:
         raise InputError(f"{out}: the run's scene was built in Python and not stored as a file; "
                          f"resume it with cablegrad.optimize on the same pipeline")
