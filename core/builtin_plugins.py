@@ -12,7 +12,9 @@ from .hookspecs import hookimpl
 
 @hookimpl
 def cablegrad_simulators():
-    return {}
+    from cablegrad.backends.warp_fem import WarpSimulator
+
+    return {"warp": WarpSimulator}
 
 
 @hookimpl

@@ -1,0 +1,414 @@
+"""The Warp FEM engine behind :class:`cablegrad.backends.warp_fem.WarpSimulator`.
+
+Imported only when a WarpSimulator is constructed. The rollout is split into checkpoint segments
+of ``S`` steps that all run on one set of device buffers: positions and velocities
+``(S + 1, N)``, forces ``(S, N)``. The forward pass keeps only the state at segment boundaries;
+the backward pass walks the segments in reverse, reloads each one's start state, recomputes it
+and runs its adjoint through a ``wp.Tape`` recorded once per segment length. Memory is therefore
+boundaries + one segment, whatever the number of steps. On CUDA every segment (forward, and
+recompute + adjoint) is one captured CUDA graph; on CPU the forward segment is a captured Warp
+CPU graph and the adjoint replays the tape.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import warp as wp
+from cablegrad.backends import _warp_fem_kernels as K
+from cablegrad.errors import InputError, SceneError, SimulationError
+
+wp.config.quiet = True
+
+SHAPE_CODES = {"sphere": K.SPHERE, "cylinder": K.CYLINDER, "box": K.BOX, "capsule": K.CAPSULE,
+               "ellipsoid": K.ELLIPSOID, "mesh": K.GRID}
+DTYPES = {"float32": wp.float32, "float64": wp.float64}
+
+
+def default_segment_steps(num_steps: int) -> int:
+    """Steps per checkpoint segment when none is given: about sqrt(steps), which balances the
+    memory of the boundary states against that of one recomputed segment."""
+    return max(1, min(num_steps, int(math.ceil(math.sqrt(num_steps)))))
+
+
+class WarpEngine:
+    """Buffers, captured graphs and tapes of one scene on one device (see the module docstring).
+
+    **Arguments:**
+
+    - `scene`: the :class:`cablegrad.Scene`.
+    - `device`: ``"cpu"`` or ``"cuda:N"``.
+    - `dtype`: ``"float32"`` or ``"float64"``.
+    - `segment_steps`: steps per checkpoint segment (None: :func:`default_segment_steps`).
+    - `max_speed`: the stability guard's speed limit (m/s).
+    - `graphs`: capture segments as graphs (CUDA graphs on CUDA, Warp CPU graphs on CPU).
+    """
+
+    def __init__(self, scene, device: str, dtype: str = "float32", segment_steps=None,
+                 max_speed: float = 50.0, graphs: bool = True):
+        wp.init()
+        self.scene = scene
+        self.device = wp.get_device(device)
+        self.scalar = DTYPES[dtype]
+        self.np_dtype = np.float32 if dtype == "float32" else np.float64
+        self.k = K.kernels(self.scalar)
+        self.max_speed = float(max_speed)
+        self.graphs_enabled = bool(graphs)
+        sim = scene.simulation
+        self.dt = float(sim.dt)
+        self.num_steps = sim.num_steps
+        self.S = int(segment_steps) if segment_steps else default_segment_steps(self.num_steps)
+        self.S = min(self.S, self.num_steps)
+        self.num_segments = -(-self.num_steps // self.S)
+        self.tail = self.num_steps - (self.num_segments - 1) * self.S
+        self._build_scene_arrays()
+        self._build_buffers()
+        self._graphs: dict = {}
+        self._tapes: dict = {}
+        self._p: dict = {}
+        self._last = None
+        with wp.ScopedDevice(self.device):
+            wp.load_module(self.k["forces"].module, device=self.device)
+
+    # ----------------------------------------------------------------------------- setup
+    def _arr(self, data, dtype, **kw):
+        return wp.array(data, dtype=dtype, device=self.device, **kw)
+
+    def _build_scene_arrays(self):
+        scene, sc, k = self.scene, self.np_dtype, self.k
+        mesh = scene.robot
+        X0 = np.asarray(mesh.nodes, dtype=np.float64)
+        tets = np.asarray(mesh.tets, dtype=np.int64)
+        self.N, self.M = len(X0), len(tets)
+        Dm = np.stack([X0[tets[:, i]] - X0[tets[:, 0]] for i in (1, 2, 3)], axis=2)
+        mat = scene.material
+        mu, lam = mat.mu, mat.lam
+        self.material = (sc(mu), sc(lam), sc(1.0 + mu / lam - mu / (4.0 * lam)), sc(mat.damping))
+        masses = scene.node_masses()
+        inv_mass = np.where(scene.fixed_mask, 0.0, 1.0 / masses)
+        self.X0 = X0
+        self.x0 = self._arr(X0.astype(sc), k["vec3"])
+        self.tets = self._arr(tets.astype(np.int32), wp.vec4i)
+        self.dm_inv = self._arr(np.linalg.inv(Dm).astype(sc), k["mat33"])
+        self.volume = self._arr(np.asarray(mesh.rest_volumes, sc), self.scalar)
+        self.inv_mass = self._arr(inv_mass.astype(sc), self.scalar)
+        self.gravity = k["vec3"](*np.asarray(scene.simulation.gravity, dtype=np.float64))
+
+        cm = scene.cable_model
+        self.C = cm.num_cables
+        H = cm.num_vias
+        ends = np.zeros((max(H, 1), 2), np.int32)
+        for c in range(self.C):
+            lo, hi = cm.via_offsets[c], cm.via_offsets[c + 1]
+            ends[lo, 0] = 1
+            ends[hi - 1, 1] = 1
+
+        def pad(a, shape, dtype):
+            a = np.asarray(a, dtype=dtype)
+            return a if len(a) else np.zeros(shape, dtype)
+
+        self.num_map = len(cm.map_nodes)
+        self.map_node = self._arr(pad(cm.map_nodes, (1,), np.int32), int)
+        self.map_via = self._arr(pad(cm.map_vias, (1,), np.int32), int)
+        self.map_w = self._arr(pad(cm.map_weights, (1,), sc), self.scalar)
+        self.via_nodes = self._arr(pad(cm.via_nodes, (1, 4), np.int32), wp.vec4i)
+        self.via_w = self._arr(pad(cm.via_weights, (1, 4), sc), k["vec4"])
+        self.via_cable = self._arr(pad(cm.via_cable, (1,), np.int32), int)
+        self.via_end = self._arr(ends, wp.vec2i)
+        self.cable_k = self._arr(pad(cm.stiffness, (1,), sc), self.scalar)
+        self.cable_b = self._arr(pad(cm.damping, (1,), sc), self.scalar)
+
+        self._build_contact()
+        frame_at = np.full(self.num_steps + 1, -1, np.int32)
+        frame_at[scene.simulation.frame_steps] = np.arange(len(scene.simulation.frame_steps))
+        self.T = len(scene.simulation.frame_steps)
+        self.frame_at = self._arr(frame_at, int)
+
+    def _build_contact(self):
+        sc = self.np_dtype
+        kinds, centers, rots, sizes, pars, grids, values = [], [], [], [], [], [], []
+        offset = 0
+        for obj in self.scene.objects:
+            if not obj.contact.enabled:
+                continue
+            s, c = obj.shape, obj.contact
+            kind = SHAPE_CODES[s.kind]
+            spacing = 0.0
+            grid = (0, 0, 0, 0)
+            center, rot = np.asarray(s.center, float), np.asarray(s.rotation, float)
+            if kind == K.SPHERE:
+                size = (s.radius, 0.0, 0.0)
+            elif kind in (K.CYLINDER, K.CAPSULE):
+                size = (s.radius, s.length, 0.0)
+            elif kind == K.BOX:
+                size = tuple(np.asarray(s.extents, float))
+            elif kind == K.ELLIPSOID:
+                size = tuple(np.asarray(s.radii, float))
+            else:
+                bounds = obj.mesh().bounds
+                spacing = min(0.002, float(np.min(bounds[1] - bounds[0])) / 40.0)
+                origin, spacing, vals = obj.sdf_grid(spacing, padding=0.01)
+                size = tuple(np.asarray(origin, float))
+                center, rot = np.zeros(3), np.eye(3)  # the grid lives in the world frame
+                grid = (offset, *vals.shape)
+                values.append(np.asarray(vals, float).ravel())
+                offset += vals.size
+            kinds.append(kind)
+            centers.append(center)
+            rots.append(rot)
+            sizes.append(size)
+            pars.append((c.stiffness, c.damping, c.friction, c.friction_velocity, c.margin,
+                         spacing))
+            grids.append(grid)
+        self.num_contacts = len(kinds)
+        k = self.k
+        if not kinds:
+            kinds, centers, rots, sizes = [0], [np.zeros(3)], [np.eye(3)], [(0.0, 0.0, 0.0)]
+            pars, grids = [(0.0,) * 6], [(0, 0, 0, 0)]
+        self.c_kind = self._arr(np.asarray(kinds, np.int32), int)
+        self.c_center = self._arr(np.asarray(centers, sc), k["vec3"])
+        self.c_rot = self._arr(np.asarray(rots, sc), k["mat33"])
+        self.c_size = self._arr(np.asarray(sizes, sc), k["vec3"])
+        self.c_par = self._arr(np.asarray(pars, sc), self.scalar)
+        self.c_grid = self._arr(np.asarray(grids, np.int32), wp.vec4i)
+        self.grid_values = self._arr(np.concatenate(values).astype(sc) if values
+                                     else np.zeros(1, sc), self.scalar)
+
+    def _build_buffers(self):
+        vec3, S, N, dev = self.k["vec3"], self.S, self.N, self.device
+        self.xs = wp.zeros((S + 1, N), dtype=vec3, device=dev, requires_grad=True)
+        self.vs = wp.zeros((S + 1, N), dtype=vec3, device=dev, requires_grad=True)
+        self.fs = wp.zeros((S, N), dtype=vec3, device=dev, requires_grad=True)
+        self.bx = wp.zeros((self.num_segments + 1, N), dtype=vec3, device=dev)
+        self.bv = wp.zeros((self.num_segments + 1, N), dtype=vec3, device=dev)
+        self.speed2 = wp.zeros(self.num_segments + 1, dtype=self.scalar, device=dev)
+        self.bad = wp.zeros(self.num_segments + 1, dtype=int, device=dev)
+        self.segment = wp.zeros(1, dtype=int, device=dev)
+        self.frames = wp.zeros((self.T, N), dtype=vec3, device=dev, requires_grad=True)
+        self.carry_x = wp.zeros(N, dtype=vec3, device=dev)
+        self.carry_v = wp.zeros(N, dtype=vec3, device=dev)
+
+    def memory_bytes(self) -> int:
+        """Device bytes held by the rollout buffers (segment, boundaries, frames, adjoints)."""
+        arrays = [self.xs, self.vs, self.fs, self.xs.grad, self.vs.grad, self.fs.grad, self.bx,
+                  self.bv, self.frames, self.frames.grad, self.carry_x, self.carry_v]
+        return int(sum(a.capacity for a in arrays))
+
+    # ----------------------------------------------------------------------------- kernels
+    def _pull_buffer(self, num_keys: int):
+        if num_keys not in self._p:
+            self._p[num_keys] = wp.zeros((num_keys, max(self.C, 1)), dtype=self.scalar,
+                                         device=self.device, requires_grad=True)
+        return self._p[num_keys]
+
+    def _force_inputs(self, x, v, j, segment, segment_steps, p, num_keys, *, elastic=True,
+                      cables=True, contact=True, f):
+        duration = self.scene.simulation.duration
+        key_rate = (num_keys - 1) / duration if num_keys > 1 else 0.0
+        return [x, v, j, segment, segment_steps, self.scalar(self.dt),
+                self.M if elastic else 0, self.tets, self.dm_inv, self.volume, *self.material,
+                self.num_map if cables else 0, self.map_node, self.map_via, self.map_w,
+                self.via_nodes, self.via_w, self.via_cable, self.via_end, self.cable_k,
+                self.cable_b, p, num_keys, self.scalar(key_rate),
+                self.N * self.num_contacts if contact else 0, self.inv_mass, self.c_kind,
+                self.c_center, self.c_rot, self.c_size, self.c_par, self.c_grid,
+                self.grid_values, f]
+
+    def _launch_steps(self, steps: int, num_keys: int):
+        p = self._pull_buffer(num_keys)
+        dim = self.M + self.num_map + self.N * self.num_contacts
+        for j in range(steps):
+            wp.launch(self.k["forces"], dim=dim, device=self.device,
+                      inputs=self._force_inputs(self.xs, self.vs, j, self.segment, self.S, p,
+                                                num_keys, f=self.fs))
+            wp.launch(self.k["integrate"], dim=self.N, device=self.device,
+                      inputs=[self.xs, self.vs, self.fs, j, self.segment, self.S,
+                              self.scalar(self.dt), self.inv_mass, self.gravity, self.frame_at,
+                              self.frames])
+
+    def _start_segment(self):
+        self.fs.zero_()
+        wp.launch(self.k["load_state"], dim=self.N, device=self.device,
+                  inputs=[self.bx, self.bv, self.segment, self.xs, self.vs])
+
+    def _forward_segment(self, steps: int, num_keys: int):
+        self._start_segment()
+        self._launch_steps(steps, num_keys)
+        wp.launch(self.k["store_state"], dim=self.N, device=self.device,
+                  inputs=[self.xs, self.vs, steps, self.segment, self.bx, self.bv, self.speed2,
+                          self.bad])
+        wp.launch(self.k["shift_segment"], dim=1, device=self.device, inputs=[self.segment, 1])
+
+    def _tape(self, steps: int, num_keys: int):
+        """The tape of one segment of `steps` steps, recorded once (it runs the segment, so the
+        caller loads the start state first); its launches name the fixed segment buffers, so it
+        replays for every segment of that length."""
+        key = (steps, num_keys)
+        if key not in self._tapes:
+            tape = wp.Tape()
+            with tape:
+                self._launch_steps(steps, num_keys)
+            self._tapes[key] = tape
+        return self._tapes[key]
+
+    def _adjoint_segment(self, steps: int, num_keys: int, tape):
+        self.xs.grad.zero_()
+        self.vs.grad.zero_()
+        self.fs.grad.zero_()
+        wp.launch(self.k["seed_adjoint"], dim=self.N, device=self.device,
+                  inputs=[self.xs.grad, self.vs.grad, steps, self.carry_x, self.carry_v])
+        tape.backward()
+        wp.launch(self.k["take_adjoint"], dim=self.N, device=self.device,
+                  inputs=[self.xs.grad, self.vs.grad, self.carry_x, self.carry_v])
+
+    def _run(self, key, ops):
+        """Run `ops` through a graph captured on first use (or directly if graphs are off)."""
+        if not self.graphs_enabled:
+            ops()
+            return
+        graph = self._graphs.get(key)
+        if graph is None:
+            with wp.ScopedCapture(device=self.device) as capture:
+                ops()
+            graph = self._graphs[key] = capture.graph
+        wp.capture_launch(graph)
+
+    # ----------------------------------------------------------------------------- rollout
+    def forward(self, p: np.ndarray):
+        """Roll out with pull ratios `p` (checked, float64, ``(C,)`` or ``(K, C)``) and return
+        the frames as a ``(T, N, 3)`` warp array."""
+        keys = p[None] if p.ndim == 1 else p
+        num_keys = len(keys)
+        pbuf = self._pull_buffer(num_keys)
+        if self.C:
+            pbuf.assign(keys.astype(self.np_dtype))
+        self.bx[0:1].assign(self.x0.reshape((1, self.N)))
+        self.bv.zero_()
+        self.speed2.zero_()
+        self.bad.zero_()
+        self.segment.zero_()
+        self.frames.zero_()
+        self._last = None
+        check_every = 1 if self.device.is_cpu else 32
+        checked = 0
+        for b in range(self.num_segments):
+            steps = self.S if b < self.num_segments - 1 else self.tail
+            self._run(("fwd", steps, num_keys),
+                      lambda steps=steps: self._forward_segment(steps, num_keys))
+            if (b + 1) % check_every == 0:
+                self._check_guard(checked + 1, b + 1)
+                checked = b + 1
+        self._check_guard(checked + 1, self.num_segments)
+        self._last = (p.shape, num_keys)
+        return wp.clone(self.frames).view(self.scalar)
+
+    def _check_guard(self, first: int, last: int):
+        if last < first:
+            return
+        speed2 = self.speed2[first:last + 1].numpy()
+        bad = self.bad[first:last + 1].numpy()
+        hits = np.nonzero((bad != 0) | ~(speed2 <= self.max_speed ** 2))[0]
+        if not len(hits):
+            return
+        b = first + int(hits[0])
+        step = min(b * self.S, self.num_steps)
+        what = ("NaN or inf in the state" if bad[hits[0]] else
+                f"a node moving at {math.sqrt(float(speed2[hits[0]])):.3g} m/s "
+                f"(max_speed = {self.max_speed:g} m/s)")
+        raise SimulationError(
+            f"the rollout became unstable by step {step} (t = {step * self.dt:.6g} s): {what}. "
+            f"The time step is {self.dt:g} s; the largest stable time step is estimated at "
+            f"{self.scene.stable_dt():.3g} s (smallest element over the wave speed). Reduce "
+            f"[simulation] dt, lower the pull ratios or stiffnesses, or raise max_speed if the "
+            f"motion is genuinely that fast")
+
+    def vjp(self, dX):
+        """The gradient of ``sum(dX * X)`` with respect to the last forward's pull ratios."""
+        if self._last is None:
+            raise InputError("vjp needs a forward pass first: call forward(p), then vjp(dX)")
+        p_shape, num_keys = self._last
+        self.frames.grad.assign(self._frames_cotangent(dX))
+        pbuf = self._pull_buffer(num_keys)
+        pbuf.grad.zero_()
+        self.carry_x.zero_()
+        self.carry_v.zero_()
+        for b in reversed(range(self.num_segments)):
+            steps = self.S if b < self.num_segments - 1 else self.tail
+            self.segment.fill_(b)
+            key = (steps, num_keys)
+            if key not in self._tapes:
+                self._start_segment()
+                tape = self._tape(steps, num_keys)   # records while recomputing this segment
+                if self.device.is_cuda and self.graphs_enabled:
+                    self._adjoint_segment(steps, num_keys, tape)
+                    continue
+            else:
+                tape = self._tapes[key]
+                if self.device.is_cuda:
+                    # Recompute and adjoint as one CUDA graph.
+                    def ops(steps=steps, tape=tape):
+                        self._start_segment()
+                        self._launch_steps(steps, num_keys)
+                        self._adjoint_segment(steps, num_keys, tape)
+
+                    self._run(("bwd", steps, num_keys), ops)
+                    continue
+                self._run(("rec", steps, num_keys),
+                          lambda steps=steps: (self._start_segment(),
+                                               self._launch_steps(steps, num_keys)))
+            self._adjoint_segment(steps, num_keys, tape)
+        dp = pbuf.grad if self.C else wp.zeros((num_keys, 0), dtype=self.scalar,
+                                               device=self.device)
+        dp = wp.clone(dp)
+        return dp.reshape(p_shape)
+
+    def _frames_cotangent(self, dX):
+        from cablegrad.arrays import framework_of, to_numpy
+
+        shape = (self.T, self.N, 3)
+        if framework_of(dX) == "warp" and dX.device == self.device and dX.is_contiguous:
+            if dX.dtype == self.k["vec3"] and dX.shape == shape[:2]:
+                return dX
+            if dX.dtype == self.scalar and dX.shape == shape:
+                return dX.view(self.k["vec3"])
+        arr = np.asarray(to_numpy(dX))
+        if arr.shape != shape:
+            raise InputError(f"dX has shape {arr.shape}; expected {shape} (frames, nodes, 3), "
+                             f"the shape of forward's output")
+        if not np.all(np.isfinite(arr)):
+            raise InputError("dX contains NaN or inf; pass a finite gradient")
+        return wp.array(np.ascontiguousarray(arr, dtype=self.np_dtype), dtype=self.k["vec3"],
+                        device=self.device)
+
+    # ----------------------------------------------------------------------------- diagnostics
+    def node_forces(self, x, v, p: np.ndarray, step: int = 0,
+                    terms=("elastic", "cables", "contact")) -> np.ndarray:
+        """The force on every node ``(N, 3)`` (fixed nodes included) for positions and
+        velocities `x`, `v` at step `step`, from the chosen `terms`, computed by the very kernel
+        the rollout uses."""
+        vec3 = self.k["vec3"]
+        keys = p[None] if p.ndim == 1 else p
+        pbuf = wp.array(np.asarray(keys if self.C else np.zeros((len(keys), 1)), self.np_dtype),
+                        dtype=self.scalar, device=self.device)
+        xa = wp.array(np.asarray(x, self.np_dtype)[None], dtype=vec3, device=self.device)
+        va = wp.array(np.asarray(v, self.np_dtype)[None], dtype=vec3, device=self.device)
+        f = wp.zeros((1, self.N), dtype=vec3, device=self.device)
+        seg = wp.array(np.array([step], np.int32), dtype=int, device=self.device)
+        dim = self.M + self.num_map + self.N * self.num_contacts
+        wp.launch(self.k["forces"], dim=dim, device=self.device,
+                  inputs=self._force_inputs(xa, va, 0, seg, 1, pbuf, len(keys),
+                                            elastic="elastic" in terms, cables="cables" in terms,
+                                            contact="contact" in terms, f=f))
+        return f.numpy()[0].astype(np.float64)
+
+
+def check_stable_dt(scene) -> None:
+    """Reject a scene whose time step exceeds the explicit stability estimate."""
+    limit = scene.stable_dt()
+    dt = scene.simulation.dt
+    if dt > limit:
+        raise SceneError(
+            f"scene {scene.name!r}: [simulation] dt = {dt:g} s exceeds the largest stable time "
+            f"step, estimated at {limit:.3g} s (smallest element height over the wave speed "
+            f"{scene.material.wave_speed():.3g} m/s); use dt <= {limit:.3g} s")

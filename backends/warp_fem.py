@@ -1,0 +1,117 @@
+"""The Warp FEM simulator, registered as ``"warp"``.
+
+This module imports no framework: Warp is imported when a :class:`WarpSimulator` is built (the
+kernels live in ``_warp_fem_kernels``, the engine in ``_warp_fem_impl``).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from cablegrad.errors import InputError, MissingFrameworkError
+from cablegrad.interfaces import Simulator
+
+
+class WarpSimulator(Simulator):
+    """Tetrahedral FEM of the scene's robot in NVIDIA Warp, differentiable through ``wp.Tape``.
+
+    Physics as ``docs/physics.md`` states it: rest-stable Neo-Hookean elasticity with damping,
+    lumped mass, fixed nodes, gravity, semi-implicit Euler, cables (either force map), penalty
+    contact with static objects (analytic SDFs for primitives, a sampled SDF grid for meshes),
+    constant or keyframed pull ratios.
+
+    **Arguments:**
+
+    - `scene`: the :class:`cablegrad.Scene`.
+    - `device`: ``"cpu"`` or ``"cuda:N"``.
+    - `dtype`: ``"float32"`` (default) or ``"float64"``.
+    - `checkpoint_every`: steps per checkpoint segment (default about sqrt(steps)). Only the
+      state at segment boundaries is kept; :meth:`vjp` recomputes each segment, so memory is
+      (steps / checkpoint_every) boundary states plus one segment.
+    - `max_speed`: the stability guard's speed limit in m/s (default 50).
+    - `graphs`: capture every segment as a graph (CUDA graph on CUDA; default True).
+
+    **Raises:** :class:`cablegrad.SceneError` if the scene's dt exceeds ``scene.stable_dt()``;
+    :class:`cablegrad.SimulationError` from :meth:`forward` when the rollout becomes unstable.
+
+    :meth:`forward` returns a ``(T, N, 3)`` ``warp.array`` on the simulator's device;
+    :meth:`vjp` accepts numpy, warp or any DLPack array and returns a ``warp.array`` shaped like
+    the last `p`.
+    """
+
+    framework = "warp"
+    extra = "warp"
+    devices = ("cpu", "cuda")
+
+    def __init__(self, scene, *, device: str = "cpu", dtype: str = "float32",
+                 checkpoint_every: int | None = None, max_speed: float = 50.0,
+                 graphs: bool = True, **options: Any):
+        super().__init__(scene, device=device, dtype=dtype, checkpoint_every=checkpoint_every,
+                         max_speed=max_speed, graphs=graphs, **options)
+        if options:
+            raise InputError(f"unknown option(s) {sorted(options)} for the warp simulator; it "
+                             f"takes dtype, checkpoint_every, max_speed and graphs")
+        if dtype not in ("float32", "float64"):
+            raise InputError(f"dtype must be 'float32' or 'float64', got {dtype!r}")
+        if checkpoint_every is not None and (not isinstance(checkpoint_every, int | np.integer)
+                                             or checkpoint_every < 1):
+            raise InputError(f"checkpoint_every must be a whole number of steps >= 1, got "
+                             f"{checkpoint_every!r}")
+        if not (isinstance(max_speed, int | float) and np.isfinite(max_speed) and max_speed > 0):
+            raise InputError(f"max_speed must be a finite speed > 0 m/s, got {max_speed!r}")
+        try:
+            import warp  # noqa: F401
+        except ImportError as exc:
+            raise MissingFrameworkError(
+                "the warp simulator needs NVIDIA Warp; install it with "
+                "`pip install 'cablegrad[warp]'`") from exc
+        from cablegrad.backends import _warp_fem_impl
+
+        _warp_fem_impl.check_stable_dt(scene)
+        if self.device.startswith("cuda"):
+            import warp as wp
+
+            wp.init()
+            if not wp.is_cuda_available() or int(self.device.split(":")[1]) >= \
+                    wp.get_cuda_device_count():
+                raise InputError(f"device {self.device!r} is not available here (CUDA devices: "
+                                 f"{wp.get_cuda_device_count()}); pass device='cpu'")
+        self.dtype = dtype
+        self._engine = _warp_fem_impl.WarpEngine(scene, self.device, dtype, checkpoint_every,
+                                                 max_speed, graphs)
+
+    @property
+    def checkpoint_every(self) -> int:
+        """Steps per checkpoint segment."""
+        return self._engine.S
+
+    def forward(self, p: Any) -> Any:
+        """Simulate with pull ratios `p` ``(C,)`` or ``(K, C)``.
+
+        **Returns:** ``X`` ``(T, N, 3)`` node positions at the scene's frame times
+        (``warp.array`` of this simulator's dtype and device).
+        """
+        return self._engine.forward(self.check_pull_ratios(p))
+
+    def vjp(self, dX: Any) -> Any:
+        """``dl/dp`` for the cotangent ``dX = dl/dX`` ``(T, N, 3)`` of the last forward.
+
+        **Returns:** a ``warp.array`` with the shape of the last forward's `p`.
+        """
+        return self._engine.vjp(dX)
+
+    def node_forces(self, x, v, p, *, step: int = 0,
+                    terms=("elastic", "cables", "contact")) -> np.ndarray:
+        """Diagnostics: the force ``(N, 3)`` the rollout's kernel applies at positions `x` and
+        velocities `v` ``(N, 3)`` at step `step`, from the chosen `terms` (any of
+        ``"elastic"``, ``"cables"``, ``"contact"``); fixed nodes are included."""
+        unknown = set(terms) - {"elastic", "cables", "contact"}
+        if unknown:
+            raise InputError(f"unknown force terms {sorted(unknown)}; use elastic, cables, "
+                             f"contact")
+        shape = (self.scene.robot.num_nodes, 3)
+        for name, a in (("x", x), ("v", v)):
+            if np.shape(a) != shape:
+                raise InputError(f"{name} has shape {np.shape(a)}; expected {shape}")
+        return self._engine.node_forces(x, v, self.check_pull_ratios(p), step, tuple(terms))
