@@ -177,7 +177,8 @@ def _build(scalar):  # noqa: C901 - one closure per scalar type keeps the kernel
             if k1 > zero:
                 phi = k0 * (k0 - scalar(1.0)) / k1
                 dk0 = vec3(b[0], b[1], b[2]) / k0
-                dk1 = vec3(b[0] / size[0], b[1] / size[1], b[2] / size[2]) / k1
+                dk1 = vec3(b[0] / (size[0] * size[0]), b[1] / (size[1] * size[1]),
+                           b[2] / (size[2] * size[2])) / k1
                 g = ((scalar(2.0) * k0 - scalar(1.0)) * k1 * dk0 - k0 * (k0 - scalar(1.0)) * dk1) \
                     / (k1 * k1)
             else:

@@ -1,0 +1,317 @@
+"""The Warp FEM simulator against the physics contract (docs/physics.md), analytic cases, numpy
+references and finite differences. Small meshes; the whole file runs in well under two minutes
+on two cores (Warp's kernel compilation, once per dtype, is cached across runs)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import cablegrad as cg
+from cablegrad.arrays import to_numpy
+from cablegrad.generators import box_tet_mesh
+from cablegrad.objects import ContactSettings, RigSettings, SceneObject, Shape, axis_rotation
+from cablegrad.scene import FixedRegion, Material, Scene, SimulationSettings
+from cablegrad.testing import beam_scene
+
+wp = pytest.importorskip("warp")
+
+DEVICES = ["cpu"] + (["cuda:0"] if wp.is_cuda_available() else [])
+
+
+def sim_of(scene, **options):
+    return cg.simulator("warp", scene, **options)
+
+
+def final(sim, p):
+    return to_numpy(sim.forward(p)).astype(np.float64)
+
+
+# --------------------------------------------------------------------------- rest and fixed nodes
+@pytest.mark.parametrize("device", DEVICES)
+def test_rest_shape_is_force_free_for_1000_steps(device):
+    scene = beam_scene(steps=1000, frames=1, gravity=(0.0, 0.0, 0.0))
+    X = final(sim_of(scene, device=device), np.zeros(2))   # float32, the default
+    assert np.abs(X[-1] - scene.robot.nodes).max() < 1e-7
+
+
+def test_fixed_nodes_never_move_even_in_contact():
+    scene = beam_scene(steps=200, frames=4, contact=True)
+    X = to_numpy(sim_of(scene).forward(np.array([[0.0, 0.0], [4.0, 1.0]])))
+    fixed = scene.fixed_mask
+    assert fixed.sum() > 0
+    assert np.array_equal(X[:, fixed], np.broadcast_to(
+        scene.robot.nodes[fixed].astype(np.float32), X[:, fixed].shape))
+
+
+# --------------------------------------------------------------------------- forces vs references
+def neo_hookean_forces(scene, x, v):
+    """numpy reference of the elastic force (docs/physics.md, "Elasticity")."""
+    mesh, mat = scene.robot, scene.material
+    X, t = mesh.nodes, mesh.tets
+    Dm = np.stack([X[t[:, i]] - X[t[:, 0]] for i in (1, 2, 3)], axis=2)
+    Ds = np.stack([x[t[:, i]] - x[t[:, 0]] for i in (1, 2, 3)], axis=2)
+    dDs = np.stack([v[t[:, i]] - v[t[:, 0]] for i in (1, 2, 3)], axis=2)
+    B = np.linalg.inv(Dm)
+    F, dF = Ds @ B, dDs @ B
+    ic = np.einsum("eij,eij->e", F, F)
+    J = np.linalg.det(F)
+    cof = np.stack([np.cross(F[:, :, 1], F[:, :, 2]), np.cross(F[:, :, 2], F[:, :, 0]),
+                    np.cross(F[:, :, 0], F[:, :, 1])], axis=2)
+    mu, lam = mat.mu, mat.lam
+    alpha = 1 + mu / lam - mu / (4 * lam)
+    P = (mu * (1 - 1 / (ic + 1)))[:, None, None] * F + (lam * (J - alpha))[:, None, None] * cof \
+        + mat.damping * dF
+    H = -mesh.rest_volumes[:, None, None] * P @ np.transpose(B, (0, 2, 1))
+    f = np.zeros_like(x)
+    for i in range(3):
+        np.add.at(f, t[:, i + 1], H[:, :, i])
+    np.add.at(f, t[:, 0], -H.sum(2))
+    return f
+
+
+def random_state(scene, seed=0, amplitude=2e-3):
+    rng = np.random.default_rng(seed)
+    x = scene.robot.nodes + amplitude * rng.standard_normal(scene.robot.nodes.shape)
+    v = 0.05 * rng.standard_normal(x.shape)
+    return x, v
+
+
+def test_elastic_forces_match_numpy_reference():
+    scene = beam_scene()
+    sim = sim_of(scene, dtype="float64")
+    x, v = random_state(scene)
+    got = sim.node_forces(x, v, np.zeros(2), terms=("elastic",))
+    ref = neo_hookean_forces(scene, x, v)
+    assert np.abs(got - ref).max() <= 1e-10 * np.abs(ref).max()
+    # The rest shape at rest is force-free to rounding.
+    rest = sim.node_forces(scene.robot.nodes, 0 * x, np.zeros(2), terms=("elastic",))
+    assert np.abs(rest).max() < 1e-12 * np.abs(ref).max()
+
+
+@pytest.mark.parametrize("mapping", ["pinv", "transpose"])
+def test_cable_forces_match_numpy_reference(mapping):
+    scene = beam_scene(mapping=mapping)
+    sim = sim_of(scene, dtype="float64")
+    x, v = random_state(scene, seed=1)
+    p = np.array([1.3, 0.4])
+    got = sim.node_forces(x, v, p, terms=("cables",))
+    ref = scene.cable_model.node_forces(x, v, p)
+    assert np.abs(ref).max() > 0
+    assert np.abs(got - ref).max() <= 1e-10 * np.abs(ref).max()
+    # Keyframes: at step n the pull ratio is the linear interpolation at t_n = n dt.
+    keys = np.array([[0.0, 2.0], [1.0, 0.0], [3.0, 1.0]])
+    sim_time = scene.simulation
+    step = 70
+    t = step * sim_time.dt
+    pt = np.array([np.interp(t, np.linspace(0, sim_time.duration, 3), keys[:, c])
+                   for c in range(2)])
+    got = sim.node_forces(x, v, keys, step=step, terms=("cables",))
+    ref = scene.cable_model.node_forces(x, v, pt)
+    assert np.abs(got - ref).max() <= 1e-10 * np.abs(ref).max()
+
+
+def test_zero_pull_gives_exactly_no_cable_force():
+    scene = beam_scene()
+    x, _ = random_state(scene, seed=2)
+    for dtype in ("float32", "float64"):
+        f = sim_of(scene, dtype=dtype).node_forces(x, 0 * x, np.zeros(2), terms=("cables",))
+        assert np.all(f == 0.0)
+
+
+def contact_reference(obj, x, v):
+    """numpy reference of the penalty contact force of `obj` on points x (docs/physics.md)."""
+    c = obj.contact
+    eps = 1e-7
+    phi = obj.sdf(x) - c.margin
+    grad = np.stack([(obj.sdf(x + eps * e) - obj.sdf(x - eps * e)) / (2 * eps)
+                     for e in np.eye(3)], axis=1)
+    n = grad / np.linalg.norm(grad, axis=1, keepdims=True)
+    vn = np.sum(v * n, axis=1)
+    vt = v - vn[:, None] * n
+    fn = c.stiffness * (-phi) - c.damping * np.minimum(vn, 0)
+    ft = -c.friction * fn[:, None] * vt / np.maximum(np.linalg.norm(vt, axis=1),
+                                                      c.friction_velocity)[:, None]
+    return np.where((phi < 0)[:, None], fn[:, None] * n + ft, 0.0)
+
+
+@pytest.mark.parametrize("shape", [
+    Shape("sphere", center=np.array([0.004, -0.05, 0.001]), radius=0.012),
+    Shape("box", center=np.array([0.01, -0.06, 0.0]), rotation=axis_rotation([1, 1, 0]),
+          extents=np.array([0.02, 0.03, 0.015])),
+    Shape("cylinder", center=np.array([0.0, -0.04, 0.0]), rotation=axis_rotation([1, 0, 1]),
+          radius=0.008, length=0.03),
+    Shape("capsule", center=np.array([0.005, -0.07, 0.0]), rotation=axis_rotation([0, 1, 1]),
+          radius=0.007, length=0.02),
+    Shape("ellipsoid", center=np.array([0.0, -0.05, 0.002]), radii=np.array([0.01, 0.02, 0.008])),
+], ids=lambda s: s.kind)
+def test_contact_forces_match_numpy_reference(shape):
+    base = beam_scene()
+    obj = SceneObject("o", shape, "obstacle",
+                      ContactSettings(enabled=True, stiffness=800.0, damping=0.3, friction=0.4,
+                                      friction_velocity=0.02, margin=5e-4),
+                      RigSettings(enabled=False))
+    scene = Scene(robot=base.robot, material=base.material, fixed=base.fixed,
+                  cables=base.cables, objects=[obj], simulation=base.simulation)
+    sim = sim_of(scene, dtype="float64")
+    x, v = random_state(scene, seed=3)
+    got = sim.node_forces(x, v, np.zeros(2), terms=("contact",))
+    ref = contact_reference(obj, x, v)
+    ref[scene.fixed_mask] = 0.0           # fixed nodes feel no contact
+    inside = np.any(ref != 0, axis=1)
+    assert inside.sum() >= 3
+    assert np.abs(got - ref).max() <= 1e-5 * np.abs(ref).max()
+
+
+# --------------------------------------------------------------------------- analytic cantilever
+def test_cantilever_under_gravity_oscillates_about_its_static_deflection():
+    """A clamped beam (length L = 0.1 m along -y, square section h = 15 mm) with gravity along -x
+    is a horizontal cantilever under its own weight q = rho g A. Reference: Timoshenko's static
+    tip deflection q L^4 / (8 E I) + q L^2 / (2 kappa G A) with kappa = 5/6 (Euler-Bernoulli plus
+    2.3 % shear). The material damping gives a damping ratio of ~1e-4 in the first bending mode,
+    so the beam does not come to rest within a test's run time; the undamped response to a
+    suddenly applied load oscillates about the static deflection, so its mean over the first
+    full period (start to the first return) is the static deflection. Tolerance 10 %: linear
+    tetrahedra (3 across the section) and the fully clamped root."""
+    h, L = 0.015, 0.1
+    E, nu, rho, g = 7.06e6, 0.3, 1080.0, 9.8
+    mesh = box_tet_mesh([-h / 2, -L, -h / 2], [h / 2, 0, h / 2], (3, 20, 3))
+    material = Material(youngs_modulus=E, poisson_ratio=nu, density=rho, damping=0.4)
+    fixed = FixedRegion(box_min=np.array([-1, -1e-6, -1]), box_max=np.array([1, 1, 1]))
+    dt = 0.9 * Scene(robot=mesh, material=material, fixed=fixed).stable_dt()
+    I, A, G = h ** 4 / 12, h * h, E / (2 * (1 + nu))
+    q = rho * g * A
+    reference = q * L ** 4 / (8 * E * I) + q * L ** 2 / (2 * (5 / 6) * G * A)
+    period = 2 * np.pi / (1.875 ** 2 * np.sqrt(E * I / (rho * A * L ** 4)))
+    every = 20
+    steps = int(1.6 * period / dt) // every * every
+    frames = np.arange(1, steps // every + 1) * every * dt
+    scene = Scene(robot=mesh, material=material, fixed=fixed,
+                  simulation=SimulationSettings(dt, steps * dt, frames, np.array([-g, 0, 0])))
+    X = final(sim_of(scene), np.zeros(0))
+    tip = np.isclose(mesh.nodes[:, 1], -L)
+    deflection = -(X[:, tip, 0] - mesh.nodes[tip, 0]).mean(1)
+    peak = int(np.argmax(deflection))
+    back = peak + int(np.argmin(deflection[peak:]))
+    assert back > peak + 5, "the first period must fit in the rollout"
+    mean = deflection[:back + 1].mean()
+    assert abs(mean - reference) < 0.10 * reference, (mean, reference)
+    # And the swing is the undamped one: the peak is about twice the static deflection.
+    assert 1.7 * reference < deflection[peak] < 2.3 * reference
+
+
+# --------------------------------------------------------------------------- cables bend the beam
+def test_pulled_cable_bends_toward_its_side_more_for_larger_p():
+    scene = beam_scene(steps=400, frames=1, gravity=(0.0, 0.0, 0.0))
+    sim = sim_of(scene)
+    tip = np.isclose(scene.robot.nodes[:, 1], scene.robot.nodes[:, 1].min())
+    xs = [final(sim, np.array([p, 0.0]))[-1, tip, 0].mean() for p in (0.0, 1.0, 3.0)]
+    assert abs(xs[0]) < 1e-7 and xs[0] < xs[1] < xs[2]        # cable0 runs on +x
+    xm = final(sim, np.array([0.0, 3.0]))[-1, tip, 0].mean()
+    assert xm < -0.5 * xs[2]                                    # cable1 on -x bends it to -x
+
+
+# --------------------------------------------------------------------------- gradients
+def fd_check(scene, p, seed=0, h=1e-4, **options):
+    sim = sim_of(scene, dtype="float64", **options)
+    X = final(sim, p)
+    w = np.random.default_rng(seed).standard_normal(X.shape)
+    g = to_numpy(sim.vjp(w)).astype(np.float64)
+    assert g.shape == p.shape
+    fd = np.zeros_like(p)
+    for idx in np.ndindex(p.shape):
+        e = np.zeros_like(p)
+        e[idx] = h
+        fd[idx] = (np.sum(w * final(sim, p + e)) - np.sum(w * final(sim, p - e))) / (2 * h)
+    err = np.abs(g - fd).max() / np.abs(fd).max()
+    return g, fd, err, X
+
+
+@pytest.mark.parametrize("keyframed", [False, True], ids=["constant", "keyframed"])
+@pytest.mark.parametrize("contact", [False, True], ids=["free", "contact"])
+def test_gradient_matches_central_finite_differences(keyframed, contact):
+    scene = beam_scene(steps=300, frames=3, contact=contact)
+    p = np.array([[0.5, 0.2], [2.5, 0.6], [4.0, 0.3]]) if keyframed else np.array([3.0, 0.4])
+    g, fd, err, X = fd_check(scene, p, checkpoint_every=40)
+    if contact:
+        wall = scene.objects[1]
+        assert np.any(wall.sdf(X[-1]) < 0), "the test must exercise contact"
+    assert err <= 1e-2, (g, fd)
+
+
+def test_checkpointed_gradient_equals_full_tape_gradient():
+    scene = beam_scene(steps=240, frames=3, contact=True)
+    p = np.array([[1.0, 0.2], [3.5, 0.5]])
+    w = np.random.default_rng(5).standard_normal((3, scene.robot.num_nodes, 3))
+    grads = []
+    for every in (240, 17, 1):          # one tape over all steps; uneven segments; every step
+        sim = sim_of(scene, dtype="float64", checkpoint_every=every)
+        sim.forward(p)
+        grads.append(to_numpy(sim.vjp(w)))
+    for g in grads[1:]:
+        assert np.abs(g - grads[0]).max() <= 1e-5 * np.abs(grads[0]).max()
+
+
+def test_vjp_accepts_warp_and_dlpack_arrays():
+    scene = beam_scene(steps=60, frames=2)
+    sim = sim_of(scene)
+    X = sim.forward(np.array([1.0, 0.5]))
+    w = np.random.default_rng(0).standard_normal(X.shape).astype(np.float32)
+    g_np = to_numpy(sim.vjp(w))
+    g_wp = to_numpy(sim.vjp(wp.array(w, dtype=wp.float32)))
+    assert np.array_equal(g_np, g_wp)
+    torch = pytest.importorskip("torch")
+    g_t = to_numpy(sim.vjp(torch.from_numpy(w)))
+    assert np.array_equal(g_np, g_t)
+
+
+# --------------------------------------------------------------------------- bad input
+@pytest.mark.parametrize("bad, match", [
+    (np.zeros(3), "shape"), (np.zeros((1, 2)), "shape"), (np.zeros((2, 2, 2)), "shape"),
+    (np.array([-0.1, 0.0]), ">= 0"), (np.array([[0.0, 0.0], [0.0, -1.0]]), ">= 0"),
+    (np.array([np.nan, 0.0]), "finite"), (np.array([np.inf, 0.0]), "finite"),
+])
+def test_rejects_bad_pull_ratios(bad, match):
+    sim = sim_of(beam_scene(steps=20, frames=1))
+    with pytest.raises(cg.InputError, match=match):
+        sim.forward(bad)
+
+
+def test_rejects_bad_cotangents_and_options():
+    scene = beam_scene(steps=20, frames=1)
+    sim = sim_of(scene)
+    with pytest.raises(cg.InputError, match="forward"):
+        sim.vjp(np.zeros((1, scene.robot.num_nodes, 3)))
+    sim.forward(np.zeros(2))
+    with pytest.raises(cg.InputError, match="shape"):
+        sim.vjp(np.zeros((2, scene.robot.num_nodes, 3)))
+    with pytest.raises(cg.InputError, match="finite"):
+        sim.vjp(np.full((1, scene.robot.num_nodes, 3), np.nan))
+    for options, match in (({"dtype": "float16"}, "dtype"), ({"checkpoint_every": 0}, "checkpoint"),
+                           ({"max_speed": -1.0}, "max_speed"), ({"colour": 1}, "unknown")):
+        with pytest.raises(cg.InputError, match=match):
+            sim_of(scene, **options)
+    with pytest.raises(cg.InputError, match="cpu"):
+        sim_of(scene, device="tpu")
+
+
+def test_rejects_dt_beyond_the_stability_estimate():
+    scene = beam_scene(steps=20, frames=1)
+    bad = beam_scene(steps=20, frames=1, dt=2 * scene.stable_dt())
+    with pytest.raises(cg.SceneError, match="stable") as info:
+        sim_of(bad)
+    assert f"{scene.stable_dt():.3g}" in str(info.value)
+
+
+def test_stability_guard_names_step_time_and_stable_dt():
+    scene = beam_scene(steps=100, frames=1)
+    sim = sim_of(scene, checkpoint_every=25, max_speed=1e-3)
+    with pytest.raises(cg.SimulationError, match="step 25") as info:
+        sim.forward(np.array([5.0, 0.0]))
+    message = str(info.value)
+    assert "t = 0.00125 s" in message and f"{scene.stable_dt():.3g}" in message
+    # A rollout that blows up (dt at the edge plus a huge cable stiffness) reports NaN/inf or a
+    # runaway speed rather than returning garbage.
+    sim = sim_of(beam_scene(steps=400, frames=1, dt=0.99 * scene.stable_dt()), checkpoint_every=50)
+    with pytest.raises(cg.SimulationError, match="unstable"):
+        sim.forward(np.array([1e6, 1e6]))
