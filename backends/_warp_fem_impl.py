@@ -177,22 +177,25 @@ class WarpEngine:
 
     def _build_buffers(self):
         vec3, S, N, dev = self.k["vec3"], self.S, self.N, self.device
-        self.xs = wp.zeros((S + 1, N), dtype=vec3, device=dev, requires_grad=True)
-        self.vs = wp.zeros((S + 1, N), dtype=vec3, device=dev, requires_grad=True)
-        self.fs = wp.zeros((S, N), dtype=vec3, device=dev, requires_grad=True)
+        self.xs = wp.zeros((S + 1, N), dtype=vec3, device=dev)
+        self.vs = wp.zeros((S + 1, N), dtype=vec3, device=dev)
+        self.fs = wp.zeros((S, N), dtype=vec3, device=dev)
         self.bx = wp.zeros((self.num_segments + 1, N), dtype=vec3, device=dev)
         self.bv = wp.zeros((self.num_segments + 1, N), dtype=vec3, device=dev)
         self.speed2 = wp.zeros(self.num_segments + 1, dtype=self.scalar, device=dev)
         self.bad = wp.zeros(self.num_segments + 1, dtype=int, device=dev)
         self.segment = wp.zeros(1, dtype=int, device=dev)
-        self.frames = wp.zeros((self.T, N), dtype=vec3, device=dev, requires_grad=True)
-        self.carry_x = wp.zeros(N, dtype=vec3, device=dev)
-        self.carry_v = wp.zeros(N, dtype=vec3, device=dev)
+        self.frames = wp.zeros((self.T, N), dtype=vec3, device=dev)
+        self.d_frames = wp.zeros((self.T, N), dtype=vec3, device=dev)
+        # Adjoint state, carried backwards through every step and segment in place.
+        self.adj_x = wp.zeros(N, dtype=vec3, device=dev)
+        self.adj_v = wp.zeros(N, dtype=vec3, device=dev)
+        self.adj_f = wp.zeros(N, dtype=vec3, device=dev)
 
     def memory_bytes(self) -> int:
         """Device bytes held by the rollout buffers (segment, boundaries, frames, adjoints)."""
-        arrays = [self.xs, self.vs, self.fs, self.xs.grad, self.vs.grad, self.fs.grad, self.bx,
-                  self.bv, self.frames, self.frames.grad, self.carry_x, self.carry_v]
+        arrays = [self.xs, self.vs, self.fs, self.bx, self.bv, self.frames, self.d_frames,
+                  self.adj_x, self.adj_v, self.adj_f]
         return int(sum(a.capacity for a in arrays))
 
     # ----------------------------------------------------------------------------- kernels
@@ -202,11 +205,11 @@ class WarpEngine:
                                          device=self.device, requires_grad=True)
         return self._p[num_keys]
 
-    def _force_inputs(self, x, v, j, segment, segment_steps, p, num_keys, *, elastic=True,
+    def _force_inputs(self, x, v, row, j, segment, segment_steps, p, num_keys, *, elastic=True,
                       cables=True, contact=True, f):
         duration = self.scene.simulation.duration
         key_rate = (num_keys - 1) / duration if num_keys > 1 else 0.0
-        return [x, v, j, segment, segment_steps, self.scalar(self.dt),
+        return [x, v, row, j, segment, segment_steps, self.scalar(self.dt),
                 self.M if elastic else 0, self.tets, self.dm_inv, self.volume, *self.material,
                 self.num_map if cables else 0, self.map_node, self.map_via, self.map_w,
                 self.via_nodes, self.via_w, self.via_cable, self.via_end, self.cable_k,
@@ -220,7 +223,7 @@ class WarpEngine:
         dim = self.M + self.num_map + self.N * self.num_contacts
         for j in range(steps):
             wp.launch(self.k["forces"], dim=dim, device=self.device,
-                      inputs=self._force_inputs(self.xs, self.vs, j, self.segment, self.S, p,
+                      inputs=self._force_inputs(self.xs, self.vs, j, j, self.segment, self.S, p,
                                                 num_keys, f=self.fs))
             wp.launch(self.k["integrate"], dim=self.N, device=self.device,
                       inputs=[self.xs, self.vs, self.fs, j, self.segment, self.S,
@@ -241,26 +244,58 @@ class WarpEngine:
         wp.launch(self.k["shift_segment"], dim=1, device=self.device, inputs=[self.segment, 1])
 
     def _tape(self, steps: int, num_keys: int):
-        """The tape of one segment of `steps` steps, recorded once (it runs the segment, so the
-        caller loads the start state first); its launches name the fixed segment buffers, so it
-        replays for every segment of that length."""
+        """The tape of one segment of `steps` steps: one recorded reverse function per step,
+        built once; they name the fixed segment buffers, so the tape replays for every segment
+        of that length."""
         key = (steps, num_keys)
         if key not in self._tapes:
             tape = wp.Tape()
-            with tape:
-                self._launch_steps(steps, num_keys)
+            for j in range(steps):
+                tape.record_func(backward=self._step_adjoint(j, num_keys), arrays=[])
             self._tapes[key] = tape
         return self._tapes[key]
 
-    def _adjoint_segment(self, steps: int, num_keys: int, tape):
-        self.xs.grad.zero_()
-        self.vs.grad.zero_()
-        self.fs.grad.zero_()
-        wp.launch(self.k["seed_adjoint"], dim=self.N, device=self.device,
-                  inputs=[self.xs.grad, self.vs.grad, steps, self.carry_x, self.carry_v])
-        tape.backward()
-        wp.launch(self.k["take_adjoint"], dim=self.N, device=self.device,
-                  inputs=[self.xs.grad, self.vs.grad, self.carry_x, self.carry_v])
+    def _step_adjoint(self, j: int, num_keys: int):
+        """The reverse of step j of a segment: a function replaying three launches (prepared
+        launch objects on CPU, where Python's launch overhead would matter; plain launches on
+        CUDA, where they are captured into the segment's graph)."""
+        k, N, dev = self.k, self.N, self.device
+        record = not self.device.is_cuda
+        aux_dim = self.num_map + N * self.num_contacts
+        p = self._pull_buffer(num_keys)
+        row = slice(j, j + 1)
+        aux_inputs = self._force_inputs(self.xs[row], self.vs[row], 0, j, self.segment, self.S,
+                                        p, num_keys, elastic=False, f=self.fs[row])
+        adjoints = {0: self.adj_x.reshape((1, N)), 1: self.adj_v.reshape((1, N)),
+                    len(aux_inputs) - 1: self.adj_f.reshape((1, N))}
+        adjoints[next(i for i, a in enumerate(aux_inputs) if a is p)] = p.grad
+        aux_adj = [adjoints.get(i, type(a)(0) if isinstance(a, self.scalar) else None)
+                   for i, a in enumerate(aux_inputs)]
+
+        def launches(record):
+            out = [wp.launch(k["integrate_adjoint"], dim=N, device=dev, record_cmd=record,
+                             inputs=[j, self.segment, self.S, self.scalar(self.dt),
+                                     self.inv_mass, self.frame_at, self.d_frames, self.adj_x,
+                                     self.adj_v, self.adj_f]),
+                   wp.launch(k["elastic_adjoint"], dim=self.M, device=dev, record_cmd=record,
+                             inputs=[self.xs, j, self.tets, self.dm_inv, self.volume,
+                                     *self.material, self.adj_f, self.adj_x, self.adj_v])]
+            if aux_dim:
+                # Warp's generated adjoint of the cable and contact threads of `forces`.
+                out.append(wp.launch(k["forces"], dim=aux_dim, device=dev, inputs=aux_inputs,
+                                     adj_inputs=aux_adj, adjoint=True, record_cmd=record))
+            return out
+
+        if record:
+            prepared = []
+
+            def replay():
+                if not prepared:
+                    prepared.extend(launches(True))   # recording a launch does not run it
+                for launch in prepared:
+                    launch.launch()
+            return replay
+        return lambda: launches(False)
 
     def _run(self, key, ops):
         """Run `ops` through a graph captured on first use (or directly if graphs are off)."""
@@ -328,40 +363,33 @@ class WarpEngine:
         if self._last is None:
             raise InputError("vjp needs a forward pass first: call forward(p), then vjp(dX)")
         p_shape, num_keys = self._last
-        self.frames.grad.assign(self._frames_cotangent(dX))
+        self.d_frames.assign(self._frames_cotangent(dX))
         pbuf = self._pull_buffer(num_keys)
         pbuf.grad.zero_()
-        self.carry_x.zero_()
-        self.carry_v.zero_()
+        self.adj_x.zero_()
+        self.adj_v.zero_()
         for b in reversed(range(self.num_segments)):
             steps = self.S if b < self.num_segments - 1 else self.tail
             self.segment.fill_(b)
-            key = (steps, num_keys)
-            if key not in self._tapes:
-                self._start_segment()
-                tape = self._tape(steps, num_keys)   # records while recomputing this segment
-                if self.device.is_cuda and self.graphs_enabled:
-                    self._adjoint_segment(steps, num_keys, tape)
-                    continue
-            else:
-                tape = self._tapes[key]
-                if self.device.is_cuda:
-                    # Recompute and adjoint as one CUDA graph.
-                    def ops(steps=steps, tape=tape):
-                        self._start_segment()
-                        self._launch_steps(steps, num_keys)
-                        self._adjoint_segment(steps, num_keys, tape)
+            tape = self._tape(steps, num_keys)
 
-                    self._run(("bwd", steps, num_keys), ops)
-                    continue
-                self._run(("rec", steps, num_keys),
-                          lambda steps=steps: (self._start_segment(),
-                                               self._launch_steps(steps, num_keys)))
-            self._adjoint_segment(steps, num_keys, tape)
+            def recompute(steps=steps):
+                self._start_segment()
+                self._launch_steps(steps, num_keys)
+
+            if self.device.is_cuda:
+                # Recompute and adjoint of the segment as one CUDA graph.
+                def ops(recompute=recompute, tape=tape):
+                    recompute()
+                    tape.backward()
+
+                self._run(("bwd", steps, num_keys), ops)
+            else:
+                self._run(("rec", steps, num_keys), recompute)
+                tape.backward()
         dp = pbuf.grad if self.C else wp.zeros((num_keys, 0), dtype=self.scalar,
                                                device=self.device)
-        dp = wp.clone(dp)
-        return dp.reshape(p_shape)
+        return wp.clone(dp).reshape(p_shape)
 
     def _frames_cotangent(self, dX):
         from cablegrad.arrays import framework_of, to_numpy
@@ -397,7 +425,7 @@ class WarpEngine:
         seg = wp.array(np.array([step], np.int32), dtype=int, device=self.device)
         dim = self.M + self.num_map + self.N * self.num_contacts
         wp.launch(self.k["forces"], dim=dim, device=self.device,
-                  inputs=self._force_inputs(xa, va, 0, seg, 1, pbuf, len(keys),
+                  inputs=self._force_inputs(xa, va, 0, 0, seg, 1, pbuf, len(keys),
                                             elastic="elastic" in terms, cables="cables" in terms,
                                             contact="contact" in terms, f=f))
         return f.numpy()[0].astype(np.float64)

@@ -3,7 +3,9 @@
 One kernel factory per scalar type (float32 or float64). A time step is two launches:
 ``forces`` (one thread per tetrahedron, per entry of the cable force map and per contact pair,
 all scattering into the step's force array) and ``integrate`` (one thread per node: gravity,
-semi-implicit Euler, frame output). Everything else here runs once per checkpoint segment.
+semi-implicit Euler, frame output). Its reverse is ``integrate_adjoint``, the hand-written
+``elastic_adjoint`` and, where the scene has cables or contact, Warp's generated adjoint of
+``forces`` restricted to those threads. Everything else runs once per checkpoint segment.
 
 Kernels never loop over a variable number of terms while accumulating into a local: Warp's
 generated adjoint of such loops is wrong (checked), so every sum is a scatter instead.
@@ -266,7 +268,7 @@ def _build(scalar):  # noqa: C901 - one closure per scalar type keeps the kernel
         return f
 
     @wp.kernel(module=name)
-    def forces(x: wp.array2d(dtype=vec3), v: wp.array2d(dtype=vec3), j: int,
+    def forces(x: wp.array2d(dtype=vec3), v: wp.array2d(dtype=vec3), row: int, j: int,
                segment: wp.array(dtype=int), segment_steps: int, dt: scalar,
                num_tets: int, tets: wp.array(dtype=wp.vec4i), dm_inv: wp.array(dtype=mat33),
                volume: wp.array(dtype=scalar), mu: scalar, lam: scalar, alpha: scalar,
@@ -282,27 +284,28 @@ def _build(scalar):  # noqa: C901 - one closure per scalar type keeps the kernel
                c_size: wp.array(dtype=vec3), c_par: wp.array2d(dtype=scalar),
                c_grid: wp.array(dtype=wp.vec4i), grid_values: wp.array(dtype=scalar),
                f: wp.array2d(dtype=vec3)):
-        # One launch for every force of a step: threads [0, num_tets) are tetrahedra, the next
-        # num_map threads are entries of the cable force map M, the last num_pairs threads are
-        # (contact object, node) pairs. Each scatters into f[j]; no thread loops, so the
-        # generated adjoint is exact.
+        # One launch for every force of step j (state in row `row` of x, v, f): threads
+        # [0, num_tets) are tetrahedra, the next num_map threads are entries of the cable force
+        # map M, the last num_pairs threads are (contact object, node) pairs. Each scatters into
+        # f[row]; no thread loops, so Warp's generated adjoint (used for cables and contact) is
+        # exact.
         tid = wp.tid()
         if tid < num_tets:
-            elastic_tet(tid, x, v, j, tets, dm_inv, volume, mu, lam, alpha, k_d, f)
+            elastic_tet(tid, x, v, row, tets, dm_inv, volume, mu, lam, alpha, k_d, f)
         elif tid < num_tets + num_map:
             e = tid - num_tets
             t = scalar(segment[0] * segment_steps + j) * dt
-            fk = via_force(map_via[e], x, v, j, t, via_nodes, via_w, via_cable, via_end,
+            fk = via_force(map_via[e], x, v, row, t, via_nodes, via_w, via_cable, via_end,
                            cable_k, cable_b, p, num_keys, key_rate)
-            wp.atomic_add(f, j, map_node[e], map_w[e] * fk)
+            wp.atomic_add(f, row, map_node[e], map_w[e] * fk)
         elif tid < num_tets + num_map + num_pairs:
             q = tid - num_tets - num_map
             n_nodes = x.shape[1]
             i = q % n_nodes
             if inv_mass[i] > scalar(0.0):
-                fc = contact_force(x[j, i], v[j, i], q // n_nodes, c_kind, c_center, c_rot,
+                fc = contact_force(x[row, i], v[row, i], q // n_nodes, c_kind, c_center, c_rot,
                                    c_size, c_par, c_grid, grid_values)
-                wp.atomic_add(f, j, i, fc)
+                wp.atomic_add(f, row, i, fc)
 
     @wp.kernel(module=name)
     def integrate(x: wp.array2d(dtype=vec3), v: wp.array2d(dtype=vec3),
@@ -322,6 +325,89 @@ def _build(scalar):  # noqa: C901 - one closure per scalar type keeps the kernel
         fr = frame_at[segment[0] * segment_steps + j + 1]
         if fr >= 0:
             frames[fr, i] = x_new
+
+    @wp.kernel(module=name)
+    def integrate_adjoint(j: int, segment: wp.array(dtype=int), segment_steps: int, dt: scalar,
+                          inv_mass: wp.array(dtype=scalar), frame_at: wp.array(dtype=int),
+                          d_frames: wp.array2d(dtype=vec3), adj_x: wp.array(dtype=vec3),
+                          adj_v: wp.array(dtype=vec3), adj_f: wp.array(dtype=vec3)):
+        # Reverse of `integrate` at step j: on entry adj_x, adj_v hold dl/dx_{j+1}, dl/dv_{j+1};
+        # on exit the part of dl/dx_j, dl/dv_j that bypasses the forces, and adj_f = dl/df_j.
+        i = wp.tid()
+        ax = adj_x[i]
+        fr = frame_at[segment[0] * segment_steps + j + 1]
+        if fr >= 0:
+            ax = ax + d_frames[fr, i]
+        w = inv_mass[i]
+        av = vec3(scalar(0.0), scalar(0.0), scalar(0.0))
+        af = vec3(scalar(0.0), scalar(0.0), scalar(0.0))
+        if w > scalar(0.0):
+            av = adj_v[i] + dt * ax
+            af = (dt * w) * av
+        adj_x[i] = ax
+        adj_v[i] = av
+        adj_f[i] = af
+
+    @wp.kernel(module=name)
+    def elastic_adjoint(x: wp.array2d(dtype=vec3), j: int,
+                        tets: wp.array(dtype=wp.vec4i), dm_inv: wp.array(dtype=mat33),
+                        volume: wp.array(dtype=scalar), mu: scalar, lam: scalar, alpha: scalar,
+                        k_d: scalar, adj_f: wp.array(dtype=vec3), adj_x: wp.array(dtype=vec3),
+                        adj_v: wp.array(dtype=vec3)):
+        # Hand-written reverse of `elastic_tet` (about the cost of the forward, where Warp's
+        # generated adjoint costs several times it): adj_x, adj_v += (df/dx)^T adj_f, ...
+        e = wp.tid()
+        t = tets[e]
+        x0 = x[j, t[0]]
+        d1 = x[j, t[1]] - x0
+        d2 = x[j, t[2]] - x0
+        d3 = x[j, t[3]] - x0
+        B = dm_inv[e]
+        F0 = d1 * B[0, 0] + d2 * B[1, 0] + d3 * B[2, 0]
+        F1 = d1 * B[0, 1] + d2 * B[1, 1] + d3 * B[2, 1]
+        F2 = d1 * B[0, 2] + d2 * B[1, 2] + d3 * B[2, 2]
+        ic = wp.dot(F0, F0) + wp.dot(F1, F1) + wp.dot(F2, F2)
+        c0 = wp.cross(F1, F2)
+        c1 = wp.cross(F2, F0)
+        c2 = wp.cross(F0, F1)
+        J = wp.dot(F0, c0)
+        s = scalar(1.0) / (ic + scalar(1.0))
+        a = mu * (scalar(1.0) - s)
+        b = lam * (J - alpha)
+        g0 = adj_f[t[0]]
+        a0 = adj_f[t[1]] - g0
+        a1 = adj_f[t[2]] - g0
+        a2 = adj_f[t[3]] - g0
+        nv = -volume[e]
+        # dl/dP, column k: nv * sum_i a_i B[i, k]
+        Q0 = nv * (a0 * B[0, 0] + a1 * B[1, 0] + a2 * B[2, 0])
+        Q1 = nv * (a0 * B[0, 1] + a1 * B[1, 1] + a2 * B[2, 1])
+        Q2 = nv * (a0 * B[0, 2] + a1 * B[1, 2] + a2 * B[2, 2])
+        adj_ic = (wp.dot(Q0, F0) + wp.dot(Q1, F1) + wp.dot(Q2, F2)) * mu * s * s
+        adj_J = lam * (wp.dot(Q0, c0) + wp.dot(Q1, c1) + wp.dot(Q2, c2))
+        y0 = b * Q0
+        y1 = b * Q1
+        y2 = b * Q2
+        two = scalar(2.0) * adj_ic
+        A0 = a * Q0 + two * F0 + adj_J * c0 + wp.cross(y1, F2) + wp.cross(F1, y2)
+        A1 = a * Q1 + two * F1 + adj_J * c1 + wp.cross(F2, y0) + wp.cross(y2, F0)
+        A2 = a * Q2 + two * F2 + adj_J * c2 + wp.cross(y0, F1) + wp.cross(F0, y1)
+        # back to node positions: d_m = x_m - x_0 with F_k = sum_m d_m B[m-1, k]
+        e1 = A0 * B[0, 0] + A1 * B[0, 1] + A2 * B[0, 2]
+        e2 = A0 * B[1, 0] + A1 * B[1, 1] + A2 * B[1, 2]
+        e3 = A0 * B[2, 0] + A1 * B[2, 1] + A2 * B[2, 2]
+        wp.atomic_add(adj_x, t[0], -(e1 + e2 + e3))
+        wp.atomic_add(adj_x, t[1], e1)
+        wp.atomic_add(adj_x, t[2], e2)
+        wp.atomic_add(adj_x, t[3], e3)
+        # damping: dF = dDs B, P += k_d dF
+        h1 = k_d * (Q0 * B[0, 0] + Q1 * B[0, 1] + Q2 * B[0, 2])
+        h2 = k_d * (Q0 * B[1, 0] + Q1 * B[1, 1] + Q2 * B[1, 2])
+        h3 = k_d * (Q0 * B[2, 0] + Q1 * B[2, 1] + Q2 * B[2, 2])
+        wp.atomic_add(adj_v, t[0], -(h1 + h2 + h3))
+        wp.atomic_add(adj_v, t[1], h1)
+        wp.atomic_add(adj_v, t[2], h2)
+        wp.atomic_add(adj_v, t[3], h3)
 
     @wp.kernel(module=name)
     def load_state(bx: wp.array2d(dtype=vec3), bv: wp.array2d(dtype=vec3),
@@ -354,21 +440,7 @@ def _build(scalar):  # noqa: C901 - one closure per scalar type keeps the kernel
     def shift_segment(segment: wp.array(dtype=int), by: int):
         segment[0] = segment[0] + by
 
-    @wp.kernel(module=name)
-    def seed_adjoint(adj_x: wp.array2d(dtype=vec3), adj_v: wp.array2d(dtype=vec3), last: int,
-                     carry_x: wp.array(dtype=vec3), carry_v: wp.array(dtype=vec3)):
-        i = wp.tid()
-        adj_x[last, i] = carry_x[i]
-        adj_v[last, i] = carry_v[i]
-
-    @wp.kernel(module=name)
-    def take_adjoint(adj_x: wp.array2d(dtype=vec3), adj_v: wp.array2d(dtype=vec3),
-                     carry_x: wp.array(dtype=vec3), carry_v: wp.array(dtype=vec3)):
-        i = wp.tid()
-        carry_x[i] = adj_x[0, i]
-        carry_v[i] = adj_v[0, i]
-
     return dict(vec3=vec3, vec4=vec4, mat33=mat33, forces=forces,
-                integrate=integrate, load_state=load_state,
-                store_state=store_state, shift_segment=shift_segment, seed_adjoint=seed_adjoint,
-                take_adjoint=take_adjoint)
+                integrate=integrate, integrate_adjoint=integrate_adjoint,
+                elastic_adjoint=elastic_adjoint, load_state=load_state, store_state=store_state,
+                shift_segment=shift_segment)
