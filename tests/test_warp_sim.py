@@ -4,10 +4,9 @@ on two cores (Warp's kernel compilation, once per dtype, is cached across runs).
 
 from __future__ import annotations
 
+import cablegrad as cg
 import numpy as np
 import pytest
-
-import cablegrad as cg
 from cablegrad.arrays import to_numpy
 from cablegrad.generators import box_tet_mesh
 from cablegrad.objects import ContactSettings, RigSettings, SceneObject, Shape, axis_rotation
@@ -126,7 +125,8 @@ def contact_reference(obj, x, v):
     phi = obj.sdf(x) - c.margin
     grad = np.stack([(obj.sdf(x + eps * e) - obj.sdf(x - eps * e)) / (2 * eps)
                      for e in np.eye(3)], axis=1)
-    n = grad / np.linalg.norm(grad, axis=1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):   # no gradient where out of contact
+        n = grad / np.linalg.norm(grad, axis=1, keepdims=True)
     vn = np.sum(v * n, axis=1)
     vt = v - vn[:, None] * n
     fn = c.stiffness * (-phi) - c.damping * np.minimum(vn, 0)
@@ -315,3 +315,44 @@ def test_stability_guard_names_step_time_and_stable_dt():
     sim = sim_of(beam_scene(steps=400, frames=1, dt=0.99 * scene.stable_dt()), checkpoint_every=50)
     with pytest.raises(cg.SimulationError, match="unstable"):
         sim.forward(np.array([1e6, 1e6]))
+
+
+def test_mesh_object_contact_uses_the_trilinear_sdf_grid(tmp_path):
+    import trimesh
+    from scipy.interpolate import RegularGridInterpolator
+
+    path = tmp_path / "block.stl"
+    trimesh.creation.box(extents=[0.08, 0.08, 0.08]).export(path)
+    obj = SceneObject("block", Shape("mesh", center=np.array([0.045, -0.06, 0.0]),
+                                     path=str(path)), "obstacle",
+                      ContactSettings(enabled=True, stiffness=900.0, damping=0.2, friction=0.3),
+                      RigSettings(enabled=False))
+    # The grid (docs/physics.md: spacing min(2 mm, side / 40), padding 1 cm), computed once
+    # (trimesh's exact signed distance is the slow part) and shared with the simulator.
+    side = float(np.min(np.ptp(obj.mesh().bounds, axis=0)))
+    grid = obj.sdf_grid(min(0.002, side / 40), padding=0.01)
+    obj.sdf_grid = lambda spacing, padding=0.01: grid if (
+        np.isclose(spacing, grid[1], rtol=1e-12) and padding == 0.01) \
+        else pytest.fail(f"unexpected grid spacing {spacing}, padding {padding}")
+    base = beam_scene()
+    scene = Scene(robot=base.robot, material=base.material, fixed=base.fixed,
+                  cables=base.cables, objects=[obj], simulation=base.simulation)
+    sim = sim_of(scene, dtype="float64")
+    x, v = random_state(scene, seed=4)
+    got = sim.node_forces(x, v, np.zeros(2), terms=("contact",))
+    # Reference: the same grid, interpolated trilinearly by scipy.
+    origin, spacing, values = grid
+    axes = [origin[i] + spacing * np.arange(values.shape[i]) for i in range(3)]
+    interp = RegularGridInterpolator(axes, values, bounds_error=False, fill_value=1.0)
+
+    class GridObject:
+        contact = obj.contact
+
+        @staticmethod
+        def sdf(points):
+            return interp(points)
+
+    ref = contact_reference(GridObject, x, v)
+    ref[scene.fixed_mask] = 0.0
+    assert np.any(ref != 0, axis=1).sum() >= 10
+    assert np.abs(got - ref).max() <= 1e-5 * np.abs(ref).max()
