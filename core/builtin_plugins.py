@@ -17,7 +17,9 @@ def cablegrad_simulators():
 
 @hookimpl
 def cablegrad_renderers():
-    return {}
+    from cablegrad.renderers.torch_raster import TorchRasterizer
+
+    return {"torch": TorchRasterizer}
 
 
 @hookimpl
