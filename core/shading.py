@@ -18,11 +18,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .cameras import Cameras, look_at
-from .errors import InputError
+from cablegrad.cameras import Cameras, look_at
+from cablegrad.errors import InputError
 
 if TYPE_CHECKING:
-    from .scene import Scene
+    from cablegrad.scene import Scene
 
 ROBOT_COLOR = (0.90, 0.45, 0.20)
 ROLE_COLORS = {"target": (0.25, 0.55, 0.90), "obstacle": (0.55, 0.55, 0.55)}
@@ -166,7 +166,7 @@ def render_scene(renderer, scene: Scene, positions=None, cameras: Cameras | None
 
     **Returns:** ``(H, W, 3)`` uint8 image.
     """
-    from .arrays import to_numpy
+    from cablegrad.arrays import to_numpy
 
     v, f, colors = scene_meshes(scene, positions)
     cams = framing_camera(v, **camera_options) if cameras is None else cameras

@@ -50,7 +50,7 @@ class TorchRasterizer(Renderer):
             raise MissingFrameworkError(
                 "the torch renderer needs PyTorch; install it with "
                 "`pip install 'cablegrad[torch]'`") from e
-        from . import _torch_raster_impl as impl
+        from cablegrad.renderers import _torch_raster_impl as impl
 
         if dtype not in _DTYPES:
             raise InputError(f"dtype must be one of {_DTYPES}, got {dtype!r}")
