@@ -110,75 +110,97 @@ def to_view(vertices: torch.Tensor, cameras) -> torch.Tensor:
     return torch.einsum("vij,bvnj->bvni", rot, rel)
 
 
+def cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Cross product over the last axis (written out: much faster than ``torch.linalg.cross``
+    on CPU for many small vectors, and the same arithmetic for every caller)."""
+    ax, ay, az = a.unbind(-1)
+    bx, by, bz = b.unbind(-1)
+    return torch.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], dim=-1)
+
+
+def gather_triangles(view_vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """``(B, V, F, 3, 3)`` view-space corners of every face (differentiable)."""
+    B, V, Nv, _ = view_vertices.shape
+    flat = view_vertices.reshape(B * V, Nv, 3).index_select(1, faces.reshape(-1))
+    return flat.reshape(B, V, faces.shape[0], 3, 3)
+
+
+def _clipped_extent(tri: torch.Tensor, near: float):
+    """Screen extent ``(umin, umax, wmin, wmax)`` of the part of triangles ``(T, 3, 3)`` with
+    ``z >= near``: the projections of its corners there and of its edges' crossings of the near
+    plane (the corners of the clipped polygon)."""
+    z = tri[..., 2]
+    zb = z.roll(-1, dims=-1)
+    crosses = (z - near) * (zb - near) < 0
+    s = ((near - z) / torch.where(crosses, zb - z, torch.ones_like(z))).unsqueeze(-1)
+    points = torch.cat([tri, tri + s * (tri.roll(-1, dims=-2) - tri)], dim=-2)  # (T, 6, 3)
+    valid = torch.cat([z >= near, crosses], dim=-1)
+    pz = torch.where(valid, points[..., 2], torch.ones_like(points[..., 2]))
+    u, w = points[..., 0] / pz, points[..., 1] / pz
+    inf = torch.full_like(u, float("inf"))
+    return (torch.where(valid, u, inf).amin(-1), torch.where(valid, u, -inf).amax(-1),
+            torch.where(valid, w, inf).amin(-1), torch.where(valid, w, -inf).amax(-1))
+
+
 def _screen_boxes(tri: torch.Tensor, cameras):
-    """Pixel boxes ``(i0, i1, j0, j1)`` (inclusive; empty when i1 < i0) of triangles
-    ``(..., 3, 3)`` clipped to ``near <= z``, and the triangles' ``det``."""
+    """Pixel boxes ``(i0, i1, j0, j1)`` (inclusive) of triangles ``(..., 3, 3)`` clipped to
+    ``z >= near``, their ``det = v0 . (v1 x v2)`` and whether they can cover any pixel."""
     n, t = cameras.resolution, cameras.tan_half_fov
     near, far = cameras.near, cameras.far
     z = tri[..., 2]
-    # Candidate points of the clipped polygon: the 3 vertices and 3 edge/near-plane crossings.
-    a, b = tri, tri.roll(-1, dims=-2)
-    za, zb = z, z.roll(-1, dims=-1)
-    crosses = (za - near) * (zb - near) < 0
-    s = ((near - za) / torch.where(crosses, zb - za, torch.ones_like(za))).unsqueeze(-1)
-    edge_pts = a + s * (b - a)
-    pts = torch.cat([tri, edge_pts], dim=-2)
-    valid = torch.cat([za >= near, crosses], dim=-1)
-    pz = torch.where(valid, pts[..., 2], torch.ones_like(pts[..., 2]))
-    u, w = pts[..., 0] / pz, pts[..., 1] / pz
-    inf = torch.full_like(u, float("inf"))
-    umin, umax = torch.where(valid, u, inf).amin(-1), torch.where(valid, u, -inf).amax(-1)
-    wmin, wmax = torch.where(valid, w, inf).amin(-1), torch.where(valid, w, -inf).amax(-1)
+    zmin = z.amin(-1)
+    u, w = tri[..., 0] / z, tri[..., 1] / z
+    umin, umax, wmin, wmax = u.amin(-1), u.amax(-1), w.amin(-1), w.amax(-1)
+    # Few triangles cross the near plane (those beside the camera): clip only those.
+    crossing = ((zmin < near) & (z.amax(-1) >= near)).nonzero(as_tuple=True)
+    if crossing[0].numel():
+        extent = _clipped_extent(tri[crossing], near)
+        for full, part in zip((umin, umax, wmin, wmax), extent, strict=True):
+            full.index_put_(crossing, part)
     # Column j's centre sits at u = (2 (j + 0.5) / n - 1) t, row i's at w = (1 - 2 (i + 0.5) / n) t.
     half = n / 2
-
-    def col(x):
-        return (x / t + 1) * half - 0.5
-
-    def row(y):
-        return (1 - y / t) * half - 0.5
-
-    lo_bound, hi_bound = -1.0, float(n)
-    j0 = torch.ceil((col(umin) - _BOX_SLACK).clamp(lo_bound, hi_bound))
-    j1 = torch.floor((col(umax) + _BOX_SLACK).clamp(lo_bound, hi_bound))
-    i0 = torch.ceil((row(wmax) - _BOX_SLACK).clamp(lo_bound, hi_bound))
-    i1 = torch.floor((row(wmin) + _BOX_SLACK).clamp(lo_bound, hi_bound))
-    j0, i0 = j0.clamp(min=0), i0.clamp(min=0)
-    j1, i1 = j1.clamp(max=n - 1), i1.clamp(max=n - 1)
-    det = (tri[..., 0, :] * torch.linalg.cross(tri[..., 1, :], tri[..., 2, :])).sum(-1)
-    visible = valid.any(-1) & (z.amin(-1) <= far) & (det != 0) & (j1 >= j0) & (i1 >= i0)
-    i0, i1, j0, j1 = (x.to(torch.int64) for x in (i0, i1, j0, j1))
-    return i0, i1, j0, j1, det, visible
+    lo, hi = -1.0, float(n)
+    j0 = torch.ceil(((umin / t + 1) * half - 0.5 - _BOX_SLACK).clamp(lo, hi)).clamp(min=0)
+    j1 = torch.floor(((umax / t + 1) * half - 0.5 + _BOX_SLACK).clamp(lo, hi)).clamp(max=n - 1)
+    i0 = torch.ceil(((1 - wmax / t) * half - 0.5 - _BOX_SLACK).clamp(lo, hi)).clamp(min=0)
+    i1 = torch.floor(((1 - wmin / t) * half - 0.5 + _BOX_SLACK).clamp(lo, hi)).clamp(max=n - 1)
+    det = (tri[..., 0, :] * cross(tri[..., 1, :], tri[..., 2, :])).sum(-1)
+    visible = (z.amax(-1) >= near) & (zmin <= far) & (det != 0) & (j1 >= j0) & (i1 >= i0)
+    return (i0.to(torch.int64), i1.to(torch.int64), j0.to(torch.int64), j1.to(torch.int64),
+            det, visible)
 
 
 @torch.no_grad()
-def winning_faces(view_vertices: torch.Tensor, faces: torch.Tensor, cameras,
+def winning_faces(triangles: torch.Tensor, cameras,
                   max_pairs: int = DEFAULT_MAX_PAIRS) -> torch.Tensor:
     """Stage one: the nearest face per pixel, without gradient.
 
-    Each triangle's box is cut into rows; on each row the three edge functions bound the
-    columns the triangle can cover (widened by a rounding slack and kept inside the box), and
-    only those pixels are tested exactly. Triangles are processed in chunks whose boxes hold at
-    most `max_pairs` pixels together (or one triangle, if its box alone is larger).
+    Each triangle's box is cut into rows. On a row the edge function ``E_k`` is linear in the
+    ray's x, so ``E_k >= 0`` holds on one side of ``x = s_k y + q_k``; the triangle's pixels on
+    that row are the span between its lower and upper such bounds, cut to the box. Two faces
+    sharing an edge compute that bound from bitwise identical numbers (``s, q`` are ratios of
+    the edge's coefficients, which only change sign), one as a lower and one as an upper bound,
+    so a closed mesh leaves no pixel uncovered. Only the pixels on the spans are enumerated,
+    each given its depth ``det / (n . r)`` and tested against the clip range. Triangles are
+    processed in chunks whose boxes hold at most `max_pairs` pixels together (or one triangle,
+    if its box alone is larger).
 
     **Arguments:**
 
-    - `view_vertices`: ``(B, V, Nv, 3)`` view-space vertices.
-    - `faces`: ``(F, 3)`` int64 vertex indices.
+    - `triangles`: ``(B, V, F, 3, 3)`` view-space corners (:func:`gather_triangles`).
     - `cameras`: the :class:`cablegrad.Cameras` the vertices were transformed with.
     - `max_pairs`: chunk size in (triangle, pixel) pairs (bounds the memory).
 
     **Returns:** ``(B, V, H, W)`` int64 face index per pixel, ``-1`` where nothing is hit.
     """
-    B, V = view_vertices.shape[:2]
+    B, V, num_faces = triangles.shape[:3]
     n = cameras.resolution
-    device = view_vertices.device
+    device = triangles.device
     images = B * V
-    num_faces = faces.shape[0]
     none = torch.full((B, V, n, n), -1, dtype=torch.int64, device=device)
     if num_faces == 0 or images == 0:
         return none
-    tri = view_vertices.reshape(images, -1, 3)[:, faces]  # (BV, F, 3, 3)
+    tri = triangles.reshape(images, num_faces, 3, 3)
     i0, i1, j0, j1, det, visible = _screen_boxes(tri, cameras)
 
     # Keep only triangles with a non-empty box; they are listed as (image, face).
@@ -192,13 +214,21 @@ def winning_faces(view_vertices: torch.Tensor, faces: torch.Tensor, cameras,
     heights = i1 - i0 + 1
     areas = heights * (j1 - j0 + 1)
     sign = torch.sign(det)
-    # Edge functions E_k = r . (v_i x v_j), oriented so that inside means all E_k >= 0.
+    # Edge functions E_k = r . (v_i x v_j) = a_k x + e_k y + g_k for r = (x, y, 1), oriented
+    # so that inside means every E_k >= 0; then the depth is |det| / sum_k E_k.
     v0, v1, v2 = tri.unbind(-2)
-    edges = torch.stack([torch.linalg.cross(v1, v2), torch.linalg.cross(v2, v0),
-                         torch.linalg.cross(v0, v1)], dim=1) * sign[:, None, None]  # (T, 3, 3)
+    edges = torch.stack([cross(v1, v2), cross(v2, v0), cross(v0, v1)],
+                        dim=1) * sign[:, None, None]  # (T, 3, 3)
+    a, e, g = edges.unbind(-1)  # (T, 3) each
+    vertical = a == 0
+    a_safe = torch.where(vertical, torch.ones_like(a), a)
+    slope, intercept = -e / a_safe, -g / a_safe  # E_k >= 0 <=> x >= (a>0) or <= (a<0) s y + q
+    lower, upper = a > 0, a < 0
+    # Per triangle: the sums giving n . r = A x + E y + G, and |det|.
+    plane = torch.stack([a.sum(1), e.sum(1), g.sum(1), det.abs()], dim=1)
     image = torch.div(sel, num_faces, rounding_mode="floor")
     face = sel - image * num_faces
-    c = pixel_coordinates(cameras, view_vertices.dtype, device)
+    c = pixel_coordinates(cameras, triangles.dtype, device)
     t, half = cameras.tan_half_fov, n / 2
     near, far = cameras.near, cameras.far
     keys = torch.full((images * n * n,), _NO_HIT, dtype=torch.int64, device=device)
@@ -213,85 +243,92 @@ def winning_faces(view_vertices: torch.Tensor, faces: torch.Tensor, cameras,
         # Rows: one entry per (triangle, row of its box).
         h = heights[lo:hi]
         row_count = int(h.sum())
-        owner = torch.repeat_interleave(torch.arange(hi - lo, device=device), h,
+        local = torch.repeat_interleave(torch.arange(hi - lo, device=device), h,
                                         output_size=row_count)
-        row_start = (torch.cumsum(h, 0) - h).index_select(0, owner)
-        row = i0[lo:hi].index_select(0, owner) + torch.arange(row_count, device=device) - row_start
-        ry = -c.index_select(0, row)
-        e = edges[lo:hi].index_select(0, owner)  # (R, 3, 3)
-        a = e[:, :, 0]  # dE_k / d rx
-        b = e[:, :, 1] * ry[:, None] + e[:, :, 2]  # E_k at rx = 0
-        # Columns with a_k rx + b_k >= 0 for every k: rx >= -b/a where a > 0, <= where a < 0.
-        bound = -b / torch.where(a == 0, torch.ones_like(a), a)
+        first_row = torch.cumsum(h, 0) - h - i0[lo:hi]
+        row = torch.arange(row_count, device=device) - first_row.index_select(0, local)
+        owner = local + lo
+        ry = -c.index_select(0, row)[:, None]
+        bound = torch.addcmul(intercept.index_select(0, owner), slope.index_select(0, owner), ry)
         inf = torch.full_like(bound, float("inf"))
-        xlo = torch.where(a > 0, bound, -inf).amax(1)
-        xhi = torch.where(a < 0, bound, inf).amin(1)
-        xhi = torch.where(((a == 0) & (b < 0)).any(1), -float("inf"), xhi)
-        span_lo = torch.ceil(((xlo / t + 1) * half - 0.5 - _BOX_SLACK).clamp(-1.0, float(n)))
-        span_hi = torch.floor(((xhi / t + 1) * half - 0.5 + _BOX_SLACK).clamp(-1.0, float(n)))
-        col_lo = torch.maximum(span_lo.to(torch.int64), j0[lo:hi].index_select(0, owner))
-        col_hi = torch.minimum(span_hi.to(torch.int64), j1[lo:hi].index_select(0, owner))
-        width = (col_hi - col_lo + 1).clamp(min=0)
-        size = int(width.sum())
-        if size == 0:
+        xlo = torch.where(lower.index_select(0, owner), bound, -inf).amax(1)
+        xhi = torch.where(upper.index_select(0, owner), bound, inf).amin(1)
+        # An edge with a = 0 is horizontal in the image: E = e y + g decides the whole row.
+        flat = torch.addcmul(g.index_select(0, owner), e.index_select(0, owner), ry)
+        blocked = (vertical.index_select(0, owner) & (flat < 0)).any(1)
+        col_lo = torch.ceil(((xlo / t + 1) * half - 0.5).clamp(-1.0, float(n))).to(torch.int64)
+        col_hi = torch.floor(((xhi / t + 1) * half - 0.5).clamp(-1.0, float(n))).to(torch.int64)
+        col_lo = torch.maximum(col_lo, j0.index_select(0, owner))
+        col_hi = torch.minimum(col_hi, j1.index_select(0, owner))
+        width = torch.where(blocked, 0, (col_hi - col_lo + 1).clamp(min=0))
+        spans = width.nonzero().squeeze(1)
+        if spans.numel() == 0:
             continue
-        # Pixels: one entry per (triangle, pixel) candidate on those spans.
-        per_row_f = torch.cat([a, b, a.sum(1, keepdim=True), b.sum(1, keepdim=True),
-                               (det[lo:hi].abs()).index_select(0, owner)[:, None]], dim=1)
-        img = image[lo:hi].index_select(0, owner)
+        width = width.index_select(0, spans)
+        owner = owner.index_select(0, spans)
         span_start = torch.cumsum(width, 0) - width
-        per_row_i = torch.stack([col_lo, img * (n * n) + row * n, face[lo:hi].index_select(
-            0, owner), span_start], dim=1)
-        pf = torch.repeat_interleave(per_row_f, width, dim=0, output_size=size)
-        pi = torch.repeat_interleave(per_row_i, width, dim=0, output_size=size)
-        col = pi[:, 0] + torch.arange(size, device=device) - pi[:, 3]
+        size = int(span_start[-1] + width[-1])
+        # Pixels: one entry per pixel of every span; `which` says whose span it is.
+        marks = torch.zeros(size, dtype=torch.int64, device=device)
+        marks.index_fill_(0, span_start[1:], 1)
+        which = torch.cumsum(marks, 0)
+        ar = torch.arange(size, device=device)
+        col_offset = col_lo.index_select(0, spans) - span_start
+        pix_offset = (image.index_select(0, owner) * (n * n) + row.index_select(0, spans) * n
+                      + col_offset)
+        col = ar + col_offset.index_select(0, which)
+        pixel = ar + pix_offset.index_select(0, which)
+        del marks, ar
+        tri_plane = plane.index_select(0, owner)  # (S, 4)
+        span_yz = torch.addcmul(tri_plane[:, 2], tri_plane[:, 1],
+                                ry.squeeze(1).index_select(0, spans))
         rx = c.index_select(0, col)
-        e_min = torch.minimum(torch.minimum(torch.addcmul(pf[:, 3], pf[:, 0], rx),
-                                            torch.addcmul(pf[:, 4], pf[:, 1], rx)),
-                              torch.addcmul(pf[:, 5], pf[:, 2], rx))
-        depth = pf[:, 8] / torch.addcmul(pf[:, 7], pf[:, 6], rx)
-        hit = (e_min >= 0) & (depth >= near) & (depth <= far)
+        depth = (tri_plane[:, 3].index_select(0, which)
+                 / torch.addcmul(span_yz.index_select(0, which),
+                                 tri_plane[:, 0].index_select(0, which), rx))
+        clipped = (depth < near) | (depth > far)
         depth_bits = depth.to(torch.float32).view(torch.int32).to(torch.int64)
-        key = torch.where(hit, (depth_bits << 32) | pi[:, 2], _NO_HIT)
-        keys.scatter_reduce_(0, pi[:, 1] + col, key, reduce="amin", include_self=True)
-        del pf, pi, col, rx, e_min, depth, hit, depth_bits, key
+        key = (depth_bits << 32) | face.index_select(0, owner).index_select(0, which)
+        key.masked_fill_(clipped, _NO_HIT)
+        keys.scatter_reduce_(0, pixel, key, reduce="amin", include_self=True)
+        del which, col, pixel, rx, depth, clipped, depth_bits, key
     ids = torch.where(keys == _NO_HIT, -1, keys & 0xFFFFFFFF)
     return ids.reshape(B, V, n, n)
 
 
-def face_planes(view_vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    """``(B, V, F, 4)`` per face: the normal ``n = (v1 - v0) x (v2 - v0)`` and ``n . v0``."""
-    tri = view_vertices[:, :, faces]  # (B, V, F, 3, 3)
-    v0, v1, v2 = tri.unbind(-2)
-    normal = torch.linalg.cross(v1 - v0, v2 - v0)
-    offset = (normal * v0).sum(-1, keepdim=True)
-    return torch.cat([normal, offset], dim=-1)
-
-
-def depth_from_faces(view_vertices: torch.Tensor, faces: torch.Tensor, face_ids: torch.Tensor,
-                     cameras) -> torch.Tensor:
+def depth_from_triangles(triangles: torch.Tensor, face_ids: torch.Tensor,
+                         cameras) -> torch.Tensor:
     """Stage two: differentiable depth of the given winning faces.
 
     **Arguments:**
 
-    - `view_vertices`: ``(B, V, Nv, 3)`` view-space vertices (the gradient flows to these).
-    - `faces`: ``(F, 3)`` int64.
+    - `triangles`: ``(B, V, F, 3, 3)`` view-space corners (the gradient flows to these).
     - `face_ids`: ``(B, V, H, W)`` int64 winning face per pixel, ``-1`` for none (stage one).
     - `cameras`: the cameras (for the pixel rays).
 
     **Returns:** ``(B, V, H, W)`` depth ``z = (n . v0) / (n . r)``, 0 where ``face_ids < 0``.
     """
     B, V, H, W = face_ids.shape
-    planes = face_planes(view_vertices, faces).reshape(-1, 4)
+    num_faces = triangles.shape[2]
+    v0, v1, v2 = triangles.unbind(-2)
+    normal = cross(v1 - v0, v2 - v0)
+    offset = (normal * v0).sum(-1, keepdim=True)
+    planes = torch.cat([normal, offset], dim=-1).reshape(-1, 4)
     flat_ids = face_ids.reshape(-1)
     covered = (flat_ids >= 0).nonzero().squeeze(1)
     image = torch.div(covered, H * W, rounding_mode="floor")
     pix = covered - image * (H * W)
     row = torch.div(pix, W, rounding_mode="floor")
     col = pix - row * W
-    c = pixel_coordinates(cameras, view_vertices.dtype, view_vertices.device)
-    plane = planes[image * faces.shape[0] + flat_ids[covered]]
-    denom = plane[:, 0] * c[col] - plane[:, 1] * c[row] + plane[:, 2]
-    z = plane[:, 3] / denom
-    depth = torch.zeros(B * V * H * W, dtype=view_vertices.dtype, device=view_vertices.device)
-    return depth.scatter(0, covered, z).reshape(B, V, H, W)
+    c = pixel_coordinates(cameras, triangles.dtype, triangles.device)
+    plane = planes.index_select(0, image * num_faces + flat_ids.index_select(0, covered))
+    rx, ry = c.index_select(0, col), -c.index_select(0, row)
+    z = plane[:, 3] / (plane[:, 0] * rx + plane[:, 1] * ry + plane[:, 2])
+    depth = torch.zeros(B * V * H * W, dtype=triangles.dtype, device=triangles.device)
+    return depth.index_put((covered,), z).reshape(B, V, H, W)
+
+
+def depth_from_faces(view_vertices: torch.Tensor, faces: torch.Tensor, face_ids: torch.Tensor,
+                     cameras) -> torch.Tensor:
+    """:func:`depth_from_triangles` of the faces of view-space vertices ``(B, V, Nv, 3)``."""
+    return depth_from_triangles(gather_triangles(view_vertices, faces), face_ids, cameras)

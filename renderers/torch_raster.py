@@ -98,9 +98,9 @@ class TorchRasterizer(Renderer):
         with torch.enable_grad():
             if not user_graph:
                 v = v.detach().requires_grad_(True)
-            view = self._impl.to_view(v, cameras)
-            ids = self._impl.winning_faces(view.detach(), f, cameras, self.max_pairs)
-            depth = self._impl.depth_from_faces(view, f, ids, cameras)
+            tri = self._impl.gather_triangles(self._impl.to_view(v, cameras), f)
+            ids = self._impl.winning_faces(tri.detach(), cameras, self.max_pairs)
+            depth = self._impl.depth_from_triangles(tri, ids, cameras)
         self._last = (v, depth)
         mask = ids >= 0
         return (depth if user_graph else depth.detach()), mask
@@ -127,8 +127,8 @@ class TorchRasterizer(Renderer):
         """Stage one only: ``(B, V, H, W)`` int64 index of the visible face, ``-1`` for none."""
         v, f = self._inputs(vertices, faces, cameras)
         with self._torch.no_grad():
-            return self._impl.winning_faces(self._impl.to_view(v, cameras), f, cameras,
-                                            self.max_pairs)
+            tri = self._impl.gather_triangles(self._impl.to_view(v, cameras), f)
+            return self._impl.winning_faces(tri, cameras, self.max_pairs)
 
     def shade(self, vertices, faces, cameras: Cameras, face_colors=None) -> np.ndarray:
         """A Lambert-shaded colour image of one mesh, for snapshots.
