@@ -2,28 +2,33 @@
 
 Two stages, as in DESIGN.md "Rendering":
 
-1. **Visibility, no gradient.** Every triangle of every image (batch x view) is projected and
-   given a screen bounding box; the (triangle, pixel) pairs inside the boxes are enumerated in
-   chunks of bounded size, each pair is tested exactly, and a scatter-min over an ``int64`` key
-   ``(float32 depth bits << 32) | face`` keeps the nearest triangle per pixel.
-2. **Depth, differentiable.** For the winning triangle of each covered pixel the depth is
-   recomputed from its view-space vertices as ``z = (n . v0) / (n . r)`` (``n`` the triangle's
-   normal, ``r`` the pixel's ray with forward component 1), which is perspective correct.
+1. **Visibility, no gradient** (:func:`winning_faces`). Every triangle of every image (batch x
+   view) gets a screen bounding box; the box's rows are cut to the triangle's exact span of
+   columns, the pixels on the spans are enumerated in chunks of bounded size (never all pixels
+   against all triangles), and a scatter-min over an ``int64`` key
+   ``(float32 depth bits << 32) | face`` keeps the nearest triangle per pixel (positive floats
+   order like their bit patterns).
+2. **Depth, differentiable** (:func:`depth_from_triangles`). For the winning triangle of each
+   covered pixel the depth is recomputed from its view-space corners as
+   ``z = (n . v0) / (n . r)`` (``n`` the triangle's normal, ``r`` the pixel's ray with forward
+   component 1), which is perspective correct; autograd gives the VJP.
 
-**Inside test and the near plane.** The test is homogeneous ("2D homogeneous rasterization",
-Olano and Greer 1997): with view-space vertices ``v0, v1, v2`` and a pixel ray ``r``,
-``E_k = r . (v_i x v_j)`` over the three edges are the barycentric coordinates of the ray's hit
-point times ``det(v0, v1, v2) / z``. The ray meets the triangle *in front of* the camera exactly
-when every ``E_k`` has the sign of ``det`` (all opposite means it meets it behind), and then
-``z = det / sum(E_k)``. Nothing is divided by a vertex depth, so a triangle crossing the near
-plane (or the camera plane) needs no clipping: the per-pixel test ``near <= z <= far`` rejects
-exactly the clipped-away part. Only the bounding box needs care: it is the box of the
-projection of the triangle's part with ``z >= near`` (its vertices there plus the points where
-its edges cross the near plane), which contains every pixel that can pass the test. This is
-cheaper and simpler than emitting clipped sub-triangles and gives the same pixels.
+**Homogeneous edge functions.** With view-space corners ``v0, v1, v2`` and a pixel ray
+``r = (x, y, 1)``, ``E_k = r . (v_i x v_j)`` over the three edges are the barycentric
+coordinates of the ray's hit point times ``det(v0, v1, v2) / z`` ("2D homogeneous
+rasterization", Olano and Greer 1997). The ray meets the triangle *in front of* the camera
+exactly when every ``E_k`` has the sign of ``det`` (all opposite: it meets it behind), and then
+``z = det / sum(E_k)``. Nothing is divided by a corner's depth, so a triangle crossing the near
+plane (or the camera plane) needs no clipping into sub-triangles: its spans are those of the
+rays meeting it in front, and the per-pixel test ``near <= z <= far`` removes exactly the part
+that clipping would cut away. Only its bounding box needs care, and is taken as the box of the
+projected clipped polygon (corners with ``z >= near`` plus the edges' crossings of the near
+plane); this is the cheapest conservative box that stays small for triangles beside the camera.
 
-Two triangles sharing an edge compute that edge's ``E`` from bitwise identical vertices with
-opposite orientation, so it comes out exactly negated: a closed mesh has no cracks.
+**Watertight.** Two faces sharing an edge compute that edge's coefficients from bitwise
+identical corners with opposite orientation, hence exactly negated, so their span bounds
+``x = s y + q`` are bitwise equal, one lower and one upper: a closed mesh has no cracks and no
+pixel is drawn twice by one surface.
 """
 
 from __future__ import annotations
@@ -286,7 +291,7 @@ def winning_faces(triangles: torch.Tensor, cameras,
         depth = (tri_plane[:, 3].index_select(0, which)
                  / torch.addcmul(span_yz.index_select(0, which),
                                  tri_plane[:, 0].index_select(0, which), rx))
-        clipped = (depth < near) | (depth > far)
+        clipped = ~((depth >= near) & (depth <= far))  # NaN counts as clipped
         depth_bits = depth.to(torch.float32).view(torch.int32).to(torch.int64)
         key = (depth_bits << 32) | face.index_select(0, owner).index_select(0, which)
         key.masked_fill_(clipped, _NO_HIT)
