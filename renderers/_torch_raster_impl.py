@@ -225,14 +225,24 @@ def winning_faces(triangles: torch.Tensor, cameras,
     edges = torch.stack([cross(v1, v2), cross(v2, v0), cross(v0, v1)],
                         dim=1) * sign[:, None, None]  # (T, 3, 3)
     a, e, g = edges.unbind(-1)  # (T, 3) each
+    # E_k >= 0 <=> x >= s_k y + q_k where a_k > 0 (a lower bound), x <= where a_k < 0 (upper);
+    # an edge with a_k = 0 is horizontal in the image and E_k = e_k y + g_k decides whole rows.
+    # Bounds an edge does not impose are -inf / +inf, so each row takes one max and one min.
     vertical = a == 0
     a_safe = torch.where(vertical, torch.ones_like(a), a)
-    slope, intercept = -e / a_safe, -g / a_safe  # E_k >= 0 <=> x >= (a>0) or <= (a<0) s y + q
+    slope, intercept = -e / a_safe, -g / a_safe
+    inf = torch.full_like(a, float("inf"))
+    zero = torch.zeros_like(a)
     lower, upper = a > 0, a < 0
-    # Per triangle: the sums giving n . r = A x + E y + G, and |det|.
-    plane = torch.stack([a.sum(1), e.sum(1), g.sum(1), det.abs()], dim=1)
+    row_table = torch.cat([
+        torch.where(lower, slope, zero), torch.where(lower, intercept, -inf),
+        torch.where(upper, slope, zero), torch.where(upper, intercept, inf),
+        torch.where(vertical, e, zero), torch.where(vertical, g, zero)], dim=1)  # (T, 18)
     image = torch.div(sel, num_faces, rounding_mode="floor")
     face = sel - image * num_faces
+    row_ints = torch.stack([j0, j1, image * (n * n), face], dim=1)  # (T, 4)
+    # Per triangle: the sums giving n . r = A x + E y + G, and |det|.
+    plane = torch.stack([a.sum(1), e.sum(1), g.sum(1), det.abs()], dim=1)
     c = pixel_coordinates(cameras, triangles.dtype, device)
     t, half = cameras.tan_half_fov, n / 2
     near, far = cameras.near, cameras.far
@@ -254,18 +264,16 @@ def winning_faces(triangles: torch.Tensor, cameras,
         row = torch.arange(row_count, device=device) - first_row.index_select(0, local)
         owner = local + lo
         ry = -c.index_select(0, row)[:, None]
-        bound = torch.addcmul(intercept.index_select(0, owner), slope.index_select(0, owner), ry)
-        inf = torch.full_like(bound, float("inf"))
-        xlo = torch.where(lower.index_select(0, owner), bound, -inf).amax(1)
-        xhi = torch.where(upper.index_select(0, owner), bound, inf).amin(1)
-        # An edge with a = 0 is horizontal in the image: E = e y + g decides the whole row.
-        flat = torch.addcmul(g.index_select(0, owner), e.index_select(0, owner), ry)
-        blocked = (vertical.index_select(0, owner) & (flat < 0)).any(1)
+        rt = row_table.index_select(0, owner)
+        ri = row_ints.index_select(0, owner)
+        xlo = torch.addcmul(rt[:, 3:6], rt[:, 0:3], ry).amax(1)
+        xhi = torch.addcmul(rt[:, 9:12], rt[:, 6:9], ry).amin(1)
+        blocked = (torch.addcmul(rt[:, 15:18], rt[:, 12:15], ry) < 0).any(1)
         col_lo = torch.ceil(((xlo / t + 1) * half - 0.5).clamp(-1.0, float(n))).to(torch.int64)
         col_hi = torch.floor(((xhi / t + 1) * half - 0.5).clamp(-1.0, float(n))).to(torch.int64)
-        col_lo = torch.maximum(col_lo, j0.index_select(0, owner))
-        col_hi = torch.minimum(col_hi, j1.index_select(0, owner))
-        width = torch.where(blocked, 0, (col_hi - col_lo + 1).clamp(min=0))
+        col_lo = torch.maximum(col_lo, ri[:, 0])
+        col_hi = torch.minimum(col_hi, ri[:, 1])
+        width = (col_hi - col_lo + 1).clamp(min=0).masked_fill_(blocked, 0)
         spans = width.nonzero().squeeze(1)
         if spans.numel() == 0:
             continue
@@ -279,26 +287,50 @@ def winning_faces(triangles: torch.Tensor, cameras,
         which = torch.cumsum(marks, 0)
         ar = torch.arange(size, device=device)
         col_offset = col_lo.index_select(0, spans) - span_start
-        pix_offset = (image.index_select(0, owner) * (n * n) + row.index_select(0, spans) * n
-                      + col_offset)
+        pix_offset = ri[:, 2].index_select(0, spans) + row.index_select(0, spans) * n + col_offset
+        span_face = ri[:, 3].index_select(0, spans)
         col = ar + col_offset.index_select(0, which)
         pixel = ar + pix_offset.index_select(0, which)
         del marks, ar
-        tri_plane = plane.index_select(0, owner)  # (S, 4)
-        span_yz = torch.addcmul(tri_plane[:, 2], tri_plane[:, 1],
-                                ry.squeeze(1).index_select(0, spans))
+        span_plane = plane.index_select(0, owner).T.contiguous()  # (4, S)
+        span_yz = torch.addcmul(span_plane[2], span_plane[1], ry.squeeze(1).index_select(0, spans))
         rx = c.index_select(0, col)
-        depth = (tri_plane[:, 3].index_select(0, which)
+        depth = (span_plane[3].index_select(0, which)
                  / torch.addcmul(span_yz.index_select(0, which),
-                                 tri_plane[:, 0].index_select(0, which), rx))
+                                 span_plane[0].index_select(0, which), rx))
         clipped = ~((depth >= near) & (depth <= far))  # NaN counts as clipped
         depth_bits = depth.to(torch.float32).view(torch.int32).to(torch.int64)
-        key = (depth_bits << 32) | face.index_select(0, owner).index_select(0, which)
+        key = (depth_bits << 32) | span_face.index_select(0, which)
         key.masked_fill_(clipped, _NO_HIT)
         keys.scatter_reduce_(0, pixel, key, reduce="amin", include_self=True)
         del which, col, pixel, rx, depth, clipped, depth_bits, key
     ids = torch.where(keys == _NO_HIT, -1, keys & 0xFFFFFFFF)
     return ids.reshape(B, V, n, n)
+
+
+class _PlaneDepth(torch.autograd.Function):
+    """``z = d / (n . r)`` per covered pixel from gathered face planes ``(n, d)``, scattered into
+    a flat image; the backward is written out (``dz/dd = 1 / (n . r)``,
+    ``dz/dn = -z r / (n . r)``) so it costs a few passes over the covered pixels."""
+
+    @staticmethod
+    def forward(ctx, planes, plane_index, covered, rx, ry, num_pixels):
+        plane = planes.index_select(0, plane_index)  # (P, 4)
+        inv = 1 / (plane[:, 0] * rx + plane[:, 1] * ry + plane[:, 2])
+        z = plane[:, 3] * inv
+        ctx.save_for_backward(plane_index, covered, rx, ry, inv, z)
+        ctx.num_planes = planes.shape[0]
+        depth = torch.zeros(num_pixels, dtype=planes.dtype, device=planes.device)
+        return depth.index_put_((covered,), z)
+
+    @staticmethod
+    def backward(ctx, grad_depth):
+        plane_index, covered, rx, ry, inv, z = ctx.saved_tensors
+        g = grad_depth.index_select(0, covered) * inv
+        gz = -g * z
+        rows = torch.stack([gz * rx, gz * ry, gz, g], dim=1)
+        grad = torch.zeros((ctx.num_planes, 4), dtype=rows.dtype, device=rows.device)
+        return grad.index_add_(0, plane_index, rows), None, None, None, None, None
 
 
 def depth_from_triangles(triangles: torch.Tensor, face_ids: torch.Tensor,
@@ -326,11 +358,10 @@ def depth_from_triangles(triangles: torch.Tensor, face_ids: torch.Tensor,
     row = torch.div(pix, W, rounding_mode="floor")
     col = pix - row * W
     c = pixel_coordinates(cameras, triangles.dtype, triangles.device)
-    plane = planes.index_select(0, image * num_faces + flat_ids.index_select(0, covered))
-    rx, ry = c.index_select(0, col), -c.index_select(0, row)
-    z = plane[:, 3] / (plane[:, 0] * rx + plane[:, 1] * ry + plane[:, 2])
-    depth = torch.zeros(B * V * H * W, dtype=triangles.dtype, device=triangles.device)
-    return depth.index_put((covered,), z).reshape(B, V, H, W)
+    plane_index = image * num_faces + flat_ids.index_select(0, covered)
+    depth = _PlaneDepth.apply(planes, plane_index, covered, c.index_select(0, col),
+                              -c.index_select(0, row), B * V * H * W)
+    return depth.reshape(B, V, H, W)
 
 
 def depth_from_faces(view_vertices: torch.Tensor, faces: torch.Tensor, face_ids: torch.Tensor,
