@@ -5,9 +5,9 @@ Two stages, as in DESIGN.md "Rendering":
 1. **Visibility, no gradient** (:func:`winning_faces`). Every triangle of every image (batch x
    view) gets a screen bounding box; the box's rows are cut to the triangle's exact span of
    columns, the pixels on the spans are enumerated in chunks of bounded size (never all pixels
-   against all triangles), and a scatter-min over an ``int64`` key
-   ``(float32 depth bits << 32) | face`` keeps the nearest triangle per pixel (positive floats
-   order like their bit patterns).
+   against all triangles), and a scatter-max over an ``int64`` key
+   ``(float32 bits of 1/z << 32) | face`` keeps the nearest triangle per pixel (positive floats
+   order like their bit patterns; ``1/z`` is linear along a span, so it needs no division).
 2. **Depth, differentiable** (:func:`depth_from_triangles`). For the winning triangle of each
    covered pixel the depth is recomputed from its view-space corners as
    ``z = (n . v0) / (n . r)`` (``n`` the triangle's normal, ``r`` the pixel's ray with forward
@@ -44,7 +44,6 @@ DEFAULT_MAX_PAIRS = 1 << 21
 # Bounding boxes are widened by this many pixels so rounding never drops a boundary pixel (the
 # exact test decides; a wider box only costs a few extra pairs).
 _BOX_SLACK = 1e-3
-_NO_HIT = torch.iinfo(torch.int64).max
 
 
 def as_tensor(x, *, dtype, device, name: str) -> torch.Tensor:
@@ -186,7 +185,7 @@ def winning_faces(triangles: torch.Tensor, cameras,
     sharing an edge compute that bound from bitwise identical numbers (``s, q`` are ratios of
     the edge's coefficients, which only change sign), one as a lower and one as an upper bound,
     so a closed mesh leaves no pixel uncovered. Only the pixels on the spans are enumerated,
-    each given its depth ``det / (n . r)`` and tested against the clip range. Triangles are
+    each given its inverse depth ``(n . r) / det`` and tested against the clip range. Triangles are
     processed in chunks whose boxes hold at most `max_pairs` pixels together (or one triangle,
     if its box alone is larger).
 
@@ -246,7 +245,8 @@ def winning_faces(triangles: torch.Tensor, cameras,
     c = pixel_coordinates(cameras, triangles.dtype, device)
     t, half = cameras.tan_half_fov, n / 2
     near, far = cameras.near, cameras.far
-    keys = torch.full((images * n * n,), _NO_HIT, dtype=torch.int64, device=device)
+    # Per pixel, the largest key (inverse-depth bits << 32 | face) is the nearest hit; 0: none.
+    keys = torch.zeros(images * n * n, dtype=torch.int64, device=device)
 
     starts = torch.cumsum(areas, 0) - areas
     budget = max(int(max_pairs), int(areas.max()))
@@ -292,19 +292,20 @@ def winning_faces(triangles: torch.Tensor, cameras,
         col = ar + col_offset.index_select(0, which)
         pixel = ar + pix_offset.index_select(0, which)
         del marks, ar
-        span_plane = plane.index_select(0, owner).T.contiguous()  # (4, S)
-        span_yz = torch.addcmul(span_plane[2], span_plane[1], ry.squeeze(1).index_select(0, spans))
-        rx = c.index_select(0, col)
-        depth = (span_plane[3].index_select(0, which)
-                 / torch.addcmul(span_yz.index_select(0, which),
-                                 span_plane[0].index_select(0, which), rx))
-        clipped = ~((depth >= near) & (depth <= far))  # NaN counts as clipped
-        depth_bits = depth.to(torch.float32).view(torch.int32).to(torch.int64)
-        key = (depth_bits << 32) | span_face.index_select(0, which)
-        key.masked_fill_(clipped, _NO_HIT)
-        keys.scatter_reduce_(0, pixel, key, reduce="amin", include_self=True)
-        del which, col, pixel, rx, depth, clipped, depth_bits, key
-    ids = torch.where(keys == _NO_HIT, -1, keys & 0xFFFFFFFF)
+        # 1 / z = (A x + E y + G) / |det| is linear along a span: w = alpha x + beta.
+        span_plane = plane.index_select(0, owner)
+        alpha = span_plane[:, 0] / span_plane[:, 3]
+        beta = torch.addcmul(span_plane[:, 2], span_plane[:, 1],
+                             ry.squeeze(1).index_select(0, spans)) / span_plane[:, 3]
+        inv_depth = torch.addcmul(beta.index_select(0, which), alpha.index_select(0, which),
+                                  c.index_select(0, col))
+        clipped = ~((inv_depth >= 1 / far) & (inv_depth <= 1 / near))  # NaN counts as clipped
+        inv_bits = inv_depth.to(torch.float32).view(torch.int32).to(torch.int64)
+        key = (inv_bits << 32) | span_face.index_select(0, which)
+        key.masked_fill_(clipped, 0)
+        keys.scatter_reduce_(0, pixel, key, reduce="amax", include_self=True)
+        del which, col, pixel, inv_depth, clipped, inv_bits, key
+    ids = torch.where(keys == 0, -1, keys & 0xFFFFFFFF)
     return ids.reshape(B, V, n, n)
 
 
