@@ -38,7 +38,7 @@ import torch
 
 from cablegrad.errors import InputError
 
-# Pixels are enumerated per chunk of at most this many (triangle, pixel) pairs (about 110 bytes
+# Pixels are enumerated per chunk of at most this many (triangle, pixel) pairs (about 100 bytes
 # each while a chunk is processed), unless one triangle's box alone is larger.
 DEFAULT_MAX_PAIRS = 1 << 21
 # Bounding boxes are widened by this many pixels so rounding never drops a boundary pixel (the
@@ -77,7 +77,7 @@ def check_faces(faces: torch.Tensor, num_vertices: int) -> torch.Tensor:
         raise InputError(f"faces must hold integer vertex indices, got dtype {faces.dtype}")
     faces = faces.to(torch.int64)
     if faces.numel():
-        lo, hi = int(faces.min()), int(faces.max())
+        lo, hi = torch.stack(torch.aminmax(faces)).tolist()
         if lo < 0 or hi >= num_vertices:
             bad = int(((faces < 0) | (faces >= num_vertices)).any(1).nonzero()[0, 0])
             raise InputError(
@@ -248,16 +248,23 @@ def winning_faces(triangles: torch.Tensor, cameras,
     # Per pixel, the largest key (inverse-depth bits << 32 | face) is the nearest hit; 0: none.
     keys = torch.zeros(images * n * n, dtype=torch.int64, device=device)
 
-    starts = torch.cumsum(areas, 0) - areas
-    budget = max(int(max_pairs), int(areas.max()))
-    chunk_of = torch.div(starts, budget, rounding_mode="floor")
-    bounds = torch.searchsorted(chunk_of, torch.arange(int(chunk_of[-1]) + 2, device=device))
-    for lo, hi in zip(bounds[:-1].tolist(), bounds[1:].tolist(), strict=True):
-        if hi <= lo:
-            continue
+    # One host sync for the sizes (they decide the chunks); most scenes need a single chunk.
+    largest, total_area, total_rows = torch.stack(
+        [areas.max(), areas.sum(), heights.sum()]).tolist()
+    budget = max(int(max_pairs), largest)
+    if total_area <= budget:
+        chunks = [(0, len(areas), total_rows)]
+    else:
+        starts = torch.cumsum(areas, 0) - areas
+        chunk_of = torch.div(starts, budget, rounding_mode="floor")
+        bounds = torch.searchsorted(chunk_of, torch.arange(int(chunk_of[-1]) + 2,
+                                                           device=device)).tolist()
+        chunks = [(lo, hi, None) for lo, hi in zip(bounds[:-1], bounds[1:], strict=True)
+                  if hi > lo]
+    for lo, hi, row_count in chunks:
         # Rows: one entry per (triangle, row of its box).
         h = heights[lo:hi]
-        row_count = int(h.sum())
+        row_count = int(h.sum()) if row_count is None else row_count
         local = torch.repeat_interleave(torch.arange(hi - lo, device=device), h,
                                         output_size=row_count)
         first_row = torch.cumsum(h, 0) - h - i0[lo:hi]

@@ -25,7 +25,7 @@ class TorchRasterizer(Renderer):
     - `device`: ``"cpu"`` or ``"cuda:N"``.
     - `dtype`: ``"float32"`` (default) or ``"float64"``; inputs are converted to it.
     - `max_pairs`: how many (triangle, pixel) candidate pairs stage one tests at once; bounds
-      its memory (about 110 bytes a pair) at any resolution. Default ``2**21``.
+      its memory (about 100 bytes a pair) at any resolution. Default ``2**21``.
 
     Depth is exact for the winning triangle of each pixel, and so is its gradient; the winner
     itself is piecewise constant, so gradients ignore silhouette motion (a documented
