@@ -42,7 +42,7 @@ from cablegrad.errors import InputError
 # each while a chunk is processed), unless one triangle's box alone is larger.
 DEFAULT_MAX_PAIRS = 1 << 21
 # Bounding boxes are widened by this many pixels so rounding never drops a boundary pixel (the
-# exact test decides; a wider box only costs a few extra pairs).
+# spans decide which pixels are drawn; a wider box only costs a few rows).
 _BOX_SLACK = 1e-3
 
 
@@ -227,8 +227,8 @@ def winning_faces(triangles: torch.Tensor, cameras,
     # E_k >= 0 <=> x >= s_k y + q_k where a_k > 0 (a lower bound), x <= where a_k < 0 (upper);
     # an edge with a_k = 0 is horizontal in the image and E_k = e_k y + g_k decides whole rows.
     # Bounds an edge does not impose are -inf / +inf, so each row takes one max and one min.
-    vertical = a == 0
-    a_safe = torch.where(vertical, torch.ones_like(a), a)
+    horizontal = a == 0
+    a_safe = torch.where(horizontal, torch.ones_like(a), a)
     slope, intercept = -e / a_safe, -g / a_safe
     inf = torch.full_like(a, float("inf"))
     zero = torch.zeros_like(a)
@@ -236,7 +236,7 @@ def winning_faces(triangles: torch.Tensor, cameras,
     row_table = torch.cat([
         torch.where(lower, slope, zero), torch.where(lower, intercept, -inf),
         torch.where(upper, slope, zero), torch.where(upper, intercept, inf),
-        torch.where(vertical, e, zero), torch.where(vertical, g, zero)], dim=1)  # (T, 18)
+        torch.where(horizontal, e, zero), torch.where(horizontal, g, zero)], dim=1)  # (T, 18)
     image = torch.div(sel, num_faces, rounding_mode="floor")
     face = sel - image * num_faces
     row_ints = torch.stack([j0, j1, image * (n * n), face], dim=1)  # (T, 4)
