@@ -19,7 +19,9 @@ def cablegrad_simulators():
 
 @hookimpl
 def cablegrad_renderers():
-    return {}
+    from cablegrad.renderers.torch_raster import TorchRasterizer
+
+    return {"torch": TorchRasterizer}
 
 
 @hookimpl
