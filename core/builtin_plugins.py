@@ -12,7 +12,9 @@ from .hookspecs import hookimpl
 
 @hookimpl
 def cablegrad_simulators():
-    return {}
+    from cablegrad.backends.torch_fem import TorchSimulator
+
+    return {"torch": TorchSimulator}
 
 
 @hookimpl
