@@ -1,131 +1,76 @@
 """PyTorch code of the ``torch`` simulator (imported only when a TorchSimulator is constructed).
 
-Layout of one step (docs/physics.md, every constant precomputed once):
+Layout (docs/physics.md, every constant precomputed once):
 
-- the state is the displacement ``u = x - X0`` and the velocity ``v`` (N, 3), so that the
-  deformation gradient ``F = I + G`` is exact at rest and keeps float32 precision for small
-  displacements;
-- ``G`` of every element is one sparse product ``S u`` with S (3M x N) holding the shape-function
-  gradients (rows of Dm^-1, and minus their sum for node 0);
-- the element stress is one fused function of F (hand-derived VJP, so the tape keeps only F);
-- node accelerations are ``Q P`` with ``Q = -diag(1/m) S^T diag(V)`` (rows of fixed nodes empty),
-  plus one sparse matrix times ``v`` holding every linear velocity term (the Kelvin-Voigt damping
-  ``k_d dF`` and the cables' via-point damping, both mapped through the same matrices as the
-  forces), plus the cable springs (three tiny products), contact, and gravity on free nodes.
+- the state is the displacement ``u = x - X0`` and the velocity ``v``, stored as ``(3, N)``
+  (one contiguous row per coordinate), so that the deformation gradient ``F = I + G`` is exact at
+  rest, keeps float32 precision for small displacements, and every element quantity is a
+  contiguous ``(M,)`` vector: the element computation is a chain of elementwise operations
+  (which ``torch.compile`` fuses into one loop when asked) between one gather
+  (``index_select``) and one scatter (``index_add``);
+- ``G = sum_a u_a B_a^T`` with ``B_a`` the shape-function gradients (rows of Dm^-1, and minus their
+  sum for node 0), so ``G = Ds Dm^-1 - I``; likewise ``dF`` from ``v``;
+- node accelerations are the element forces ``-V P B_a`` scattered to the nodes and divided by the
+  lumped masses (zero on fixed nodes), plus cables, contact and gravity on free nodes.
+
+Gradients are PyTorch autograd through these operations, over checkpointed segments.
 """
 
 from __future__ import annotations
 
 import math
-import warnings
 
 import numpy as np
-import scipy.sparse as sp
 import torch
-
 from cablegrad.errors import InputError, SceneError, SimulationError
 
 _DTYPES = {"float32": torch.float32, "float64": torch.float64, torch.float32: torch.float32,
            torch.float64: torch.float64}
 
 
-# ----------------------------------------------------------------------------------------------
-# Sparse linear maps with a precomputed transpose (autograd of a constant sparse matrix)
-# ----------------------------------------------------------------------------------------------
+def element_accelerations(u, v, idx, B, BV, invm, mu: float, lam: float, alpha: float,
+                          kd: float):
+    """Elastic and damping accelerations ``(3, N)`` of every node.
 
-class _SparseMatmul(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, x, A, AT):
-        ctx.AT = AT
-        return A @ x
+    **Arguments:**
 
-    @staticmethod
-    def backward(ctx, g):
-        return ctx.AT @ g.contiguous(), None, None
-
-
-class SparseLinear:
-    """A constant sparse matrix ``A`` (CSR) applied to dense ``(n, k)`` tensors, differentiable
-    with respect to the dense argument through the precomputed transpose."""
-
-    def __init__(self, A: sp.spmatrix, dtype, device):
-        A = sp.csr_matrix(A)
-        self.shape = A.shape
-        self.nnz = A.nnz
-        self.A = _to_csr(A, dtype, device)
-        self.AT = _to_csr(sp.csr_matrix(A.T), dtype, device)
-
-    def __call__(self, x):
-        if x.requires_grad and torch.is_grad_enabled():
-            return _SparseMatmul.apply(x, self.A, self.AT)
-        return self.A @ x
-
-
-def _to_csr(A: sp.csr_matrix, dtype, device):
-    A.sort_indices()
-    with warnings.catch_warnings():  # "CSR support is in beta": we use only CSR @ dense
-        warnings.simplefilter("ignore", UserWarning)
-        return torch.sparse_csr_tensor(
-            torch.from_numpy(A.indptr.astype(np.int64)),
-            torch.from_numpy(A.indices.astype(np.int64)),
-            torch.from_numpy(A.data.astype(np.float64)), size=A.shape, dtype=dtype,
-            device=device, check_invariants=False)
-
-
-# ----------------------------------------------------------------------------------------------
-# Rest-stable Neo-Hookean stress of every element, in the "rows = columns of F" layout
-# ----------------------------------------------------------------------------------------------
-# Ft[m, l, :] is column l of F. The first Piola stress P(F) = a F + b cof(F) obeys
-# P(F)^T = P(F^T), so the same formulas act on Ft and give Pt.
-
-_NEXT = [1, 2, 0]
-_AFTER = [2, 0, 1]
-
-
-def stress_forward(Ft, mu: float, lam: float, alpha: float):
-    """Pt = mu (1 - 1/(I_C + 1)) Ft + lam (J - alpha) cof(Ft), for Ft (M, 3, 3)."""
-    cof = torch.linalg.cross(Ft[:, _NEXT], Ft[:, _AFTER], dim=2)
-    J = (Ft[:, 0] * cof[:, 0]).sum(-1)
-    Ic = (Ft * Ft).sum((1, 2))
+    - `u`, `v`: ``(3, N)`` displacements and velocities.
+    - `idx`: ``(4 M,)`` node of corner a of element m at ``a M + m``.
+    - `B`: ``(4, 3, M)`` shape-function gradients; `BV`: ``-V_e B`` (force weights).
+    - `invm`: ``(N,)`` inverse lumped masses, zero on fixed nodes.
+    - `mu`, `lam`, `alpha`, `kd`: material constants (docs/physics.md).
+    """
+    M = B.shape[2]
+    # One gather for u and v; unbind (not indexing) so that autograd's backward of each piece is
+    # one stack rather than a zero-filled copy of the whole tensor per component.
+    uve = torch.cat([u, v]).index_select(1, idx).view(6, 4, M)
+    e0, e1, e2, e3 = uve.unbind(1)
+    b0, b1, b2, b3 = B.unbind(0)
+    # G[k, l] = sum_a u_a[k] B_a[l] = (Ds Dm^-1 - I)[k, l] in rows 0-2; dF from v in rows 3-5.
+    GdF = e0[:, None] * b0 + e1[:, None] * b1 + e2[:, None] * b2 + e3[:, None] * b3
+    G, dF = GdF[:3], GdF[3:]
+    g00, g01, g02, g10, g11, g12, g20, g21, g22 = G.reshape(9, M).unbind(0)
+    f00, f01, f02 = g00 + 1.0, g01, g02
+    f10, f11, f12 = g10, g11 + 1.0, g12
+    f20, f21, f22 = g20, g21, g22 + 1.0
+    # cof(F) = dJ/dF: columns F_1 x F_2, F_2 x F_0, F_0 x F_1.
+    c00, c01, c02 = f11 * f22 - f12 * f21, f12 * f20 - f10 * f22, f10 * f21 - f11 * f20
+    c10, c11, c12 = f02 * f21 - f01 * f22, f00 * f22 - f02 * f20, f01 * f20 - f00 * f21
+    c20, c21, c22 = f01 * f12 - f02 * f11, f02 * f10 - f00 * f12, f00 * f11 - f01 * f10
+    J = f00 * c00 + f01 * c01 + f02 * c02
+    Ic = (f00 * f00 + f01 * f01 + f02 * f02 + f10 * f10 + f11 * f11 + f12 * f12
+          + f20 * f20 + f21 * f21 + f22 * f22)
     a = mu * (1.0 - 1.0 / (Ic + 1.0))
     b = lam * (J - alpha)
-    return a[:, None, None] * Ft + b[:, None, None] * cof
-
-
-def stress_backward(Ft, Gt, mu: float, lam: float, alpha: float):
-    """The VJP of :func:`stress_forward`: dL/dFt for dL/dPt = Gt.
-
-    With a(I) = mu (1 - 1/(I + 1)), b(J) = lam (J - alpha):
-    dL/dF = a G + 2 a'(I) (G:F) F + lam (G:cof) cof + b dcof^T[G], and for rows r_j of Ft and
-    g_j of Gt, dcof^T[G]_j = r_{j+1} x g_{j+2} - r_{j+2} x g_{j+1}.
-    """
-    R1, R2 = Ft[:, _NEXT], Ft[:, _AFTER]
-    cof = torch.linalg.cross(R1, R2, dim=2)
-    J = (Ft[:, 0] * cof[:, 0]).sum(-1)
-    Ic = (Ft * Ft).sum((1, 2))
-    inv = 1.0 / (Ic + 1.0)
-    a = mu * (1.0 - inv)
-    da = mu * inv * inv
-    b = lam * (J - alpha)
-    GF = (Gt * Ft).sum((1, 2))
-    Gc = (Gt * cof).sum((1, 2))
-    dcof = torch.linalg.cross(R1, Gt[:, _AFTER], dim=2) - torch.linalg.cross(R2, Gt[:, _NEXT],
-                                                                             dim=2)
-    return (a[:, None, None] * Gt + (2.0 * da * GF)[:, None, None] * Ft
-            + (lam * Gc)[:, None, None] * cof + b[:, None, None] * dcof)
-
-
-class _FusedStress(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx, Ft, params, fns):
-        ctx.save_for_backward(Ft)
-        ctx.params, ctx.fns = params, fns
-        return fns[0](Ft, *params)
-
-    @staticmethod
-    def backward(ctx, Gt):
-        (Ft,) = ctx.saved_tensors
-        return ctx.fns[1](Ft, Gt.contiguous(), *ctx.params), None, None
+    P = torch.stack([a * f00 + b * c00, a * f01 + b * c01, a * f02 + b * c02,
+                     a * f10 + b * c10, a * f11 + b * c11, a * f12 + b * c12,
+                     a * f20 + b * c20, a * f21 + b * c21, a * f22 + b * c22]).view(3, 3, M)
+    p0, p1, p2 = (P + kd * dF).unbind(1)
+    w0, w1, w2 = BV.unbind(1)
+    # Force on corner a: H = -V P Dm^-T gives f_a = -V P B_a.
+    fe = p0[:, None] * w0 + p1[:, None] * w1 + p2[:, None] * w2
+    f = torch.zeros((3, invm.shape[0]), dtype=u.dtype, device=u.device)
+    return f.index_add(1, idx, fe.reshape(3, 4 * M)) * invm
 
 
 # ----------------------------------------------------------------------------------------------
@@ -269,7 +214,7 @@ class TorchFEM:
     """Every constant of a scene's FEM rollout on one device, and the rollout itself."""
 
     def __init__(self, scene, device: str = "cpu", dtype="float32", checkpoint_steps=None,
-                 max_speed: float = 50.0, fused: bool = True, compile: bool = False):
+                 max_speed: float = 50.0, compile: bool = False):
         if dtype not in _DTYPES:
             raise InputError(f"dtype {dtype!r} is not supported; pass 'float32' (default) or "
                              f"'float64'")
@@ -278,7 +223,8 @@ class TorchFEM:
             raise InputError(f"device {device!r} was asked for, but this PyTorch build sees no "
                              f"CUDA device; pass device='cpu' or install a CUDA build of PyTorch")
         self.device = torch.device(device)
-        if not (isinstance(max_speed, int | float) and max_speed > 0):
+        if isinstance(max_speed, bool) or not (isinstance(max_speed, int | float)
+                                               and max_speed > 0):
             raise InputError(f"max_speed must be a positive speed in m/s, got {max_speed!r}")
         self.max_speed = float(max_speed)
         self.scene = scene
@@ -296,85 +242,72 @@ class TorchFEM:
         self._frame_index = {int(s): k for k, s in enumerate(self.frame_steps)}
         if checkpoint_steps is None:
             checkpoint_steps = max(1, int(math.ceil(math.sqrt(self.num_steps))))
-        if not (isinstance(checkpoint_steps, int | np.integer) and checkpoint_steps >= 0):
+        if isinstance(checkpoint_steps, bool) or not (
+                isinstance(checkpoint_steps, int | np.integer) and checkpoint_steps >= 0):
             raise InputError(f"checkpoint_steps must be an integer >= 0 (0: one tape for the "
                              f"whole rollout), got {checkpoint_steps!r}")
         self.checkpoint_steps = int(checkpoint_steps)
         L = self.checkpoint_steps if self.checkpoint_steps > 0 else self.num_steps
         self.segments = [(n0, min(n0 + L, self.num_steps)) for n0 in range(0, self.num_steps, L)]
-        self.fused = bool(fused)
         self._build(scene)
-        fwd, bwd = stress_forward, stress_backward
+        self._element_fn = element_accelerations
         if compile:
-            fwd, bwd = torch.compile(fwd, dynamic=False), torch.compile(bwd, dynamic=False)
-        self._stress_fns = (fwd, bwd)
+            self._element_fn = torch.compile(element_accelerations, dynamic=False)
 
     # --- constants ------------------------------------------------------------------------
     def _build(self, scene):
         dtype, device = self.dtype, self.device
+
+        def t(a, dt=dtype):
+            return torch.as_tensor(np.ascontiguousarray(a), dtype=dt, device=device)
+
         mesh, mat = scene.robot, scene.material
-        X0 = mesh.nodes
-        tets = mesh.tets
-        N, M = mesh.num_nodes, mesh.num_tets
-        self.N, self.M = N, M
+        X0, tets = mesh.nodes, mesh.tets
+        self.N, self.M = mesh.num_nodes, mesh.num_tets
         Dm = np.transpose(X0[tets[:, 1:]] - X0[tets[:, :1]], (0, 2, 1))    # columns X_i - X_0
         Dminv = np.linalg.inv(Dm)
-        B = np.concatenate([-Dminv.sum(1, keepdims=True), Dminv], 1)       # (M, 4, 3)
+        B = np.concatenate([-Dminv.sum(1, keepdims=True), Dminv], 1)       # (M, 4, 3) [m, a, l]
         V = mesh.rest_volumes
-        masses = scene.node_masses()
         free = ~scene.fixed_mask
-        invm = np.where(free, 1.0 / masses, 0.0)
-        self.free_mask = torch.as_tensor(free, device=device)
-
-        rows = (np.arange(M)[:, None, None] * 3 + np.arange(3)[None, None, :]).repeat(4, 1)
-        cols = np.broadcast_to(tets[:, :, None], (M, 4, 3))
-        S = sp.csr_matrix((B.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * M, N))
-        Minv = sp.diags(invm)
-        Q = sp.csr_matrix(-(Minv @ S.T @ sp.diags(np.repeat(V, 3))))
-        Q.eliminate_zeros()
-        # Every force linear in v, premultiplied by 1/m: Kelvin-Voigt k_d dF, and the cables'
-        # via-point damping -b h' mapped to the nodes.
-        Kv = mat.damping * (Q @ S)
-        cm = scene.cable_model
-        self.num_intervals = len(cm.interval_a)
-        if cm.num_vias:
-            W, Mmap = cm.W(), cm.force_map()
-            Kv = Kv - Minv @ Mmap @ sp.diags(cm.damping[cm.via_cable]) @ W
-            D = W[cm.interval_b] - W[cm.interval_a]                          # (I, N)
-            # A^T (H x I) adds +s to via point a and -s to via point b of every interval.
-            ii = np.arange(self.num_intervals)
-            A_T = sp.csr_matrix((np.r_[np.ones(len(ii)), -np.ones(len(ii))],
-                                 (np.r_[cm.interval_a, cm.interval_b], np.r_[ii, ii])),
-                                shape=(cm.num_vias, self.num_intervals))
-            E = Minv @ Mmap @ A_T                                                # (N, I)
-            self.cable_D = SparseLinear(D, dtype, device)
-            self.cable_E = SparseLinear(E, dtype, device)
-            self.cable_d0 = torch.as_tensor(D @ X0, dtype=dtype, device=device)
-            self.interval_cable = torch.as_tensor(cm.interval_cable, device=device)
-            self.interval_k = torch.as_tensor(cm.stiffness[cm.interval_cable], dtype=dtype,
-                                              device=device)
-        Kv = sp.csr_matrix(Kv)
-        Kv.eliminate_zeros()
-        self.S = SparseLinear(S, dtype, device)
-        self.Q = SparseLinear(Q, dtype, device)
-        self.Kv = SparseLinear(Kv, dtype, device)
-        self.X0 = torch.as_tensor(X0, dtype=dtype, device=device)
-        self.eye = torch.eye(3, dtype=dtype, device=device)
-        self.invm = torch.as_tensor(invm, dtype=dtype, device=device)
+        invm = np.where(free, 1.0 / scene.node_masses(), 0.0)
+        self.B = t(np.transpose(B, (1, 2, 0)))                               # (4, 3, M)
+        self.BV = t(np.transpose(-V[:, None, None] * B, (1, 2, 0)))
+        self.idx = t(tets.T.reshape(-1), torch.int64)                        # a M + m
+        self.invm = t(invm)
+        self.free_mask = t(free, torch.bool)
+        mu, lam = float(mat.mu), float(mat.lam)
+        self.material_constants = (mu, lam, 1.0 + mu / lam - mu / (4.0 * lam),
+                                   float(mat.damping))
+        self.X0 = t(X0)                                                      # (N, 3)
+        self.X0T = t(X0.T)                                                   # (3, N)
         g = np.asarray(scene.simulation.gravity, dtype=np.float64)
-        self.gravity = torch.as_tensor(free[:, None] * g[None, :], dtype=dtype, device=device)
-        mu, lam = mat.mu, mat.lam
-        self.stress_params = (float(mu), float(lam), float(1.0 + mu / lam - mu / (4.0 * lam)))
+        self.gravity = t(g[:, None] * free[None, :])                        # (3, N)
+
+        cm = scene.cable_model
+        self.num_cables = scene.num_cables
+        self.num_intervals = len(cm.interval_a)
+        if self.num_intervals:
+            self.via_nodes = t(cm.via_nodes.reshape(-1), torch.int64)      # (4 H,)
+            self.via_weights = t(cm.via_weights.reshape(1, -1, 4))         # (1, H, 4)
+            self.via_damping = t(cm.damping[cm.via_cable])                 # (H,)
+            self.ia = t(cm.interval_a, torch.int64)
+            self.ib = t(cm.interval_b, torch.int64)
+            h0 = np.einsum("hj,hjk->hk", cm.via_weights, X0[cm.via_nodes])
+            self.rest_spans = t((h0[cm.interval_b] - h0[cm.interval_a]).T)  # (3, I)
+            self.interval_cable = t(cm.interval_cable, torch.int64)
+            self.interval_k = t(cm.stiffness[cm.interval_cable])
+            self.map_nodes = t(cm.map_nodes, torch.int64)
+            self.map_vias = t(cm.map_vias, torch.int64)
+            self.map_weights = t(cm.map_weights)
         self.contacts = [ContactObject(o, dtype, device) for o in scene.objects
                          if o.contact.enabled]
-        self.num_cables = scene.num_cables
 
     # --- pull ratios in time ----------------------------------------------------------------
     def time_weights(self, K: int, n0: int, n1: int):
         """``(n1 - n0, K)`` weights of the K keyframes at steps n0..n1-1 (time t_n = n dt)."""
-        n = np.arange(n0, n1, dtype=np.float64)
         if K == 1:
             return torch.ones((n1 - n0, 1), dtype=self.dtype, device=self.device)
+        n = np.arange(n0, n1, dtype=np.float64)
         duration = self.scene.simulation.duration
         pos = np.clip(n * self.dt / duration, 0.0, 1.0) * (K - 1)
         k = np.minimum(np.floor(pos).astype(np.int64), K - 2)
@@ -391,37 +324,39 @@ class TorchFEM:
         return pt[:, self.interval_cable] * self.interval_k
 
     # --- forces -----------------------------------------------------------------------------
-    def stress(self, Ft):
-        if self.fused:
-            return _FusedStress.apply(Ft, self.stress_params, self._stress_fns)
-        return stress_forward(Ft, *self.stress_params)
+    def cable_accelerations(self, u, v, kp):
+        """Cable accelerations ``(3, N)``: via-point damping and interval springs of stiffness
+        `kp` ``(I,)``, mapped to the nodes by the cable model's force map, over the masses."""
+        H4 = self.via_nodes
+        hu = (u.index_select(1, H4).view(3, -1, 4) * self.via_weights).sum(2)    # (3, H)
+        hv = (v.index_select(1, H4).view(3, -1, 4) * self.via_weights).sum(2)
+        spring = kp * (self.rest_spans + hu[:, self.ib] - hu[:, self.ia])       # (3, I)
+        f = (-self.via_damping * hv).index_add(1, self.ia, spring).index_add(1, self.ib, -spring)
+        F = torch.zeros_like(u).index_add(1, self.map_nodes,
+                                          self.map_weights * f[:, self.map_vias])
+        return F * self.invm
+
+    def contact_accelerations(self, u, v):
+        """Contact accelerations ``(3, N)`` from every object with contact enabled."""
+        x, vt = (self.X0T + u).T, v.T
+        fc = self.contacts[0].force(x, vt)
+        for obj in self.contacts[1:]:
+            fc = fc + obj.force(x, vt)
+        return fc.T * self.invm
 
     def accelerations(self, u, v, kp):
-        """Node accelerations ``(N, 3)`` at displacement `u`, velocity `v` and spring
-        coefficients `kp` ``(I,)``: total force over mass plus gravity (zero on fixed nodes)."""
-        Ft = self.eye + self.S(u).view(self.M, 3, 3)
-        a = self.Q(self.stress(Ft).reshape(3 * self.M, 3)) + self.Kv(v) + self.gravity
+        """Node accelerations ``(3, N)`` at displacement `u`, velocity `v` (both ``(3, N)``) and
+        spring coefficients `kp` ``(I,)``: total force over mass, plus gravity on free nodes."""
+        a = self._element_fn(u, v, self.idx, self.B, self.BV, self.invm,
+                             *self.material_constants) + self.gravity
         if self.num_intervals:
-            a = a + self.cable_E(kp[:, None] * (self.cable_d0 + self.cable_D(u)))
+            a = a + self.cable_accelerations(u, v, kp)
         if self.contacts:
-            x = self.X0 + u
-            fc = self.contacts[0].force(x, v)
-            for obj in self.contacts[1:]:
-                fc = fc + obj.force(x, v)
-            a = a + self.invm[:, None] * fc
+            a = a + self.contact_accelerations(u, v)
         return a
 
-    def cable_accelerations(self, u, v, kp):
-        """The cables' part of :meth:`accelerations` (springs and via-point damping)."""
-        if not self.num_intervals:
-            return torch.zeros_like(u)
-        cm = self.scene.cable_model
-        damp = -(sp.diags(self.invm.cpu().double().numpy()) @ cm.force_map()
-                 @ sp.diags(cm.damping[cm.via_cable]) @ cm.W())
-        return (SparseLinear(damp, self.dtype, self.device)(v)
-                + self.cable_E(kp[:, None] * (self.cable_d0 + self.cable_D(u))))
-
     def step(self, u, v, kp):
+        """One semi-implicit Euler step."""
         v = v + self.dt * self.accelerations(u, v, kp)
         return u + self.dt * v, v
 
@@ -453,7 +388,7 @@ class TorchFEM:
             f"expected")
 
     def zeros_state(self):
-        z = torch.zeros((self.N, 3), dtype=self.dtype, device=self.device)
+        z = torch.zeros((3, self.N), dtype=self.dtype, device=self.device)
         return z, z.clone()
 
     # --- rollouts ---------------------------------------------------------------------------
@@ -473,7 +408,7 @@ class TorchFEM:
             u, v, fr = self.run_segment(u, v, p, n0, n1)
             frames += fr
             self.check_state(u.detach(), v.detach(), n1)
-        return self.X0 + torch.stack(frames)
+        return self.X0 + torch.stack(frames).transpose(1, 2)
 
 
 class _CheckpointedRollout(torch.autograd.Function):
@@ -492,7 +427,7 @@ class _CheckpointedRollout(torch.autograd.Function):
                 model.check_state(u, v, n1)
         ctx.model, ctx.boundaries = model, boundaries
         ctx.save_for_backward(p)
-        return model.X0 + torch.stack(frames)
+        return model.X0 + torch.stack(frames).transpose(1, 2)
 
     @staticmethod
     def backward(ctx, dX):
@@ -510,7 +445,8 @@ class _CheckpointedRollout(torch.autograd.Function):
                 pl = p.detach().requires_grad_(True)
                 u1, v1, fr = model.run_segment(u0, v0, pl, n0, n1)
                 steps = [n for n in range(n0 + 1, n1 + 1) if n in frame_of]
-                outs = [(u1, gu), (v1, gv)] + [(f, dX[frame_of[n]]) for f, n in zip(fr, steps)]
+                outs = [(u1, gu), (v1, gv)] + [(f, dX[frame_of[n]].T)
+                                               for f, n in zip(fr, steps, strict=True)]
                 outs = [(o, g) for o, g in outs if g is not None and o.requires_grad]
                 inputs = [pl] + ([u0, v0] if s > 0 else [])
                 if outs:

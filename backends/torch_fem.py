@@ -31,11 +31,9 @@ class TorchSimulator(Simulator):
       number of steps, which minimises memory). ``checkpoint_steps >= steps`` keeps one tape for
       the whole rollout.
     - `max_speed`: the stability guard's speed limit (m/s, default 50).
-    - `fused`: compute the element stress and its derivative in one hand-derived autograd
-      function (default True: fewer kernels, far less saved memory); False uses plain autograd
-      through every operation (a cross-check).
-    - `compile`: compile the element stress with ``torch.compile`` (default False; needs a C++
-      compiler on CPU and takes tens of seconds once).
+    - `compile`: compile the element computation (gather, stress, scatter) and its autograd
+      backward with ``torch.compile`` (default False; needs a C++ compiler on CPU and takes
+      about half a minute once per simulator).
 
     The forward pass returns a ``torch.Tensor`` ``(T, N, 3)``. When `p` is a ``torch.Tensor``
     that requires grad, the result stays on PyTorch's autograd tape, so the rollout composes with
@@ -54,7 +52,7 @@ class TorchSimulator(Simulator):
             raise MissingFrameworkError(
                 f"the torch simulator needs PyTorch ({exc}); install it with "
                 f"`pip install 'cablegrad[torch]'`") from exc
-        known = {"dtype", "checkpoint_steps", "max_speed", "fused", "compile"}
+        known = {"dtype", "checkpoint_steps", "max_speed", "compile"}
         unknown = sorted(set(options) - known)
         if unknown:
             raise InputError(f"unknown option(s) {unknown} for the torch simulator; it accepts "
@@ -94,7 +92,6 @@ class TorchSimulator(Simulator):
         **Returns:** a ``torch.Tensor`` shaped like that forward's `p`.
         """
         import torch
-
         from cablegrad.arrays import to_framework
 
         if self._last is None:
