@@ -1,0 +1,415 @@
+"""Physics, gradient and input checks of the PyTorch FEM simulator (``torch``)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import cablegrad as cg
+from cablegrad.arrays import to_numpy
+from cablegrad.objects import ContactSettings, SceneObject, Shape, axis_rotation
+from cablegrad.testing import beam_scene
+
+torch = pytest.importorskip("torch")
+from cablegrad.backends import _torch_fem_impl as impl  # noqa: E402
+
+DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+
+
+def make(scene, **options):
+    return cg.simulator("torch", scene, **options)
+
+
+# --- numpy references (independent of the backend) -----------------------------------------
+
+def elastic_forces_ref(scene, x, v):
+    """Node forces of the rest-stable Neo-Hookean elements with damping, as docs/physics.md
+    writes them (columns of H are f1..f3)."""
+    X0, T = scene.robot.nodes, scene.robot.tets
+    mat = scene.material
+    mu, lam, kd = mat.mu, mat.lam, mat.damping
+    alpha = 1 + mu / lam - mu / (4 * lam)
+    Dm = np.transpose(X0[T[:, 1:]] - X0[T[:, :1]], (0, 2, 1))
+    Dminv = np.linalg.inv(Dm)
+    F = np.transpose(x[T[:, 1:]] - x[T[:, :1]], (0, 2, 1)) @ Dminv
+    dF = np.transpose(v[T[:, 1:]] - v[T[:, :1]], (0, 2, 1)) @ Dminv
+    Ic = (F ** 2).sum((1, 2))
+    J = np.linalg.det(F)
+    c = [F[:, :, i] for i in range(3)]
+    cof = np.stack([np.cross(c[1], c[2]), np.cross(c[2], c[0]), np.cross(c[0], c[1])], axis=2)
+    P = (mu * (1 - 1 / (Ic + 1)))[:, None, None] * F + (lam * (J - alpha))[:, None, None] * cof \
+        + kd * dF
+    H = -scene.robot.rest_volumes[:, None, None] * P @ np.transpose(Dminv, (0, 2, 1))
+    f = np.zeros_like(x)
+    for i in range(3):
+        np.add.at(f, T[:, i + 1], H[:, :, i])
+        np.add.at(f, T[:, 0], -H[:, :, i])
+    return f
+
+
+def contact_forces_ref(obj, x, v, h=1e-7):
+    c = obj.contact
+    phi = obj.sdf(x) - c.margin
+    grad = np.stack([(obj.sdf(x + h * e) - obj.sdf(x - h * e)) / (2 * h) for e in np.eye(3)], 1)
+    n = grad / np.linalg.norm(grad, axis=1, keepdims=True)
+    vn = (v * n).sum(1)
+    vt = v - vn[:, None] * n
+    fn = c.stiffness * (-phi) - c.damping * np.minimum(vn, 0)
+    ft = -c.friction * fn[:, None] * vt / np.maximum(np.linalg.norm(vt, axis=1),
+                                                     c.friction_velocity)[:, None]
+    return np.where((phi < 0)[:, None], fn[:, None] * n + ft, 0.0), phi
+
+
+def model_accelerations(sim, x, v, p):
+    m = sim.model
+    t = lambda a: torch.as_tensor(np.ascontiguousarray(a.T), dtype=m.dtype)  # noqa: E731
+    kp = m.spring_coefficients(torch.as_tensor(p, dtype=m.dtype), 0, 1)[0]
+    with torch.no_grad():
+        return m.accelerations(t(x - scene_nodes(sim)), t(v), kp).numpy().T
+
+
+def scene_nodes(sim):
+    return sim.scene.robot.nodes
+
+
+# --- rest state, fixed nodes, exact zeros --------------------------------------------------
+
+def test_rest_shape_is_force_free_for_1000_steps():
+    scene = beam_scene(steps=1000, frames=4, gravity=(0.0, 0.0, 0.0))
+    X = to_numpy(make(scene).forward(np.zeros(2)))
+    assert np.abs(X - scene.robot.nodes).max() < 1e-7
+
+
+@pytest.mark.parametrize("contact", [False, True])
+def test_fixed_nodes_never_move(contact):
+    scene = beam_scene(steps=150, frames=3, contact=contact)
+    X = to_numpy(make(scene).forward(np.array([[0.0, 0.0], [3.0, 1.0]])))
+    fixed = scene.fixed_mask
+    assert fixed.sum() > 0
+    assert np.array_equal(X[:, fixed], np.broadcast_to(scene.robot.nodes[fixed].astype(np.float32),
+                                                       X[:, fixed].shape))
+
+
+def test_zero_pull_ratio_gives_exactly_zero_cable_force():
+    scene = beam_scene()
+    m = make(scene).model
+    rng = np.random.default_rng(1)
+    u = torch.as_tensor(1e-3 * rng.standard_normal((3, scene.robot.num_nodes)), dtype=m.dtype)
+    kp = m.spring_coefficients(torch.zeros(2), 0, 1)[0]
+    a = m.cable_accelerations(u, torch.zeros_like(u), kp)
+    assert torch.count_nonzero(a) == 0
+
+
+# --- per-step forces against the numpy references ------------------------------------------
+
+@pytest.mark.parametrize("mapping", ["pinv", "transpose"])
+def test_cable_forces_match_numpy_reference(mapping):
+    scene = beam_scene(mapping=mapping)
+    sim = make(scene, dtype="float64")
+    m = sim.model
+    rng = np.random.default_rng(2)
+    X0 = scene.robot.nodes
+    x = X0 + 1e-3 * rng.standard_normal(X0.shape)
+    v = 0.1 * rng.standard_normal(X0.shape)
+    p = np.array([0.7, 1.9])
+    kp = m.spring_coefficients(torch.as_tensor(p), 0, 1)[0]
+    a = m.cable_accelerations(torch.as_tensor((x - X0).T), torch.as_tensor(v.T), kp).numpy().T
+    ref = scene.cable_model.node_forces(x, v, p)
+    free = ~scene.fixed_mask
+    masses = scene.node_masses()
+    assert np.abs(ref).max() > 0
+    np.testing.assert_allclose(a[free] * masses[free, None], ref[free], rtol=1e-9,
+                               atol=1e-12 * np.abs(ref).max())
+    assert np.all(a[~free] == 0)
+
+
+@pytest.mark.parametrize("contact", [False, True])
+def test_total_accelerations_match_numpy_reference(contact):
+    scene = beam_scene(contact=contact)
+    sim = make(scene, dtype="float64")
+    rng = np.random.default_rng(3)
+    X0 = scene.robot.nodes
+    x = X0 + 2e-4 * rng.standard_normal(X0.shape) + np.array([3e-4, 0.0, 0.0])
+    v = 0.05 * rng.standard_normal(X0.shape)
+    p = np.array([1.5, 0.4])
+    f = elastic_forces_ref(scene, x, v) + scene.cable_model.node_forces(x, v, p)
+    if contact:
+        wall = scene.objects[1]
+        fc, phi = contact_forces_ref(wall, x, v)
+        assert (phi[~scene.fixed_mask] < 0).sum() >= 4  # the check touches contact for real
+        f += fc
+    free = ~scene.fixed_mask
+    ref = f[free] / scene.node_masses()[free, None] + scene.simulation.gravity
+    a = model_accelerations(sim, x, v, p)
+    np.testing.assert_allclose(a[free], ref, rtol=1e-6, atol=1e-8 * np.abs(ref).max())
+    assert np.all(a[~free] == 0)
+
+
+# --- contact SDFs ----------------------------------------------------------------------------
+
+SHAPES = [
+    Shape("sphere", center=np.array([0.01, -0.02, 0.0]), radius=0.015),
+    Shape("box", center=np.array([0.0, 0.01, 0.0]), rotation=axis_rotation([1.0, 1.0, 0.3]),
+          extents=np.array([0.02, 0.03, 0.015])),
+    Shape("cylinder", center=np.array([0.0, 0.0, 0.01]), rotation=axis_rotation([0.2, 1.0, 0.0]),
+          radius=0.01, length=0.03),
+    Shape("capsule", center=np.array([0.005, 0.0, 0.0]), rotation=axis_rotation([1.0, 0.0, 1.0]),
+          radius=0.008, length=0.02),
+    Shape("ellipsoid", center=np.array([0.0, 0.0, 0.0]), radii=np.array([0.02, 0.01, 0.015])),
+]
+
+
+@pytest.mark.parametrize("shape", SHAPES, ids=lambda s: s.kind)
+def test_primitive_sdf_and_gradient_match_shape_sdf(shape):
+    obj = SceneObject("o", shape, "obstacle", ContactSettings(enabled=True))
+    co = impl.ContactObject(obj, torch.float64, torch.device("cpu"))
+    pts = np.random.default_rng(4).uniform(-0.03, 0.03, (400, 3))
+    phi, g = (t.numpy() for t in co.sdf(torch.as_tensor(pts)))
+    np.testing.assert_allclose(phi, shape.sdf(pts), rtol=1e-10, atol=1e-12)
+    h = 1e-7
+    fd = np.stack([(shape.sdf(pts + h * e) - shape.sdf(pts - h * e)) / (2 * h)
+                   for e in np.eye(3)], 1)
+    close = np.linalg.norm(g - fd, axis=1) < 1e-5
+    assert close.mean() > 0.97  # all but points within h of a kink (box edges, medial planes)
+
+
+def _block(tmp_path, extents=(0.04, 0.05, 0.06)):
+    import trimesh
+
+    path = tmp_path / "block.stl"
+    trimesh.creation.box(extents=list(extents)).export(path)
+    center = np.array([0.01, 0.0, 0.0])
+    obj = SceneObject("block", Shape("mesh", center=center, path=str(path)), "obstacle",
+                      ContactSettings(enabled=True))
+    return obj, Shape("box", center=center, extents=np.asarray(extents))
+
+
+def test_mesh_sdf_grid_is_trilinear_with_exact_derivative(tmp_path):
+    obj, box = _block(tmp_path)
+    # trimesh's exact SDF on the grid takes long on two cores; the grid of the same box's analytic
+    # SDF (same origin and spacing, as SceneObject.sdf_grid lays it out) checks the lookup.
+    spacing = min(0.002, float(np.ptp(obj.mesh().bounds, axis=0).min()) / 40)
+    lo, hi = obj.mesh().bounds[0] - 0.01, obj.mesh().bounds[1] + 0.01
+    n = np.maximum(np.ceil((hi - lo) / spacing).astype(int) + 1, 2)
+    axes = [lo[i] + spacing * np.arange(n[i]) for i in range(3)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    obj._cache[("sdf_grid", spacing)] = (lo, spacing, box.sdf(grid).reshape(n))
+    co = impl.ContactObject(obj, torch.float64, torch.device("cpu"))
+    assert co.spacing == pytest.approx(spacing)
+    check_block_sdf(co, box)
+
+
+def check_block_sdf(co, box):
+    rng = np.random.default_rng(5)
+    # Points inside the box near a face: the SDF is linear there, so trilinear lookup is exact.
+    pts = np.c_[rng.uniform(0.027, 0.029, 50), rng.uniform(-0.01, 0.01, 50),
+                rng.uniform(-0.01, 0.01, 50)]
+    phi, g = (t.numpy() for t in co.sdf(torch.as_tensor(pts)))
+    np.testing.assert_allclose(phi, box.sdf(pts), atol=1e-6)
+    np.testing.assert_allclose(g, np.tile([1.0, 0.0, 0.0], (50, 1)), atol=1e-4)
+    # The gradient is the interpolant's derivative: compare with finite differences of phi.
+    q = torch.as_tensor(rng.uniform(-0.015, 0.03, (50, 3)))
+    h = 1e-8
+    fd = torch.stack([(co.sdf(q + h * e)[0] - co.sdf(q - h * e)[0]) / (2 * h)
+                      for e in torch.eye(3, dtype=q.dtype)], 1)
+    np.testing.assert_allclose(co.sdf(q)[1].numpy(), fd.numpy(), atol=1e-5)
+    far = torch.tensor([[1.0, 0.0, 0.0]], dtype=torch.float64)
+    assert torch.isinf(co.sdf(far)[0]).all()  # outside the grid: no contact
+
+
+def test_mesh_sdf_grid_from_trimesh(tmp_path):
+    obj, box = _block(tmp_path, extents=(0.08, 0.08, 0.08))
+    co = impl.ContactObject(obj, torch.float64, torch.device("cpu"))
+    assert co.spacing == pytest.approx(0.002)
+    pts = np.random.default_rng(8).uniform(-0.02, 0.04, (200, 3))
+    np.testing.assert_allclose(co.sdf(torch.as_tensor(pts))[0].numpy(), box.sdf(pts),
+                               atol=2e-3 ** 2 * 100)
+
+
+# --- dynamics --------------------------------------------------------------------------------
+
+def test_cantilever_settles_at_its_static_deflection():
+    """A beam clamped at y = 0 under gravity along -x. References: (1) the static deflection of
+    the same mesh, K u = f_gravity, with K the stiffness of docs/physics.md's elements (central
+    differences of the numpy reference forces at rest); (2) Timoshenko beam theory,
+    q L^4 / (8 E I) + q L^2 / (2 kappa G A), which linear tetrahedra three elements across
+    underestimate (they are too stiff), so only a range is asked of it."""
+    L, h = 0.03, 0.01
+    steps = 1500
+    scene = beam_scene(cells=(3, 9, 3), size=(h, L, h), cables=1, steps=steps, frames=steps // 10,
+                       gravity=(-9.8, 0.0, 0.0), dt=1e-4)
+    X = to_numpy(make(scene).forward(np.zeros(1))).astype(np.float64)
+    X0 = scene.robot.nodes
+    tip = np.abs(X0[:, 1] + L) < 1e-9
+    ux = (X[:, tip, 0] - X0[tip, 0]).mean(1)
+    settled = ux[-20:].mean()          # the last 200 steps, after the cable damping's decay
+    assert np.ptp(ux[-20:]) < 0.03 * abs(settled)
+
+    free = np.flatnonzero(~scene.fixed_mask)
+    n = len(X0)
+    K = np.zeros((3 * len(free), 3 * len(free)))
+    eps = 1e-7
+    zero = np.zeros_like(X0)
+    for j, (node, k) in enumerate((a, b) for a in free for b in range(3)):
+        d = np.zeros_like(X0)
+        d[node, k] = eps
+        col = (elastic_forces_ref(scene, X0 + d, zero) - elastic_forces_ref(scene, X0 - d, zero))
+        K[:, j] = -(col[free] / (2 * eps)).ravel()
+    fg = (scene.node_masses()[:, None] * scene.simulation.gravity)[free].ravel()
+    u = np.linalg.solve(K, fg).reshape(-1, 3)
+    u_full = np.zeros((n, 3))
+    u_full[free] = u
+    static = u_full[tip, 0].mean()
+    assert settled == pytest.approx(static, rel=0.03)
+
+    mat = scene.material
+    q = mat.density * 9.8 * h * h
+    G = mat.youngs_modulus / (2 * (1 + mat.poisson_ratio))
+    timoshenko = q * L ** 4 / (8 * mat.youngs_modulus * h ** 4 / 12) + q * L ** 2 / (
+        2 * 5 / 6 * G * h * h)
+    assert 0.5 * timoshenko < -settled < 1.02 * timoshenko
+
+
+def test_each_cable_bends_toward_its_side_more_for_larger_p():
+    scene = beam_scene(steps=200, frames=1)
+    sim = make(scene)
+    tip = scene.robot.nodes[:, 1].argmin()
+
+    def tip_x(p):
+        return float(to_numpy(sim.forward(np.asarray(p)))[-1, tip, 0])
+
+    x0 = tip_x([0.0, 0.0])
+    assert x0 < tip_x([2.0, 0.0]) < tip_x([4.0, 0.0])
+    assert x0 > tip_x([0.0, 2.0]) > tip_x([0.0, 4.0])
+
+
+def test_contact_wall_pushes_back():
+    free_scene, wall_scene = beam_scene(steps=300, frames=1), beam_scene(steps=300, frames=1,
+                                                                         contact=True)
+    X0 = free_scene.robot.nodes
+    tip = np.lexsort((-X0[:, 0], X0[:, 1]))[0]    # lowest node on the +x face
+    p = np.array([6.0, 0.0])
+    free_x = to_numpy(make(free_scene).forward(p))[-1, tip, 0]
+    wall_x = to_numpy(make(wall_scene).forward(p))[-1, tip, 0]
+    wall = wall_scene.objects[1]
+    assert wall.sdf(np.array([[free_x, *X0[tip, 1:]]]))[0] < 0  # would enter the wall
+    assert wall_x < free_x
+
+
+# --- gradients -------------------------------------------------------------------------------
+
+def fd_check(scene, p, h=1e-4, **options):
+    sim = make(scene, dtype="float64", **options)
+    w = np.random.default_rng(6).standard_normal((len(scene.simulation.frame_times),
+                                                  scene.robot.num_nodes, 3))
+
+    def loss(q):
+        return float(np.sum(w * to_numpy(sim.forward(q))))
+
+    loss(p)
+    g = to_numpy(sim.vjp(w))
+    if len(scene.objects) > 1:   # the contact scene: the gradient must see the wall for real
+        X = to_numpy(sim.forward(p))
+        assert (scene.objects[1].sdf(X.reshape(-1, 3)) < 0).any()
+    fd = np.zeros_like(p)
+    for i in np.ndindex(p.shape):
+        e = np.zeros_like(p)
+        e[i] = h
+        fd[i] = (loss(p + e) - loss(p - e)) / (2 * h)
+    assert g.shape == p.shape
+    assert np.abs(g - fd).max() <= 1e-2 * np.abs(fd).max()
+    return g
+
+
+@pytest.mark.parametrize("contact", [False, True])
+@pytest.mark.parametrize("keyframes", [False, True])
+def test_gradient_matches_central_differences(contact, keyframes):
+    scene = beam_scene(steps=150, frames=2, contact=contact)
+    p = np.array([[2.0, 0.2], [8.0, 0.6]]) if keyframes else np.array([6.0, 0.5])
+    fd_check(scene, p, checkpoint_steps=30)
+
+
+@pytest.mark.parametrize("contact", [False, True])
+def test_checkpointed_gradient_equals_full_tape(contact):
+    scene = beam_scene(steps=100, frames=3, contact=contact)
+    p = np.array([[1.0, 0.2], [8.0, 0.7]])
+    w = np.random.default_rng(7).standard_normal((3, scene.robot.num_nodes, 3))
+    grads = []
+    for steps in (7, 0):   # segments of 7 steps (a partial one at the end), one tape
+        sim = make(scene, checkpoint_steps=steps)
+        X = sim.forward(p)
+        grads.append(to_numpy(sim.vjp(w)).astype(np.float64))
+    np.testing.assert_allclose(grads[0], grads[1], rtol=1e-5, atol=1e-5 * np.abs(grads[1]).max())
+
+
+def test_torch_autograd_through_forward_equals_vjp():
+    scene = beam_scene(steps=60, frames=2)
+    sim = make(scene, dtype="float64")
+    p = torch.tensor([1.0, 2.0], dtype=torch.float64, requires_grad=True)
+    X = sim.forward(p)
+    assert X.requires_grad and X.dtype == torch.float64
+    dp = sim.vjp(2 * X.detach())
+    (X ** 2).sum().backward()
+    torch.testing.assert_close(p.grad, dp)
+
+
+# --- options, devices, inputs ----------------------------------------------------------------
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_dtypes_and_devices(device):
+    scene = beam_scene(steps=50, frames=1)
+    X32 = make(scene, device=device).forward(np.array([1.0, 0.0]))
+    X64 = make(scene, device=device, dtype="float64").forward(np.array([1.0, 0.0]))
+    assert X32.dtype == torch.float32 and X64.dtype == torch.float64
+    assert X32.device.type == device
+    np.testing.assert_allclose(to_numpy(X32), to_numpy(X64), atol=1e-7)
+    if device != "cpu":
+        Xc = make(scene).forward(np.array([1.0, 0.0]))
+        np.testing.assert_allclose(to_numpy(X32), to_numpy(Xc), atol=1e-6)
+
+
+@pytest.mark.parametrize("bad, match", [
+    (np.zeros(3), "shape"), (np.zeros((1, 2)), "shape"), (np.zeros((2, 3)), "shape"),
+    (np.array([-0.1, 0.0]), ">= 0"), (np.array([np.inf, 0.0]), "finite"),
+])
+def test_rejects_bad_pull_ratios(bad, match):
+    with pytest.raises(cg.InputError, match=match):
+        make(beam_scene(steps=10, frames=1)).forward(bad)
+
+
+def test_rejects_bad_dx_and_vjp_before_forward():
+    sim = make(beam_scene(steps=10, frames=1))
+    with pytest.raises(cg.InputError, match="before forward"):
+        sim.vjp(np.zeros((1, 10, 3)))
+    X = sim.forward(np.zeros(2))
+    with pytest.raises(cg.InputError, match="shape"):
+        sim.vjp(np.zeros((X.shape[0], X.shape[1], 2)))
+
+
+def test_rejects_dt_past_stability_estimate():
+    scene = beam_scene(dt=1e-3, steps=10, frames=1)
+    with pytest.raises(cg.SceneError, match=f"{scene.stable_dt():.3g}"):
+        make(scene)
+
+
+@pytest.mark.parametrize("options, match", [
+    ({"dtype": "float16"}, "dtype"), ({"checkpoint_steps": -1}, "checkpoint_steps"),
+    ({"max_speed": 0}, "max_speed"), ({"nonsense": 1}, "unknown option"),
+])
+def test_rejects_bad_options(options, match):
+    with pytest.raises(cg.InputError, match=match):
+        make(beam_scene(steps=10, frames=1), **options)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
+def test_cuda_without_cuda_is_an_input_error():
+    with pytest.raises(cg.InputError, match="CUDA"):
+        make(beam_scene(steps=10, frames=1), device="cuda")
+
+
+def test_runaway_rollout_raises_simulation_error_naming_step_and_stable_dt():
+    scene = beam_scene(steps=100, frames=1)
+    sim = make(scene, max_speed=1e-3, checkpoint_steps=25)
+    with pytest.raises(cg.SimulationError, match=r"step 25 \(t = 0.00125 s\).*"
+                                                 f"{scene.stable_dt():.3g} s"):
+        sim.forward(np.array([5.0, 0.0]))
