@@ -70,6 +70,25 @@ def _cmd_scene_check(args) -> int:
     return 0
 
 
+def _cmd_simcheck(args) -> int:
+    from .compare import compare_simulators
+    from .scenefile import load_scene
+
+    names = args.simulators.split(",") if args.simulators else None
+    report = compare_simulators(load_scene(args.scene), names, device=args.device)
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    print(f"scene {report['scene']}: {', '.join(report['simulators'])} on {report['device']}, "
+          f"p = {report['p']}")
+    print(f"  max node distance {report['max_position_difference']:.3g} m over "
+          f"{len(report['frame_times'])} frame(s); max relative dl/dp difference "
+          f"{report['max_relative_gradient_difference']:.3g}")
+    for name, g in report["gradients"].items():
+        print(f"  dl/dp {name:<12} {g}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="cablegrad",
@@ -93,6 +112,15 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("scene", help="a scene file, or a shipped scene's name such as 'example'")
     c.add_argument("--json", action="store_true", help="print the summary as JSON")
     c.set_defaults(func=_cmd_scene_check)
+
+    p = sub.add_parser("simcheck", help="compare simulators on a scene (positions and dl/dp)",
+                       description="Run the same rollout and gradient on several simulators and "
+                                   "report how far their node positions and dl/dp differ.")
+    p.add_argument("scene", help="a scene file, or a shipped scene's name such as 'example'")
+    p.add_argument("--simulators", help="comma-separated names (default: all installed)")
+    p.add_argument("--device", default="cpu", help="cpu or cuda:N (default cpu)")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.set_defaults(func=_cmd_simcheck)
     return parser
 
 
