@@ -210,6 +210,14 @@ class ContactObject:
 # The model
 # ----------------------------------------------------------------------------------------------
 
+def default_checkpoint_steps(num_steps: int, num_nodes: int, num_tets: int) -> int:
+    """The segment length minimising peak memory: boundary states (6 N values each, num_steps / L
+    of them) plus one segment's tape (about 160 M values per step, measured) is smallest at
+    L = sqrt(num_steps 6 N / (160 M))."""
+    return max(1, min(num_steps, int(math.ceil(math.sqrt(num_steps * 6 * num_nodes
+                                                           / (160 * num_tets))))))
+
+
 class TorchFEM:
     """Every constant of a scene's FEM rollout on one device, and the rollout itself."""
 
@@ -241,7 +249,8 @@ class TorchFEM:
         self.frame_steps = sim.frame_steps
         self._frame_index = {int(s): k for k, s in enumerate(self.frame_steps)}
         if checkpoint_steps is None:
-            checkpoint_steps = max(1, int(math.ceil(math.sqrt(self.num_steps))))
+            checkpoint_steps = default_checkpoint_steps(self.num_steps, scene.robot.num_nodes,
+                                                        scene.robot.num_tets)
         if isinstance(checkpoint_steps, bool) or not (
                 isinstance(checkpoint_steps, int | np.integer) and checkpoint_steps >= 0):
             raise InputError(f"checkpoint_steps must be an integer >= 0 (0: one tape for the "

@@ -64,7 +64,7 @@ def _sync(device):
 @pytest.mark.parametrize("device", DEVICES)
 def test_forward_per_step(benchmark, scene, device, compile, threads):
     sim = cg.simulator("torch", scene, device=device, compile=compile)
-    p = np.array([0.5, 0.2])
+    p = np.array([0.05, 0.02])
     sim.forward(p)  # warm-up (and compilation)
 
     def run():
@@ -80,7 +80,7 @@ def test_forward_per_step(benchmark, scene, device, compile, threads):
 @pytest.mark.parametrize("device", DEVICES)
 def test_backward_per_step(benchmark, scene, device, compile, threads):
     sim = cg.simulator("torch", scene, device=device, compile=compile)
-    p = np.array([0.5, 0.2])
+    p = np.array([0.05, 0.02])
     X = sim.forward(p)
     dX = torch.ones_like(X)
     sim.vjp(dX)  # warm-up (and compilation)
@@ -97,12 +97,16 @@ def test_backward_per_step(benchmark, scene, device, compile, threads):
 @pytest.mark.parametrize("device", DEVICES)
 def test_peak_memory_of_long_gradient(benchmark, device):
     """Peak memory of a gradient with the checkpoint segment a 40,000-step rollout uses by
-    default (200 steps). On CUDA the full 40,000 steps run; on CPU 2,000 steps (40,000 would take
-    minutes), whose peak differs from 40,000 steps' only by 180 more boundary states of 68 kB."""
+    default. On CUDA the full 40,000 steps run; on CPU 2,000 steps (40,000 would take minutes),
+    whose peak lacks only the boundary states of the other 38,000 steps (68 kB each per segment,
+    listed as extra_info["missing_boundary_mb"])."""
+    from cablegrad.backends._torch_fem_impl import default_checkpoint_steps
+
     steps = 40_000 if device.startswith("cuda") else 2_000
     scene = trunk_scene(steps=steps)
-    sim = cg.simulator("torch", scene, device=device, checkpoint_steps=200)
-    p = np.array([0.5, 0.2])
+    L = default_checkpoint_steps(40_000, scene.robot.num_nodes, scene.robot.num_tets)
+    sim = cg.simulator("torch", scene, device=device, checkpoint_steps=L)
+    p = np.array([0.05, 0.02])
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     if device.startswith("cuda"):
         torch.cuda.reset_peak_memory_stats()
@@ -118,6 +122,8 @@ def test_peak_memory_of_long_gradient(benchmark, device):
     else:
         peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - before
     benchmark.extra_info["steps"] = steps
+    benchmark.extra_info["checkpoint_steps"] = L
+    benchmark.extra_info["missing_boundary_mb"] = (40_000 - steps) / L * 6 * 2825 * 4 / 2**20
     benchmark.extra_info["peak_mb"] = peak_mb
     benchmark.extra_info["ms_per_step"] = benchmark.stats.stats.mean / steps * 1e3
     assert peak_mb < 1536

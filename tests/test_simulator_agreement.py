@@ -10,10 +10,9 @@ from __future__ import annotations
 import json
 from importlib import resources
 
+import cablegrad as cg
 import numpy as np
 import pytest
-
-import cablegrad as cg
 from cablegrad.arrays import to_numpy
 from cablegrad.compare import compare_simulators
 from cablegrad.registry import framework_available, registered

@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
+import cablegrad as cg
 import numpy as np
 import pytest
-
-import cablegrad as cg
 from cablegrad.arrays import to_numpy
 from cablegrad.objects import ContactSettings, SceneObject, Shape, axis_rotation
 from cablegrad.testing import beam_scene
@@ -337,7 +336,7 @@ def test_checkpointed_gradient_equals_full_tape(contact):
     grads = []
     for steps in (7, 0):   # segments of 7 steps (a partial one at the end), one tape
         sim = make(scene, checkpoint_steps=steps)
-        X = sim.forward(p)
+        sim.forward(p)
         grads.append(to_numpy(sim.vjp(w)).astype(np.float64))
     np.testing.assert_allclose(grads[0], grads[1], rtol=1e-5, atol=1e-5 * np.abs(grads[1]).max())
 
