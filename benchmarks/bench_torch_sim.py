@@ -11,10 +11,9 @@ from __future__ import annotations
 
 import resource
 
+import cablegrad as cg
 import numpy as np
 import pytest
-
-import cablegrad as cg
 from cablegrad.cables import Cable
 from cablegrad.generators import box_tet_mesh
 from cablegrad.scene import FixedRegion, Material, Scene, SimulationSettings
