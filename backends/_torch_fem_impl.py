@@ -214,8 +214,8 @@ def default_checkpoint_steps(num_steps: int, num_nodes: int, num_tets: int) -> i
     """The segment length minimising peak memory: boundary states (6 N values each, num_steps / L
     of them) plus one segment's tape (about 160 M values per step, measured) is smallest at
     L = sqrt(num_steps 6 N / (160 M))."""
-    return max(1, min(num_steps, int(math.ceil(math.sqrt(num_steps * 6 * num_nodes
-                                                           / (160 * num_tets))))))
+    return max(1, min(num_steps, max(10, int(math.ceil(math.sqrt(num_steps * 6 * num_nodes
+                                                               / (160 * num_tets)))))))
 
 
 class TorchFEM:
