@@ -16,6 +16,7 @@ import math
 
 import numpy as np
 import warp as wp
+
 from cablegrad.backends import _warp_fem_kernels as K
 from cablegrad.errors import InputError, SceneError, SimulationError
 

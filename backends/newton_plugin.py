@@ -58,6 +58,7 @@ class NewtonSimulator(Simulator):
     """
 
     framework = "warp"
+    physics = "newton"  # Newton's volumetric damping differs from docs/physics.md
     extra = "newton"
     devices = ("cpu", "cuda")
 

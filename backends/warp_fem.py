@@ -9,6 +9,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+
 from cablegrad.errors import InputError, MissingFrameworkError
 from cablegrad.interfaces import Simulator
 

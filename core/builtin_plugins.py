@@ -12,9 +12,10 @@ from .hookspecs import hookimpl
 
 @hookimpl
 def cablegrad_simulators():
+    from cablegrad.backends.torch_fem import TorchSimulator
     from cablegrad.backends.warp_fem import WarpSimulator
 
-    return {"warp": WarpSimulator}
+    return {"warp": WarpSimulator, "torch": TorchSimulator}
 
 
 @hookimpl

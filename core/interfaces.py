@@ -75,6 +75,10 @@ class Simulator(abc.ABC):
     framework: ClassVar[str] = "numpy"
     extra: ClassVar[str | None] = None
     devices: ClassVar[tuple[str, ...]] = ("cpu",)
+    #: The physics contract the backend follows: "cablegrad" for docs/physics.md to rounding
+    #: (simulators with it must agree with each other), or the engine's own name where its
+    #: model differs (its docstring then states how).
+    physics: ClassVar[str] = "cablegrad"
 
     def __init__(self, scene: Scene, *, device: str = "cpu", **options: Any):
         self.scene = scene

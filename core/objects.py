@@ -37,7 +37,7 @@ class ContactSettings:
     stiffness: float = 1000.0
     damping: float = 0.5
     friction: float = 0.5
-    friction_velocity: float = 0.01
+    friction_velocity: float = 0.1
     margin: float = 0.0
 
 

@@ -135,5 +135,7 @@ def describe() -> dict[str, list[dict[str, Any]]]:
                 "extra": getattr(cls, "extra", None),
                 "class": f"{cls.__module__}.{cls.__qualname__}",
             })
+            if kind == "simulators":
+                rows[-1]["physics"] = getattr(cls, "physics", "cablegrad")
         out[kind] = rows
     return out

@@ -161,7 +161,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "stiffness": Key("positive", 1000.0, "normal penalty stiffness per node (N/m)"),
         "damping": Key("nonneg", 0.5, "normal damping per node (N s/m)"),
         "friction": Key("nonneg", 0.5, "Coulomb friction coefficient"),
-        "friction_velocity": Key("positive", 0.01, "slip speed (m/s) of full friction "
+        "friction_velocity": Key("positive", 0.1, "slip speed (m/s) of full friction "
                                  "(regularisation)"),
         "margin": Key("nonneg", 0.0, "distance (m) outside the surface where contact starts"),
     },

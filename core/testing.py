@@ -49,7 +49,8 @@ def beam_scene(*, cells=(2, 8, 2), size=(0.02, 0.08, 0.02), cables: int = 2, ste
         objects.append(SceneObject(
             "wall", Shape("box", center=np.array([sx / 2 + 0.25 * sx + 1e-4, -0.85 * sy, 0.0]),
                           extents=np.array([0.5 * sx, 0.3 * sy, 2 * sz])), "obstacle",
-            ContactSettings(enabled=True, stiffness=500.0, damping=0.2, friction=0.3),
+            ContactSettings(enabled=True, stiffness=500.0, damping=0.2, friction=0.3,
+                            friction_velocity=0.1),
             RigSettings(resolution=resolution)))
     from .scene import Material
 

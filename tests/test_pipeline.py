@@ -38,8 +38,10 @@ DOUBLE_RENS = [n for n, c in doubles.DOUBLE_RENDERERS.items()
 
 
 def real(kind):
+    # Pairs must agree to 1e-3, so only simulators of the reference physics take part.
     return [n for n, c in registered(kind).items() if not n.startswith("test-")
-            and framework_available(getattr(c, "framework", "numpy"))]
+            and framework_available(getattr(c, "framework", "numpy"))
+            and getattr(c, "physics", "cablegrad") == "cablegrad"]
 
 
 REAL_PAIRS = list(itertools.product(real("simulators"), real("renderers")))

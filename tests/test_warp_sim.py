@@ -4,9 +4,10 @@ on two cores (Warp's kernel compilation, once per dtype, is cached across runs).
 
 from __future__ import annotations
 
-import cablegrad as cg
 import numpy as np
 import pytest
+
+import cablegrad as cg
 from cablegrad.arrays import to_numpy
 from cablegrad.generators import box_tet_mesh
 from cablegrad.objects import ContactSettings, RigSettings, SceneObject, Shape, axis_rotation

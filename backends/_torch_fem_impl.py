@@ -1,0 +1,471 @@
+"""PyTorch code of the ``torch`` simulator (imported only when a TorchSimulator is constructed).
+
+Layout (docs/physics.md, every constant precomputed once):
+
+- the state is the displacement ``u = x - X0`` and the velocity ``v``, stored as ``(3, N)``
+  (one contiguous row per coordinate), so that the deformation gradient ``F = I + G`` is exact at
+  rest, keeps float32 precision for small displacements, and every element quantity is a
+  contiguous ``(M,)`` vector: the element computation is a chain of elementwise operations
+  (which ``torch.compile`` fuses into one loop when asked) between one gather
+  (``index_select``) and one scatter (``index_add``);
+- ``G = sum_a u_a B_a^T`` with ``B_a`` the shape-function gradients (rows of Dm^-1, and minus their
+  sum for node 0), so ``G = Ds Dm^-1 - I``; likewise ``dF`` from ``v``;
+- node accelerations are the element forces ``-V P B_a`` scattered to the nodes and divided by the
+  lumped masses (zero on fixed nodes), plus cables, contact and gravity on free nodes.
+
+Gradients are PyTorch autograd through these operations, over checkpointed segments.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from cablegrad.errors import InputError, SceneError, SimulationError
+
+_DTYPES = {"float32": torch.float32, "float64": torch.float64, torch.float32: torch.float32,
+           torch.float64: torch.float64}
+
+
+def element_accelerations(u, v, idx, B, BV, invm, mu: float, lam: float, alpha: float,
+                          kd: float):
+    """Elastic and damping accelerations ``(3, N)`` of every node.
+
+    **Arguments:**
+
+    - `u`, `v`: ``(3, N)`` displacements and velocities.
+    - `idx`: ``(4 M,)`` node of corner a of element m at ``a M + m``.
+    - `B`: ``(4, 3, M)`` shape-function gradients; `BV`: ``-V_e B`` (force weights).
+    - `invm`: ``(N,)`` inverse lumped masses, zero on fixed nodes.
+    - `mu`, `lam`, `alpha`, `kd`: material constants (docs/physics.md).
+    """
+    M = B.shape[2]
+    # One gather for u and v; unbind (not indexing) so that autograd's backward of each piece is
+    # one stack rather than a zero-filled copy of the whole tensor per component.
+    uve = torch.cat([u, v]).index_select(1, idx).view(6, 4, M)
+    e0, e1, e2, e3 = uve.unbind(1)
+    b0, b1, b2, b3 = B.unbind(0)
+    # G[k, l] = sum_a u_a[k] B_a[l] = (Ds Dm^-1 - I)[k, l] in rows 0-2; dF from v in rows 3-5.
+    GdF = e0[:, None] * b0 + e1[:, None] * b1 + e2[:, None] * b2 + e3[:, None] * b3
+    G, dF = GdF[:3], GdF[3:]
+    g00, g01, g02, g10, g11, g12, g20, g21, g22 = G.reshape(9, M).unbind(0)
+    f00, f01, f02 = g00 + 1.0, g01, g02
+    f10, f11, f12 = g10, g11 + 1.0, g12
+    f20, f21, f22 = g20, g21, g22 + 1.0
+    # cof(F) = dJ/dF: columns F_1 x F_2, F_2 x F_0, F_0 x F_1.
+    c00, c01, c02 = f11 * f22 - f12 * f21, f12 * f20 - f10 * f22, f10 * f21 - f11 * f20
+    c10, c11, c12 = f02 * f21 - f01 * f22, f00 * f22 - f02 * f20, f01 * f20 - f00 * f21
+    c20, c21, c22 = f01 * f12 - f02 * f11, f02 * f10 - f00 * f12, f00 * f11 - f01 * f10
+    J = f00 * c00 + f01 * c01 + f02 * c02
+    Ic = (f00 * f00 + f01 * f01 + f02 * f02 + f10 * f10 + f11 * f11 + f12 * f12
+          + f20 * f20 + f21 * f21 + f22 * f22)
+    a = mu * (1.0 - 1.0 / (Ic + 1.0))
+    b = lam * (J - alpha)
+    P = torch.stack([a * f00 + b * c00, a * f01 + b * c01, a * f02 + b * c02,
+                     a * f10 + b * c10, a * f11 + b * c11, a * f12 + b * c12,
+                     a * f20 + b * c20, a * f21 + b * c21, a * f22 + b * c22]).view(3, 3, M)
+    p0, p1, p2 = (P + kd * dF).unbind(1)
+    w0, w1, w2 = BV.unbind(1)
+    # Force on corner a: H = -V P Dm^-T gives f_a = -V P B_a.
+    fe = p0[:, None] * w0 + p1[:, None] * w1 + p2[:, None] * w2
+    f = torch.zeros((3, invm.shape[0]), dtype=u.dtype, device=u.device)
+    return f.index_add(1, idx, fe.reshape(3, 4 * M)) * invm
+
+
+# ----------------------------------------------------------------------------------------------
+# Signed distance functions (value and world-frame gradient) of contact objects
+# ----------------------------------------------------------------------------------------------
+
+def _safe_norm(q, dim=-1, keepdim=False):
+    return torch.sqrt((q * q).sum(dim, keepdim=keepdim).clamp_min(1e-30))
+
+
+def _sign(q):
+    return torch.where(q >= 0, torch.ones_like(q), -torch.ones_like(q))
+
+
+def _argmax_onehot(d):
+    return torch.nn.functional.one_hot(d.argmax(-1), d.shape[-1]).to(d.dtype)
+
+
+def _box_like(d, dirs):
+    """SDF ``min(max(d), 0) + |max(d, 0)|`` and its gradient, for per-axis distances `d` (P, k)
+    whose gradients with respect to the point are the unit vectors `dirs` (P, k, 3)."""
+    outside = d.clamp_min(0.0)
+    n_out = _safe_norm(outside)
+    is_out = (d > 0).any(-1)
+    phi = d.max(-1).values.clamp_max(0.0) + torch.where(is_out, n_out, torch.zeros_like(n_out))
+    w = torch.where(is_out[:, None], outside / n_out[:, None], _argmax_onehot(d))
+    return phi, (w[:, :, None] * dirs).sum(1)
+
+
+class ContactObject:
+    """One static object with contact enabled: its SDF in torch and its contact settings."""
+
+    def __init__(self, obj, dtype, device):
+        self.name = obj.name
+        shape = obj.shape
+        self.kind = shape.kind
+        c = obj.contact
+        self.stiffness, self.damping = float(c.stiffness), float(c.damping)
+        self.friction, self.friction_velocity = float(c.friction), float(c.friction_velocity)
+        self.margin = float(c.margin)
+        t = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64), dtype=dtype,  # noqa: E731
+                                      device=device)
+        self.center, self.R = t(shape.center), t(shape.rotation)
+        self.radius, self.length = float(shape.radius), float(shape.length)
+        self.half = t(np.asarray(shape.extents, dtype=np.float64) / 2)
+        self.radii = t(shape.radii)
+        if self.kind == "mesh":
+            bounds = obj.mesh().bounds
+            spacing = min(0.002, float((bounds[1] - bounds[0]).min()) / 40)
+            key = ("sdf_grid", spacing)
+            if key not in obj._cache:  # trimesh's exact SDF on the grid is slow: build it once
+                obj._cache[key] = obj.sdf_grid(spacing, padding=0.01)
+            origin, spacing, values = obj._cache[key]
+            self.origin, self.spacing = t(origin), float(spacing)
+            self.grid = t(values)
+            self.grid_shape = values.shape
+
+    def sdf(self, x):
+        """``(phi (P,), grad (P, 3))`` at world points `x` (P, 3)."""
+        if self.kind == "mesh":
+            return self._grid_sdf(x)
+        q = (x - self.center) @ self.R
+        if self.kind == "sphere":
+            nq = _safe_norm(q)
+            phi, g = nq - self.radius, q / nq[:, None]
+        elif self.kind == "box":
+            eye = torch.eye(3, dtype=x.dtype, device=x.device)
+            phi, g = _box_like(q.abs() - self.half, eye[None] * _sign(q)[:, :, None])
+        elif self.kind == "cylinder":
+            rxy = _safe_norm(q[:, :2])
+            d = torch.stack([rxy - self.radius, q[:, 2].abs() - self.length / 2], 1)
+            zero = torch.zeros_like(rxy)
+            radial = torch.stack([q[:, 0] / rxy, q[:, 1] / rxy, zero], 1)
+            axial = torch.stack([zero, zero, _sign(q[:, 2])], 1)
+            phi, g = _box_like(d, torch.stack([radial, axial], 1))
+        elif self.kind == "capsule":
+            z = q[:, 2].clamp(-self.length / 2, self.length / 2)
+            w = q - torch.stack([torch.zeros_like(z), torch.zeros_like(z), z], 1)
+            nw = _safe_norm(w)
+            phi, g = nw - self.radius, w / nw[:, None]
+        elif self.kind == "ellipsoid":
+            r, r2 = self.radii, self.radii ** 2
+            k0 = _safe_norm(q / r)
+            k1 = _safe_norm(q / r2)
+            dk0 = q / r2 / k0[:, None]
+            dk1 = q / (r2 * r2) / k1[:, None]
+            phi = k0 * (k0 - 1) / k1
+            g = ((2 * k0 - 1)[:, None] * dk0 * k1[:, None] - (k0 * (k0 - 1))[:, None] * dk1) \
+                / (k1 * k1)[:, None]
+        else:  # pragma: no cover - Shape validates kinds
+            raise SceneError(f"object {self.name!r}: no SDF for shape {self.kind!r}")
+        return phi, g @ self.R.T
+
+    def _grid_sdf(self, x):
+        """Trilinear interpolation of the sampled SDF; its exact derivative as the gradient.
+        Points outside the grid get phi = +inf (no contact)."""
+        n = torch.as_tensor(self.grid_shape, device=x.device)
+        s = (x - self.origin) / self.spacing
+        inside = ((s >= 0) & (s <= (n - 1).to(x.dtype))).all(1)
+        i0 = torch.minimum(s.detach().floor().long().clamp_min(0), n - 2)
+        f = s - i0.to(x.dtype)
+        flat = self.grid.reshape(-1)
+        ny, nz = self.grid_shape[1], self.grid_shape[2]
+        corner = []
+        for a in (0, 1):
+            for b in (0, 1):
+                for c in (0, 1):
+                    idx = ((i0[:, 0] + a) * ny + (i0[:, 1] + b)) * nz + (i0[:, 2] + c)
+                    corner.append(flat[idx])
+        vals = torch.stack(corner, 1).reshape(-1, 2, 2, 2)
+        w = torch.stack([1 - f, f], 2)                      # (P, 3, 2) weights per axis
+        dw = torch.tensor([-1.0, 1.0], dtype=x.dtype, device=x.device) / self.spacing
+        wx, wy, wz = w[:, 0], w[:, 1], w[:, 2]
+        phi = torch.einsum("pabc,pa,pb,pc->p", vals, wx, wy, wz)
+        gx = torch.einsum("pabc,a,pb,pc->p", vals, dw, wy, wz)
+        gy = torch.einsum("pabc,pa,b,pc->p", vals, wx, dw, wz)
+        gz = torch.einsum("pabc,pa,pb,c->p", vals, wx, wy, dw)
+        phi = torch.where(inside, phi, torch.full_like(phi, math.inf))
+        return phi, torch.stack([gx, gy, gz], 1)
+
+    def force(self, x, v):
+        """Penalty contact force ``(P, 3)`` on points `x` with velocities `v`."""
+        sdf, g = self.sdf(x)
+        phi = sdf - self.margin
+        n = g / _safe_norm(g)[:, None]
+        vn = (v * n).sum(1)
+        vt = v - vn[:, None] * n
+        pen = (-phi).clamp_min(0.0)     # 0 outside (also for phi = +inf)
+        fn = self.stiffness * pen - self.damping * vn.clamp_max(0.0)
+        ft = -self.friction * fn[:, None] * vt / _safe_norm(vt).clamp_min(
+            self.friction_velocity)[:, None]
+        f = fn[:, None] * n + ft
+        return torch.where((phi < 0)[:, None], f, torch.zeros_like(f))
+
+
+# ----------------------------------------------------------------------------------------------
+# The model
+# ----------------------------------------------------------------------------------------------
+
+def default_checkpoint_steps(num_steps: int, num_nodes: int, num_tets: int) -> int:
+    """The segment length minimising peak memory: boundary states (6 N values each, num_steps / L
+    of them) plus one segment's tape (about 160 M values per step, measured) is smallest at
+    L = sqrt(num_steps 6 N / (160 M))."""
+    return max(1, min(num_steps, max(10, int(math.ceil(math.sqrt(num_steps * 6 * num_nodes
+                                                               / (160 * num_tets)))))))
+
+
+class TorchFEM:
+    """Every constant of a scene's FEM rollout on one device, and the rollout itself."""
+
+    def __init__(self, scene, device: str = "cpu", dtype="float32", checkpoint_steps=None,
+                 max_speed: float = 50.0, compile: bool = False):
+        if dtype not in _DTYPES:
+            raise InputError(f"dtype {dtype!r} is not supported; pass 'float32' (default) or "
+                             f"'float64'")
+        self.dtype = _DTYPES[dtype]
+        if device.startswith("cuda") and not torch.cuda.is_available():
+            raise InputError(f"device {device!r} was asked for, but this PyTorch build sees no "
+                             f"CUDA device; pass device='cpu' or install a CUDA build of PyTorch")
+        self.device = torch.device(device)
+        if isinstance(max_speed, bool) or not (isinstance(max_speed, int | float)
+                                               and max_speed > 0):
+            raise InputError(f"max_speed must be a positive speed in m/s, got {max_speed!r}")
+        self.max_speed = float(max_speed)
+        self.scene = scene
+        sim = scene.simulation
+        self.dt = float(sim.dt)
+        self.num_steps = sim.num_steps
+        self.stable_dt = scene.stable_dt()
+        if self.dt > self.stable_dt:
+            raise SceneError(
+                f"simulation dt = {self.dt:g} s is larger than the largest stable time step "
+                f"estimated from the smallest element and the material's wave speed, "
+                f"{self.stable_dt:.3g} s; set [simulation] dt <= {self.stable_dt:.3g} "
+                f"(or coarsen the mesh / soften the material)")
+        self.frame_steps = sim.frame_steps
+        self._frame_index = {int(s): k for k, s in enumerate(self.frame_steps)}
+        if checkpoint_steps is None:
+            checkpoint_steps = default_checkpoint_steps(self.num_steps, scene.robot.num_nodes,
+                                                        scene.robot.num_tets)
+        if isinstance(checkpoint_steps, bool) or not (
+                isinstance(checkpoint_steps, int | np.integer) and checkpoint_steps >= 0):
+            raise InputError(f"checkpoint_steps must be an integer >= 0 (0: one tape for the "
+                             f"whole rollout), got {checkpoint_steps!r}")
+        self.checkpoint_steps = int(checkpoint_steps)
+        L = self.checkpoint_steps if self.checkpoint_steps > 0 else self.num_steps
+        self.segments = [(n0, min(n0 + L, self.num_steps)) for n0 in range(0, self.num_steps, L)]
+        self._build(scene)
+        self._element_fn = element_accelerations
+        if compile:
+            self._element_fn = torch.compile(element_accelerations, dynamic=False)
+
+    # --- constants ------------------------------------------------------------------------
+    def _build(self, scene):
+        dtype, device = self.dtype, self.device
+
+        def t(a, dt=dtype):
+            return torch.as_tensor(np.ascontiguousarray(a), dtype=dt, device=device)
+
+        mesh, mat = scene.robot, scene.material
+        X0, tets = mesh.nodes, mesh.tets
+        self.N, self.M = mesh.num_nodes, mesh.num_tets
+        Dm = np.transpose(X0[tets[:, 1:]] - X0[tets[:, :1]], (0, 2, 1))    # columns X_i - X_0
+        Dminv = np.linalg.inv(Dm)
+        B = np.concatenate([-Dminv.sum(1, keepdims=True), Dminv], 1)       # (M, 4, 3) [m, a, l]
+        V = mesh.rest_volumes
+        free = ~scene.fixed_mask
+        invm = np.where(free, 1.0 / scene.node_masses(), 0.0)
+        self.B = t(np.transpose(B, (1, 2, 0)))                               # (4, 3, M)
+        self.BV = t(np.transpose(-V[:, None, None] * B, (1, 2, 0)))
+        self.idx = t(tets.T.reshape(-1), torch.int64)                        # a M + m
+        self.invm = t(invm)
+        self.free_mask = t(free, torch.bool)
+        mu, lam = float(mat.mu), float(mat.lam)
+        self.material_constants = (mu, lam, 1.0 + mu / lam - mu / (4.0 * lam),
+                                   float(mat.damping))
+        self.X0 = t(X0)                                                      # (N, 3)
+        self.X0T = t(X0.T)                                                   # (3, N)
+        g = np.asarray(scene.simulation.gravity, dtype=np.float64)
+        self.gravity = t(g[:, None] * free[None, :])                        # (3, N)
+
+        cm = scene.cable_model
+        self.num_cables = scene.num_cables
+        self.num_intervals = len(cm.interval_a)
+        if self.num_intervals:
+            self.via_nodes = t(cm.via_nodes.reshape(-1), torch.int64)      # (4 H,)
+            self.via_weights = t(cm.via_weights.reshape(1, -1, 4))         # (1, H, 4)
+            self.via_damping = t(cm.damping[cm.via_cable])                 # (H,)
+            self.ia = t(cm.interval_a, torch.int64)
+            self.ib = t(cm.interval_b, torch.int64)
+            h0 = np.einsum("hj,hjk->hk", cm.via_weights, X0[cm.via_nodes])
+            self.rest_spans = t((h0[cm.interval_b] - h0[cm.interval_a]).T)  # (3, I)
+            self.interval_cable = t(cm.interval_cable, torch.int64)
+            self.interval_k = t(cm.stiffness[cm.interval_cable])
+            self.map_nodes = t(cm.map_nodes, torch.int64)
+            self.map_vias = t(cm.map_vias, torch.int64)
+            self.map_weights = t(cm.map_weights)
+        self.contacts = [ContactObject(o, dtype, device) for o in scene.objects
+                         if o.contact.enabled]
+
+    # --- pull ratios in time ----------------------------------------------------------------
+    def time_weights(self, K: int, n0: int, n1: int):
+        """``(n1 - n0, K)`` weights of the K keyframes at steps n0..n1-1 (time t_n = n dt)."""
+        if K == 1:
+            return torch.ones((n1 - n0, 1), dtype=self.dtype, device=self.device)
+        n = np.arange(n0, n1, dtype=np.float64)
+        duration = self.scene.simulation.duration
+        pos = np.clip(n * self.dt / duration, 0.0, 1.0) * (K - 1)
+        k = np.minimum(np.floor(pos).astype(np.int64), K - 2)
+        frac = pos - k
+        w = np.zeros((n1 - n0, K))
+        w[np.arange(n1 - n0), k] = 1.0 - frac
+        w[np.arange(n1 - n0), k + 1] += frac
+        return torch.as_tensor(w, dtype=self.dtype, device=self.device)
+
+    def spring_coefficients(self, p, n0: int, n1: int):
+        """``(n1 - n0, I)`` spring stiffness p_c(t_n) k_c of every cable interval at each step."""
+        p2 = p.reshape(-1, self.num_cables)
+        pt = self.time_weights(p2.shape[0], n0, n1) @ p2
+        return pt[:, self.interval_cable] * self.interval_k
+
+    # --- forces -----------------------------------------------------------------------------
+    def cable_accelerations(self, u, v, kp):
+        """Cable accelerations ``(3, N)``: via-point damping and interval springs of stiffness
+        `kp` ``(I,)``, mapped to the nodes by the cable model's force map, over the masses."""
+        H4 = self.via_nodes
+        hu = (u.index_select(1, H4).view(3, -1, 4) * self.via_weights).sum(2)    # (3, H)
+        hv = (v.index_select(1, H4).view(3, -1, 4) * self.via_weights).sum(2)
+        spring = kp * (self.rest_spans + hu[:, self.ib] - hu[:, self.ia])       # (3, I)
+        f = (-self.via_damping * hv).index_add(1, self.ia, spring).index_add(1, self.ib, -spring)
+        F = torch.zeros_like(u).index_add(1, self.map_nodes,
+                                          self.map_weights * f[:, self.map_vias])
+        return F * self.invm
+
+    def contact_accelerations(self, u, v):
+        """Contact accelerations ``(3, N)`` from every object with contact enabled."""
+        x, vt = (self.X0T + u).T, v.T
+        fc = self.contacts[0].force(x, vt)
+        for obj in self.contacts[1:]:
+            fc = fc + obj.force(x, vt)
+        return fc.T * self.invm
+
+    def accelerations(self, u, v, kp):
+        """Node accelerations ``(3, N)`` at displacement `u`, velocity `v` (both ``(3, N)``) and
+        spring coefficients `kp` ``(I,)``: total force over mass, plus gravity on free nodes."""
+        a = self._element_fn(u, v, self.idx, self.B, self.BV, self.invm,
+                             *self.material_constants) + self.gravity
+        if self.num_intervals:
+            a = a + self.cable_accelerations(u, v, kp)
+        if self.contacts:
+            a = a + self.contact_accelerations(u, v)
+        return a
+
+    def step(self, u, v, kp):
+        """One semi-implicit Euler step."""
+        v = v + self.dt * self.accelerations(u, v, kp)
+        return u + self.dt * v, v
+
+    def run_segment(self, u, v, p, n0: int, n1: int):
+        """Steps n0..n1-1 from state (u, v). **Returns:** ``(u, v, frames)`` with the
+        displacements at every frame step in (n0, n1], in order."""
+        kp = self.spring_coefficients(p, n0, n1) if self.num_intervals else None
+        frames = []
+        for i, n in enumerate(range(n0, n1)):
+            u, v = self.step(u, v, kp[i] if kp is not None else None)
+            if n + 1 in self._frame_index:
+                frames.append(u)
+        return u, v, frames
+
+    def check_state(self, u, v, n: int):
+        """The stability guard at step `n`."""
+        speed = torch.sqrt((v * v).sum(1).max())
+        finite = bool(torch.isfinite(u).all() & torch.isfinite(v).all())
+        speed = float(speed)
+        if finite and speed <= self.max_speed:
+            return
+        what = ("positions or velocities became NaN or inf" if not finite else
+                f"a node moves at {speed:.3g} m/s, above max_speed = {self.max_speed:g} m/s")
+        raise SimulationError(
+            f"the rollout became unstable by step {n} (t = {n * self.dt:.6g} s): {what}. The "
+            f"largest stable time step estimated from the smallest element and the material's "
+            f"wave speed is {self.stable_dt:.3g} s (dt = {self.dt:g} s); reduce dt, lower the "
+            f"pull ratios or the cable/contact stiffness, or raise max_speed if such speeds are "
+            f"expected")
+
+    def zeros_state(self):
+        z = torch.zeros((3, self.N), dtype=self.dtype, device=self.device)
+        return z, z.clone()
+
+    # --- rollouts ---------------------------------------------------------------------------
+    def rollout(self, p):
+        """Node positions ``(T, N, 3)`` at the frame steps, differentiable in `p`."""
+        p = p.to(dtype=self.dtype, device=self.device)
+        if self.checkpoint_steps == 0:
+            return self._rollout_full_tape(p)
+        return _CheckpointedRollout.apply(p, self)
+
+    def _rollout_full_tape(self, p):
+        u, v = self.zeros_state()
+        frames = []
+        L = max(1, int(math.ceil(math.sqrt(self.num_steps))))
+        for n0 in range(0, self.num_steps, L):
+            n1 = min(n0 + L, self.num_steps)
+            u, v, fr = self.run_segment(u, v, p, n0, n1)
+            frames += fr
+            self.check_state(u.detach(), v.detach(), n1)
+        return self.X0 + torch.stack(frames).transpose(1, 2)
+
+
+class _CheckpointedRollout(torch.autograd.Function):
+    """Forward without a tape, keeping the states at segment boundaries; backward recomputes one
+    segment at a time under a fresh tape and chains the adjoint state backwards."""
+
+    @staticmethod
+    def forward(ctx, p, model: TorchFEM):
+        u, v = model.zeros_state()
+        boundaries, frames = [], []
+        with torch.no_grad():
+            for n0, n1 in model.segments:
+                boundaries.append((u, v))
+                u, v, fr = model.run_segment(u, v, p, n0, n1)
+                frames += fr
+                model.check_state(u, v, n1)
+        ctx.model, ctx.boundaries = model, boundaries
+        ctx.save_for_backward(p)
+        return model.X0 + torch.stack(frames).transpose(1, 2)
+
+    @staticmethod
+    def backward(ctx, dX):
+        (p,) = ctx.saved_tensors
+        model = ctx.model
+        gu = gv = None
+        dp = torch.zeros_like(p)
+        frame_of = model._frame_index
+        for s in range(len(model.segments) - 1, -1, -1):
+            n0, n1 = model.segments[s]
+            u0, v0 = ctx.boundaries[s]
+            with torch.enable_grad():
+                u0 = u0.detach().requires_grad_(s > 0)
+                v0 = v0.detach().requires_grad_(s > 0)
+                pl = p.detach().requires_grad_(True)
+                u1, v1, fr = model.run_segment(u0, v0, pl, n0, n1)
+                steps = [n for n in range(n0 + 1, n1 + 1) if n in frame_of]
+                outs = [(u1, gu), (v1, gv)] + [(f, dX[frame_of[n]].T)
+                                               for f, n in zip(fr, steps, strict=True)]
+                outs = [(o, g) for o, g in outs if g is not None and o.requires_grad]
+                inputs = [pl] + ([u0, v0] if s > 0 else [])
+                if outs:
+                    grads = torch.autograd.grad([o for o, _ in outs], inputs,
+                                                [g for _, g in outs], allow_unused=True)
+                else:
+                    grads = [None] * len(inputs)
+            if grads[0] is not None:
+                dp = dp + grads[0]
+            if s > 0:
+                gu, gv = grads[1], grads[2]
+        return dp, None
