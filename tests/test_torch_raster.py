@@ -480,7 +480,9 @@ def test_torch_cuda_matches_cpu():
     np.testing.assert_array_equal(m1, m2)
     np.testing.assert_allclose(d1, d2, rtol=1e-6)
     w = np.ones(d1.shape, np.float32)
-    np.testing.assert_allclose(to_numpy(r1.vjp(w)), to_numpy(r2.vjp(w)), rtol=1e-4, atol=1e-6)
+    g1, g2 = to_numpy(r1.vjp(w)), to_numpy(r2.vjp(w))
+    # Components that cancel to ~0 differ by float32 summation order: compare against the scale.
+    np.testing.assert_allclose(g1, g2, rtol=1e-4, atol=1e-5 * np.abs(g1).max())
 
 
 # --------------------------------------------------------------------------------------------
