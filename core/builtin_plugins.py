@@ -17,7 +17,9 @@ def cablegrad_simulators():
 
 @hookimpl
 def cablegrad_renderers():
-    return {}
+    from cablegrad.renderers.jax_raster import JaxRasterizer
+
+    return {"jax": JaxRasterizer}
 
 
 @hookimpl
