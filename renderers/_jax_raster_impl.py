@@ -3,17 +3,18 @@
 Two stages, as in DESIGN.md "Rendering":
 
 1. **Visibility, no gradient.** Every (mesh, view, triangle) gets the pixel bounding box of its part
-   in front of the near plane (the triangle clipped at ``z = near`` and projected) and joins the
-   *size class* of the smallest square window that holds that box. Each class is a fixed-size
-   bucket (capacity from a short host-side count, rounded up so that nearby counts share one
-   compiled program); its triangles are tested against the pixels of their windows only, in
-   chunks of at most ``fragment_budget`` (triangle, pixel) pairs under a ``lax.scan``, so memory
-   stays bounded at any resolution. A pixel is inside a triangle when the camera ray through its
-   centre crosses it (Plucker edge tests against the view-space vertices), which handles triangles
-   that cross the near plane or the camera plane without clipping them, and there is no culling.
-   A scatter-min over depth finds the nearest surface; a second scatter-min takes, among the
-   triangles within a relative ``1e-6`` of that depth, the smallest face index, so the result does
-   not depend on the order of the scatters.
+   in front of the near plane (the triangle clipped at ``z = near`` and projected); the box is cut
+   into square tiles of ``tile x tile`` pixels. The (triangle, tile) pairs form one bucket whose
+   fixed capacity comes from a short host-side count, rounded up (and reused while it suffices) so
+   that nearby counts share one compiled program. A ``lax.scan`` over chunks of at most
+   ``fragment_budget`` (triangle, pixel) pairs tests each triangle against its tiles' pixels only,
+   so memory stays bounded at any resolution and the work follows the triangles' screen area. A
+   pixel is inside a triangle when the camera ray through its centre crosses it (Plucker edge
+   tests against the view-space vertices), which handles triangles that cross the near plane or
+   the camera plane without clipping them; there is no culling. One scatter-min over 64-bit keys
+   ``(float32 depth bits, face index)`` finds the nearest surface, ties going to the smallest face
+   index, independent of the order of the scatters (the keys need JAX's 64-bit mode, switched on
+   only around this step with ``jax.enable_x64``; every array stays float32/int32 otherwise).
 2. **Depth, differentiable.** For the winning face ``f`` of each pixel the depth is recomputed from
    its view-space vertices as ``z = (n . p0) / (n . r)`` with ``n = (p1 - p0) x (p2 - p0)`` and the
    pixel ray ``r`` (forward component 1), which is the perspective-correct view-space z. The VJP is
@@ -32,19 +33,18 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 import numpy as np
-
 from cablegrad.arrays import framework_of, to_framework, to_numpy
 from cablegrad.errors import InputError
 
 # Relative width of the band accepted around a triangle's edges (barycentric units of the edge
 # functions' magnitude): far above float32 rounding of the edge functions, far below a pixel.
 EDGE_TOLERANCE = 1e-6
-# Depths within this relative distance of the nearest one tie; the smallest face index wins.
-DEPTH_TIE = 1e-6
 # Bounding boxes are widened by this many pixels so that rounding in the projection never drops a
 # pixel centre the edge tests accept.
 BBOX_PAD = 1e-2
-NO_FACE = np.iinfo(np.int32).max
+EMPTY_KEY = np.iinfo(np.int64).max
+# Bounding boxes are cut into square tiles of this many pixels a side by default.
+TILE = 4
 
 
 def _series_next(s: int) -> int:
@@ -52,16 +52,6 @@ def _series_next(s: int) -> int:
     if s < 2:
         return s + 1
     return s * 3 // 2 if (s & (s - 1)) == 0 else s * 4 // 3
-
-
-def window_sizes(resolution: int) -> tuple[int, ...]:
-    """Side lengths of the square windows of the size classes, 1, 2, 3, 4, 6, 8, ... up to the
-    first one at least `resolution` (a triangle's window holds at most 2.25 times the square of
-    its bounding box's longer side)."""
-    sizes = [1]
-    while sizes[-1] < resolution:
-        sizes.append(_series_next(sizes[-1]))
-    return tuple(sizes)
 
 
 def bucket_capacity(count: int) -> int:
@@ -74,10 +64,15 @@ def bucket_capacity(count: int) -> int:
     return cap
 
 
-def _cross(a, b):
-    return jnp.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
-                      a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
-                      a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
+def _cumsum(x, platform: str):
+    """Inclusive cumulative sum of a 1-d int32 array.
+
+    XLA's CPU backend compiles and runs a sequential loop much faster than its parallel-prefix
+    lowering of ``cumsum``; GPUs want the parallel one.
+    """
+    if platform == "cpu":
+        return jax.lax.scan(lambda c, a: (c + a, c + a), jnp.zeros((), x.dtype), x)[1]
+    return jnp.cumsum(x, dtype=x.dtype)
 
 
 def _dot(a, b):
@@ -101,10 +96,9 @@ def triangle_planes(vertices, faces, rotations, centers):
 
     **Returns:** ``(B, V, F, 4)``: ``n_x, n_y, n_z, n . p0``.
     """
-    p = view_vertices(vertices, rotations, centers)
-    p0, p1, p2 = (p[:, :, faces[:, k]] for k in range(3))
-    n = _cross(p1 - p0, p2 - p0)
-    return jnp.concatenate([n, _dot(n, p0)[..., None]], axis=-1)
+    tri = view_vertices(vertices, rotations, centers)[:, :, faces]  # (B, V, F, 3, 3)
+    n = jnp.cross(tri[..., 1, :] - tri[..., 0, :], tri[..., 2, :] - tri[..., 0, :])
+    return jnp.concatenate([n, _dot(n, tri[..., 0, :])[..., None]], axis=-1)
 
 
 def ray_tables(resolution: int, tan_half_fov: float, dtype) -> tuple[np.ndarray, np.ndarray]:
@@ -144,75 +138,79 @@ def depth_from_faces(vertices, faces, rotations, centers, face_index, rx, ry):
     return _depth_from_planes(planes, face_index, rx, ry)
 
 
-@partial(jax.jit, static_argnames=("resolution", "sizes"))
-def _prepare(vertices, faces, rotations, centers, tan_half, near, far, *, resolution, sizes):
-    """Per-triangle data of stage one, each triangle's size class and the count per class."""
-    n_px = resolution
-    p = view_vertices(vertices, rotations, centers)
-    pk = [p[:, :, faces[:, k]] for k in range(3)]  # 3 x (B, V, F, 3)
-    # Plucker coefficients of each edge with its vertices in canonical order (see module doc).
-    edges = []
-    for k in range(3):
-        a, b = faces[:, k], faces[:, (k + 1) % 3]
-        forward = (a < b)[None, None, :, None]
-        lo = jnp.where(forward, pk[k], pk[(k + 1) % 3])
-        hi = jnp.where(forward, pk[(k + 1) % 3], pk[k])
-        edges.append(jnp.where(forward, 1.0, -1.0).astype(p.dtype) * _cross(lo, hi))
-    n = _cross(pk[1] - pk[0], pk[2] - pk[0])
-    num = _dot(n, pk[0])
-    data = jnp.concatenate(edges + [n, num[..., None]], axis=-1)  # (B, V, F, 13)
+@partial(jax.jit, static_argnames=("resolution", "tile", "platform"))
+def _prepare(vertices, faces, rotations, centers, tan_half, near, far, *, resolution, tile,
+             platform):
+    """Per-triangle data of stage one and the tiles of each triangle's bounding box.
 
-    # Bounding box of the part of the triangle with z >= near: its vertices in front of the near
+    **Returns:** ``data (T, 13)`` (the three edges' Plucker coefficients, the normal and
+    ``n . p0`` of each of the ``T = B V F`` triangles), ``bbox (T, 4)`` (first row, first column,
+    last row, last column; empty boxes have last < first), ``first_pair (T,)`` (exclusive cumsum of
+    the tile counts), the total number of pairs and whether all vertices are finite.
+    """
+    n_px = resolution
+    tri = view_vertices(vertices, rotations, centers)[:, :, faces]  # (B, V, F, 3 corners, 3)
+    nxt = jnp.roll(tri, -1, axis=-2)  # the next corner: edge k runs from corner k to k + 1
+    # Plucker coefficients of each edge with its vertices in canonical order (see module doc).
+    forward = (faces < jnp.roll(faces, -1, axis=1))[None, None, :, :, None]
+    sign = jnp.where(forward, 1.0, -1.0).astype(tri.dtype)
+    edges = sign * jnp.cross(jnp.where(forward, tri, nxt), jnp.where(forward, nxt, tri))
+    n = jnp.cross(tri[..., 1, :] - tri[..., 0, :], tri[..., 2, :] - tri[..., 0, :])
+    num = _dot(n, tri[..., 0, :])
+    data = jnp.concatenate([edges.reshape(edges.shape[:-2] + (9,)), n, num[..., None]], axis=-1)
+
+    # Bounding box of the part of the triangle with z >= near: its corners in front of the near
     # plane and the points where its edges cross it, projected.
-    cand, ok = [], []
-    for k in range(3):
-        a, b = pk[k], pk[(k + 1) % 3]
-        cand.append(a)
-        ok.append(a[..., 2] >= near)
-        za, zb = a[..., 2], b[..., 2]
-        crosses = (za - near) * (zb - near) < 0
-        t = jnp.where(crosses, (near - za) / jnp.where(crosses, zb - za, 1.0), 0.0)
-        cand.append(a + t[..., None] * (b - a))
-        ok.append(crosses)
-    cand = jnp.stack(cand, axis=-2)  # (B, V, F, 6, 3)
-    ok = jnp.stack(ok, axis=-1)
+    za, zb = tri[..., 2], nxt[..., 2]
+    crosses = (za - near) * (zb - near) < 0
+    t = jnp.where(crosses, (near - za) / jnp.where(crosses, zb - za, 1.0), 0.0)
+    cand = jnp.concatenate([tri, tri + t[..., None] * (nxt - tri)], axis=-2)  # (B, V, F, 6, 3)
+    ok = jnp.concatenate([za >= near, crosses], axis=-1)
     z = jnp.where(ok, cand[..., 2], 1.0)
     # Clamp before converting to pixels: points just in front of the plane project far away.
     col = jnp.clip((cand[..., 0] / z / tan_half + 1) * (n_px / 2) - 0.5, -2.0, n_px + 1.0)
     row = jnp.clip((1 - cand[..., 1] / z / tan_half) * (n_px / 2) - 0.5, -2.0, n_px + 1.0)
-    big = jnp.asarray(np.inf, p.dtype)
+    big = jnp.asarray(np.inf, tri.dtype)
     j_lo = jnp.ceil(jnp.min(jnp.where(ok, col, big), -1) - BBOX_PAD)
     j_hi = jnp.floor(jnp.max(jnp.where(ok, col, -big), -1) + BBOX_PAD)
     i_lo = jnp.ceil(jnp.min(jnp.where(ok, row, big), -1) - BBOX_PAD)
     i_hi = jnp.floor(jnp.max(jnp.where(ok, row, -big), -1) + BBOX_PAD)
-    any_front = ok.any(-1)
-    all_far = (pk[0][..., 2] > far) & (pk[1][..., 2] > far) & (pk[2][..., 2] > far)
-    j_lo = jnp.clip(jnp.where(any_front, j_lo, 0), 0, n_px - 1).astype(jnp.int32)
-    i_lo = jnp.clip(jnp.where(any_front, i_lo, 0), 0, n_px - 1).astype(jnp.int32)
-    j_hi = jnp.clip(jnp.where(any_front, j_hi, -1), -1, n_px - 1).astype(jnp.int32)
-    i_hi = jnp.clip(jnp.where(any_front, i_hi, -1), -1, n_px - 1).astype(jnp.int32)
-    visible = any_front & ~all_far & (j_hi >= j_lo) & (i_hi >= i_lo)
-    side = jnp.maximum(j_hi - j_lo, i_hi - i_lo) + 1
-    size_class = jnp.zeros(side.shape, jnp.int32)
-    for s in sizes[:-1]:
-        size_class = size_class + (side > s).astype(jnp.int32)
-    size_class = jnp.where(visible, size_class, -1)
-    bbox = jnp.stack([i_lo, j_lo, i_hi, j_hi], axis=-1)  # (B, V, F, 4)
-    counts = jnp.stack([jnp.sum(size_class == k, dtype=jnp.int32) for k in range(len(sizes))])
+    all_far = jnp.all(za > far, axis=-1)
+    # Decide visibility before clipping the box to the image: a box left of the image must not
+    # collapse onto its first column.
+    visible = (ok.any(-1) & ~all_far & (j_lo <= j_hi) & (i_lo <= i_hi) & (j_lo <= n_px - 1)
+               & (i_lo <= n_px - 1) & (j_hi >= 0) & (i_hi >= 0))
+    j_lo = jnp.where(visible, jnp.clip(j_lo, 0, n_px - 1), 0).astype(jnp.int32)
+    i_lo = jnp.where(visible, jnp.clip(i_lo, 0, n_px - 1), 0).astype(jnp.int32)
+    j_hi = jnp.where(visible, jnp.clip(j_hi, 0, n_px - 1), -1).astype(jnp.int32)
+    i_hi = jnp.where(visible, jnp.clip(i_hi, 0, n_px - 1), -1).astype(jnp.int32)
+    n_tiles = ((j_hi - j_lo + tile) // tile) * ((i_hi - i_lo + tile) // tile)
+    n_tiles = jnp.where(visible, n_tiles, 0).reshape(-1)
+    first_pair = _cumsum(n_tiles, platform) - n_tiles
+    bbox = jnp.stack([i_lo, j_lo, i_hi, j_hi], axis=-1).reshape(-1, 4)
     finite = jnp.all(jnp.isfinite(vertices))
-    return data, bbox, size_class, counts, finite
+    return data.reshape(-1, 13), bbox, first_pair, jnp.sum(n_tiles), finite
 
 
-def _fragments(rows, boxes, bv, window, resolution, rx, ry, near, far):
-    """Depth of every (triangle, window pixel) pair of a chunk, ``inf`` where it misses.
-
-    **Returns:** ``(pixel, depth)``, both ``(chunk, window, window)``; misses get pixel index
-    ``-1`` (dropped by the scatters).
-    """
-    d = jnp.arange(window, dtype=jnp.int32)
-    i = boxes[:, 0, None, None] + d[None, :, None]
-    j = boxes[:, 1, None, None] + d[None, None, :]
-    in_box = (i <= boxes[:, 2, None, None]) & (j <= boxes[:, 3, None, None])
+def _tile_keys(data, bbox, first_pair, n_pairs, pairs, *, tile, resolution, n_faces, rx, ry,
+               near, far):
+    """Pixel indices and 64-bit ``(depth, face)`` keys of the pixels of some (triangle, tile)
+    pairs, ``(chunk, tile, tile)`` each; misses get an index past the buffer (dropped)."""
+    n_pix_total = (data.shape[0] // n_faces) * resolution * resolution
+    tri = pairs[1]
+    pair = pairs[0]
+    valid = pair < n_pairs
+    box = bbox[tri]
+    local = pair - first_pair[tri]
+    tiles_across = (box[:, 3] - box[:, 1] + tile) // tile
+    i0 = box[:, 0] + tile * (local // tiles_across)
+    j0 = box[:, 1] + tile * (local % tiles_across)
+    rows = data[tri]
+    d = jnp.arange(tile, dtype=jnp.int32)
+    i = i0[:, None, None] + d[None, :, None]
+    j = j0[:, None, None] + d[None, None, :]
+    in_box = (valid[:, None, None] & (i <= box[:, 2, None, None])
+              & (j <= box[:, 3, None, None]))
     x = jnp.take(rx, jnp.minimum(j, resolution - 1))
     y = jnp.take(ry, jnp.minimum(i, resolution - 1))
 
@@ -226,77 +224,52 @@ def _fragments(rows, boxes, bv, window, resolution, rx, ry, near, far):
               | (jnp.maximum(jnp.maximum(e0, e1), e2) <= tol))
     z = rows[:, 12, None, None] / jnp.where(den == 0, 1.0, den)
     hit = in_box & inside & (den != 0) & (z >= near) & (z <= far)
+    bv = tri // n_faces
+    face = (tri % n_faces).astype(jnp.int64)
     pixel = (bv[:, None, None] * resolution + i) * resolution + j
-    return jnp.where(hit, pixel, -1), jnp.where(hit, z, jnp.inf)
+    bits = jax.lax.bitcast_convert_type(z.astype(jnp.float32), jnp.int32).astype(jnp.int64)
+    key = (bits << 32) | face[:, None, None]
+    return jnp.where(hit, pixel, n_pix_total), key
 
 
-def _scan_classes(fn, carry, chunks):
-    """Thread `carry` through ``fn(carry, chunk)`` for every chunk of every size class."""
-    for window, xs in chunks:
-        step = partial(fn, window=window)
-        if xs[0].shape[0] == 1:
-            carry = step(carry, tuple(a[0] for a in xs))
-        else:
-            carry, _ = jax.lax.scan(lambda c, x, step=step: (step(c, x), None), carry, xs)
-    return carry
+@partial(jax.jit, static_argnames=("resolution", "tile", "n_faces", "capacity", "chunk",
+                                   "platform"))
+def _rasterize(data, bbox, first_pair, n_pairs, rx, ry, near, far, *, resolution, tile, n_faces,
+               capacity, chunk, platform):
+    """Stage one: the winning face ``(B V, H, W)`` int32 of each pixel, -1 where none.
+
+    Must run under ``jax.enable_x64(True)`` (64-bit keys)."""
+    n_tri = data.shape[0]
+    n_img = n_tri // n_faces
+    n_pix = n_img * resolution * resolution
+    # The triangle of each pair: mark where each triangle's pairs start and count the marks.
+    marks = jnp.zeros(capacity, jnp.int32).at[first_pair].add(1, mode="drop")
+    tri = jnp.clip(_cumsum(marks, platform) - 1, 0, n_tri - 1)
+    pair = jnp.arange(capacity, dtype=jnp.int32)
+    steps = capacity // chunk
+    xs = (pair.reshape(steps, chunk), tri.reshape(steps, chunk))
+
+    def step(keys, pairs):
+        pixel, key = _tile_keys(data, bbox, first_pair, n_pairs, pairs, tile=tile,
+                                resolution=resolution, n_faces=n_faces, rx=rx, ry=ry, near=near,
+                                far=far)
+        return keys.at[pixel].min(key, mode="drop"), None
+
+    keys = jnp.full(n_pix, EMPTY_KEY, jnp.int64)
+    if steps == 1:
+        keys, _ = step(keys, (xs[0][0], xs[1][0]))
+    else:
+        keys, _ = jax.lax.scan(step, keys, xs)
+    face = (keys & 0xFFFFFFFF).astype(jnp.int32)
+    return jnp.where(keys == EMPTY_KEY, -1, face).reshape(n_img, resolution, resolution)
 
 
-@partial(jax.jit, static_argnames=("resolution", "sizes", "caps", "budget"))
-def _rasterize(data, bbox, size_class, rx, ry, near, far, *, resolution, sizes, caps, budget):
-    """Stage one: the winning face ``(B, V, H, W)`` int32 of each pixel, -1 where none, and the
-    planes' depth there."""
-    B, V, F, _ = data.shape
-    n_tri = B * V * F
-    n_pix = B * V * resolution * resolution
-    # One invalid row at the end pads every bucket (its box is empty).
-    rows_all = jnp.concatenate([data.reshape(n_tri, 13), jnp.zeros((1, 13), data.dtype)])
-    boxes_all = jnp.concatenate([bbox.reshape(n_tri, 4),
-                                 jnp.array([[0, 0, -1, -1]], jnp.int32)])
-    cls = size_class.reshape(n_tri)
-    chunks = []
-    for k, (window, cap) in enumerate(zip(sizes, caps, strict=True)):
-        if cap == 0:
-            continue
-        per_step = max(1, min(cap, budget // (window * window)))
-        steps = -(-cap // per_step)
-        (sel,) = jnp.nonzero(cls == k, size=steps * per_step, fill_value=n_tri)
-        sel = sel.astype(jnp.int32)
-        tid = jnp.minimum(sel, n_tri - 1)
-        xs = (rows_all[sel].reshape(steps, per_step, 13),
-              boxes_all[sel].reshape(steps, per_step, 4),
-              (tid // F).reshape(steps, per_step),
-              (tid % F).reshape(steps, per_step))
-        chunks.append((window, xs))
-
-    def nearest(zbuf, x, window):
-        rows, boxes, bv, _ = x
-        pixel, z = _fragments(rows, boxes, bv, window, resolution, rx, ry, near, far)
-        return zbuf.at[pixel].min(z, mode="drop")
-
-    zbuf = _scan_classes(nearest, jnp.full(n_pix, jnp.inf, data.dtype), chunks)
-    limit = zbuf * (1 + DEPTH_TIE)
-
-    def winner(best, x, window):
-        rows, boxes, bv, face = x
-        pixel, z = _fragments(rows, boxes, bv, window, resolution, rx, ry, near, far)
-        ties = (pixel >= 0) & (z <= jnp.take(limit, jnp.maximum(pixel, 0)))
-        cand = jnp.where(ties, face[:, None, None], NO_FACE)
-        return best.at[pixel].min(cand, mode="drop")
-
-    best = _scan_classes(winner, jnp.full(n_pix, NO_FACE, jnp.int32), chunks)
-    face_index = jnp.where(best == NO_FACE, -1, best).reshape(B, V, resolution, resolution)
-    return face_index
-
-
-@partial(jax.jit, static_argnames=("resolution", "sizes", "caps", "budget"))
-def _render(vertices, faces, rotations, centers, data, bbox, size_class, rx, ry, near, far, *,
-            resolution, sizes, caps, budget):
-    face_index = _rasterize(data, bbox, size_class, rx, ry, near, far, resolution=resolution,
-                            sizes=sizes, caps=caps, budget=budget)
-    B, V, F, _ = data.shape
-    planes = data[..., 9:13]
-    depth = _depth_from_planes(planes, face_index, rx, ry)
-    return depth, face_index >= 0, face_index
+@jax.jit
+def _depth(data, face_index, rx, ry):
+    """Depth from stage one's planes (the forward value of :func:`depth_from_faces`)."""
+    B, V = face_index.shape[:2]
+    planes = data[:, 9:13].reshape(B, V, -1, 4)
+    return _depth_from_planes(planes, face_index, rx, ry), face_index >= 0
 
 
 @jax.jit
@@ -329,9 +302,11 @@ class Rasterizer:
                              f"{kind} device(s)")
         self.device = device
         self.jax_device = devices[index]
+        self.platform = kind
         self.dtype = np.dtype(dtype)
         self.fragment_budget = fragment_budget
-        self._caps: dict[tuple, tuple[int, ...]] = {}
+        self.tile = TILE
+        self._caps: dict[tuple, tuple[int, int]] = {}
         self._last = None
         self.face_index = None
 
@@ -387,7 +362,6 @@ class Rasterizer:
         v = self._vertices(vertices)
         f_np = self._faces(faces, v.shape[1])
         res = cameras.resolution
-        sizes = window_sizes(res)
         dt = self.dtype
         faces_j = self._put(f_np)
         rot = self._put(cameras.rotations.astype(dt))
@@ -395,33 +369,45 @@ class Rasterizer:
         rx, ry = (self._put(a) for a in ray_tables(res, cameras.tan_half_fov, dt))
         tan_half, near, far = (dt.type(x) for x in (cameras.tan_half_fov, cameras.near,
                                                      cameras.far))
-        data, bbox, size_class, counts, finite = _prepare(
-            v, faces_j, rot, cen, tan_half, near, far, resolution=res, sizes=sizes)
-        counts, finite = jax.device_get((counts, finite))
+        B, V, F = v.shape[0], cameras.num_views, f_np.shape[0]
+        if B * V * res * res >= 2**31 - 1 or B * V * F >= 2**31 - 1:
+            raise InputError(f"{B} meshes x {V} views of {res} x {res} pixels is too many for one "
+                             f"call (over 2^31 pixels or triangles); render fewer meshes at once")
+        data, bbox, first_pair, n_pairs, finite = _prepare(
+            v, faces_j, rot, cen, tan_half, near, far, resolution=res, tile=self.tile,
+            platform=self.platform)
+        n_pairs, finite = (int(x) for x in jax.device_get((n_pairs, finite)))
         if not finite:
             bad = np.argwhere(~np.isfinite(to_numpy(v)))[0]
             raise InputError(f"vertices contain NaN or inf (first at mesh {bad[0]}, vertex "
                              f"{bad[1]}); check the simulation that produced them")
-        caps = self._capacities(v.shape, f_np.shape[0], cameras.num_views, res, sizes, counts)
-        depth, mask, face_index = _render(
-            v, faces_j, rot, cen, data, bbox, size_class, rx, ry, near, far, resolution=res,
-            sizes=sizes, caps=caps, budget=self.fragment_budget)
+        capacity, chunk = self._capacity((B, V, F, res), n_pairs)
+        with jax.enable_x64(True):
+            face_index = _rasterize(data, bbox, first_pair, n_pairs, rx, ry, near, far,
+                                    resolution=res, tile=self.tile, n_faces=F,
+                                    capacity=capacity, chunk=chunk, platform=self.platform)
+        face_index = face_index.reshape(B, V, res, res)
+        depth, mask = _depth(data, face_index, rx, ry)
         self.face_index = face_index
         self._last = (v, faces_j, rot, cen, face_index, rx, ry, depth.shape)
         return depth, mask
 
-    def _capacities(self, vshape, n_faces, n_views, res, sizes, counts) -> tuple[int, ...]:
-        """Bucket capacities for these counts, reusing the last compiled ones when they suffice
-        and waste at most twice the work, so that a deforming mesh rarely recompiles."""
-        key = (tuple(vshape), n_faces, n_views, res)
-        need = tuple(bucket_capacity(int(c)) for c in counts)
+    def _capacity(self, key, n_pairs: int) -> tuple[int, int]:
+        """The static number of (triangle, tile) pairs to process and the pairs per scan step.
+
+        The capacity is ``n_pairs`` rounded up to 1, 2, 3, 4, 6, 8, ... times the chunk; the last
+        one compiled for these shapes is reused while it suffices and wastes at most half, so a
+        deforming mesh rarely recompiles.
+        """
+        chunk = max(1, self.fragment_budget // (self.tile * self.tile))
+        steps = bucket_capacity(max(1, -(-n_pairs // chunk)))
+        if steps == 1:  # one step: shrink the chunk to the pairs there are
+            chunk = bucket_capacity(max(n_pairs, 1))
         prev = self._caps.get(key)
-        if prev is not None and all(p >= c for p, c in zip(prev, counts, strict=True)):
-            work = sum(c * s * s for c, s in zip(need, sizes, strict=True))
-            if sum(p * s * s for p, s in zip(prev, sizes, strict=True)) <= 2 * work + 64:
-                return prev
-        self._caps[key] = need
-        return need
+        if prev is not None and n_pairs <= prev[0] <= 2 * max(steps * chunk, 64):
+            return prev
+        self._caps[key] = (steps * chunk, chunk)
+        return self._caps[key]
 
     def vjp(self, d_depth):
         if self._last is None:

@@ -37,7 +37,7 @@ class JaxRasterizer(Renderer):
     def __init__(self, *, device: str = "cpu", dtype: str = "float32",
                  fragment_budget: int = 1 << 18, **options: Any):
         super().__init__(device=device, **options)
-        from . import _jax_raster_impl
+        from cablegrad.renderers import _jax_raster_impl
 
         self._impl = _jax_raster_impl.Rasterizer(self.device, dtype, fragment_budget)
 
