@@ -47,21 +47,12 @@ EMPTY_KEY = np.iinfo(np.int64).max
 TILE = 4
 
 
-def _series_next(s: int) -> int:
-    """The number after `s` in 1, 2, 3, 4, 6, 8, 12, 16, 24, ... (ratio at most 1.5)."""
-    if s < 2:
-        return s + 1
-    return s * 3 // 2 if (s & (s - 1)) == 0 else s * 4 // 3
-
-
-def bucket_capacity(count: int) -> int:
-    """The capacity of a bucket holding `count` triangles: the next of 1, 2, 3, 4, 6, 8, ..."""
-    if count <= 0:
-        return 0
-    cap = 1
-    while cap < count:
-        cap = _series_next(cap)
-    return cap
+def pair_capacity(count: int) -> int:
+    """`count` rounded up to a multiple of an eighth of its leading power of two (at most 12.5 %
+    more, and only eight capacities per doubling, so that similar counts share a program)."""
+    count = max(int(count), 1)
+    quantum = 1 << max(0, count.bit_length() - 4)
+    return -(-count // quantum) * quantum
 
 
 def _cumsum(x, platform: str):
@@ -108,17 +99,24 @@ def ray_tables(resolution: int, tan_half_fov: float, dtype) -> tuple[np.ndarray,
     return c.astype(dtype), (-c).astype(dtype)
 
 
-def _depth_from_planes(planes, face_index, rx, ry):
-    """Depth ``(B, V, H, W)`` of each pixel on its face's plane; 0 where ``face_index < 0``."""
-    B, V, F, _ = planes.shape
+def _flat_faces(face_index, n_faces):
+    """Row of each pixel's face in a ``(B V F, ...)`` table (0 where none) and the mask."""
+    B, V = face_index.shape[:2]
     mask = face_index >= 0
     bv = jnp.arange(B * V, dtype=jnp.int32).reshape(B, V, 1, 1)
-    flat = jnp.where(mask, bv * F + face_index, 0)
+    return jnp.where(mask, bv * n_faces + face_index, 0), mask
+
+
+def _depth_from_planes(planes, face_index, rx, ry):
+    """Depth ``(B, V, H, W)`` of each pixel on its face's plane (0 where ``face_index < 0``) and
+    ``1 / (n . r)`` there (0 where none)."""
+    B, V, F, _ = planes.shape
+    flat, mask = _flat_faces(face_index, F)
     g = jnp.take(planes.reshape(B * V * F, 4), flat, axis=0)  # (B, V, H, W, 4)
     den = g[..., 0] * rx[None, None, None, :] + g[..., 1] * ry[None, None, :, None] + g[..., 2]
     # Guard the division on uncovered pixels so neither value nor gradient becomes NaN there.
-    den = jnp.where(mask, den, 1.0)
-    return jnp.where(mask, g[..., 3] / den, 0.0)
+    inv_den = jnp.where(mask, 1.0 / jnp.where(mask, den, 1.0), 0.0)
+    return jnp.where(mask, g[..., 3] / jnp.where(mask, den, 1.0), 0.0), inv_den
 
 
 def depth_from_faces(vertices, faces, rotations, centers, face_index, rx, ry):
@@ -135,7 +133,7 @@ def depth_from_faces(vertices, faces, rotations, centers, face_index, rx, ry):
     **Returns:** ``(B, V, H, W)`` view-space depth, 0 where no face.
     """
     planes = triangle_planes(vertices, faces, rotations, centers)
-    return _depth_from_planes(planes, face_index, rx, ry)
+    return _depth_from_planes(planes, face_index, rx, ry)[0]
 
 
 @partial(jax.jit, static_argnames=("resolution", "tile", "platform"))
@@ -266,19 +264,32 @@ def _rasterize(data, bbox, first_pair, n_pairs, rx, ry, near, far, *, resolution
 
 @jax.jit
 def _depth(data, face_index, rx, ry):
-    """Depth from stage one's planes (the forward value of :func:`depth_from_faces`)."""
+    """Depth from stage one's planes (the value of :func:`depth_from_faces`), the mask, and
+    ``1 / (n . r)`` per pixel for the VJP."""
     B, V = face_index.shape[:2]
     planes = data[:, 9:13].reshape(B, V, -1, 4)
-    return _depth_from_planes(planes, face_index, rx, ry), face_index >= 0
+    depth, inv_den = _depth_from_planes(planes, face_index, rx, ry)
+    return depth, face_index >= 0, inv_den
 
 
 @jax.jit
-def _depth_vjp(vertices, faces, rotations, centers, face_index, rx, ry, d_depth):
-    def depth(v):
-        return depth_from_faces(v, faces, rotations, centers, face_index, rx, ry)
+def _depth_vjp(vertices, faces, rotations, centers, face_index, depth, inv_den, rx, ry, d_depth):
+    """The VJP of :func:`depth_from_faces` from the forward's per-pixel values.
 
-    _, pull = jax.vjp(depth, vertices)
-    return pull(d_depth)[0]
+    Per pixel ``z = num / den`` with ``num = n . p0`` and ``den = n . r``, so ``dz/dnum = 1/den``
+    and ``dz/dn = -(z / den) r``: one scatter-add of these four numbers per pixel onto its face
+    (no per-pixel gather), then ``jax.vjp`` of the per-face planes down to the vertices.
+    """
+    F = faces.shape[0]
+    flat, mask = _flat_faces(face_index, F)
+    d_num = jnp.where(mask, d_depth, 0.0) * inv_den
+    d_den = -d_num * depth
+    rows = jnp.stack([d_den * rx[None, None, None, :], d_den * ry[None, None, :, None], d_den,
+                      d_num], axis=-1)
+    B, V = face_index.shape[:2]
+    d_planes = jnp.zeros((B * V * F, 4), rows.dtype).at[flat.reshape(-1)].add(rows.reshape(-1, 4))
+    _, pull = jax.vjp(lambda v: triangle_planes(v, faces, rotations, centers), vertices)
+    return pull(d_planes.reshape(B, V, F, 4))[0]
 
 
 class Rasterizer:
@@ -387,36 +398,37 @@ class Rasterizer:
                                     resolution=res, tile=self.tile, n_faces=F,
                                     capacity=capacity, chunk=chunk, platform=self.platform)
         face_index = face_index.reshape(B, V, res, res)
-        depth, mask = _depth(data, face_index, rx, ry)
+        depth, mask, inv_den = _depth(data, face_index, rx, ry)
         self.face_index = face_index
-        self._last = (v, faces_j, rot, cen, face_index, rx, ry, depth.shape)
+        self._last = (v, faces_j, rot, cen, face_index, depth, inv_den, rx, ry)
         return depth, mask
 
     def _capacity(self, key, n_pairs: int) -> tuple[int, int]:
         """The static number of (triangle, tile) pairs to process and the pairs per scan step.
 
-        The capacity is ``n_pairs`` rounded up to 1, 2, 3, 4, 6, 8, ... times the chunk; the last
-        one compiled for these shapes is reused while it suffices and wastes at most half, so a
-        deforming mesh rarely recompiles.
+        The capacity is :func:`pair_capacity` of `n_pairs`, split into equal steps of at most
+        ``fragment_budget`` pixels; the last one compiled for these shapes is reused while it
+        suffices and wastes at most a third, so a deforming mesh rarely recompiles.
         """
-        chunk = max(1, self.fragment_budget // (self.tile * self.tile))
-        steps = bucket_capacity(max(1, -(-n_pairs // chunk)))
-        if steps == 1:  # one step: shrink the chunk to the pairs there are
-            chunk = bucket_capacity(max(n_pairs, 1))
+        cap = pair_capacity(n_pairs)
         prev = self._caps.get(key)
-        if prev is not None and n_pairs <= prev[0] <= 2 * max(steps * chunk, 64):
+        if prev is not None and n_pairs <= prev[0] <= 1.34 * cap:
             return prev
+        most = max(1, self.fragment_budget // (self.tile * self.tile))
+        steps = -(-cap // most)
+        chunk = -(-cap // steps)
         self._caps[key] = (steps * chunk, chunk)
         return self._caps[key]
 
     def vjp(self, d_depth):
         if self._last is None:
             raise InputError("vjp needs a forward first: call forward(vertices, faces, cameras)")
-        v, faces_j, rot, cen, face_index, rx, ry, shape = self._last
+        v, faces_j, rot, cen, face_index, depth, inv_den, rx, ry = self._last
+        shape = depth.shape
         if framework_of(d_depth) == "numpy" or not hasattr(d_depth, "shape"):
             d_depth = np.asarray(d_depth)
         if tuple(d_depth.shape) != tuple(shape):
             raise InputError(f"d_depth must have the depth's shape {tuple(shape)} (B, V, H, W), "
                              f"got {tuple(d_depth.shape)}")
         g = to_framework(d_depth, "jax", self.device).astype(self.dtype)
-        return _depth_vjp(v, faces_j, rot, cen, face_index, rx, ry, g)
+        return _depth_vjp(v, faces_j, rot, cen, face_index, depth, inv_den, rx, ry, g)

@@ -60,7 +60,8 @@ def reference(vertices, faces, cameras):
         # A pixel whose ray passes close to any triangle's edge (hit or missed) is ambiguous.
         close_miss = ((np.abs(lam).min(-1) < 1e-4) & (lam.min(-1) > -1e-4)
                       & (z >= cameras.near) & (z <= cameras.far)).any(1)
-        depth_margin = np.where(mask, (second - nearest) / np.where(mask, nearest, 1), 1)
+        gap = np.where(mask, second, 1) - np.where(mask, nearest, 0)
+        depth_margin = np.where(mask, gap / np.where(mask, nearest, 1), 1)
         margin = np.minimum(edge_margin, depth_margin)
         margin = np.where(close_miss, 0, np.where(mask, margin, 1))
         n_px = cameras.resolution
@@ -299,19 +300,26 @@ def test_stage_two_gradcheck_in_float64_with_winning_faces_fixed():
 
     v, f = sphere_mesh(0.05, center=(0.01, 0.0, 0.3), subdivisions=2)
     cams = cg.look_at([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], resolution=RES, fov=40)
-    ren, depth, mask = render(v, f, cams)
-    face_index = ren.face_index
     with jax.enable_x64(True):
+        ren = cg.renderer("jax", dtype="float64")
+        depth, _ = ren.forward(v[None], f, cams)
         rx, ry = ray_tables(RES, cams.tan_half_fov, np.float64)
         args = (jnp.asarray(f, jnp.int32), jnp.asarray(cams.rotations),
-                jnp.asarray(cams.centers), face_index, jnp.asarray(rx), jnp.asarray(ry))
+                jnp.asarray(cams.centers), ren.face_index, jnp.asarray(rx), jnp.asarray(ry))
 
         @jax.jit
         def depth_of(vertices):
             return depth_from_faces(vertices, *args)
 
-        check_grads(depth_of, (jnp.asarray(v[None], jnp.float64),), order=1, modes=("rev",),
-                    eps=1e-8, atol=1e-7, rtol=1e-5)
+        x = jnp.asarray(v[None], jnp.float64)
+        np.testing.assert_allclose(to_numpy(depth_of(x)), to_numpy(depth), rtol=1e-12)
+        check_grads(depth_of, (x,), order=1, modes=("rev",), eps=1e-8, atol=1e-7, rtol=1e-5)
+        # The renderer's own VJP (per-pixel derivatives scattered onto their faces) equals
+        # autodiff of stage two.
+        w = jnp.asarray(np.random.default_rng(4).normal(size=depth.shape))
+        autodiff = to_numpy(jax.vjp(depth_of, x)[1](w)[0])
+        np.testing.assert_allclose(to_numpy(ren.vjp(w)), autodiff, rtol=1e-9,
+                                   atol=1e-12 * np.abs(autodiff).max())
     assert not jax.config.jax_enable_x64  # the global default is left alone
 
 
