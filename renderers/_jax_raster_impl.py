@@ -295,9 +295,11 @@ def _depth_vjp(vertices, faces, rotations, centers, face_index, depth, inv_den, 
 class Rasterizer:
     """The state behind :class:`cablegrad.renderers.jax_raster.JaxRasterizer` (see there)."""
 
-    def __init__(self, device: str, dtype: str, fragment_budget: int):
+    def __init__(self, device: str, dtype: str, fragment_budget: int | None):
         if dtype not in ("float32", "float64"):
             raise InputError(f"JaxRasterizer dtype must be 'float32' or 'float64', got {dtype!r}")
+        if fragment_budget is None:  # GPUs want wide steps; CPUs want cache-sized ones
+            fragment_budget = 1 << 18 if device == "cpu" else 1 << 22
         if not isinstance(fragment_budget, int) or fragment_budget < 1:
             raise InputError(f"fragment_budget must be a positive integer (triangle-pixel pairs "
                              f"per step), got {fragment_budget!r}")
@@ -336,16 +338,22 @@ class Rasterizer:
             raise InputError(f"vertices must be (B, Nv, 3) world positions (a batch of meshes "
                              f"sharing one face list), got shape {tuple(shape)}; add a leading "
                              f"axis for a single mesh")
-        if framework_of(vertices) == "numpy":
+        kind = framework_of(vertices)
+        if kind == "numpy":
             vertices = np.asarray(vertices)
             if np.issubdtype(vertices.dtype, np.floating):
                 vertices = vertices.astype(self.dtype)  # cast before the transfer
-        v = to_framework(vertices, "jax", self.device)
+        if kind == "other" and hasattr(vertices, "__dlpack__"):  # e.g. CuPy: no copy via DLPack
+            v = jax.device_put(jax.dlpack.from_dlpack(vertices), self.jax_device)
+        else:
+            v = to_framework(vertices, "jax", self.device)
         if not jnp.issubdtype(v.dtype, jnp.floating):
             raise InputError(f"vertices must be floating point, got {v.dtype}")
         return v.astype(self.dtype)
 
     def _faces(self, faces, n_vertices: int) -> np.ndarray:
+        if framework_of(faces) == "other" and hasattr(faces, "__dlpack__"):
+            faces = jax.dlpack.from_dlpack(faces)
         f = np.asarray(to_numpy(faces))
         if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
             raise InputError(f"faces must be (F >= 1, 3) vertex indices of triangles, got shape "

@@ -20,7 +20,8 @@ class JaxRasterizer(Renderer):
     - `dtype`: ``"float32"`` (default) or ``"float64"`` (needs JAX's 64-bit mode, e.g. inside
       ``with jax.enable_x64(True):``; the global default is left alone).
     - `fragment_budget`: the most (triangle, pixel) pairs tested in one step of stage one; it
-      bounds the working memory (about 60 bytes a pair), never the result.
+      bounds the working memory (about 60 bytes a pair), never the result. Default ``2**18`` on
+      CPU, ``2**22`` on GPU.
 
     Stage one (no gradient) buckets the triangles by the size of their pixel bounding boxes and
     tests each against the pixels of its box only; stage two recomputes each covered pixel's depth
@@ -35,7 +36,7 @@ class JaxRasterizer(Renderer):
     devices = ("cpu", "cuda")
 
     def __init__(self, *, device: str = "cpu", dtype: str = "float32",
-                 fragment_budget: int = 1 << 18, **options: Any):
+                 fragment_budget: int | None = None, **options: Any):
         super().__init__(device=device, **options)
         from cablegrad.renderers import _jax_raster_impl
 

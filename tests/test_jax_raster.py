@@ -370,6 +370,20 @@ def test_accepts_jax_and_torch_arrays_and_returns_jax_arrays():
     g = ren.vjp(torch.ones(depth.shape))
     assert isinstance(g, jax.Array) and g.shape == (1, len(v), 3)
 
+    class DLPackOnly:  # an array type the renderer knows only through the DLPack protocol
+        def __init__(self, a):
+            self.a = a
+            self.shape = a.shape
+
+        def __dlpack__(self, **kwargs):
+            return self.a.__dlpack__(**kwargs)
+
+        def __dlpack_device__(self):
+            return self.a.__dlpack_device__()
+
+    from_dlpack = ren.forward(DLPackOnly(v[None].astype(np.float32)), DLPackOnly(f), cams)
+    np.testing.assert_array_equal(to_numpy(from_dlpack[0]), depth)
+
 
 def test_compiled_programs_are_reused_for_the_same_shapes():
     from cablegrad.renderers import _jax_raster_impl as impl
