@@ -19,6 +19,17 @@ jnp = pytest.importorskip("jax.numpy")
 RES = 24
 
 
+def _jax_has_gpu() -> bool:
+    try:
+        return len(jax.devices("gpu")) > 0
+    except RuntimeError:
+        return False
+
+
+DEVICES = ["cpu", pytest.param("cuda", marks=[pytest.mark.gpu, pytest.mark.skipif(
+    not _jax_has_gpu(), reason="JAX sees no GPU")])]
+
+
 def render(vertices, faces, cameras, **options):
     ren = cg.renderer("jax", **options)
     depth, mask = ren.forward(np.asarray(vertices)[None] if np.ndim(vertices) == 2 else vertices,
@@ -87,11 +98,12 @@ def plane_grid(center, axis_u, axis_v, half=1.0, cells=4):
 # ----------------------------------------------------------------------------- coverage and depth
 
 
-def test_sphere_from_centre_covers_every_pixel_within_tessellation_bound():
+@pytest.mark.parametrize("device", DEVICES)
+def test_sphere_from_centre_covers_every_pixel_within_tessellation_bound(device):
     R = 0.05
     v, f = sphere_mesh(R, center=(0.0, 0.0, 0.0), subdivisions=3)
     cams = cg.cube_rig(np.zeros(3), resolution=RES)
-    ren, depth, mask = render(v, f, cams)
+    ren, depth, mask = render(v, f, cams, device=device)
     assert depth.shape == (1, 6, RES, RES) and mask.dtype == bool
     assert mask.all()
     # Every facet lies between its plane's distance h_f from the centre and the sphere: along a
@@ -141,7 +153,8 @@ def test_frontal_and_tilted_planes_match_analytic_depth(camera):
         np.testing.assert_allclose(depth[0, 0], analytic, rtol=2e-6)
 
 
-def test_matches_float64_brute_force_on_random_triangles_and_near_plane_crossings():
+@pytest.mark.parametrize("device", DEVICES)
+def test_matches_float64_brute_force_on_random_triangles_and_near_plane_crossings(device):
     rng = np.random.default_rng(3)
     cams = cg.cube_rig([0.01, -0.02, 0.03], resolution=RES, near=0.05)
     # A soup of triangles around the rig, many crossing the near plane or the camera plane.
@@ -153,7 +166,7 @@ def test_matches_float64_brute_force_on_random_triangles_and_near_plane_crossing
                     [0.02, -1.0, 0.04], [0.01, 1.0, 0.05], [0.5, 0.0, 1.5]])
     verts = np.concatenate([verts, big + cams.centers[0]])
     faces = np.concatenate([faces, len(verts) - 6 + np.arange(6).reshape(2, 3)])
-    ren, depth, mask = render(verts, faces, cams)
+    ren, depth, mask = render(verts, faces, cams, device=device)
     ref_d, ref_m, margin = reference(verts, faces, cams)
     sure = margin > 1e-4
     assert sure.mean() > 0.95
@@ -256,8 +269,9 @@ def test_depth_is_continuous_across_cube_face_seams():
 # ----------------------------------------------------------------------------- gradients
 
 
+@pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("camera", ["look_at", "cube"])
-def test_scaling_about_the_camera_gives_dz_ds_equal_z_over_s(camera):
+def test_scaling_about_the_camera_gives_dz_ds_equal_z_over_s(camera, device):
     rng = np.random.default_rng(1)
     v, f = sphere_mesh(0.05, center=(0.02, -0.01, 0.3), subdivisions=3)
     if camera == "look_at":
@@ -267,7 +281,7 @@ def test_scaling_about_the_camera_gives_dz_ds_equal_z_over_s(camera):
     c = cams.centers[0]
     s = 1.3
     vs = c + s * (v - c)
-    ren, depth, mask = render(vs, f, cams)
+    ren, depth, mask = render(vs, f, cams, device=device)
     w = rng.normal(size=depth.shape).astype(np.float32)
     g = to_numpy(ren.vjp(w))[0]
     # L(s) = sum w z(s) with z(s) = s z(1): dL/ds = L / s, and dL/ds = sum_i g_i . (v_i - c).

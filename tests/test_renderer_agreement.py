@@ -46,16 +46,30 @@ def _batch_with_near_plane_crossings():
     return batch, faces, cg.cube_rig(np.zeros(3), resolution=32, near=0.05)
 
 
+def _cuda_for_both() -> bool:
+    try:
+        import jax
+        import torch
+
+        return torch.cuda.is_available() and len(jax.devices("gpu")) > 0
+    except (ImportError, RuntimeError):
+        return False
+
+
+DEVICES = ["cpu", pytest.param("cuda", marks=[pytest.mark.gpu, pytest.mark.skipif(
+    not _cuda_for_both(), reason="needs CUDA in both PyTorch and JAX")])]
+
 SCENES = {"sphere-from-centre": _sphere_from_centre, "bumpy-sphere-look-at": _bumpy_sphere_look_at,
           "batch-near-plane": _batch_with_near_plane_crossings}
 
 
+@pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("scene", list(SCENES))
-def test_torch_and_jax_renderers_agree(scene):
+def test_torch_and_jax_renderers_agree(scene, device):
     vertices, faces, cams = SCENES[scene]()
     results = {}
     for name in ("torch", "jax"):
-        ren = cg.renderer(name)
+        ren = cg.renderer(name, device=device)
         depth, mask = ren.forward(vertices.astype(np.float32), faces, cams)
         results[name] = (ren, to_numpy(depth), to_numpy(mask))
     (ren_t, depth_t, mask_t), (ren_j, depth_j, mask_j) = results["torch"], results["jax"]
