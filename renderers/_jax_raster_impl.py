@@ -70,16 +70,53 @@ def _dot(a, b):
     return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
 
 
-def view_vertices(vertices, rotations, centers):
-    """View coordinates ``(B, V, Nv, 3)`` of world vertices ``(B, Nv, 3)``: ``R (x - c)``.
+def _rotate(rot, vec):
+    """``rot @ vec`` over the last axes, as products and sums (no matmul, so no TF32 or other
+    reduced-precision dot on GPUs, and no slow tiny dots on CPUs)."""
+    return rot[..., 0] * vec[..., 0:1] + rot[..., 1] * vec[..., 1:2] + rot[..., 2] * vec[..., 2:3]
 
-    Written as products and sums (not a matmul) so that no TF32 or reduced-precision dot is used
-    on GPUs.
+
+@jax.custom_vjp
+def _into_views(corners, rotations, centers):
+    """``R_v (x - c_v)`` for corners ``(B, F, 3, 3)``: ``(B, V, F, 3, 3)``."""
+    rel = corners[:, None] - centers[None, :, None, None, :]
+    return _rotate(rotations[None, :, None, None], rel)
+
+
+def _into_views_fwd(corners, rotations, centers):
+    return _into_views(corners, rotations, centers), (corners, rotations, centers)
+
+
+def _into_views_bwd(res, g):
+    # Autodiff would sum the broadcast over the view axis with a reduction that XLA's CPU
+    # backend runs some 15 times slower than these explicit per-view adds.
+    corners, rotations, centers = res
+    d_corners = jnp.zeros_like(corners)
+    d_rot, d_centers = [], []
+    for v in range(rotations.shape[0]):
+        d_rel = _rotate(rotations[v].T, g[:, v])  # R^T g
+        d_corners = d_corners + d_rel
+        d_centers.append(-d_rel.sum((0, 1, 2)))
+        rel = corners - centers[v]
+        d_rot.append(jnp.einsum("bfki,bfkj->ij", g[:, v], rel,
+                                precision=jax.lax.Precision.HIGHEST))
+    return d_corners, jnp.stack(d_rot), jnp.stack(d_centers)
+
+
+_into_views.defvjp(_into_views_fwd, _into_views_bwd)
+
+
+def view_corners(vertices, faces, rotations, centers):
+    """View coordinates ``(B, V, F, 3, 3)`` of every face's corners: ``R (x - c)`` per view.
+
+    The corners are gathered as contiguous rows of a ``(Nv, B 3)`` table, whose transpose (in
+    the VJP) is a fast row scatter-add.
     """
-    rel = vertices[:, None, :, :] - centers[None, :, None, :]  # (B, V, Nv, 3)
-    rot = rotations[None, :, None, :, :]  # (1, V, 1, 3, 3)
-    return (rot[..., 0] * rel[..., 0:1] + rot[..., 1] * rel[..., 1:2]
-            + rot[..., 2] * rel[..., 2:3])
+    B, Nv, _ = vertices.shape
+    table = jnp.moveaxis(vertices, 1, 0).reshape(Nv, B * 3)
+    rows = jnp.take(table, faces.reshape(-1), axis=0)  # (F 3, B 3)
+    corners = jnp.moveaxis(rows.reshape(-1, 3, B, 3), 2, 0)  # (B, F, 3, 3)
+    return _into_views(corners, rotations, centers)
 
 
 def triangle_planes(vertices, faces, rotations, centers):
@@ -87,7 +124,7 @@ def triangle_planes(vertices, faces, rotations, centers):
 
     **Returns:** ``(B, V, F, 4)``: ``n_x, n_y, n_z, n . p0``.
     """
-    tri = view_vertices(vertices, rotations, centers)[:, :, faces]  # (B, V, F, 3, 3)
+    tri = view_corners(vertices, faces, rotations, centers)
     n = jnp.cross(tri[..., 1, :] - tri[..., 0, :], tri[..., 2, :] - tri[..., 0, :])
     return jnp.concatenate([n, _dot(n, tri[..., 0, :])[..., None]], axis=-1)
 
@@ -147,7 +184,7 @@ def _prepare(vertices, faces, rotations, centers, tan_half, near, far, *, resolu
     the tile counts), the total number of pairs and whether all vertices are finite.
     """
     n_px = resolution
-    tri = view_vertices(vertices, rotations, centers)[:, :, faces]  # (B, V, F, 3 corners, 3)
+    tri = view_corners(vertices, faces, rotations, centers)  # (B, V, F, 3 corners, 3)
     nxt = jnp.roll(tri, -1, axis=-2)  # the next corner: edge k runs from corner k to k + 1
     # Plucker coefficients of each edge with its vertices in canonical order (see module doc).
     forward = (faces < jnp.roll(faces, -1, axis=1))[None, None, :, :, None]
