@@ -242,15 +242,15 @@ def _tile_keys(data, bbox, first_pair, n_pairs, pairs, *, tile, resolution, n_fa
     j0 = box[:, 1] + tile * (local % tiles_across)
     rows = data[tri]
     d = jnp.arange(tile, dtype=jnp.int32)
-    i = i0[:, None, None] + d[None, :, None]
-    j = j0[:, None, None] + d[None, None, :]
+    i = (i0[:, None] + d[None, :])[:, :, None]  # (chunk, tile, 1)
+    j = (j0[:, None] + d[None, :])[:, None, :]  # (chunk, 1, tile)
     in_box = (valid[:, None, None] & (i <= box[:, 2, None, None])
               & (j <= box[:, 3, None, None]))
     x = jnp.take(rx, jnp.minimum(j, resolution - 1))
     y = jnp.take(ry, jnp.minimum(i, resolution - 1))
 
-    def lin(c):  # c . (x, y, 1) for per-triangle coefficients c (chunk, 3)
-        return c[:, 0, None, None] * x + c[:, 1, None, None] * y + c[:, 2, None, None]
+    def lin(c):  # c . (x, y, 1) for per-triangle coefficients c (chunk, 3): a row and a column
+        return (c[:, 1, None, None] * y + c[:, 2, None, None]) + c[:, 0, None, None] * x
 
     e0, e1, e2 = lin(rows[:, 0:3]), lin(rows[:, 3:6]), lin(rows[:, 6:9])
     den = lin(rows[:, 9:12])

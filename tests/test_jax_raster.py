@@ -186,6 +186,12 @@ def test_chunked_scan_gives_the_same_images():
     assert np.array_equal(mask_a, mask_b)
     assert np.array_equal(to_numpy(ren_a.face_index), to_numpy(ren_b.face_index))
     np.testing.assert_array_equal(depth_a, depth_b)
+    # The GPU code path (parallel prefix sums instead of sequential ones), run here on the CPU.
+    ren_c = cg.renderer("jax", fragment_budget=256)
+    ren_c._impl.platform = "gpu"
+    depth_c, _ = ren_c.forward(v[None], f, cams)
+    assert np.array_equal(to_numpy(ren_c.face_index), to_numpy(ren_a.face_index))
+    np.testing.assert_array_equal(to_numpy(depth_c), depth_a)
 
 
 def test_batch_renders_each_mesh_as_alone():
