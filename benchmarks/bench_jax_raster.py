@@ -5,8 +5,12 @@ covered), forward and forward + vjp; then the scaling of forward + vjp from 64 t
 side. Target (issue 6): within 2x of the torch rasterizer after compilation (whose own target is
 CPU <= 50 ms forward + vjp at 256). Each benchmark compiles first, outside the timed rounds, and
 records that first call (compilation included) in ``extra_info["first_call_s"]`` and the time
-spent compiling in ``extra_info["compile_s"]``; when the torch renderer is registered, the
-``side-by-side`` group times it on the same scene.
+spent tracing, lowering and compiling in ``extra_info["compile_s"]`` (``--benchmark-json``
+shows them). Compiled programs are shared by every renderer in a process, so a test counts only
+what it compiled first: forward + vjp from cold is the 64 and 128 scaling cases. When the torch
+renderer is registered, the ``side-by-side`` group times both on the same scene in one process
+(PyTorch's spinning worker threads slow down whatever runs next on a busy machine: compare with
+the separate runs too).
 
 ```
 python -m pytest benchmarks/bench_jax_raster.py --benchmark-only
