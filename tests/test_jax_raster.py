@@ -423,6 +423,29 @@ def test_compiled_programs_are_reused_for_the_same_shapes():
     assert [fn._cache_size() for fn in functions] == sizes
 
 
+def test_nothing_in_view_gives_empty_images_and_zero_gradients():
+    v, f = sphere_mesh(0.05, subdivisions=1)
+    cams = cg.cube_rig(np.zeros(3), resolution=8, far=10.0)
+    ren = cg.renderer("jax")
+    big = 100 * v  # radius 5 m
+    for offset in ([0.0, 0.0, 20.0], [0.0, -30.0, 0.0]):  # beyond the far plane
+        depth, mask = (to_numpy(a) for a in ren.forward((big + offset)[None], f, cams))
+        assert not mask.any() and np.all(depth == 0)
+        assert np.all(to_numpy(ren.vjp(np.ones(depth.shape, np.float32))) == 0)
+    # Straddling the far plane (from 9 m to 19 m): only hits in front of it count, exactly as a
+    # brute-force reference with that far plane, and fewer than without it.
+    cams = cg.cube_rig(np.zeros(3), resolution=RES, far=10.0)
+    moved = big + [0.0, 0.0, 14.0]
+    depth, mask = (to_numpy(a) for a in ren.forward(moved[None], f, cams))
+    ref_d, ref_m, margin = reference(moved, f, cams)
+    _, ref_m_far, _ = reference(moved, f, cg.cube_rig(np.zeros(3), resolution=RES, far=100.0))
+    assert mask.any() and ref_m_far.sum() > ref_m.sum()
+    sure = margin > 1e-4
+    assert np.array_equal(mask[0][sure], ref_m[sure])
+    np.testing.assert_allclose(depth[0][sure], ref_d[sure], rtol=1e-5)
+    assert np.all(depth[mask] <= 10.0)
+
+
 # ----------------------------------------------------------------------------- bad input
 
 
