@@ -17,8 +17,11 @@ Two stages, as in DESIGN.md "Rendering":
    only around this step with ``jax.enable_x64``; every array stays float32/int32 otherwise).
 2. **Depth, differentiable.** For the winning face ``f`` of each pixel the depth is recomputed from
    its view-space vertices as ``z = (n . p0) / (n . r)`` with ``n = (p1 - p0) x (p2 - p0)`` and the
-   pixel ray ``r`` (forward component 1), which is the perspective-correct view-space z. The VJP is
-   ``jax.vjp`` of this function with the faces fixed.
+   pixel ray ``r`` (forward component 1), which is the perspective-correct view-space z. The VJP
+   (faces fixed) scatters each pixel's ``dz/d(n . p0) = 1/(n . r)`` and ``dz/dn = -(z/(n . r)) r``
+   onto its face, then runs ``jax.vjp`` of the per-face planes down to the vertices (with a
+   ``custom_vjp`` for the world-to-view map, whose autodiff sum over views XLA's CPU backend runs
+   slowly); tests check it against ``jax.vjp`` of the whole of stage two in float64.
 
 Watertightness: each triangle edge's Plucker coefficients are computed with its two vertices in a
 canonical order (smaller vertex index first), so two triangles sharing an edge see bit-identical
