@@ -20,9 +20,10 @@ def cablegrad_simulators():
 
 @hookimpl
 def cablegrad_renderers():
+    from cablegrad.renderers.jax_raster import JaxRasterizer
     from cablegrad.renderers.torch_raster import TorchRasterizer
 
-    return {"torch": TorchRasterizer}
+    return {"torch": TorchRasterizer, "jax": JaxRasterizer}
 
 
 @hookimpl

@@ -1,0 +1,483 @@
+"""JAX code of the ``jax`` depth rasterizer (imported only when a :class:`JaxRasterizer` is built).
+
+Two stages, as in DESIGN.md "Rendering":
+
+1. **Visibility, no gradient.** Every (mesh, view, triangle) gets the pixel bounding box of its part
+   in front of the near plane (the triangle clipped at ``z = near`` and projected); the box is cut
+   into square tiles of ``tile x tile`` pixels. The (triangle, tile) pairs form one bucket whose
+   fixed capacity comes from a short host-side count, rounded up (and reused while it suffices) so
+   that nearby counts share one compiled program. A ``lax.scan`` over chunks of at most
+   ``fragment_budget`` (triangle, pixel) pairs tests each triangle against its tiles' pixels only,
+   so memory stays bounded at any resolution and the work follows the triangles' screen area. A
+   pixel is inside a triangle when the camera ray through its centre crosses it (Plucker edge
+   tests against the view-space vertices), which handles triangles that cross the near plane or
+   the camera plane without clipping them; there is no culling. One scatter-min over 64-bit keys
+   ``(float32 depth bits, face index)`` finds the nearest surface, ties going to the smallest face
+   index, independent of the order of the scatters (the keys need JAX's 64-bit mode, switched on
+   only around this step with ``jax.enable_x64``; every array stays float32/int32 otherwise).
+2. **Depth, differentiable.** For the winning face ``f`` of each pixel the depth is recomputed from
+   its view-space vertices as ``z = (n . p0) / (n . r)`` with ``n = (p1 - p0) x (p2 - p0)`` and the
+   pixel ray ``r`` (forward component 1), which is the perspective-correct view-space z. The VJP
+   (faces fixed) scatters each pixel's ``dz/d(n . p0) = 1/(n . r)`` and ``dz/dn = -(z/(n . r)) r``
+   onto its face, then runs ``jax.vjp`` of the per-face planes down to the vertices (with a
+   ``custom_vjp`` for the world-to-view map, whose autodiff sum over views XLA's CPU backend runs
+   slowly); tests check it against ``jax.vjp`` of the whole of stage two in float64.
+
+Watertightness: each triangle edge's Plucker coefficients are computed with its two vertices in a
+canonical order (smaller vertex index first), so two triangles sharing an edge see bit-identical
+edge functions of opposite sign; inside tests accept a relative ``1e-6`` band so that pixels on a
+shared edge never fall between the two triangles.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cablegrad.arrays import framework_of, to_framework, to_numpy
+from cablegrad.errors import InputError
+
+# Relative width of the band accepted around a triangle's edges (barycentric units of the edge
+# functions' magnitude): far above float32 rounding of the edge functions, far below a pixel.
+EDGE_TOLERANCE = 1e-6
+# Bounding boxes are widened by this many pixels so that rounding in the projection never drops a
+# pixel centre the edge tests accept.
+BBOX_PAD = 1e-2
+EMPTY_KEY = np.iinfo(np.int64).max
+# Bounding boxes are cut into square tiles of this many pixels a side by default.
+TILE = 4
+
+
+def pair_capacity(count: int) -> int:
+    """`count` rounded up to a multiple of an eighth of its leading power of two (at most 12.5 %
+    more, and only eight capacities per doubling, so that similar counts share a program)."""
+    count = max(int(count), 1)
+    quantum = 1 << max(0, count.bit_length() - 4)
+    return -(-count // quantum) * quantum
+
+
+def _cumsum(x, platform: str):
+    """Inclusive cumulative sum of a 1-d int32 array.
+
+    XLA's CPU backend compiles and runs a sequential loop much faster than its parallel-prefix
+    lowering of ``cumsum``; GPUs want the parallel one.
+    """
+    if platform == "cpu":
+        return jax.lax.scan(lambda c, a: (c + a, c + a), jnp.zeros((), x.dtype), x)[1]
+    return jnp.cumsum(x, dtype=x.dtype)
+
+
+def _dot(a, b):
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+
+
+def _rotate(rot, vec):
+    """``rot @ vec`` over the last axes, as products and sums (no matmul, so no TF32 or other
+    reduced-precision dot on GPUs, and no slow tiny dots on CPUs)."""
+    return rot[..., 0] * vec[..., 0:1] + rot[..., 1] * vec[..., 1:2] + rot[..., 2] * vec[..., 2:3]
+
+
+@jax.custom_vjp
+def _into_views(corners, rotations, centers):
+    """``R_v (x - c_v)`` for corners ``(B, F, 3, 3)``: ``(B, V, F, 3, 3)``."""
+    rel = corners[:, None] - centers[None, :, None, None, :]
+    return _rotate(rotations[None, :, None, None], rel)
+
+
+def _into_views_fwd(corners, rotations, centers):
+    return _into_views(corners, rotations, centers), (corners, rotations, centers)
+
+
+def _into_views_bwd(res, g):
+    # Autodiff would sum the broadcast over the view axis with a reduction that XLA's CPU
+    # backend runs some 15 times slower than these explicit per-view adds.
+    corners, rotations, centers = res
+    d_corners = jnp.zeros_like(corners)
+    d_rot, d_centers = [], []
+    for v in range(rotations.shape[0]):
+        d_rel = _rotate(rotations[v].T, g[:, v])  # R^T g
+        d_corners = d_corners + d_rel
+        d_centers.append(-d_rel.sum((0, 1, 2)))
+        rel = corners - centers[v]
+        d_rot.append(jnp.einsum("bfki,bfkj->ij", g[:, v], rel,
+                                precision=jax.lax.Precision.HIGHEST))
+    return d_corners, jnp.stack(d_rot), jnp.stack(d_centers)
+
+
+_into_views.defvjp(_into_views_fwd, _into_views_bwd)
+
+
+def view_corners(vertices, faces, rotations, centers):
+    """View coordinates ``(B, V, F, 3, 3)`` of every face's corners: ``R (x - c)`` per view.
+
+    The corners are gathered as contiguous rows of a ``(Nv, B 3)`` table, whose transpose (in
+    the VJP) is a fast row scatter-add.
+    """
+    B, Nv, _ = vertices.shape
+    table = jnp.moveaxis(vertices, 1, 0).reshape(Nv, B * 3)
+    rows = jnp.take(table, faces.reshape(-1), axis=0)  # (F 3, B 3)
+    corners = jnp.moveaxis(rows.reshape(-1, 3, B, 3), 2, 0)  # (B, F, 3, 3)
+    return _into_views(corners, rotations, centers)
+
+
+def triangle_planes(vertices, faces, rotations, centers):
+    """Per (mesh, view, face): the view-space normal ``n = (p1 - p0) x (p2 - p0)`` and ``n . p0``.
+
+    **Returns:** ``(B, V, F, 4)``: ``n_x, n_y, n_z, n . p0``.
+    """
+    tri = view_corners(vertices, faces, rotations, centers)
+    n = jnp.cross(tri[..., 1, :] - tri[..., 0, :], tri[..., 2, :] - tri[..., 0, :])
+    return jnp.concatenate([n, _dot(n, tri[..., 0, :])[..., None]], axis=-1)
+
+
+def ray_tables(resolution: int, tan_half_fov: float, dtype) -> tuple[np.ndarray, np.ndarray]:
+    """The x components of the pixel rays per column and their y components per row (float64
+    formula of :meth:`cablegrad.Cameras.pixel_rays`, then cast)."""
+    c = (2 * (np.arange(resolution) + 0.5) / resolution - 1) * tan_half_fov
+    return c.astype(dtype), (-c).astype(dtype)
+
+
+def _flat_faces(face_index, n_faces):
+    """Row of each pixel's face in a ``(B V F, ...)`` table (0 where none) and the mask."""
+    B, V = face_index.shape[:2]
+    mask = face_index >= 0
+    bv = jnp.arange(B * V, dtype=jnp.int32).reshape(B, V, 1, 1)
+    return jnp.where(mask, bv * n_faces + face_index, 0), mask
+
+
+def _depth_from_planes(planes, face_index, rx, ry):
+    """Depth ``(B, V, H, W)`` of each pixel on its face's plane (0 where ``face_index < 0``) and
+    ``1 / (n . r)`` there (0 where none)."""
+    B, V, F, _ = planes.shape
+    flat, mask = _flat_faces(face_index, F)
+    g = jnp.take(planes.reshape(B * V * F, 4), flat, axis=0)  # (B, V, H, W, 4)
+    den = g[..., 0] * rx[None, None, None, :] + g[..., 1] * ry[None, None, :, None] + g[..., 2]
+    # Guard the division on uncovered pixels so neither value nor gradient becomes NaN there.
+    inv_den = jnp.where(mask, 1.0 / jnp.where(mask, den, 1.0), 0.0)
+    return jnp.where(mask, g[..., 3] / jnp.where(mask, den, 1.0), 0.0), inv_den
+
+
+def depth_from_faces(vertices, faces, rotations, centers, face_index, rx, ry):
+    """Stage two: the differentiable depth of every pixel given its winning face.
+
+    **Arguments:**
+
+    - `vertices`: ``(B, Nv, 3)`` world positions.
+    - `faces`: ``(F, 3)`` int32 vertex indices.
+    - `rotations`, `centers`: the cameras' ``(V, 3, 3)`` and ``(V, 3)``.
+    - `face_index`: ``(B, V, H, W)`` int32 winning face per pixel, ``-1`` where none.
+    - `rx`, `ry`: ``(W,)`` and ``(H,)`` ray components from :func:`ray_tables`.
+
+    **Returns:** ``(B, V, H, W)`` view-space depth, 0 where no face.
+    """
+    planes = triangle_planes(vertices, faces, rotations, centers)
+    return _depth_from_planes(planes, face_index, rx, ry)[0]
+
+
+@partial(jax.jit, static_argnames=("resolution", "tile", "platform"))
+def _prepare(vertices, faces, rotations, centers, tan_half, near, far, *, resolution, tile,
+             platform):
+    """Per-triangle data of stage one and the tiles of each triangle's bounding box.
+
+    **Returns:** ``data (T, 13)`` (the three edges' Plucker coefficients, the normal and
+    ``n . p0`` of each of the ``T = B V F`` triangles), ``bbox (T, 4)`` (first row, first column,
+    last row, last column; empty boxes have last < first), ``first_pair (T,)`` (exclusive cumsum of
+    the tile counts), the total number of pairs and whether all vertices are finite.
+    """
+    n_px = resolution
+    tri = view_corners(vertices, faces, rotations, centers)  # (B, V, F, 3 corners, 3)
+    nxt = jnp.roll(tri, -1, axis=-2)  # the next corner: edge k runs from corner k to k + 1
+    # Plucker coefficients of each edge with its vertices in canonical order (see module doc).
+    forward = (faces < jnp.roll(faces, -1, axis=1))[None, None, :, :, None]
+    sign = jnp.where(forward, 1.0, -1.0).astype(tri.dtype)
+    edges = sign * jnp.cross(jnp.where(forward, tri, nxt), jnp.where(forward, nxt, tri))
+    n = jnp.cross(tri[..., 1, :] - tri[..., 0, :], tri[..., 2, :] - tri[..., 0, :])
+    num = _dot(n, tri[..., 0, :])
+    data = jnp.concatenate([edges.reshape(edges.shape[:-2] + (9,)), n, num[..., None]], axis=-1)
+
+    # Bounding box of the part of the triangle with z >= near: its corners in front of the near
+    # plane and the points where its edges cross it, projected.
+    za, zb = tri[..., 2], nxt[..., 2]
+    crosses = (za - near) * (zb - near) < 0
+    t = jnp.where(crosses, (near - za) / jnp.where(crosses, zb - za, 1.0), 0.0)
+    cand = jnp.concatenate([tri, tri + t[..., None] * (nxt - tri)], axis=-2)  # (B, V, F, 6, 3)
+    ok = jnp.concatenate([za >= near, crosses], axis=-1)
+    z = jnp.where(ok, cand[..., 2], 1.0)
+    # Clamp before converting to pixels: points just in front of the plane project far away.
+    col = jnp.clip((cand[..., 0] / z / tan_half + 1) * (n_px / 2) - 0.5, -2.0, n_px + 1.0)
+    row = jnp.clip((1 - cand[..., 1] / z / tan_half) * (n_px / 2) - 0.5, -2.0, n_px + 1.0)
+    big = jnp.asarray(np.inf, tri.dtype)
+    j_lo = jnp.ceil(jnp.min(jnp.where(ok, col, big), -1) - BBOX_PAD)
+    j_hi = jnp.floor(jnp.max(jnp.where(ok, col, -big), -1) + BBOX_PAD)
+    i_lo = jnp.ceil(jnp.min(jnp.where(ok, row, big), -1) - BBOX_PAD)
+    i_hi = jnp.floor(jnp.max(jnp.where(ok, row, -big), -1) + BBOX_PAD)
+    all_far = jnp.all(za > far, axis=-1)
+    # Decide visibility before clipping the box to the image: a box left of the image must not
+    # collapse onto its first column.
+    visible = (ok.any(-1) & ~all_far & (j_lo <= j_hi) & (i_lo <= i_hi) & (j_lo <= n_px - 1)
+               & (i_lo <= n_px - 1) & (j_hi >= 0) & (i_hi >= 0))
+    j_lo = jnp.where(visible, jnp.clip(j_lo, 0, n_px - 1), 0).astype(jnp.int32)
+    i_lo = jnp.where(visible, jnp.clip(i_lo, 0, n_px - 1), 0).astype(jnp.int32)
+    j_hi = jnp.where(visible, jnp.clip(j_hi, 0, n_px - 1), -1).astype(jnp.int32)
+    i_hi = jnp.where(visible, jnp.clip(i_hi, 0, n_px - 1), -1).astype(jnp.int32)
+    n_tiles = ((j_hi - j_lo + tile) // tile) * ((i_hi - i_lo + tile) // tile)
+    n_tiles = jnp.where(visible, n_tiles, 0).reshape(-1)
+    first_pair = _cumsum(n_tiles, platform) - n_tiles
+    bbox = jnp.stack([i_lo, j_lo, i_hi, j_hi], axis=-1).reshape(-1, 4)
+    finite = jnp.all(jnp.isfinite(vertices))
+    return data.reshape(-1, 13), bbox, first_pair, jnp.sum(n_tiles), finite
+
+
+def _tile_keys(data, bbox, first_pair, n_pairs, pairs, *, tile, resolution, n_faces, rx, ry,
+               near, far):
+    """Pixel indices and 64-bit ``(depth, face)`` keys of the pixels of some (triangle, tile)
+    pairs, ``(chunk, tile, tile)`` each; misses get an index past the buffer (dropped)."""
+    n_pix_total = (data.shape[0] // n_faces) * resolution * resolution
+    tri = pairs[1]
+    pair = pairs[0]
+    valid = pair < n_pairs
+    box = bbox[tri]
+    local = pair - first_pair[tri]
+    tiles_across = (box[:, 3] - box[:, 1] + tile) // tile
+    i0 = box[:, 0] + tile * (local // tiles_across)
+    j0 = box[:, 1] + tile * (local % tiles_across)
+    rows = data[tri]
+    d = jnp.arange(tile, dtype=jnp.int32)
+    i = (i0[:, None] + d[None, :])[:, :, None]  # (chunk, tile, 1)
+    j = (j0[:, None] + d[None, :])[:, None, :]  # (chunk, 1, tile)
+    in_box = (valid[:, None, None] & (i <= box[:, 2, None, None])
+              & (j <= box[:, 3, None, None]))
+    x = jnp.take(rx, jnp.minimum(j, resolution - 1))
+    y = jnp.take(ry, jnp.minimum(i, resolution - 1))
+
+    def lin(c):  # c . (x, y, 1) for per-triangle coefficients c (chunk, 3): a row and a column
+        return (c[:, 1, None, None] * y + c[:, 2, None, None]) + c[:, 0, None, None] * x
+
+    e0, e1, e2 = lin(rows[:, 0:3]), lin(rows[:, 3:6]), lin(rows[:, 6:9])
+    den = lin(rows[:, 9:12])
+    tol = EDGE_TOLERANCE * (jnp.abs(e0) + jnp.abs(e1) + jnp.abs(e2))
+    inside = ((jnp.minimum(jnp.minimum(e0, e1), e2) >= -tol)
+              | (jnp.maximum(jnp.maximum(e0, e1), e2) <= tol))
+    z = rows[:, 12, None, None] / jnp.where(den == 0, 1.0, den)
+    hit = in_box & inside & (den != 0) & (z >= near) & (z <= far)
+    bv = tri // n_faces
+    face = (tri % n_faces).astype(jnp.int64)
+    pixel = (bv[:, None, None] * resolution + i) * resolution + j
+    bits = jax.lax.bitcast_convert_type(z.astype(jnp.float32), jnp.int32).astype(jnp.int64)
+    key = (bits << 32) | face[:, None, None]
+    return jnp.where(hit, pixel, n_pix_total), key
+
+
+@partial(jax.jit, static_argnames=("resolution", "tile", "n_faces", "capacity", "chunk",
+                                   "platform"))
+def _rasterize(data, bbox, first_pair, n_pairs, rx, ry, near, far, *, resolution, tile, n_faces,
+               capacity, chunk, platform):
+    """Stage one: the winning face ``(B V, H, W)`` int32 of each pixel, -1 where none.
+
+    Must run under ``jax.enable_x64(True)`` (64-bit keys)."""
+    n_tri = data.shape[0]
+    n_img = n_tri // n_faces
+    n_pix = n_img * resolution * resolution
+    # The triangle of each pair: mark where each triangle's pairs start and count the marks.
+    marks = jnp.zeros(capacity, jnp.int32).at[first_pair].add(1, mode="drop")
+    tri = jnp.clip(_cumsum(marks, platform) - 1, 0, n_tri - 1)
+    pair = jnp.arange(capacity, dtype=jnp.int32)
+    steps = capacity // chunk
+    xs = (pair.reshape(steps, chunk), tri.reshape(steps, chunk))
+
+    def step(keys, pairs):
+        pixel, key = _tile_keys(data, bbox, first_pair, n_pairs, pairs, tile=tile,
+                                resolution=resolution, n_faces=n_faces, rx=rx, ry=ry, near=near,
+                                far=far)
+        return keys.at[pixel].min(key, mode="drop"), None
+
+    keys = jnp.full(n_pix, EMPTY_KEY, jnp.int64)
+    if steps == 1:
+        keys, _ = step(keys, (xs[0][0], xs[1][0]))
+    else:
+        keys, _ = jax.lax.scan(step, keys, xs)
+    face = (keys & 0xFFFFFFFF).astype(jnp.int32)
+    return jnp.where(keys == EMPTY_KEY, -1, face).reshape(n_img, resolution, resolution)
+
+
+@jax.jit
+def _depth(data, face_index, rx, ry):
+    """Depth from stage one's planes (the value of :func:`depth_from_faces`), the mask, and
+    ``1 / (n . r)`` per pixel for the VJP."""
+    B, V = face_index.shape[:2]
+    planes = data[:, 9:13].reshape(B, V, -1, 4)
+    depth, inv_den = _depth_from_planes(planes, face_index, rx, ry)
+    return depth, face_index >= 0, inv_den
+
+
+@jax.jit
+def _depth_vjp(vertices, faces, rotations, centers, face_index, depth, inv_den, rx, ry, d_depth):
+    """The VJP of :func:`depth_from_faces` from the forward's per-pixel values.
+
+    Per pixel ``z = num / den`` with ``num = n . p0`` and ``den = n . r``, so ``dz/dnum = 1/den``
+    and ``dz/dn = -(z / den) r``: one scatter-add of these four numbers per pixel onto its face
+    (no per-pixel gather), then ``jax.vjp`` of the per-face planes down to the vertices.
+    """
+    F = faces.shape[0]
+    flat, mask = _flat_faces(face_index, F)
+    d_num = jnp.where(mask, d_depth, 0.0) * inv_den
+    d_den = -d_num * depth
+    rows = jnp.stack([d_den * rx[None, None, None, :], d_den * ry[None, None, :, None], d_den,
+                      d_num], axis=-1)
+    B, V = face_index.shape[:2]
+    d_planes = jnp.zeros((B * V * F, 4), rows.dtype).at[flat.reshape(-1)].add(rows.reshape(-1, 4))
+    _, pull = jax.vjp(lambda v: triangle_planes(v, faces, rotations, centers), vertices)
+    return pull(d_planes.reshape(B, V, F, 4))[0]
+
+
+class Rasterizer:
+    """The state behind :class:`cablegrad.renderers.jax_raster.JaxRasterizer` (see there)."""
+
+    def __init__(self, device: str, dtype: str, fragment_budget: int | None):
+        if dtype not in ("float32", "float64"):
+            raise InputError(f"JaxRasterizer dtype must be 'float32' or 'float64', got {dtype!r}")
+        if fragment_budget is None:  # GPUs want wide steps; CPUs want cache-sized ones
+            fragment_budget = 1 << 18 if device == "cpu" else 1 << 22
+        if not isinstance(fragment_budget, int) or fragment_budget < 1:
+            raise InputError(f"fragment_budget must be a positive integer (triangle-pixel pairs "
+                             f"per step), got {fragment_budget!r}")
+        kind = "cpu" if device == "cpu" else "gpu"
+        try:
+            devices = jax.devices(kind)
+        except RuntimeError as exc:
+            raise InputError(f"JAX has no {kind} backend here ({exc}); install jax with CUDA "
+                             f"support or pass device='cpu'") from exc
+        index = int(device.split(":")[1]) if ":" in device else 0
+        if index >= len(devices):
+            raise InputError(f"device {device!r} does not exist; JAX sees {len(devices)} "
+                             f"{kind} device(s)")
+        self.device = device
+        self.jax_device = devices[index]
+        self.platform = kind
+        self.dtype = np.dtype(dtype)
+        self.fragment_budget = fragment_budget
+        self.tile = TILE
+        self._caps: dict[tuple, tuple[int, int]] = {}
+        self._last = None
+        self.face_index = None
+
+    # ---------------------------------------------------------------- input checks
+    def _check_dtype(self):
+        if self.dtype == np.float64 and not jax.config.jax_enable_x64:
+            raise InputError("JaxRasterizer(dtype='float64') needs JAX's 64-bit mode; render "
+                             "inside `with jax.enable_x64(True):` or use dtype='float32'")
+
+    def _vertices(self, vertices):
+        shape = getattr(vertices, "shape", None)
+        if shape is None:
+            vertices = np.asarray(vertices)
+            shape = vertices.shape
+        if len(shape) != 3 or shape[-1] != 3 or shape[1] == 0:
+            raise InputError(f"vertices must be (B, Nv, 3) world positions (a batch of meshes "
+                             f"sharing one face list), got shape {tuple(shape)}; add a leading "
+                             f"axis for a single mesh")
+        kind = framework_of(vertices)
+        if kind == "numpy":
+            vertices = np.asarray(vertices)
+            if np.issubdtype(vertices.dtype, np.floating):
+                vertices = vertices.astype(self.dtype)  # cast before the transfer
+        if kind == "other" and hasattr(vertices, "__dlpack__"):  # e.g. CuPy: no copy via DLPack
+            v = jax.device_put(jax.dlpack.from_dlpack(vertices), self.jax_device)
+        else:
+            v = to_framework(vertices, "jax", self.device)
+        if not jnp.issubdtype(v.dtype, jnp.floating):
+            raise InputError(f"vertices must be floating point, got {v.dtype}")
+        return v.astype(self.dtype)
+
+    def _faces(self, faces, n_vertices: int) -> np.ndarray:
+        if framework_of(faces) == "other" and hasattr(faces, "__dlpack__"):
+            faces = jax.dlpack.from_dlpack(faces)
+        f = np.asarray(to_numpy(faces))
+        if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
+            raise InputError(f"faces must be (F >= 1, 3) vertex indices of triangles, got shape "
+                             f"{f.shape}")
+        if not np.issubdtype(f.dtype, np.integer):
+            raise InputError(f"faces must hold integer vertex indices, got dtype {f.dtype}")
+        bad = (f < 0).any(1) | (f >= n_vertices).any(1)
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise InputError(f"face {i} indexes vertices {f[i].tolist()} but the mesh has "
+                             f"{n_vertices} vertices (0..{n_vertices - 1}); {int(bad.sum())} "
+                             f"face(s) index past the vertices")
+        return f.astype(np.int32)
+
+    # ---------------------------------------------------------------- rendering
+    def _put(self, x):
+        return jax.device_put(np.asarray(x), self.jax_device)
+
+    def forward(self, vertices, faces, cameras):
+        from cablegrad.cameras import Cameras
+
+        self._check_dtype()
+        if not isinstance(cameras, Cameras):
+            raise InputError(f"cameras must be a cablegrad.Cameras, got {type(cameras).__name__}")
+        v = self._vertices(vertices)
+        f_np = self._faces(faces, v.shape[1])
+        res = cameras.resolution
+        dt = self.dtype
+        faces_j = self._put(f_np)
+        rot = self._put(cameras.rotations.astype(dt))
+        cen = self._put(cameras.centers.astype(dt))
+        rx, ry = (self._put(a) for a in ray_tables(res, cameras.tan_half_fov, dt))
+        tan_half, near, far = (dt.type(x) for x in (cameras.tan_half_fov, cameras.near,
+                                                     cameras.far))
+        B, V, F = v.shape[0], cameras.num_views, f_np.shape[0]
+        if B * V * res * res >= 2**31 - 1 or B * V * F >= 2**31 - 1:
+            raise InputError(f"{B} meshes x {V} views of {res} x {res} pixels is too many for one "
+                             f"call (over 2^31 pixels or triangles); render fewer meshes at once")
+        data, bbox, first_pair, n_pairs, finite = _prepare(
+            v, faces_j, rot, cen, tan_half, near, far, resolution=res, tile=self.tile,
+            platform=self.platform)
+        n_pairs, finite = (int(x) for x in jax.device_get((n_pairs, finite)))
+        if not finite:
+            bad = np.argwhere(~np.isfinite(to_numpy(v)))[0]
+            raise InputError(f"vertices contain NaN or inf (first at mesh {bad[0]}, vertex "
+                             f"{bad[1]}); check the simulation that produced them")
+        capacity, chunk = self._capacity((B, V, F, res), n_pairs)
+        with jax.enable_x64(True):
+            face_index = _rasterize(data, bbox, first_pair, n_pairs, rx, ry, near, far,
+                                    resolution=res, tile=self.tile, n_faces=F,
+                                    capacity=capacity, chunk=chunk, platform=self.platform)
+        face_index = face_index.reshape(B, V, res, res)
+        depth, mask, inv_den = _depth(data, face_index, rx, ry)
+        self.face_index = face_index
+        self._last = (v, faces_j, rot, cen, face_index, depth, inv_den, rx, ry)
+        return depth, mask
+
+    def _capacity(self, key, n_pairs: int) -> tuple[int, int]:
+        """The static number of (triangle, tile) pairs to process and the pairs per scan step.
+
+        The capacity is :func:`pair_capacity` of `n_pairs`, split into equal steps of at most
+        ``fragment_budget`` pixels; the last one compiled for these shapes is reused while it
+        suffices and wastes at most a third, so a deforming mesh rarely recompiles.
+        """
+        cap = pair_capacity(n_pairs)
+        prev = self._caps.get(key)
+        if prev is not None and n_pairs <= prev[0] <= 1.34 * cap:
+            return prev
+        most = max(1, self.fragment_budget // (self.tile * self.tile))
+        steps = -(-cap // most)
+        chunk = -(-cap // steps)
+        self._caps[key] = (steps * chunk, chunk)
+        return self._caps[key]
+
+    def vjp(self, d_depth):
+        if self._last is None:
+            raise InputError("vjp needs a forward first: call forward(vertices, faces, cameras)")
+        v, faces_j, rot, cen, face_index, depth, inv_den, rx, ry = self._last
+        shape = depth.shape
+        if framework_of(d_depth) == "numpy" or not hasattr(d_depth, "shape"):
+            d_depth = np.asarray(d_depth)
+        if tuple(d_depth.shape) != tuple(shape):
+            raise InputError(f"d_depth must have the depth's shape {tuple(shape)} (B, V, H, W), "
+                             f"got {tuple(d_depth.shape)}")
+        g = to_framework(d_depth, "jax", self.device).astype(self.dtype)
+        return _depth_vjp(v, faces_j, rot, cen, face_index, depth, inv_den, rx, ry, g)
