@@ -396,8 +396,8 @@ class Rasterizer:
         if framework_of(faces) == "other" and hasattr(faces, "__dlpack__"):
             faces = jax.dlpack.from_dlpack(faces)
         f = np.asarray(to_numpy(faces))
-        if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
-            raise InputError(f"faces must be (F >= 1, 3) vertex indices of triangles, got shape "
+        if f.ndim != 2 or f.shape[1] != 3:
+            raise InputError(f"faces must be (F, 3) vertex indices of triangles, got shape "
                              f"{f.shape}")
         if not np.issubdtype(f.dtype, np.integer):
             raise InputError(f"faces must hold integer vertex indices, got dtype {f.dtype}")
@@ -423,6 +423,10 @@ class Rasterizer:
         f_np = self._faces(faces, v.shape[1])
         res = cameras.resolution
         dt = self.dtype
+        if len(f_np) == 0:  # nothing to draw: an empty image, and a zero gradient
+            shape = (v.shape[0], cameras.num_views, res, res)
+            self._last = ("empty", v)
+            return jnp.zeros(shape, dt), jnp.zeros(shape, bool)
         faces_j = self._put(f_np)
         rot = self._put(cameras.rotations.astype(dt))
         cen = self._put(cameras.centers.astype(dt))
@@ -472,6 +476,8 @@ class Rasterizer:
     def vjp(self, d_depth):
         if self._last is None:
             raise InputError("vjp needs a forward first: call forward(vertices, faces, cameras)")
+        if self._last[0] == "empty":
+            return jnp.zeros_like(self._last[1])
         v, faces_j, rot, cen, face_index, depth, inv_den, rx, ry = self._last
         shape = depth.shape
         if framework_of(d_depth) == "numpy" or not hasattr(d_depth, "shape"):

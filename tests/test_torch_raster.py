@@ -9,6 +9,8 @@ numpy ray caster (Moller-Trumbore).
 
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 import pytest
 
@@ -338,7 +340,21 @@ def test_translating_a_plane_along_the_view_axis(renderer_name, device, view):
             np.testing.assert_allclose((g[0] @ axis).sum(), expected, rtol=1e-4)
 
 
+def _float64(renderer_name):
+    """JAX renders float64 only inside its scoped 64-bit mode; PyTorch needs nothing."""
+    if renderer_name == "jax":
+        import jax
+
+        return jax.enable_x64(True)
+    return contextlib.nullcontext()
+
+
 def _finite_difference_check(renderer_name, device, v, f, cams, interior_only):
+    with _float64(renderer_name):
+        _finite_difference_check_float64(renderer_name, device, v, f, cams, interior_only)
+
+
+def _finite_difference_check_float64(renderer_name, device, v, f, cams, interior_only):
     depth, mask, ren = render(renderer_name, v, f, cams, device, dtype="float64")
     keep = mask.copy()
     if interior_only:  # drop pixels next to a silhouette (their winner may change)
