@@ -45,6 +45,16 @@ def _cmd_run(args) -> int:
           f"{[round(v, 6) for v in result.p.ravel().tolist()]}")
     for name, m in s.get("metrics", {}).items():
         print(f"  {name}: " + ", ".join(f"{k} {v}" for k, v in m.items()))
+    files = s.get("files", [])
+    plots = [f for f in files if f.startswith("plots/")]
+    if plots:
+        print(f"  plots: {', '.join(str(result.out / f) for f in plots)}")
+        shown = [f"{result.out / d}/" for d in ("snapshots", "distance_maps")
+                 if any(f.startswith(d + "/") for f in files)]
+        if "trajectory.gif" in files:
+            shown.append(str(result.out / "trajectory.gif"))
+        print(f"  pictures: {', '.join(shown)}")
+    print(f"  summary: {result.out / 'summary.json'}")
     return 0
 
 

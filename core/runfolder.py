@@ -195,6 +195,20 @@ def dense_rollout(pipe, p: np.ndarray, frames: int) -> tuple[np.ndarray, np.ndar
     return np.concatenate([[0.0], times]), np.concatenate([scene.robot.nodes[None], X])
 
 
+# Obstacle penetration is checked on a rollout with a frame at least every this many seconds
+# (at the robot's speeds, up to about 2 m/s, nodes move at most about 2 mm between checks).
+PENETRATION_CHECK_INTERVAL = 1e-3
+
+
+def penetration_rollout(pipe, p: np.ndarray) -> np.ndarray:
+    """Node positions ``(F, N, 3)`` at every step, or every ``PENETRATION_CHECK_INTERVAL``
+    seconds if steps are shorter, for checking obstacle penetration along the whole trajectory
+    (not only at the rendered frames)."""
+    sim = pipe.scene.simulation
+    frames = min(sim.num_steps, int(np.ceil(sim.duration / PENETRATION_CHECK_INTERVAL)))
+    return dense_rollout(pipe, p, frames)[1]
+
+
 def write_artifacts(pipe, out: Path, history: list[dict], p0: np.ndarray, p: np.ndarray,
                     outputs: dict) -> tuple[dict, list[str]]:
     """Every end-of-run output; returns ``(metrics, files written)``."""
@@ -213,6 +227,8 @@ def write_artifacts(pipe, out: Path, history: list[dict], p0: np.ndarray, p: np.
 
     times, traj = dense_rollout(pipe, p, outputs["trajectory_frames"])
     all_frames = np.concatenate([traj, pipe.positions()])
+    if any(obj.role == "obstacle" for obj in scene.objects):
+        all_frames = np.concatenate([all_frames, penetration_rollout(pipe, p)])
     metrics = task_metrics(scene, last, all_frames, before, after)
 
     camera = exterior_camera(scene, traj, outputs["render_resolution"])
