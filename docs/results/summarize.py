@@ -35,6 +35,10 @@ def _fmt(v):
     return str(v)
 
 
+def _rounded(p):
+    return [_rounded(v) for v in p] if isinstance(p, list) else round(p, 4)
+
+
 def section(experiment: str, run: Path, label: str, note: str, images: Path) -> str:
     s = json.loads((run / "summary.json").read_text())
     info = json.loads((run / "run.json").read_text())
@@ -55,7 +59,7 @@ def section(experiment: str, run: Path, label: str, note: str, images: Path) -> 
         f"| iterations | {s['iterations']} ({s['stopped']}) |",
         f"| loss, first -> final | {s['loss'][0]:.4g} -> {s['final']['loss']:.4g} |",
         f"| best loss (iteration) | {s['best']['loss']:.4g} ({s['best']['iteration']}) |",
-        f"| final pull ratios | `{json.dumps([[round(v, 4) for v in row] if isinstance(row, list) else round(row, 4) for row in s['final']['p']])}` |",
+        f"| final pull ratios | `{json.dumps(_rounded(s['final']['p']))}` |",
     ]
     for name, m in s["metrics"].items():
         for key, value in m.items():
