@@ -70,7 +70,8 @@ def section(experiment: str, run: Path, label: str, note: str, images: Path) -> 
         f"| seconds in iterations (sum) | {total_iter:.1f} |",
     ]
     if (run / "time.txt").is_file():
-        lines.append(f"| whole command (wall, user CPU) | {(run / 'time.txt').read_text().strip()} |")
+        measured = (run / "time.txt").read_text().strip()
+        lines.append(f"| whole command (wall, user CPU) | {measured} |")
     lines += ["", f"Run folder files: `{run.name}/` ({len(s['files'])} files).", ""]
     return "\n".join(lines)
 
