@@ -118,20 +118,19 @@ class ContactObject:
         self.radius, self.length = float(shape.radius), float(shape.length)
         self.half = t(np.asarray(shape.extents, dtype=np.float64) / 2)
         self.radii = t(shape.radii)
-        if self.kind == "mesh":
+        if not shape.analytic_sdf:
+            # Mesh and egg go through the grid (physics.md); sdf_grid caches it on the object.
+            self.kind = "grid"
             bounds = obj.mesh().bounds
             spacing = min(0.002, float((bounds[1] - bounds[0]).min()) / 40)
-            key = ("sdf_grid", spacing)
-            if key not in obj._cache:  # trimesh's exact SDF on the grid is slow: build it once
-                obj._cache[key] = obj.sdf_grid(spacing, padding=0.01)
-            origin, spacing, values = obj._cache[key]
+            origin, spacing, values = obj.sdf_grid(spacing, padding=0.01)
             self.origin, self.spacing = t(origin), float(spacing)
             self.grid = t(values)
             self.grid_shape = values.shape
 
     def sdf(self, x):
         """``(phi (P,), grad (P, 3))`` at world points `x` (P, 3)."""
-        if self.kind == "mesh":
+        if self.kind == "grid":
             return self._grid_sdf(x)
         q = (x - self.center) @ self.R
         if self.kind == "sphere":

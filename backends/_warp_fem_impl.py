@@ -134,7 +134,8 @@ class WarpEngine:
             if not obj.contact.enabled:
                 continue
             s, c = obj.shape, obj.contact
-            kind = SHAPE_CODES[s.kind]
+            # Shapes without a closed-form SDF (mesh, egg) go through the grid (physics.md).
+            kind = SHAPE_CODES[s.kind] if s.analytic_sdf else K.GRID
             spacing = 0.0
             grid = (0, 0, 0, 0)
             center, rot = np.asarray(s.center, float), np.asarray(s.rotation, float)

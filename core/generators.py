@@ -31,12 +31,15 @@ class GeneratedRobot:
     - `cables`: default cables (used when the scene file lists none).
     - `fixed`: default fixed region (used when the scene file has no [fixed] table).
     - `info`: parameters and quality numbers worth reporting.
+    - `parts`: named groups of node indices (e.g. the starfish's ``finger0..``), kept by the
+      scene as ``Scene.parts`` for per-part task metrics.
     """
 
     mesh: TetMesh
     cables: list[Cable] = field(default_factory=list)
     fixed: FixedRegion | None = None
     info: dict = field(default_factory=dict)
+    parts: dict = field(default_factory=dict)
 
 
 def box_tet_mesh(lo, hi, cells) -> TetMesh:
@@ -565,4 +568,11 @@ def starfish(*, fingers: int = 5, resolution: float = 1.0, finger_length: float 
     info = {"frame": frame, "fingers": nf, "teeth": teeth, "cells_across": w,
             "cells_per_tooth": s, "layers": L, "fixed_nodes": int(fixed.mask(mesh).sum()),
             **_quality(world)}
-    return GeneratedRobot(mesh, cables, fixed, info)
+    # Finger i: the nodes beyond the body's outer face within the finger's angular sector.
+    fp = nodes if frame == "design" else nodes[:, [0, 2]] * 1e3  # design (x, y), mm
+    fp = fp[:, :2]
+    radial = np.hypot(fp[:, 0], fp[:, 1])
+    sector = np.rint(np.arctan2(fp[:, 1], fp[:, 0]) / (2 * np.pi / nf)).astype(int) % nf
+    beyond = radial > u_face + 1e-6
+    parts = {f"finger{i}": np.flatnonzero(beyond & (sector == i)) for i in range(nf)}
+    return GeneratedRobot(mesh, cables, fixed, info, parts)

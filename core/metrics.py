@@ -10,6 +10,16 @@
 - ``contact_fraction`` (targets): ``{"before", "after"}``: the share of the target's
   interior-camera pixels (all views, last frame) where the robot covers the pixel and the gap
   ``I_r - I_s`` is at most 2 mm (penetration counts as contact).
+- ``target_penetration`` (targets with contact): the largest depth (m) by which any robot node
+  enters the target over all frames given (as ``obstacle_penetration``): how well the penalty
+  contact holds the robot out.
+- ``wrap_angle`` (cylinder and capsule targets): how far round the target's axis the robot
+  reaches at the last frame, in degrees: the angular span, about the axis, of the robot's
+  surface nodes within 3 mm of the target's surface (inside included) and within its length,
+  i.e. 360 minus the largest angular gap between them (0 with fewer than two such nodes).
+- ``part_distance`` (targets, when the robot has named parts, e.g. the starfish's fingers):
+  ``{part: distance}``, the smallest distance (m) from each part's surface nodes to the
+  target's surface at the last frame (0 when touching or inside).
 """
 
 from __future__ import annotations
@@ -17,6 +27,7 @@ from __future__ import annotations
 import numpy as np
 
 CONTACT_GAP = 2e-3
+WRAP_GAP = 3e-3
 
 
 def contact_fraction(images, gap: float = CONTACT_GAP) -> float:
@@ -53,6 +64,32 @@ def obstacle_penetration(positions: np.ndarray, obj) -> float:
     return float(max(0.0, -float(np.min(sd))))
 
 
+def wrap_angle(surface_vertices: np.ndarray, obj, gap: float = WRAP_GAP) -> float:
+    """Degrees round a cylinder's (or capsule's) axis covered by robot surface vertices
+    ``(Ns, 3)`` within `gap` of its surface (see the module docstring)."""
+    q = obj.shape.to_local(surface_vertices)
+    near = (obj.sdf(surface_vertices) <= gap) & (np.abs(q[:, 2]) <= obj.shape.length / 2)
+    if near.sum() < 2:
+        return 0.0
+    angles = np.sort(np.arctan2(q[near, 1], q[near, 0]))
+    gaps = np.diff(np.r_[angles, angles[0] + 2 * np.pi])
+    return float(np.degrees(2 * np.pi - gaps.max()))
+
+
+def part_distance(scene, last_positions: np.ndarray, obj) -> dict[str, float]:
+    """``{part: smallest distance (m)}`` from each of ``scene.parts``' surface nodes to `obj`'s
+    surface at ``last_positions (N, 3)``; 0 when touching or inside."""
+    surface = np.zeros(scene.robot.num_nodes, bool)
+    surface[scene.robot.surface_nodes] = True
+    out = {}
+    for name, nodes in scene.parts.items():
+        nodes = np.asarray(nodes, dtype=np.int64)
+        nodes = nodes[surface[nodes]]
+        if nodes.size:
+            out[name] = float(max(0.0, float(np.min(obj.sdf(last_positions[nodes])))))
+    return out
+
+
 def task_metrics(scene, last_positions: np.ndarray, trajectory: np.ndarray, images_before,
                  images_after) -> dict:
     """Every metric of every object, keyed by object name.
@@ -71,6 +108,12 @@ def task_metrics(scene, last_positions: np.ndarray, trajectory: np.ndarray, imag
         m: dict = {}
         if obj.role == "target":
             m["target_distance"] = target_distance(scene, surface, obj)
+            if obj.contact.enabled:
+                m["target_penetration"] = obstacle_penetration(trajectory, obj)
+            if obj.shape.kind in ("cylinder", "capsule"):
+                m["wrap_angle"] = wrap_angle(surface, obj)
+            if getattr(scene, "parts", None):
+                m["part_distance"] = part_distance(scene, np.asarray(last_positions), obj)
             if obj.name in images_after:
                 m["contact_fraction"] = {"before": contact_fraction(images_before[obj.name]),
                                          "after": contact_fraction(images_after[obj.name])}

@@ -339,10 +339,42 @@ class SceneObject:
         """The SDF sampled on a regular grid covering the object plus `padding` on every side.
 
         **Returns:** ``(origin (3,), spacing, values (nx, ny, nz))`` for trilinear lookup.
+
+        Built once per ``(spacing, padding)`` and cached on the object (every simulator built
+        for the scene reuses it). An egg's SDF depends only on the distance from its axis and
+        the height along it, so it is evaluated once per distinct ``(rho, z)`` pair of the grid
+        (exactly the same values; about 8 times fewer evaluations when the axis is a grid axis
+        through a symmetric grid, as for the shipped egg).
         """
+        key = ("sdf_grid", float(spacing), float(padding))
+        if key in self._cache:
+            return self._cache[key]
         m = self.mesh()
         lo, hi = m.bounds[0] - padding, m.bounds[1] + padding
         n = np.maximum(np.ceil((hi - lo) / spacing).astype(int) + 1, 2)
+        if self.shape.kind == "egg":
+            # Centre the grid on the box so it is mirror-symmetric about the egg's axis.
+            lo = (lo + hi) / 2 - spacing * (n - 1) / 2
         axes = [lo[i] + spacing * np.arange(n[i]) for i in range(3)]
         grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-        return lo, spacing, self.sdf(grid).reshape(n)
+        if self.shape.kind == "egg":
+            q = self.shape.to_local(grid)
+            # Mirror-image points share one evaluation: (rho, z) in whole nanometres (far below
+            # the SDF's own accuracy) packed into one integer key.
+            rho_nm = np.rint(np.hypot(q[:, 0], q[:, 1]) * 1e9).astype(np.int64)
+            z_nm = np.rint(q[:, 2] * 1e9).astype(np.int64)
+            z_nm -= z_nm.min()
+            span = int(z_nm.max()) + 1
+            if int(rho_nm.max()) < 2**62 // span:
+                _, first, inverse = np.unique(rho_nm * span + z_nm, return_index=True,
+                                              return_inverse=True)
+                planar = np.stack([np.hypot(q[first, 0], q[first, 1]), np.zeros(len(first)),
+                                   q[first, 2]], 1)
+                values = self.shape._egg_sdf(planar)[inverse.ravel()]
+            else:  # a grid too large for the key: evaluate every point
+                values = self.shape._egg_sdf(q)
+        else:
+            values = self.sdf(grid)
+        out = (lo, spacing, values.reshape(n))
+        self._cache[key] = out
+        return out

@@ -184,7 +184,8 @@ class Scene:
     """A whole task: the robot, its cables and fixed region, the objects and every setting.
 
     Build it from a scene file with :func:`cablegrad.load_scene`, or directly; ``__post_init__``
-    derives the fixed mask and embeds the cables.
+    derives the fixed mask and embeds the cables. `parts` names groups of node indices that a
+    generator marked (the starfish's ``finger0..``); :mod:`cablegrad.metrics` reports per part.
     """
 
     robot: TetMesh
@@ -201,6 +202,7 @@ class Scene:
     source: Path | None = None
     source_text: str | None = None
     variant: str | None = None
+    parts: dict = field(default_factory=dict, repr=False)
     fixed_mask: np.ndarray = field(init=False, repr=False)
     cable_model: CableModel = field(init=False, repr=False)
 

@@ -254,7 +254,7 @@ def _build_robot(r: dict, base: Path, where: str):
     if r["mesh"] is not None:
         if r["params"]:
             raise SceneError(f"{where}: [robot] params belong to a generator, not to a mesh file")
-        return TetMesh.load(_resolve(r["mesh"], base), **transform), [], None
+        return TetMesh.load(_resolve(r["mesh"], base), **transform), [], None, {}
     gens = registered("generators")
     if r["generator"] not in gens:
         raise SceneError(f"{where}: unknown robot generator {r['generator']!r}; registered: "
@@ -278,7 +278,7 @@ def _build_robot(r: dict, base: Path, where: str):
             fixed = FixedRegion(gen.fixed.box_min + t, gen.fixed.box_max + t, gen.fixed.nodes)
         else:
             fixed = gen.fixed
-    return mesh, cables, fixed
+    return mesh, cables, fixed, dict(getattr(gen, "parts", {}) or {})
 
 
 def _build_object(o: dict, i: int, render: RenderSettings, base: Path, where: str) -> SceneObject:
@@ -365,7 +365,7 @@ def parse_scene(data: dict, *, source: Path | None = None, text: str | None = No
         if not isinstance(override, dict):
             raise SceneError(f"{where}: [variants.{name}] must be a table of overrides")
     robot = _section(top["robot"], "robot", where)
-    mesh, gen_cables, gen_fixed = _build_robot(robot, base, where)
+    mesh, gen_cables, gen_fixed, parts = _build_robot(robot, base, where)
 
     material = Material(**_section(top["material"], "material", where))
     if top["fixed"] is not None:
@@ -427,7 +427,8 @@ def parse_scene(data: dict, *, source: Path | None = None, text: str | None = No
     name = top["name"] or (source.stem if source else "scene")
     return Scene(robot=mesh, material=material, fixed=fixed, cables=cables, objects=objects,
                  simulation=sim, render=render, objective=objective, optimizer=optimizer,
-                 backends=backends, name=name, source=source, source_text=text, variant=variant)
+                 backends=backends, name=name, source=source, source_text=text, variant=variant,
+                 parts=parts)
 
 
 def shipped_scenes() -> list[str]:
