@@ -1,0 +1,87 @@
+"""The Cylinder and Egg experiments' quick variants achieve their tasks (issue 8).
+
+Each test runs ``cablegrad run NAME --quick`` end to end (a few minutes on 2 CPU cores), so they
+are marked slow: ``pytest -m slow tests/test_experiment_grip.py``. The fast tests check the
+metrics they rely on against hand-made geometry.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import cablegrad as cg
+from cablegrad import metrics
+
+
+def _cylinder():
+    return cg.load_scene("cylinder", variant="quick").objects[0]
+
+
+def test_wrap_angle_of_points_on_an_arc():
+    cyl = _cylinder()
+    # Points 1 mm off the surface over a known arc round the axis (z along the cylinder).
+    for span in (40.0, 180.0, 300.0):
+        a = np.radians(np.linspace(-span / 2, span / 2, 50))
+        r = cyl.shape.radius + 1e-3
+        local = np.stack([r * np.cos(a), r * np.sin(a), np.linspace(-0.05, 0.05, 50)], 1)
+        world = local @ cyl.shape.rotation.T + cyl.shape.center
+        assert metrics.wrap_angle(world, cyl) == pytest.approx(span, abs=1e-6)
+    # Points 5 mm away do not count, nor do points beyond the cylinder's ends.
+    far = np.array([[cyl.shape.radius + 5e-3, 0, 0], [-cyl.shape.radius - 5e-3, 0, 0]])
+    assert metrics.wrap_angle(far @ cyl.shape.rotation.T + cyl.shape.center, cyl) == 0.0
+    past = np.array([[cyl.shape.radius, 0, 0.3], [-cyl.shape.radius, 0, 0.3]])
+    assert metrics.wrap_angle(past @ cyl.shape.rotation.T + cyl.shape.center, cyl) == 0.0
+
+
+def test_starfish_fingers_are_parts_and_part_distance():
+    scene = cg.load_scene("egg", variant="quick")
+    assert sorted(scene.parts) == [f"finger{i}" for i in range(5)]
+    x0 = scene.robot.nodes
+    for i, nodes in enumerate(scene.parts[f"finger{i}"] for i in range(5)):
+        ang = np.degrees(np.arctan2(x0[nodes, 2], x0[nodes, 0]))
+        # Finger i points at i 72 degrees (design x, y = world x, z) and starts past the body.
+        assert np.all(np.abs((ang - 72 * i + 180) % 360 - 180) < 36)
+        assert np.hypot(x0[nodes, 0], x0[nodes, 2]).min() > 0.055
+    egg = scene.objects[0]
+    d = metrics.part_distance(scene, x0, egg)
+    # At rest the fingers lie flat above the egg (top at y = -0.062, fingers' lowest y -0.04).
+    assert all(0.0 < v for v in d.values())
+    # Move finger 3 so one of its surface nodes sits at the egg's centre: only it touches.
+    surface = np.intersect1d(scene.parts["finger3"], scene.robot.surface_nodes)
+    moved = x0.copy()
+    moved[scene.parts["finger3"]] += egg.shape.center - x0[surface[0]]
+    d2 = metrics.part_distance(scene, moved, egg)
+    assert d2["finger3"] == 0.0
+    assert all(d2[f] == pytest.approx(d[f]) for f in d if f != "finger3")
+
+
+def _run_quick(name, tmp_path):
+    from cablegrad.cli import main
+
+    out = tmp_path / name
+    assert main(["run", name, "--quick", "--no-progress", "--out", str(out)]) == 0
+    return json.loads((out / "summary.json").read_text())
+
+
+@pytest.mark.slow
+def test_cylinder_quick_grips(tmp_path):
+    s = _run_quick("cylinder", tmp_path)
+    assert s["status"] == "complete"
+    m = s["metrics"]["cylinder"]
+    assert m["contact_fraction"]["after"] >= 3 * m["contact_fraction"]["before"]
+    assert m["contact_fraction"]["after"] > 0
+    assert m["wrap_angle"] >= 180.0
+    assert m["target_penetration"] < 1e-3
+
+
+@pytest.mark.slow
+def test_egg_quick_grips(tmp_path):
+    s = _run_quick("egg", tmp_path)
+    assert s["status"] == "complete"
+    m = s["metrics"]["egg"]
+    assert sorted(m["part_distance"]) == [f"finger{i}" for i in range(5)]
+    assert all(d <= 2e-3 for d in m["part_distance"].values()), m["part_distance"]
+    assert m["target_penetration"] < 1e-3
