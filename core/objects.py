@@ -343,7 +343,8 @@ class SceneObject:
         Built once per ``(spacing, padding)`` and cached on the object (every simulator built
         for the scene reuses it). An egg's SDF depends only on the distance from its axis and
         the height along it, so it is evaluated once per distinct ``(rho, z)`` pair of the grid
-        (exactly the same values; about 8 times fewer evaluations when the axis is a grid axis
+        (rounded to 1 nm, so values agree with point-by-point evaluation to a few nm; about 8
+        times fewer evaluations when the axis is a grid axis
         through a symmetric grid, as for the shipped egg).
         """
         key = ("sdf_grid", float(spacing), float(padding))

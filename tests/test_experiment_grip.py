@@ -85,3 +85,43 @@ def test_egg_quick_grips(tmp_path):
     assert sorted(m["part_distance"]) == [f"finger{i}" for i in range(5)]
     assert all(d <= 2e-3 for d in m["part_distance"].values()), m["part_distance"]
     assert m["target_penetration"] < 1e-3
+
+
+def test_egg_sdf_grid_matches_pointwise_and_is_cached():
+    egg = cg.SceneObject("egg", cg.Shape("egg", center=np.array([0.01, -0.02, 0.003]),
+                                         length=0.03, radius=0.01, shift=0.003))
+    origin, spacing, values = egg.sdf_grid(0.001, padding=0.004)
+    n = values.shape
+    axes = [origin[i] + spacing * np.arange(n[i]) for i in range(3)]
+    points = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    # Equal up to the nanometre rounding of (rho, z) that pairs mirror-image points.
+    np.testing.assert_allclose(values.ravel(), egg.sdf(points), rtol=0, atol=1e-8)
+    assert egg.sdf_grid(0.001, padding=0.004)[2] is values
+
+
+def test_egg_contact_runs_on_warp_and_torch_alike():
+    from cablegrad.compare import compare_simulators
+    from cablegrad.testing import beam_scene
+
+    def scene_with_egg(contact):
+        scene = beam_scene(cells=(2, 6, 2), steps=300, frames=3)
+        # An egg (axis z) reaching 1 mm into the beam's +x face near the tip.
+        scene.objects.append(cg.SceneObject(
+            "egg", cg.Shape("egg", center=np.array([0.01 + 0.008 - 1e-3, -0.068, 0.0]),
+                            length=0.03, radius=0.008, shift=0.002),
+            "obstacle", cg.ContactSettings(enabled=contact, stiffness=500.0, damping=0.2,
+                                           friction=0.3, friction_velocity=0.1)))
+        return scene
+
+    scene = scene_with_egg(True)
+    out = compare_simulators(scene, ["warp", "torch"], p=np.array([0.5, 0.0]))
+    assert max(out["max_position_difference_per_frame"]) < 1e-5
+    egg = scene.objects[-1]
+    p = np.array([0.5, 0.0], np.float32)
+    depth_at_rest = -egg.sdf(scene.robot.nodes).min()
+    pushed = -egg.sdf(np.asarray(cg.simulator("warp", scene).forward(p))[-1]).min()
+    free = -egg.sdf(np.asarray(cg.simulator("warp", scene_with_egg(False)).forward(p))[-1]).min()
+    assert depth_at_rest > 0.5e-3
+    # Pulling cable0 bends the beam into the egg: contact holds it near its starting depth,
+    # without contact it goes about four times as deep (0.75 against 3.3 mm).
+    assert pushed < depth_at_rest * 1.1 and pushed < 0.5 * free, (depth_at_rest, pushed, free)
