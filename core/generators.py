@@ -208,11 +208,7 @@ def _design_to_world(points: np.ndarray) -> np.ndarray:
 def _quality(mesh: TetMesh) -> dict:
     from .scene import Material
 
-    x = mesh.nodes[mesh.tets]
-    faces = [(0, 1, 2), (0, 1, 3), (0, 2, 3), (1, 2, 3)]
-    areas = np.stack([np.linalg.norm(np.cross(x[:, q] - x[:, p], x[:, r] - x[:, p]), axis=1) / 2
-                      for p, q, r in faces], 1)
-    height = float((3 * mesh.rest_volumes / areas.max(1)).min())
+    height = mesh.min_height()
     return {"vertices": mesh.num_nodes, "tetrahedra": mesh.num_tets,
             "min_dihedral_deg": round(mesh.min_dihedral_angle(), 3),
             "min_height": height,

@@ -216,6 +216,14 @@ class TetMesh:
         e = x[self.tets[:, [1, 2, 3, 2, 3, 3]]] - x[self.tets[:, [0, 0, 0, 1, 1, 2]]]
         return np.linalg.norm(e, axis=-1)
 
+    def min_height(self) -> float:
+        """The smallest element height (m): 3 V / A over each element's largest face, the length
+        that bounds its explicit time step (see :meth:`cablegrad.Scene.stable_dt`)."""
+        x = self.nodes[self.tets]
+        areas = np.stack([np.linalg.norm(np.cross(x[:, f[1]] - x[:, f[0]], x[:, f[2]] - x[:, f[0]]),
+                                         axis=1) / 2 for f in _TET_FACES], 1)
+        return float((3 * self.rest_volumes / areas.max(1)).min())
+
     def min_dihedral_angle(self) -> float:
         """Smallest dihedral angle over all elements (degrees), a standard quality measure."""
         x = self.nodes[self.tets]

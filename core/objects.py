@@ -247,8 +247,8 @@ def axis_rotation(axis) -> np.ndarray:
     return np.eye(3) + vx + vx @ vx / (1 + c)
 
 
-def euler_rotation(degrees_xyz) -> np.ndarray:
-    return rotation_matrix(degrees_xyz)
+# Objects and meshes share one Euler convention (X, then Y, then Z, degrees).
+euler_rotation = rotation_matrix
 
 
 @dataclass(frozen=True)

@@ -235,15 +235,9 @@ class Scene:
         return m
 
     def stable_dt(self) -> float:
-        """An estimate of the largest stable explicit time step: the smallest element's
-        characteristic length (its volume over its largest face area, the tetrahedron's height
-        over three) divided by the dilatational wave speed."""
-        x = self.robot.nodes[self.robot.tets]
-        faces = [(0, 1, 2), (0, 1, 3), (0, 2, 3), (1, 2, 3)]
-        areas = np.stack([np.linalg.norm(np.cross(x[:, b] - x[:, a], x[:, c] - x[:, a]), axis=1) / 2
-                          for a, b, c in faces], 1)
-        height = 3 * self.robot.rest_volumes / areas.max(1)
-        return float(height.min() / self.material.wave_speed())
+        """An estimate of the largest stable explicit time step: the smallest element height
+        (:meth:`TetMesh.min_height`) over the dilatational wave speed."""
+        return self.robot.min_height() / self.material.wave_speed()
 
     def targets(self) -> list[SceneObject]:
         return [o for o in self.objects if o.role == "target"]
