@@ -113,6 +113,11 @@ class NewtonRollout:
                 f"simulator 'newton' does not model contact, but scene {scene.name!r} enables "
                 f"it for object(s) {names}; set contact.enabled = false for them or use the "
                 f"'warp' or 'torch' simulator")
+        if scene.material.mass_damping:
+            raise InputError(
+                f"simulator 'newton' has no mass-proportional damping, but scene {scene.name!r} "
+                f"sets material.mass_damping = {scene.material.mass_damping:g} 1/s; set it to 0 or "
+                f"use the 'warp' or 'torch' simulator")
         if not (isinstance(checkpoint_every, int) and checkpoint_every >= 1):
             raise InputError(f"checkpoint_every must be an integer >= 1, got {checkpoint_every!r}")
         if not (np.isfinite(max_speed) and max_speed > 0):

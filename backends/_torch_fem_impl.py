@@ -238,6 +238,7 @@ class TorchFEM:
         self.scene = scene
         sim = scene.simulation
         self.dt = float(sim.dt)
+        self.decay = 1.0 / (1.0 + scene.material.mass_damping * self.dt)
         self.num_steps = sim.num_steps
         self.stable_dt = scene.stable_dt()
         if self.dt > self.stable_dt:
@@ -367,6 +368,8 @@ class TorchFEM:
     def step(self, u, v, kp):
         """One semi-implicit Euler step."""
         v = v + self.dt * self.accelerations(u, v, kp)
+        if self.decay != 1.0:
+            v = v * self.decay     # mass-proportional damping, implicit: v / (1 + alpha dt)
         return u + self.dt * v, v
 
     def run_segment(self, u, v, p, n0: int, n1: int):

@@ -95,6 +95,7 @@ class WarpEngine:
         self.volume = self._arr(np.asarray(mesh.rest_volumes, sc), self.scalar)
         self.inv_mass = self._arr(inv_mass.astype(sc), self.scalar)
         self.gravity = k["vec3"](*np.asarray(scene.simulation.gravity, dtype=np.float64))
+        self.decay = self.scalar(1.0 / (1.0 + mat.mass_damping * self.dt))
 
         cm = scene.cable_model
         self.C = cm.num_cables
@@ -229,7 +230,8 @@ class WarpEngine:
                                                 num_keys, f=self.fs))
             wp.launch(self.k["integrate"], dim=self.N, device=self.device,
                       inputs=[self.xs, self.vs, self.fs, j, self.segment, self.S,
-                              self.scalar(self.dt), self.inv_mass, self.gravity, self.frame_at,
+                              self.scalar(self.dt), self.decay, self.inv_mass, self.gravity,
+                              self.frame_at,
                               self.frames])
 
     def _start_segment(self):
@@ -277,8 +279,8 @@ class WarpEngine:
         def launches(record):
             out = [wp.launch(k["integrate_adjoint"], dim=N, device=dev, record_cmd=record,
                              inputs=[j, self.segment, self.S, self.scalar(self.dt),
-                                     self.inv_mass, self.frame_at, self.d_frames, self.adj_x,
-                                     self.adj_v, self.adj_f]),
+                                     self.decay, self.inv_mass, self.frame_at, self.d_frames,
+                                     self.adj_x, self.adj_v, self.adj_f]),
                    wp.launch(k["elastic_adjoint"], dim=self.M, device=dev, record_cmd=record,
                              inputs=[self.xs, j, self.tets, self.dm_inv, self.volume,
                                      *self.material, self.adj_f, self.adj_x, self.adj_v])]

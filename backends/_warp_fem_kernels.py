@@ -310,15 +310,16 @@ def _build(scalar):  # noqa: C901 - one closure per scalar type keeps the kernel
     @wp.kernel(module=name)
     def integrate(x: wp.array2d(dtype=vec3), v: wp.array2d(dtype=vec3),
                   f: wp.array2d(dtype=vec3), j: int, segment: wp.array(dtype=int),
-                  segment_steps: int, dt: scalar, inv_mass: wp.array(dtype=scalar),
+                  segment_steps: int, dt: scalar, decay: scalar, inv_mass: wp.array(dtype=scalar),
                   gravity: vec3, frame_at: wp.array(dtype=int), frames: wp.array2d(dtype=vec3)):
-        # Semi-implicit Euler; fixed nodes (zero inverse mass) keep x and v = 0 exactly.
+        # Semi-implicit Euler; fixed nodes (zero inverse mass) keep x and v = 0 exactly. `decay`
+        # = 1 / (1 + alpha dt) applies the mass-proportional damping -alpha m v implicitly.
         i = wp.tid()
         w = inv_mass[i]
         x_new = x[j, i]
         v_new = vec3(scalar(0.0), scalar(0.0), scalar(0.0))
         if w > scalar(0.0):
-            v_new = v[j, i] + dt * (w * f[j, i] + gravity)
+            v_new = decay * (v[j, i] + dt * (w * f[j, i] + gravity))
             x_new = x_new + dt * v_new
         x[j + 1, i] = x_new
         v[j + 1, i] = v_new
@@ -328,7 +329,8 @@ def _build(scalar):  # noqa: C901 - one closure per scalar type keeps the kernel
 
     @wp.kernel(module=name)
     def integrate_adjoint(j: int, segment: wp.array(dtype=int), segment_steps: int, dt: scalar,
-                          inv_mass: wp.array(dtype=scalar), frame_at: wp.array(dtype=int),
+                          decay: scalar, inv_mass: wp.array(dtype=scalar),
+                          frame_at: wp.array(dtype=int),
                           d_frames: wp.array2d(dtype=vec3), adj_x: wp.array(dtype=vec3),
                           adj_v: wp.array(dtype=vec3), adj_f: wp.array(dtype=vec3)):
         # Reverse of `integrate` at step j: on entry adj_x, adj_v hold dl/dx_{j+1}, dl/dv_{j+1};
@@ -342,7 +344,7 @@ def _build(scalar):  # noqa: C901 - one closure per scalar type keeps the kernel
         av = vec3(scalar(0.0), scalar(0.0), scalar(0.0))
         af = vec3(scalar(0.0), scalar(0.0), scalar(0.0))
         if w > scalar(0.0):
-            av = adj_v[i] + dt * ax
+            av = decay * (adj_v[i] + dt * ax)
             af = (dt * w) * av
         adj_x[i] = ax
         adj_v[i] = av

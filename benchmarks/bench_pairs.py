@@ -71,8 +71,10 @@ def test_iteration(benchmark, pair, scene_variant, device):
     pipe = cg.Pipeline(scene, simulator=pair[0], renderer=pair[1], device=device)
     p = np.full(scene.num_cables, 0.1)
     pipe.value_and_grad(p)                                    # warm-up
-    benchmark.pedantic(pipe.value_and_grad, args=(p,), rounds=1 if variant is None else 3,
-                       iterations=1)
+    # One round where an iteration takes minutes (the full scene; the eager PyTorch simulator's
+    # 8000 steps on CPU), three otherwise.
+    slow = variant is None or (pair[0] == "torch" and device == "cpu")
+    benchmark.pedantic(pipe.value_and_grad, args=(p,), rounds=1 if slow else 3, iterations=1)
     memory = subprocess.run([sys.executable, "-c", _MEMORY, name, variant or "full", *pair,
                              device], capture_output=True, text=True, check=True)
     benchmark.extra_info.update({

@@ -23,12 +23,16 @@ class Material:
     - `poisson_ratio`: nu, in [0, 0.5).
     - `density`: rho (kg/m^3).
     - `damping`: k_d, the factor of the damping stress k_d dF/dt (Pa s).
+    - `mass_damping`: alpha, mass-proportional (Rayleigh) damping: a force -alpha m v on every
+      free node (1/s). 0 (the default, as the paper) leaves only k_d, which damps the robot's
+      slow bending modes hardly at all (docs/physics.md, "Damping").
     """
 
     youngs_modulus: float = 149e3
     poisson_ratio: float = 0.40
     density: float = 1080.0
     damping: float = 0.40
+    mass_damping: float = 0.0
 
     def __post_init__(self):
         if not (np.isfinite(self.youngs_modulus) and self.youngs_modulus > 0):
@@ -40,6 +44,9 @@ class Material:
             raise SceneError(f"material density must be > 0 kg/m^3, got {self.density}")
         if not (np.isfinite(self.damping) and self.damping >= 0):
             raise SceneError(f"material damping must be >= 0, got {self.damping}")
+        if not (np.isfinite(self.mass_damping) and self.mass_damping >= 0):
+            raise SceneError(f"material mass_damping must be >= 0 (1/s), got "
+                             f"{self.mass_damping}")
 
     @property
     def mu(self) -> float:
@@ -269,6 +276,7 @@ class Scene:
             "material": {"youngs_modulus": self.material.youngs_modulus,
                          "poisson_ratio": self.material.poisson_ratio,
                          "density": self.material.density, "damping": self.material.damping,
+                         "mass_damping": self.material.mass_damping,
                          "mu": self.material.mu, "lambda": self.material.lam},
             "cables": [{"name": c.name, "via_points": len(c.via_points), "stiffness": c.stiffness,
                         "damping": c.damping} for c in self.cables],

@@ -123,6 +123,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "poisson_ratio": Key("nonneg", 0.40, "Poisson's ratio nu, in [0, 0.5)"),
         "density": Key("positive", 1080.0, "density rho (kg/m^3)"),
         "damping": Key("nonneg", 0.40, "damping factor k_d of the stress k_d dF/dt"),
+        "mass_damping": Key("nonneg", 0.0, "mass-proportional damping alpha (1/s): force "
+                            "-alpha m v per free node; 0 = none, as the paper"),
     },
     "fixed": {
         "box_min": Key("vec3", None, "lower corner (m, world) of the box of fixed nodes"),

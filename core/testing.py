@@ -17,7 +17,8 @@ from .scene import FixedRegion, Scene, SimulationSettings
 def beam_scene(*, cells=(2, 8, 2), size=(0.02, 0.08, 0.02), cables: int = 2, steps: int = 200,
                dt: float = 5e-5, frames: int = 2, gravity=(0.0, -9.8, 0.0),
                contact: bool = False, mapping: str = "pinv", resolution: int = 16,
-               youngs_modulus: float = 149e3, damping: float = 0.4) -> Scene:
+               youngs_modulus: float = 149e3, damping: float = 0.4,
+               mass_damping: float = 0.0) -> Scene:
     """A beam hanging along -y from y = 0 with one or two cables (on its +x and -x sides).
 
     **Arguments:**
@@ -29,6 +30,7 @@ def beam_scene(*, cells=(2, 8, 2), size=(0.02, 0.08, 0.02), cables: int = 2, ste
     - `contact`: if True, a box the beam's tip rests against on its +x side, with contact on.
     - `mapping`: ``"pinv"`` or ``"transpose"``.
     - `resolution`: the interior cameras' image side.
+    - `youngs_modulus`, `damping`, `mass_damping`: the material's E, k_d and alpha.
     """
     sx, sy, sz = size
     mesh = box_tet_mesh([-sx / 2, -sy, -sz / 2], [sx / 2, 0.0, sz / 2], cells)
@@ -54,7 +56,8 @@ def beam_scene(*, cells=(2, 8, 2), size=(0.02, 0.08, 0.02), cables: int = 2, ste
             RigSettings(resolution=resolution)))
     from .scene import Material
 
-    return Scene(robot=mesh, material=Material(youngs_modulus=youngs_modulus, damping=damping),
+    return Scene(robot=mesh, material=Material(youngs_modulus=youngs_modulus, damping=damping,
+                                                    mass_damping=mass_damping),
                  fixed=fixed, cables=cable_list, objects=objects, simulation=sim, name="beam-test")
 
 

@@ -82,3 +82,67 @@ def test_rejects_bad_pull_ratios(simulator_name, scene, bad, match):
     sim = cg.simulator(simulator_name, scene)
     with pytest.raises(cg.InputError, match=match):
         sim.forward(bad)
+
+
+def _falling_tet_scene(mass_damping: float, steps: int, dt: float = 1e-4):
+    """The test beam plus one loose tetrahedron below it: nothing but gravity and the
+    mass-proportional damping acts on the loose one, so its motion is known exactly."""
+    beam = beam_scene(steps=steps, dt=dt, frames=2, mass_damping=mass_damping)
+    loose = np.array([[0.0, -0.2, 0.0], [0.01, -0.2, 0.0], [0.0, -0.19, 0.0], [0.0, -0.2, 0.01]])
+    nodes = np.vstack([beam.robot.nodes, loose])
+    tets = np.vstack([beam.robot.tets, beam.robot.num_nodes + np.array([[0, 1, 2, 3]])])
+    mesh = cg.TetMesh.from_arrays(nodes, tets)
+    scene = cg.Scene(robot=mesh, material=beam.material, fixed=beam.fixed, cables=beam.cables,
+                     simulation=beam.simulation, name="loose-tet")
+    return scene
+
+
+@pytest.mark.parametrize("alpha", [0.0, 40.0])
+def test_mass_damping_matches_the_exact_damped_fall(simulator_name, alpha):
+    # v_{n+1} = (v_n + dt g) / (1 + alpha dt), x_{n+1} = x_n + dt v_{n+1}: the loose tetrahedron
+    # keeps its rest shape, so its elastic force is zero and this recursion is its exact motion.
+    # With alpha > 0 the speed tends to the terminal g / alpha.
+    steps, dt = 1000, 1e-4
+    scene = _falling_tet_scene(alpha, steps, dt)
+    try:
+        sim = cg.simulator(simulator_name, scene)
+    except cg.InputError as err:
+        assert alpha > 0 and "mass_damping" in str(err)   # a backend without it says so
+        return
+    X = to_numpy(sim.forward(np.zeros(2))).astype(np.float64)
+    r = 1.0 / (1.0 + alpha * dt)
+    v, drop = 0.0, []
+    for _ in range(steps):
+        v = (v + dt * 9.8) * r
+        drop.append(drop[-1] + dt * v if drop else dt * v)
+    expected = np.array(drop)[scene.simulation.frame_steps - 1]
+    loose = X[:, -4:, 1] - scene.robot.nodes[-4:, 1]
+    assert np.allclose(loose, -expected[:, None], rtol=2e-4, atol=1e-7)
+    assert np.abs(X[:, -4:, [0, 2]] - scene.robot.nodes[-4:, [0, 2]]).max() < 1e-6
+    if alpha:
+        assert abs(v - 9.8 / alpha) / (9.8 / alpha) < 0.02   # near terminal after 4 time constants
+
+
+def test_mass_damping_gradient_matches_finite_differences(simulator_name):
+    scene = beam_scene(steps=100, frames=2, mass_damping=30.0)
+    try:
+        sim = cg.simulator(simulator_name, scene)
+    except cg.InputError as err:
+        assert "mass_damping" in str(err)
+        return
+    rng = np.random.default_rng(1)
+    w = rng.standard_normal((2, scene.robot.num_nodes, 3))
+    p = np.array([1.0, 0.5])
+
+    def loss(q):
+        return float(np.sum(w * to_numpy(sim.forward(q)).astype(np.float64)))
+
+    loss(p)
+    g = to_numpy(sim.vjp(w.astype(np.float32))).astype(np.float64)
+    h = 0.05
+    fd = np.array([(loss(p + h * e) - loss(p - h * e)) / (2 * h) for e in np.eye(2)])
+    assert np.allclose(g, fd, rtol=2e-2, atol=2e-2 * np.abs(fd).max())
+    undamped = cg.simulator(simulator_name, beam_scene(steps=100, frames=2))
+    undamped.forward(p)
+    g0 = to_numpy(undamped.vjp(w.astype(np.float32))).astype(np.float64)
+    assert not np.allclose(g, g0, rtol=1e-3)   # the damping is in the adjoint, not only forward
