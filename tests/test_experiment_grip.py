@@ -67,10 +67,10 @@ def _run_quick(name, tmp_path):
 
 
 # Known unmet (issue 8 stays open): gradient descent from p = 0 does not find the pull ratios
-# that do these tasks (hand-picked ones do; docs/results/cylinder.md and egg.md show the loss
-# landscapes). Strict: the day a change makes the task pass, this marker must go.
+# that wrap the cylinder (hand-picked ones do; docs/results/cylinder.md shows the landscape).
+# Strict: the day a change makes the task pass, this marker must go.
 UNMET = pytest.mark.xfail(strict=True, reason="task not yet achieved from p = 0; see "
-                                              "docs/results/cylinder.md and egg.md")
+                                              "docs/results/cylinder.md")
 
 
 @pytest.mark.slow
@@ -86,7 +86,6 @@ def test_cylinder_quick_grips(tmp_path):
 
 
 @pytest.mark.slow
-@UNMET
 def test_egg_quick_grips(tmp_path):
     s = _run_quick("egg", tmp_path)
     assert s["status"] == "complete"
