@@ -36,7 +36,8 @@ def _cmd_run(args) -> int:
         pipe = Pipeline(scene, simulator=args.simulator, renderer=args.renderer,
                         objective=args.objective, device=args.device)
         result = optimize(pipe, iterations=args.iterations, lr=args.lr, method=args.method,
-                          out=args.out, progress=progress, artifacts=not args.no_artifacts)
+                          result=args.result, out=args.out, progress=progress,
+                          artifacts=not args.no_artifacts)
     s = result.summary
     print(f"run folder: {result.out}")
     print(f"  {s['simulator']} simulator, {s['renderer']} renderer, {s['objective']} objective;"
@@ -111,6 +112,9 @@ def add_run_parsers(sub) -> None:
     p.add_argument("--iterations", type=int, help="number of iterations")
     p.add_argument("--lr", type=float, help="learning rate")
     p.add_argument("--method", choices=("gd", "adam"), help="gd (the paper) or adam")
+    p.add_argument("--result", choices=("last", "best"),
+                   help="the run's result: the pull ratios after the last step (last) or the "
+                        "iterate of lowest loss (best); default: the scene's")
     p.add_argument("--device", help="cpu or cuda:N")
     p.add_argument("--out", type=Path, help="run folder (default runs/<scene>-<date>-<time>)")
     p.add_argument("--resume", type=Path, metavar="DIR",

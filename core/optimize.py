@@ -69,7 +69,8 @@ def _read_log(path: Path) -> list[dict]:
     return rows
 
 
-def _check_settings(method, lr, iterations, tolerance, upper, keyframes, n_cables):
+def _check_settings(method, lr, iterations, tolerance, upper, keyframes, n_cables,
+                    result="last"):
     if method not in METHODS:
         raise InputError(f"optimizer method must be one of {', '.join(METHODS)}, got {method!r}")
     if not (isinstance(lr, int | float) and np.isfinite(lr) and lr > 0):
@@ -82,6 +83,9 @@ def _check_settings(method, lr, iterations, tolerance, upper, keyframes, n_cable
     if not (isinstance(keyframes, int | np.integer) and keyframes >= 1):
         raise InputError(f"keyframes must be 1 (constant pull ratios) or an integer K >= 2, got "
                          f"{keyframes!r}")
+    if result not in ("last", "best"):
+        raise InputError(f"result must be 'last' (the pull ratios after the last step) or "
+                         f"'best' (the iterate of lowest loss), got {result!r}")
     if upper is not None:
         u = np.asarray(upper, dtype=np.float64)
         if u.ndim > 1 or (u.ndim == 1 and u.size != n_cables) or np.any(~(u > 0)):
@@ -121,7 +125,8 @@ def default_out(scene_name: str) -> Path:
 def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
              method: str | None = None, upper=None, tolerance: float | None = None,
              out: str | Path | None = None, keyframes: int | None = None,
-             snapshot_times=None, progress: bool = True, artifacts: bool = True,
+             result: str | None = None, snapshot_times=None, progress: bool = True,
+             artifacts: bool = True,
              render_resolution: int = 256, trajectory_frames: int = 24,
              _resume_state: dict | None = None, _run_info: dict | None = None) -> OptimizeResult:
     """Optimise the pull ratios of `pipe`'s scene, writing a run folder.
@@ -131,8 +136,9 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
     - `pipe`: a :class:`cablegrad.Pipeline`.
     - `iterations`, `lr`, `method` (``"gd"`` or ``"adam"``), `upper` (one bound or one per
       cable), `tolerance` (stop when the loss changes by less between iterations; 0: never),
-      `keyframes` (1: constant p; K >= 2: K keyframes in time): default to the scene's
-      ``[optimizer]`` table.
+      `keyframes` (1: constant p; K >= 2: K keyframes in time), `result` (``"last"``: the
+      pull ratios after the last step; ``"best"``: the evaluated iterate of lowest loss):
+      default to the scene's ``[optimizer]`` table.
     - `out`: the run folder (created; must not hold a run already). Default
       ``runs/<scene>-<date>-<time>``.
     - `snapshot_times`: times (s) of the exterior snapshots (default: start, middle, end).
@@ -157,8 +163,9 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
     tolerance = s.tolerance if tolerance is None else tolerance
     upper = s.upper if upper is None else upper
     keyframes = s.keyframes if keyframes is None else keyframes
+    result = s.result if result is None else result
     n_cables = pipe.num_cables
-    _check_settings(method, lr, iterations, tolerance, upper, keyframes, n_cables)
+    _check_settings(method, lr, iterations, tolerance, upper, keyframes, n_cables, result)
     if snapshot_times is None:
         duration = pipe.scene.simulation.duration
         snapshot_times = [0.0, duration / 2, duration]
@@ -186,7 +193,7 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
             "optimizer": {"method": method, "lr": lr, "iterations": int(iterations),
                           "tolerance": tolerance,
                           "upper": None if upper is None else np.asarray(upper).tolist(),
-                          "keyframes": int(keyframes)},
+                          "keyframes": int(keyframes), "result": result},
             "outputs": {"artifacts": bool(artifacts),
                         "snapshot_times": [float(t) for t in snapshot_times],
                         "render_resolution": render_resolution,
@@ -263,8 +270,10 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
 
     stopped = state["stopped"] or "iterations"
     summary = _summary(info, history, status="complete", stopped=stopped)
+    if result == "best" and history:
+        p = np.asarray(summary["best"]["p"], dtype=np.float64)
     final_loss = pipe.forward(p)
-    summary["final"] = {"p": p.tolist(), "loss": final_loss}
+    summary["final"] = {"p": p.tolist(), "loss": final_loss, "result": result}
     if artifacts:
         from .runfolder import write_artifacts
 
@@ -378,7 +387,8 @@ def resume(out: str | Path, *, progress: bool = True, iterations: int | None = N
     o = info["outputs"]
     return optimize(pipe, iterations=opt["iterations"], lr=opt["lr"], method=opt["method"],
                     upper=opt["upper"], tolerance=opt["tolerance"], keyframes=opt["keyframes"],
-                    out=out, snapshot_times=o["snapshot_times"], progress=progress,
+                    result=opt.get("result", "last"), out=out,
+                    snapshot_times=o["snapshot_times"], progress=progress,
                     artifacts=o.get("artifacts", True),
                     render_resolution=o["render_resolution"],
                     trajectory_frames=o["trajectory_frames"], _resume_state=state)

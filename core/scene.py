@@ -166,6 +166,9 @@ class OptimizerSettings:
     - `tolerance`: stop when the loss changes by less than this between iterations (0: never).
     - `upper`: optional upper bound on every pull ratio (a number or one per cable).
     - `keyframes`: 1 for constant pull ratios, K >= 2 for K keyframes in time.
+    - `result`: ``"last"`` (the pull ratios after the last step, the paper's) or ``"best"`` (the
+      evaluated iterate of lowest loss: for landscapes so rough that the last step may leave a
+      good basin).
     """
 
     method: str = "gd"
@@ -174,6 +177,7 @@ class OptimizerSettings:
     tolerance: float = 0.0
     upper: object = None
     keyframes: int = 1
+    result: str = "last"
 
 
 @dataclass(frozen=True)

@@ -201,6 +201,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "tolerance": Key("nonneg", 0.0, "stop when the loss changes by less (0: never)"),
         "upper": Key("bound", None, "upper bound on pull ratios (one number or one per cable)"),
         "keyframes": Key("posint", 1, "1: constant pull ratios; K >= 2: K keyframes in time"),
+        "result": Key("str", "last", "the run's result: last (the pull ratios after the last "
+                      "step) or best (the iterate of lowest loss)"),
     },
     "backends": {
         "simulator": Key("str", "auto", "simulator plugin name (auto: first installed built-in)"),
@@ -421,6 +423,9 @@ def parse_scene(data: dict, *, source: Path | None = None, text: str | None = No
     opt = _section(top["optimizer"], "optimizer", where)
     if opt["method"] not in ("gd", "adam"):
         raise SceneError(f"{where}: [optimizer] method must be gd or adam, got {opt['method']!r}")
+    if opt["result"] not in ("last", "best"):
+        raise SceneError(f"{where}: [optimizer] result must be last or best, got "
+                         f"{opt['result']!r}")
     if isinstance(opt["upper"], list) and len(opt["upper"]) != len(cables):
         raise SceneError(f"{where}: [optimizer] upper has {len(opt['upper'])} values for "
                          f"{len(cables)} cables")

@@ -186,3 +186,29 @@ def test_cli_gradcheck_json_and_errors(capsys):
     assert rc == 2 and "unknown simulator 'nope'" in err and "test-linear" in err
     rc = main(["run", "--no-progress"])
     assert rc == 2 and "needs a SCENE" in capsys.readouterr().err
+
+
+def test_result_best_keeps_the_lowest_loss_iterate(tmp_path):
+    # Plain GD with a learning rate far too large overshoots: the loss after the first steps is
+    # above the start's, so "best" must return an evaluated iterate, "last" the last step's p.
+    scene = cg.load_scene("gradcheck")
+    pipe = cg.Pipeline(scene, simulator="test-linear", renderer="test-raycast")
+    kw = dict(iterations=4, lr=0.5, method="adam", progress=False, artifacts=False)
+    last = cg.optimize(pipe, out=tmp_path / "last", **kw)
+    best = cg.optimize(pipe, out=tmp_path / "best", result="best", **kw)
+    losses = [r["loss"] for r in best.history]
+    assert [r["loss"] for r in last.history] == losses
+    k = int(np.argmin(losses))
+    assert np.array_equal(best.p, np.asarray(best.history[k]["p"]))
+    assert best.loss == pytest.approx(losses[k], rel=1e-6)
+    assert best.summary["final"]["result"] == "best"
+    assert np.array_equal(last.p, np.asarray(json.loads(
+        (tmp_path / "last" / "state.json").read_text())["p"]))
+    with pytest.raises(cg.InputError, match="result must be 'last'"):
+        cg.optimize(pipe, result="first", out=tmp_path / "c")
+    import tomllib
+
+    data = tomllib.loads(scene.source_text)
+    data["optimizer"] = {**data.get("optimizer", {}), "result": "first"}
+    with pytest.raises(cg.SceneError, match="result must be last or best"):
+        cg.parse_scene(data)
