@@ -66,15 +66,7 @@ def _run_quick(name, tmp_path):
     return json.loads((out / "summary.json").read_text())
 
 
-# Known unmet (issue 8 stays open): gradient descent from p = 0 does not find the pull ratios
-# that wrap the cylinder (hand-picked ones do; docs/results/cylinder.md shows the landscape).
-# Strict: the day a change makes the task pass, this marker must go.
-UNMET = pytest.mark.xfail(strict=True, reason="task not yet achieved from p = 0; see "
-                                              "docs/results/cylinder.md")
-
-
 @pytest.mark.slow
-@UNMET
 def test_cylinder_quick_grips(tmp_path):
     s = _run_quick("cylinder", tmp_path)
     assert s["status"] == "complete"
