@@ -12,6 +12,11 @@ the gap between the robot and the object's surface along each pixel's ray. Then
 - ``combined = alpha grip(r, s) + (1 - alpha) / |Q| sum_q avoid(r, q)`` (equation 7),
 - ``reach`` is grip on the target (the paper's Reach task, a ball to touch).
 
+`avoid` and `combined` take an optional ``margin`` (metres; default none, the paper's terms): the
+obstacles' gap is then clipped at it, ``min(Delta, margin)``, so an obstacle's term stops
+rewarding distance beyond the margin and acts only where the robot comes within it (a bounded
+reward instead of one that grows with distance; not in the paper).
+
 The paper has one target; with several targets, the target term is their mean. ``combined``
 with no obstacle is ``alpha grip`` (the paper's sum over an empty Q is taken as 0), and
 ``avoid`` alone averages over every obstacle.
@@ -62,6 +67,10 @@ class _DepthGapObjective(Objective):
     def weights(self, images: Mapping[str, ObjectImages]) -> dict[str, float]:
         """``{object name: weight}`` of each object's mean gap in the loss (signs included)."""
         raise NotImplementedError
+
+    def clip(self, image: ObjectImages) -> float | None:
+        """The margin at which this object's gap is clipped (None: not clipped)."""
+        return None
 
     @staticmethod
     def _need(images, role: str, objective: str) -> list[str]:
@@ -119,6 +128,11 @@ class _DepthGapObjective(Objective):
         for name, w in weights.items():
             delta, positive = self.gap(images[name])
             xp = _namespace(delta)
+            margin = self.clip(images[name])
+            if margin is not None:
+                inside = delta < margin
+                delta = xp.where(inside, delta, xp.full_like(delta, margin))
+                positive = xp.logical_and(positive, inside)
             term = xp.sum(delta) * (w / _count(delta))
             loss = term if loss is None else loss + term
             self._saved[name] = (positive, w / _count(delta), delta.dtype)
@@ -170,28 +184,64 @@ class Reach(Grip):
     name = "reach"
 
 
-class Avoid(_DepthGapObjective):
+def _check_margin(objective: str, margin) -> float | None:
+    if margin is None:
+        return None
+    try:
+        ok = float(margin) > 0 and float(margin) < float("inf")
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise InputError(f"objective {objective!r}: margin must be a distance > 0 in metres (the "
+                         f"gap beyond which an obstacle's term stops rewarding distance), got "
+                         f"{margin!r}; leave it out for the paper's unbounded term")
+    return float(margin)
+
+
+class _ObstacleMargin:
+    """The optional ``margin`` of the obstacle terms (see the module docstring)."""
+
+    def _set_margin(self, margin):
+        self.margin = _check_margin(self.name, margin)
+        if self.margin is not None:
+            self.options["margin"] = self.margin
+
+    def clip(self, image):
+        return self.margin if image.role == "obstacle" else None
+
+
+class Avoid(_ObstacleMargin, _DepthGapObjective):
     """Avoid the obstacles: minus the mean gap to each obstacle, averaged over obstacles
-    (equation 6)."""
+    (equation 6).
+
+    **Arguments:**
+
+    - `margin`: optional; clip each obstacle's gap at this distance (m), see the module docstring.
+    """
 
     name = "avoid"
+
+    def __init__(self, margin: float | None = None, **options: Any):
+        super().__init__(**options)
+        self._set_margin(margin)
 
     def weights(self, images):
         obstacles = self._need(images, "obstacle", self.name)
         return {n: -1.0 / len(obstacles) for n in obstacles}
 
 
-class Combined(_DepthGapObjective):
+class Combined(_ObstacleMargin, _DepthGapObjective):
     """Grip the target while avoiding the obstacles (equation 7).
 
     **Arguments:**
 
     - `alpha`: the weight of the grip term, in [0, 1]; ``1 - alpha`` weighs the mean avoid term.
+    - `margin`: optional; clip each obstacle's gap at this distance (m), see the module docstring.
     """
 
     name = "combined"
 
-    def __init__(self, alpha: float = 0.7, **options: Any):
+    def __init__(self, alpha: float = 0.7, margin: float | None = None, **options: Any):
         try:
             ok = 0.0 <= float(alpha) <= 1.0
         except (TypeError, ValueError):
@@ -202,6 +252,7 @@ class Combined(_DepthGapObjective):
         super().__init__(**options)
         self.alpha = float(alpha)
         self.options["alpha"] = self.alpha
+        self._set_margin(margin)
 
     def weights(self, images):
         targets = self._need(images, "target", self.name)

@@ -78,3 +78,27 @@ def test_unknown_option_and_bad_shapes():
     bad.object_depth = bad.object_depth[:, :2]
     with pytest.raises(cg.InputError, match="expected robot depth"):
         cg.objective("grip").forward({"ball": bad})
+
+
+def test_margin_clips_the_obstacle_gap_only():
+    # Obstacle gaps 0.01 (inside a 0.02 margin) and 0.03 (clipped to it); the target's 0.04 is
+    # never clipped. Gradient: only pixels whose gap is below the margin move the loss.
+    images = {"ball": flat("ball", "target", 0.05, 0.01), "w1": flat("w1", "obstacle", 0.03, 0.02),
+              "w2": flat("w2", "obstacle", 0.05, 0.02)}
+    avoid = cg.objective("avoid", margin=0.02)
+    assert float(avoid.forward(images)) == pytest.approx(-(0.01 + 0.02) / 2)
+    g = {n: to_numpy(v) for n, v in avoid.vjp().items()}
+    n_pix = g["w1"].size
+    assert np.allclose(g["w1"], -0.5 / n_pix) and np.all(g["w2"] == 0)
+    comb = cg.objective("combined", alpha=0.25, margin=0.02)
+    assert float(comb.forward(images)) == pytest.approx(0.25 * 0.04 + 0.75 * -(0.01 + 0.02) / 2)
+    assert comb.options == {"alpha": 0.25, "margin": 0.02}
+    assert np.allclose(to_numpy(comb.vjp()["ball"]), 0.25 / n_pix)
+    # Without a margin both are the paper's terms.
+    assert float(cg.objective("avoid").forward(images)) == pytest.approx(-(0.01 + 0.03) / 2)
+
+
+@pytest.mark.parametrize("margin", [0.0, -0.01, float("inf"), "x"])
+def test_bad_margin_is_a_clear_error(margin):
+    with pytest.raises(cg.InputError, match="margin must be a distance > 0"):
+        cg.objective("combined", margin=margin)
