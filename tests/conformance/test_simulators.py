@@ -58,19 +58,22 @@ def test_pulling_cable_bends_toward_its_side(simulator_name, scene):
     assert x0 < x1 < x2  # cable0 runs on the +x side
 
 
-def test_gradient_matches_finite_differences(simulator_name, scene):
-    sim = cg.simulator(simulator_name, scene)
-    rng = np.random.default_rng(0)
-    w = rng.standard_normal((2, scene.robot.num_nodes, 3))
-    p = np.array([1.0, 0.5])
+def _vjp_and_fd(sim, scene, seed, p=(1.0, 0.5), h=0.05):
+    """The VJP of the random linear loss sum(w X) at `p`, and its central differences."""
+    w = np.random.default_rng(seed).standard_normal((2, scene.robot.num_nodes, 3))
+    p = np.asarray(p)
 
     def loss(q):
         return float(np.sum(w * to_numpy(sim.forward(q)).astype(np.float64)))
 
     loss(p)
     g = to_numpy(sim.vjp(w.astype(np.float32))).astype(np.float64)
-    h = 0.05
     fd = np.array([(loss(p + h * e) - loss(p - h * e)) / (2 * h) for e in np.eye(2)])
+    return g, fd
+
+
+def test_gradient_matches_finite_differences(simulator_name, scene):
+    g, fd = _vjp_and_fd(cg.simulator(simulator_name, scene), scene, seed=0)
     assert np.allclose(g, fd, rtol=2e-2, atol=2e-2 * np.abs(fd).max())
 
 
@@ -130,19 +133,8 @@ def test_mass_damping_gradient_matches_finite_differences(simulator_name):
     except cg.InputError as err:
         assert "mass_damping" in str(err)
         return
-    rng = np.random.default_rng(1)
-    w = rng.standard_normal((2, scene.robot.num_nodes, 3))
-    p = np.array([1.0, 0.5])
-
-    def loss(q):
-        return float(np.sum(w * to_numpy(sim.forward(q)).astype(np.float64)))
-
-    loss(p)
-    g = to_numpy(sim.vjp(w.astype(np.float32))).astype(np.float64)
-    h = 0.05
-    fd = np.array([(loss(p + h * e) - loss(p - h * e)) / (2 * h) for e in np.eye(2)])
+    g, fd = _vjp_and_fd(sim, scene, seed=1)
     assert np.allclose(g, fd, rtol=2e-2, atol=2e-2 * np.abs(fd).max())
-    undamped = cg.simulator(simulator_name, beam_scene(steps=100, frames=2))
-    undamped.forward(p)
-    g0 = to_numpy(undamped.vjp(w.astype(np.float32))).astype(np.float64)
+    undamped = beam_scene(steps=100, frames=2)
+    g0, _ = _vjp_and_fd(cg.simulator(simulator_name, undamped), undamped, seed=1)
     assert not np.allclose(g, g0, rtol=1e-3)   # the damping is in the adjoint, not only forward
