@@ -15,7 +15,10 @@ the gap between the robot and the object's surface along each pixel's ray. Then
 `avoid` and `combined` take an optional ``margin`` (metres; default none, the paper's terms): the
 obstacles' gap is then clipped at it, ``min(Delta, margin)``, so an obstacle's term stops
 rewarding distance beyond the margin and acts only where the robot comes within it (a bounded
-reward instead of one that grows with distance; not in the paper).
+reward instead of one that grows with distance; not in the paper). With ``push_out = true`` the
+obstacles' gap is signed instead of clipped at 0: where the robot is seen inside an obstacle
+(``I_r < I_s``) the term grows with the depth ``I_s - I_r``, so a robot inside is pushed out
+(equation 4 gives no gradient there; not in the paper either).
 
 The paper has one target; with several targets, the target term is their mean. ``combined``
 with no obstacle is ``alpha grip`` (the paper's sum over an empty Q is taken as 0), and
@@ -72,6 +75,10 @@ class _DepthGapObjective(Objective):
         """The margin at which this object's gap is clipped (None: not clipped)."""
         return None
 
+    def signed(self, image: ObjectImages) -> bool:
+        """Whether this object's gap is signed (negative inside) instead of clipped at 0."""
+        return False
+
     @staticmethod
     def _need(images, role: str, objective: str) -> list[str]:
         names = [n for n, im in images.items() if im.role == role]
@@ -111,6 +118,16 @@ class _DepthGapObjective(Objective):
                                   diff > 0)
         return xp.where(positive, diff, xp.zeros_like(diff)), positive
 
+    @staticmethod
+    def signed_gap(im: ObjectImages):
+        """``(I_r - I_s, covered)`` where both cover the pixel (0 elsewhere), negative where the
+        robot is seen inside the object, and the boolean set of such pixels."""
+        rd = im.robot_depth
+        xp = _namespace(rd)
+        diff = rd - xp.astype(im.object_depth, rd.dtype)[None, ...]
+        covered = xp.logical_and(im.robot_mask, im.object_mask[None, ...])
+        return xp.where(covered, diff, xp.zeros_like(diff)), covered
+
     @classmethod
     def mean_gap(cls, im: ObjectImages):
         """``1 / (|T| |V|) sum_t sum_v mean_pixels Delta``: the mean over every pixel of every
@@ -126,7 +143,8 @@ class _DepthGapObjective(Objective):
         loss = None
         self._saved = {}
         for name, w in weights.items():
-            delta, positive = self.gap(images[name])
+            delta, positive = (self.signed_gap if self.signed(images[name]) else
+                               self.gap)(images[name])
             xp = _namespace(delta)
             margin = self.clip(images[name])
             if margin is not None:
@@ -199,15 +217,24 @@ def _check_margin(objective: str, margin) -> float | None:
 
 
 class _ObstacleMargin:
-    """The optional ``margin`` of the obstacle terms (see the module docstring)."""
+    """The optional ``margin`` and ``push_out`` of the obstacle terms (module docstring)."""
 
-    def _set_margin(self, margin):
+    def _set_margin(self, margin, push_out):
         self.margin = _check_margin(self.name, margin)
         if self.margin is not None:
             self.options["margin"] = self.margin
+        if not isinstance(push_out, bool):
+            raise InputError(f"objective {self.name!r}: push_out must be true or false, got "
+                             f"{push_out!r}")
+        self.push_out = push_out
+        if push_out:
+            self.options["push_out"] = True
 
     def clip(self, image):
         return self.margin if image.role == "obstacle" else None
+
+    def signed(self, image):
+        return self.push_out and image.role == "obstacle"
 
 
 class Avoid(_ObstacleMargin, _DepthGapObjective):
@@ -217,13 +244,14 @@ class Avoid(_ObstacleMargin, _DepthGapObjective):
     **Arguments:**
 
     - `margin`: optional; clip each obstacle's gap at this distance (m), see the module docstring.
+    - `push_out`: sign each obstacle's gap, so a robot seen inside is pushed out (docstring).
     """
 
     name = "avoid"
 
-    def __init__(self, margin: float | None = None, **options: Any):
+    def __init__(self, margin: float | None = None, push_out: bool = False, **options: Any):
         super().__init__(**options)
-        self._set_margin(margin)
+        self._set_margin(margin, push_out)
 
     def weights(self, images):
         obstacles = self._need(images, "obstacle", self.name)
@@ -237,11 +265,13 @@ class Combined(_ObstacleMargin, _DepthGapObjective):
 
     - `alpha`: the weight of the grip term, in [0, 1]; ``1 - alpha`` weighs the mean avoid term.
     - `margin`: optional; clip each obstacle's gap at this distance (m), see the module docstring.
+    - `push_out`: sign each obstacle's gap, so a robot seen inside is pushed out (docstring).
     """
 
     name = "combined"
 
-    def __init__(self, alpha: float = 0.7, margin: float | None = None, **options: Any):
+    def __init__(self, alpha: float = 0.7, margin: float | None = None, push_out: bool = False,
+                 **options: Any):
         try:
             ok = 0.0 <= float(alpha) <= 1.0
         except (TypeError, ValueError):
@@ -252,7 +282,7 @@ class Combined(_ObstacleMargin, _DepthGapObjective):
         super().__init__(**options)
         self.alpha = float(alpha)
         self.options["alpha"] = self.alpha
-        self._set_margin(margin)
+        self._set_margin(margin, push_out)
 
     def weights(self, images):
         targets = self._need(images, "target", self.name)

@@ -102,3 +102,23 @@ def test_margin_clips_the_obstacle_gap_only():
 def test_bad_margin_is_a_clear_error(margin):
     with pytest.raises(cg.InputError, match="margin must be a distance > 0"):
         cg.objective("combined", margin=margin)
+
+
+def test_push_out_signs_the_obstacle_gap():
+    # The robot seen 0.005 inside w1 (depth 0.015 against the surface at 0.02) and 0.03 outside
+    # w2: with push_out the obstacle terms are the signed gaps, so being inside costs and the
+    # gradient (minus the weight) pushes the robot's depth outward there.
+    images = {"ball": flat("ball", "target", 0.05, 0.01), "w1": flat("w1", "obstacle", 0.015, 0.02),
+              "w2": flat("w2", "obstacle", 0.05, 0.02)}
+    plain = cg.objective("avoid")
+    assert float(plain.forward(images)) == pytest.approx(-(0.0 + 0.03) / 2)
+    assert np.all(to_numpy(plain.vjp()["w1"]) == 0)           # equation 4: no gradient inside
+    push = cg.objective("avoid", push_out=True, margin=0.02)
+    assert float(push.forward(images)) == pytest.approx(-(-0.005 + 0.02) / 2)
+    g = {n: to_numpy(v) for n, v in push.vjp().items()}
+    assert np.allclose(g["w1"], -0.5 / g["w1"].size) and np.all(g["w2"] == 0)
+    comb = cg.objective("combined", alpha=0.5, push_out=True)
+    assert comb.options == {"alpha": 0.5, "push_out": True}
+    assert float(comb.forward(images)) == pytest.approx(0.5 * 0.04 - 0.5 * (-0.005 + 0.03) / 2)
+    with pytest.raises(cg.InputError, match="push_out must be true or false"):
+        cg.objective("avoid", push_out="yes")
