@@ -18,7 +18,9 @@ rewarding distance beyond the margin and acts only where the robot comes within 
 reward instead of one that grows with distance; not in the paper). With ``push_out = true`` the
 obstacles' gap is signed instead of clipped at 0: where the robot is seen inside an obstacle
 (``I_r < I_s``) the term grows with the depth ``I_s - I_r``, so a robot inside is pushed out
-(equation 4 gives no gradient there; not in the paper either).
+(equation 4 gives no gradient there; not in the paper either). ``combined`` also takes
+``target_frames = N``: the grip term then averages only the last N loss frames (where the robot
+should have arrived) while the obstacle terms keep every frame (where it must never be).
 
 The paper has one target; with several targets, the target term is their mean. ``combined``
 with no obstacle is ``alpha grip`` (the paper's sum over an empty Q is taken as 0), and
@@ -78,6 +80,10 @@ class _DepthGapObjective(Objective):
     def signed(self, image: ObjectImages) -> bool:
         """Whether this object's gap is signed (negative inside) instead of clipped at 0."""
         return False
+
+    def last_frames(self, image: ObjectImages) -> int | None:
+        """How many of the last loss frames this object's term averages (None: all)."""
+        return None
 
     @staticmethod
     def _need(images, role: str, objective: str) -> list[str]:
@@ -151,9 +157,20 @@ class _DepthGapObjective(Objective):
                 inside = delta < margin
                 delta = xp.where(inside, delta, xp.full_like(delta, margin))
                 positive = xp.logical_and(positive, inside)
-            term = xp.sum(delta) * (w / _count(delta))
+            count = _count(delta)
+            n_last, T = self.last_frames(images[name]), delta.shape[0]
+            if n_last is not None and n_last < T:
+                import array_api_compat
+                import numpy as np
+
+                keep = xp.asarray(np.arange(T).reshape(T, 1, 1, 1) >= T - n_last,
+                                  device=array_api_compat.device(delta))
+                delta = xp.where(keep, delta, xp.zeros_like(delta))
+                positive = xp.logical_and(positive, keep)
+                count = count // T * n_last
+            term = xp.sum(delta) * (w / count)
             loss = term if loss is None else loss + term
-            self._saved[name] = (positive, w / _count(delta), delta.dtype)
+            self._saved[name] = (positive, w / count, delta.dtype)
         return loss
 
     def vjp(self, g: Any = 1.0) -> dict[str, Any]:
@@ -266,12 +283,13 @@ class Combined(_ObstacleMargin, _DepthGapObjective):
     - `alpha`: the weight of the grip term, in [0, 1]; ``1 - alpha`` weighs the mean avoid term.
     - `margin`: optional; clip each obstacle's gap at this distance (m), see the module docstring.
     - `push_out`: sign each obstacle's gap, so a robot seen inside is pushed out (docstring).
+    - `target_frames`: optional; the grip term averages only the last this many loss frames.
     """
 
     name = "combined"
 
     def __init__(self, alpha: float = 0.7, margin: float | None = None, push_out: bool = False,
-                 **options: Any):
+                 target_frames: int | None = None, **options: Any):
         try:
             ok = 0.0 <= float(alpha) <= 1.0
         except (TypeError, ValueError):
@@ -283,6 +301,18 @@ class Combined(_ObstacleMargin, _DepthGapObjective):
         self.alpha = float(alpha)
         self.options["alpha"] = self.alpha
         self._set_margin(margin, push_out)
+        if target_frames is not None and not (isinstance(target_frames, int) and
+                                              not isinstance(target_frames, bool) and
+                                              target_frames >= 1):
+            raise InputError(f"objective 'combined': target_frames must be a whole number >= 1 "
+                             f"(how many of the last loss frames the grip term averages), got "
+                             f"{target_frames!r}; leave it out to use every frame")
+        self.target_frames = target_frames
+        if target_frames is not None:
+            self.options["target_frames"] = target_frames
+
+    def last_frames(self, image):
+        return self.target_frames if image.role == "target" else None
 
     def weights(self, images):
         targets = self._need(images, "target", self.name)

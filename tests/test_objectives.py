@@ -122,3 +122,22 @@ def test_push_out_signs_the_obstacle_gap():
     assert float(comb.forward(images)) == pytest.approx(0.5 * 0.04 - 0.5 * (-0.005 + 0.03) / 2)
     with pytest.raises(cg.InputError, match="push_out must be true or false"):
         cg.objective("avoid", push_out="yes")
+
+
+def test_target_frames_limits_the_grip_term_to_the_last_frames():
+    # Frame 0 far (gap 0.09), frame 1 close (0.01): target_frames = 1 grips on frame 1 only;
+    # the obstacle term still averages both frames.
+    ball = flat("ball", "target", 0.05, 0.01)
+    ball.robot_depth[0] = 0.10
+    images = {"ball": ball, "w1": flat("w1", "obstacle", 0.03, 0.02)}
+    comb = cg.objective("combined", alpha=0.5, target_frames=1)
+    assert float(comb.forward(images)) == pytest.approx(0.5 * 0.04 - 0.5 * 0.01)
+    g = to_numpy(comb.vjp()["ball"])
+    assert np.all(g[0] == 0) and np.allclose(g[1], 0.5 / g[1].size)
+    assert np.allclose(to_numpy(comb.vjp()["w1"]), -0.5 / g.size)
+    every = cg.objective("combined", alpha=0.5, target_frames=2)   # all frames: as without
+    assert float(every.forward(images)) == pytest.approx(
+        float(cg.objective("combined", alpha=0.5).forward(images)))
+    for bad in (0, 1.5, True):
+        with pytest.raises(cg.InputError, match="target_frames must be a whole number"):
+            cg.objective("combined", target_frames=bad)
