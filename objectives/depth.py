@@ -37,13 +37,14 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
+import array_api_compat
+import numpy as np
+
 from cablegrad.errors import InputError
 from cablegrad.interfaces import ObjectImages, Objective
 
 
 def _namespace(*arrays):
-    import array_api_compat
-
     return array_api_compat.array_namespace(*arrays)
 
 
@@ -113,18 +114,6 @@ class _DepthGapObjective(Objective):
                     f"and object {tuple(od.shape)}, {tuple(om.shape)}")
 
     @staticmethod
-    def gap(im: ObjectImages):
-        """``(Delta, positive)``: equation 4's distance measure ``(T, V, H, W)`` and the boolean
-        set of pixels where it is > 0 (where its derivative in the robot's depth is 1)."""
-        rd = im.robot_depth
-        xp = _namespace(rd)
-        od = xp.astype(im.object_depth, rd.dtype)
-        diff = rd - od[None, ...]
-        positive = xp.logical_and(xp.logical_and(im.robot_mask, im.object_mask[None, ...]),
-                                  diff > 0)
-        return xp.where(positive, diff, xp.zeros_like(diff)), positive
-
-    @staticmethod
     def signed_gap(im: ObjectImages):
         """``(I_r - I_s, covered)`` where both cover the pixel (0 elsewhere), negative where the
         robot is seen inside the object, and the boolean set of such pixels."""
@@ -133,6 +122,15 @@ class _DepthGapObjective(Objective):
         diff = rd - xp.astype(im.object_depth, rd.dtype)[None, ...]
         covered = xp.logical_and(im.robot_mask, im.object_mask[None, ...])
         return xp.where(covered, diff, xp.zeros_like(diff)), covered
+
+    @classmethod
+    def gap(cls, im: ObjectImages):
+        """``(Delta, positive)``: equation 4's distance measure ``(T, V, H, W)`` and the boolean
+        set of pixels where it is > 0 (where its derivative in the robot's depth is 1)."""
+        signed, covered = cls.signed_gap(im)
+        xp = _namespace(signed)
+        positive = xp.logical_and(covered, signed > 0)
+        return xp.where(positive, signed, xp.zeros_like(signed)), positive
 
     @classmethod
     def mean_gap(cls, im: ObjectImages):
@@ -160,9 +158,6 @@ class _DepthGapObjective(Objective):
             count = _count(delta)
             n_last, T = self.last_frames(images[name]), delta.shape[0]
             if n_last is not None and n_last < T:
-                import array_api_compat
-                import numpy as np
-
                 keep = xp.asarray(np.arange(T).reshape(T, 1, 1, 1) >= T - n_last,
                                   device=array_api_compat.device(delta))
                 delta = xp.where(keep, delta, xp.zeros_like(delta))
