@@ -5,7 +5,8 @@
 For each run folder: its loss curve (copied next to OUT.md as images/<experiment>-<label>-loss.png),
 final pull ratios, task metrics, seconds per iteration and total time, from ``summary.json`` and
 ``log.jsonl``; NOTE (optional) is printed under the run's heading (e.g. the machine and its load).
-The paper's description of the outcome comes from PAPER below.
+The paper's description of the outcome comes from PAPER below (Egg and Cylinder pages were
+written by hand around their sections, so they have none here).
 """
 
 from __future__ import annotations
@@ -78,7 +79,7 @@ def section(experiment: str, run: Path, label: str, note: str, images: Path) -> 
 
 def main(argv):
     experiment, out = argv[0], Path(argv[1])
-    parts = [f"# {experiment.capitalize()}: results", "", PAPER[experiment], ""]
+    parts = [f"# {experiment.capitalize()}: results", "", PAPER.get(experiment, ""), ""]
     for spec in argv[2:]:
         run, label, note = (spec.split(":", 2) + ["", ""])[:3]
         run = Path(run)
