@@ -12,10 +12,11 @@ the gap between the robot and the object's surface along each pixel's ray. Then
 - ``combined = alpha grip(r, s) + (1 - alpha) / |Q| sum_q avoid(r, q)`` (equation 7),
 - ``reach`` is grip on the target (the paper's Reach task, a ball to touch).
 
-`avoid` and `combined` take an optional ``margin`` (metres; default none, the paper's terms): the
-obstacles' gap is then clipped at it, ``min(Delta, margin)``, so an obstacle's term stops
-rewarding distance beyond the margin and acts only where the robot comes within it (a bounded
-reward instead of one that grows with distance; not in the paper). With ``push_out = true`` the
+`avoid` and `combined` take an optional ``margin`` (metres; default none, the paper's terms): an
+obstacle's gap then enters as the hinge ``min(Delta, margin) - margin`` on the pixels both cover
+(0 elsewhere), so its term is a penalty ``margin - Delta >= 0`` where the robot is seen within
+the margin and 0 beyond it: it neither rewards distance (the paper's term grows without bound
+with it) nor the robot covering more of the obstacle's views (not in the paper). With ``push_out = true`` the
 obstacles' gap is signed instead of clipped at 0: where the robot is seen inside an obstacle
 (``I_r < I_s``) the term grows with the depth ``I_s - I_r``, so a robot inside is pushed out
 (equation 4 gives no gradient there; not in the paper either). ``combined`` also takes
@@ -127,10 +128,7 @@ class _DepthGapObjective(Objective):
     def gap(cls, im: ObjectImages):
         """``(Delta, positive)``: equation 4's distance measure ``(T, V, H, W)`` and the boolean
         set of pixels where it is > 0 (where its derivative in the robot's depth is 1)."""
-        signed, covered = cls.signed_gap(im)
-        xp = _namespace(signed)
-        positive = xp.logical_and(covered, signed > 0)
-        return xp.where(positive, signed, xp.zeros_like(signed)), positive
+        return _clipped_at_zero(*cls.signed_gap(im))
 
     @classmethod
     def mean_gap(cls, im: ObjectImages):
@@ -147,14 +145,17 @@ class _DepthGapObjective(Objective):
         loss = None
         self._saved = {}
         for name, w in weights.items():
-            delta, positive = (self.signed_gap if self.signed(images[name]) else
-                               self.gap)(images[name])
-            xp = _namespace(delta)
+            signed, covered = self.signed_gap(images[name])
+            xp = _namespace(signed)
+            delta, positive = ((signed, covered) if self.signed(images[name]) else
+                               _clipped_at_zero(signed, covered))
             margin = self.clip(images[name])
             if margin is not None:
-                inside = delta < margin
-                delta = xp.where(inside, delta, xp.full_like(delta, margin))
-                positive = xp.logical_and(positive, inside)
+                # Hinge: Delta - margin where the robot is seen within the margin, else 0, so
+                # neither distance beyond it nor covering more of the views lowers the loss.
+                within = xp.logical_and(covered, delta < margin)
+                delta = xp.where(within, delta - margin, xp.zeros_like(delta))
+                positive = xp.logical_and(positive, within)
             count = _count(delta)
             n_last, T = self.last_frames(images[name]), delta.shape[0]
             if n_last is not None and n_last < T:
@@ -186,6 +187,13 @@ class _DepthGapObjective(Objective):
             xp = _namespace(positive)
             out[name] = xp.astype(positive, dtype) * (g * scale)
         return out
+
+
+def _clipped_at_zero(signed, covered):
+    """Equation 4's ``max(I_r - I_s, 0)`` from the signed gap, and where it is > 0."""
+    xp = _namespace(signed)
+    positive = xp.logical_and(covered, signed > 0)
+    return xp.where(positive, signed, xp.zeros_like(signed)), positive
 
 
 def _count(a) -> int:

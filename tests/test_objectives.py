@@ -80,22 +80,27 @@ def test_unknown_option_and_bad_shapes():
         cg.objective("grip").forward({"ball": bad})
 
 
-def test_margin_clips_the_obstacle_gap_only():
-    # Obstacle gaps 0.01 (inside a 0.02 margin) and 0.03 (clipped to it); the target's 0.04 is
-    # never clipped. Gradient: only pixels whose gap is below the margin move the loss.
+def test_margin_makes_the_obstacle_term_a_hinge_penalty():
+    # Obstacle gaps 0.01 (within a 0.02 margin: penalty 0.02 - 0.01) and 0.03 (beyond it: 0);
+    # the target's 0.04 is untouched. Gradient: only pixels within the margin move the loss.
     images = {"ball": flat("ball", "target", 0.05, 0.01), "w1": flat("w1", "obstacle", 0.03, 0.02),
               "w2": flat("w2", "obstacle", 0.05, 0.02)}
     avoid = cg.objective("avoid", margin=0.02)
-    assert float(avoid.forward(images)) == pytest.approx(-(0.01 + 0.02) / 2)
+    assert float(avoid.forward(images)) == pytest.approx((0.01 + 0.0) / 2)
     g = {n: to_numpy(v) for n, v in avoid.vjp().items()}
     n_pix = g["w1"].size
     assert np.allclose(g["w1"], -0.5 / n_pix) and np.all(g["w2"] == 0)
     comb = cg.objective("combined", alpha=0.25, margin=0.02)
-    assert float(comb.forward(images)) == pytest.approx(0.25 * 0.04 + 0.75 * -(0.01 + 0.02) / 2)
+    assert float(comb.forward(images)) == pytest.approx(0.25 * 0.04 + 0.75 * 0.01 / 2)
     assert comb.options == {"alpha": 0.25, "margin": 0.02}
     assert np.allclose(to_numpy(comb.vjp()["ball"]), 0.25 / n_pix)
     # Without a margin both are the paper's terms.
     assert float(cg.objective("avoid").forward(images)) == pytest.approx(-(0.01 + 0.03) / 2)
+    # Pixels the robot does not cover cost nothing, however many: the penalty does not reward
+    # filling the obstacle's views.
+    half = flat("w1", "obstacle", 0.03, 0.02)
+    half.robot_mask[:, :3] = False
+    assert float(avoid.forward({"w1": half, "w2": images["w2"]})) == pytest.approx(0.01 / 4)
 
 
 @pytest.mark.parametrize("margin", [0.0, -0.01, float("inf"), "x"])
@@ -114,7 +119,7 @@ def test_push_out_signs_the_obstacle_gap():
     assert float(plain.forward(images)) == pytest.approx(-(0.0 + 0.03) / 2)
     assert np.all(to_numpy(plain.vjp()["w1"]) == 0)           # equation 4: no gradient inside
     push = cg.objective("avoid", push_out=True, margin=0.02)
-    assert float(push.forward(images)) == pytest.approx(-(-0.005 + 0.02) / 2)
+    assert float(push.forward(images)) == pytest.approx((0.02 + 0.005) / 2)
     g = {n: to_numpy(v) for n, v in push.vjp().items()}
     assert np.allclose(g["w1"], -0.5 / g["w1"].size) and np.all(g["w2"] == 0)
     comb = cg.objective("combined", alpha=0.5, push_out=True)
