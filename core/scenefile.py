@@ -107,7 +107,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "backends": Key("table", {}, "the [backends] table"),
         "variants": Key("table", {}, "named overrides, e.g. [variants.quick.simulation]; "
                         "`load_scene(name, variant=\"quick\")` or `cablegrad run NAME --quick` "
-                        "merges them over the file"),
+                        "merges them over the file (table by table; a variant's [objective] "
+                        "options replace the file's whole)"),
     },
     "robot": {
         "mesh": Key("str", None, "tetrahedral mesh file read by meshio (.msh, .vtk, .vtu); "
@@ -321,12 +322,19 @@ def _build_object(o: dict, i: int, render: RenderSettings, base: Path, where: st
     return obj
 
 
-def _merged(base: dict, override: dict) -> dict:
-    """`base` with `override` merged in: tables merge key by key, anything else is replaced."""
+# Tables a variant replaces whole instead of merging: an objective's options go together (a
+# variant giving `options = {}` gets the objective's defaults, not the file's options).
+_REPLACED_WHOLE = {("objective", "options")}
+
+
+def _merged(base: dict, override: dict, path: tuple = ()) -> dict:
+    """`base` with `override` merged in: tables merge key by key (except those in
+    ``_REPLACED_WHOLE``), anything else is replaced."""
     out = dict(base)
     for key, value in override.items():
-        if isinstance(value, dict) and isinstance(out.get(key), dict):
-            out[key] = _merged(out[key], value)
+        if isinstance(value, dict) and isinstance(out.get(key), dict) and \
+                path + (key,) not in _REPLACED_WHOLE:
+            out[key] = _merged(out[key], value, path + (key,))
         else:
             out[key] = value
     return out

@@ -259,3 +259,24 @@ cells = [1, 5, 1]
     assert quick.name == "scene" and quick.variant == "quick"
     with pytest.raises(cg.SceneError, match="no variant 'fast'; its variants: quick"):
         cg.load_scene(path, variant="fast")
+
+
+def test_a_variants_objective_options_replace_the_files(tmp_path):
+    # Tables merge key by key, but an objective's options go together: the variant's replace
+    # the file's whole (here the paper's terms, no options, over the file's margin).
+    text = BASE + """
+[objective]
+name = "combined"
+alpha = 0.02
+options = { margin = 0.01, push_out = true }
+[variants.paper.objective]
+alpha = 0.7
+options = {}
+[variants.push.objective]
+options = { push_out = true }
+"""
+    path = write(tmp_path, text)
+    assert cg.load_scene(path).objective.options == {"margin": 0.01, "push_out": True}
+    paper = cg.load_scene(path, variant="paper").objective
+    assert (paper.name, paper.alpha, paper.options) == ("combined", 0.7, {})
+    assert cg.load_scene(path, variant="push").objective.options == {"push_out": True}
