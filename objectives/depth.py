@@ -16,10 +16,10 @@ the gap between the robot and the object's surface along each pixel's ray. Then
 obstacle's gap then enters as the hinge ``min(Delta, margin) - margin`` on the pixels both cover
 (0 elsewhere), so its term is a penalty ``margin - Delta >= 0`` where the robot is seen within
 the margin and 0 beyond it: it neither rewards distance (the paper's term grows without bound
-with it) nor the robot covering more of the obstacle's views (not in the paper). With ``push_out = true`` the
-obstacles' gap is signed instead of clipped at 0: where the robot is seen inside an obstacle
-(``I_r < I_s``) the term grows with the depth ``I_s - I_r``, so a robot inside is pushed out
-(equation 4 gives no gradient there; not in the paper either). ``combined`` also takes
+with it) nor the robot covering more of the obstacle's views (not in the paper). With
+``push_out = true`` the obstacles' gap is signed instead of clipped at 0: where the robot is seen
+inside an obstacle (``I_r < I_s``) the term grows with the depth ``I_s - I_r``, so a robot
+inside is pushed out (equation 4 gives no gradient there; not in the paper either). ``combined`` also takes
 ``target_frames = N``: the grip term then averages only the last N loss frames (where the robot
 should have arrived) while the obstacle terms keep every frame (where it must never be).
 
