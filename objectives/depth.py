@@ -19,9 +19,10 @@ the margin and 0 beyond it: it neither rewards distance (the paper's term grows 
 with it) nor the robot covering more of the obstacle's views (not in the paper). With
 ``push_out = true`` the obstacles' gap is signed instead of clipped at 0: where the robot is seen
 inside an obstacle (``I_r < I_s``) the term grows with the depth ``I_s - I_r``, so a robot
-inside is pushed out (equation 4 gives no gradient there; not in the paper either). ``combined`` also takes
-``target_frames = N``: the grip term then averages only the last N loss frames (where the robot
-should have arrived) while the obstacle terms keep every frame (where it must never be).
+inside is pushed out (equation 4 gives no gradient there; not in the paper either).
+``combined`` also takes ``target_frames = N``: the grip term then averages only the last N loss
+frames (where the robot should have arrived) while the obstacle terms keep every frame (where it
+must never be).
 
 The paper has one target; with several targets, the target term is their mean. ``combined``
 with no obstacle is ``alpha grip`` (the paper's sum over an empty Q is taken as 0), and
