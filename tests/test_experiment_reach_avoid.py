@@ -44,6 +44,18 @@ def test_shipped_scene_layout(name, variant):
         assert scene.robot.num_nodes < 1000
 
 
+def test_avoid_paper_variant_keeps_the_papers_objective():
+    """`--variant paper` is the full variant with equation 7 as the paper wrote it (alpha 0.7, no
+    objective options, 11 loss frames); the shipped variants use the hinge/push-out options."""
+    paper = cg.load_scene("avoid", variant="paper")
+    assert (paper.objective.name, paper.objective.alpha, paper.objective.options) == \
+        ("combined", 0.7, {})
+    assert len(paper.simulation.frame_times) == 11 and paper.simulation.dt == 5e-5
+    for variant in (None, "quick"):
+        options = cg.load_scene("avoid", variant=variant).objective.options
+        assert options == {"margin": 0.01, "push_out": True, "target_frames": 1}
+
+
 def _run_quick(name, tmp_path):
     from cablegrad.cli import main
 
@@ -67,10 +79,6 @@ def test_reach_quick_touches_the_ball(tmp_path):
 
 @pytest.mark.slow
 @needs_backends
-# Known unmet (issue 8 stays open): the tuned quick run reaches the ball but its swing passes
-# through obstacle2 (docs/results/avoid.md). Strict: the day it passes, this marker must go.
-@pytest.mark.xfail(strict=True, reason="avoidance task not yet achieved; see "
-                                       "docs/results/avoid.md")
 def test_avoid_quick_reaches_without_entering_obstacles(tmp_path):
     """`cablegrad run avoid --quick`: the robot ends within 5 mm of the ball and never enters
     either obstacle, checked by summary.json (every 1 ms) and again here at every time step."""
