@@ -146,3 +146,41 @@ def test_target_frames_limits_the_grip_term_to_the_last_frames():
     for bad in (0, 1.5, True):
         with pytest.raises(cg.InputError, match="target_frames must be a whole number"):
             cg.objective("combined", target_frames=bad)
+
+
+def test_shipped_avoidance_options_vjp_matches_finite_differences():
+    # The options avoid.toml ships (margin, push_out, target_frames) change which pixels carry
+    # gradient; central differences of the loss must still match the VJP at random pixels.
+    import importlib.util
+    from pathlib import Path
+
+    # The conformance suite's random images (loaded by path: its module name is this file's).
+    path = Path(__file__).parent / "conformance" / "test_objectives.py"
+    spec = importlib.util.spec_from_file_location("objective_conformance", path)
+    conformance = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(conformance)
+
+    images = conformance.make_images(T=3)
+    options = {"alpha": 0.025, "margin": 0.0045, "push_out": True, "target_frames": 1}
+    wall = images["wall"]
+    gaps = (wall.robot_depth - wall.object_depth[None])[wall.robot_mask & wall.object_mask[None]]
+    assert np.min(np.abs(gaps - options["margin"])) > 1e-5   # no pixel at the hinge's kink
+    obj = cg.objective("combined", **options)
+    obj.forward(images)
+    grads = {n: to_numpy(g) for n, g in obj.vjp(1.0).items()}
+    assert np.any(grads["wall"] != 0) and np.all(grads["ball"][:2] == 0)
+    rng = np.random.default_rng(4)
+    h = 1e-6
+    for name, im in images.items():
+        for _ in range(12):
+            idx = tuple(rng.integers(0, s) for s in im.robot_depth.shape)
+            vals = []
+            for sign in (1, -1):
+                rd = im.robot_depth.copy()
+                rd[idx] += sign * h
+                pert = dict(images)
+                pert[name] = cg.ObjectImages(im.name, im.role, rd, im.robot_mask,
+                                             im.object_depth, im.object_mask)
+                vals.append(float(to_numpy(cg.objective("combined", **options).forward(pert))))
+            assert (vals[0] - vals[1]) / (2 * h) == pytest.approx(grads[name][idx], rel=1e-6,
+                                                                  abs=1e-9)
