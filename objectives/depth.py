@@ -77,7 +77,7 @@ class _DepthGapObjective(Objective):
         raise NotImplementedError
 
     def clip(self, image: ObjectImages) -> float | None:
-        """The margin at which this object's gap is clipped (None: not clipped)."""
+        """The margin of this object's hinge penalty (None: the plain gap, as the paper)."""
         return None
 
     def signed(self, image: ObjectImages) -> bool:
