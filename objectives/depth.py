@@ -264,7 +264,8 @@ class Avoid(_ObstacleMargin, _DepthGapObjective):
 
     **Arguments:**
 
-    - `margin`: optional; clip each obstacle's gap at this distance (m), see the module docstring.
+    - `margin`: optional; each obstacle's term becomes a hinge penalty within this distance (m),
+      see the module docstring.
     - `push_out`: sign each obstacle's gap, so a robot seen inside is pushed out (docstring).
     """
 
@@ -285,7 +286,8 @@ class Combined(_ObstacleMargin, _DepthGapObjective):
     **Arguments:**
 
     - `alpha`: the weight of the grip term, in [0, 1]; ``1 - alpha`` weighs the mean avoid term.
-    - `margin`: optional; clip each obstacle's gap at this distance (m), see the module docstring.
+    - `margin`: optional; each obstacle's term becomes a hinge penalty within this distance (m),
+      see the module docstring.
     - `push_out`: sign each obstacle's gap, so a robot seen inside is pushed out (docstring).
     - `target_frames`: optional; the grip term averages only the last this many loss frames.
     """

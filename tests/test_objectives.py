@@ -2,11 +2,17 @@
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 import cablegrad as cg
 from cablegrad.arrays import to_numpy
+
+sys.path.insert(0, str(Path(__file__).parent))
+from objective_images import make_images  # noqa: E402
 
 
 def flat(name, role, robot, obj, T=2, V=6, H=4, robot_mask=True):
@@ -151,16 +157,7 @@ def test_target_frames_limits_the_grip_term_to_the_last_frames():
 def test_shipped_avoidance_options_vjp_matches_finite_differences():
     # The options avoid.toml ships (margin, push_out, target_frames) change which pixels carry
     # gradient; central differences of the loss must still match the VJP at random pixels.
-    import importlib.util
-    from pathlib import Path
-
-    # The conformance suite's random images (loaded by path: its module name is this file's).
-    path = Path(__file__).parent / "conformance" / "test_objectives.py"
-    spec = importlib.util.spec_from_file_location("objective_conformance", path)
-    conformance = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(conformance)
-
-    images = conformance.make_images(T=3)
+    images = make_images(T=3)
     options = {"alpha": 0.025, "margin": 0.0045, "push_out": True, "target_frames": 1}
     wall = images["wall"]
     gaps = (wall.robot_depth - wall.object_depth[None])[wall.robot_mask & wall.object_mask[None]]

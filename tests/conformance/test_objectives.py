@@ -4,6 +4,8 @@ finite differences and its results do not depend on the array framework."""
 from __future__ import annotations
 
 import importlib.util
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,22 +13,10 @@ import pytest
 import cablegrad as cg
 from cablegrad.arrays import to_framework, to_numpy
 
+sys.path.insert(0, str(Path(__file__).parent.parent))
+from objective_images import make_images  # noqa: E402
+
 FRAMEWORKS = [f for f in ("numpy", "torch", "jax") if importlib.util.find_spec(f)]
-
-
-def make_images(seed=0, T=2, V=6, H=5, dtype=np.float64):
-    """A target and an obstacle; random depths with every gap at least 1e-3 away from 0 (the
-    kink of max(., 0)), some pixels uncovered."""
-    rng = np.random.default_rng(seed)
-    out = {}
-    for name, role in (("ball", "target"), ("wall", "obstacle")):
-        od = rng.uniform(0.01, 0.02, (V, H, H))
-        gap = rng.choice([-1, 1], (T, V, H, H)) * rng.uniform(1e-3, 1e-2, (T, V, H, H))
-        rm = rng.random((T, V, H, H)) > 0.2
-        om = rng.random((V, H, H)) > 0.1
-        out[name] = cg.ObjectImages(name, role, ((od[None] + gap) * rm).astype(dtype), rm,
-                                    od.astype(dtype), om)
-    return out
 
 
 def in_framework(images, fw):
