@@ -6,8 +6,8 @@ import newton
 import numpy as np
 import warp as wp
 
-from cablegrad.arrays import framework_of, to_framework, to_numpy
 from cablegrad.errors import InputError, SceneError, SimulationError
+from cablegrad.frameworks import framework_of, to_framework, to_numpy
 
 
 @wp.func

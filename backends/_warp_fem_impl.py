@@ -396,7 +396,7 @@ class WarpEngine:
         return wp.clone(dp).reshape(p_shape)
 
     def _frames_cotangent(self, dX):
-        from cablegrad.arrays import framework_of, to_numpy
+        from cablegrad.frameworks import framework_of, to_numpy
 
         shape = (self.T, self.N, 3)
         if framework_of(dX) == "warp" and dX.device == self.device and dX.is_contiguous:

@@ -13,8 +13,8 @@ from __future__ import annotations
 from typing import Any
 
 from cablegrad.errors import InputError, MissingFrameworkError
-from cablegrad.hookspecs import hookimpl
-from cablegrad.interfaces import Simulator
+from cablegrad.plugin.hookspecs import hookimpl
+from cablegrad.plugin.interfaces import Simulator
 
 
 class NewtonSimulator(Simulator):

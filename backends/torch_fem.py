@@ -9,7 +9,7 @@ from __future__ import annotations
 from typing import Any
 
 from cablegrad.errors import InputError, MissingFrameworkError
-from cablegrad.interfaces import Simulator
+from cablegrad.plugin.interfaces import Simulator
 
 
 class TorchSimulator(Simulator):
@@ -93,7 +93,7 @@ class TorchSimulator(Simulator):
         """
         import torch
 
-        from cablegrad.arrays import to_framework
+        from cablegrad.frameworks import to_framework
 
         if self._last is None:
             raise InputError("vjp was called before forward; call forward(p) first")

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from cablegrad.errors import InputError, MissingFrameworkError
-from cablegrad.interfaces import Simulator
+from cablegrad.plugin.interfaces import Simulator
 
 
 class WarpSimulator(Simulator):

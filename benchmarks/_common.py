@@ -7,9 +7,9 @@ import importlib.util
 import numpy as np
 import pytest
 
-from cablegrad.generators import trunk
-from cablegrad.registry import framework_available, registered
-from cablegrad.scene import Scene, SimulationSettings
+from cablegrad.plugin.registry import framework_available, registered
+from cablegrad.scene.generators import trunk
+from cablegrad.scene.model import Scene, SimulationSettings
 
 DT = 5e-5
 

@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 
 import cablegrad as cg
-from cablegrad.registry import framework_available, registered
+from cablegrad.plugin.registry import framework_available, registered
 from cablegrad.testing import sphere_mesh
 
 jax = pytest.importorskip("jax")

@@ -1,7 +1,7 @@
 """Newton's SolverSemiImplicit (the ``newton`` plugin) per simulation step: the anchor every
 other simulator's step time is compared to.
 
-Mesh: ``cablegrad.generators.box_tet_mesh`` with 4 x 112 x 4 cubes, 2825 nodes and 10,752
+Mesh: ``cablegrad.scene.generators.box_tet_mesh`` with 4 x 112 x 4 cubes, 2825 nodes and 10,752
 tetrahedra (the size of the experiments' robot), two cables, gravity on, dt = 5e-5 s. Kernel
 compilation, model building and CUDA-graph capture happen in a warm-up rollout before timing.
 Each round is one rollout of ``STEPS[device]`` steps; ``extra_info`` holds the time per step.

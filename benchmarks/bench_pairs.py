@@ -23,12 +23,13 @@ import numpy as np
 import pytest
 
 import cablegrad as cg
+from cablegrad.plugin import registry
 
 from ._common import DEVICES, available
 
 SCENES = [("reach", "quick"), pytest.param(("reach", None), id="reach-full")]
 PAIRS = [(s, r) for s, r in itertools.product(available("simulators"), available("renderers"))
-         if getattr(cg.registry.lookup("simulators", s), "physics", "cablegrad") == "cablegrad"]
+         if getattr(registry.lookup("simulators", s), "physics", "cablegrad") == "cablegrad"]
 
 _MEMORY = r"""
 import json, resource, sys

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import cablegrad as cg
-from cablegrad.arrays import synchronize, to_numpy
+from cablegrad.frameworks import synchronize, to_numpy
 
 from ._common import DEVICES, PULL, available, trunk_scene
 

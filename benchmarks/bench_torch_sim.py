@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 
 import cablegrad as cg
-from cablegrad.cables import Cable
-from cablegrad.generators import box_tet_mesh
-from cablegrad.scene import FixedRegion, Material, Scene, SimulationSettings
+from cablegrad.scene.cables import Cable
+from cablegrad.scene.generators import box_tet_mesh
+from cablegrad.scene.model import FixedRegion, Material, Scene, SimulationSettings
 
 torch = pytest.importorskip("torch")
 

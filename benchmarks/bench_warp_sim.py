@@ -35,9 +35,9 @@ DEVICES = ["cpu", pytest.param("cuda:0", marks=pytest.mark.skipif(
 
 def trunk_scene(steps: int, dt: float = 5e-5):
     """The benchmark scene: a 2730-node / 10,800-tet beam fixed at y = 0, four cables."""
-    from cablegrad.cables import Cable
-    from cablegrad.generators import box_tet_mesh
-    from cablegrad.scene import FixedRegion, Scene, SimulationSettings
+    from cablegrad.scene.cables import Cable
+    from cablegrad.scene.generators import box_tet_mesh
+    from cablegrad.scene.model import FixedRegion, Scene, SimulationSettings
 
     sx, sy, sz = 0.02, 0.36, 0.025
     mesh = box_tet_mesh([-sx / 2, -sy, -sz / 2], [sx / 2, 0.0, sz / 2], (4, 90, 5))

@@ -43,7 +43,7 @@ import array_api_compat
 import numpy as np
 
 from cablegrad.errors import InputError
-from cablegrad.interfaces import ObjectImages, Objective
+from cablegrad.plugin.interfaces import ObjectImages, Objective
 
 
 def _namespace(*arrays):

@@ -37,8 +37,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cablegrad.arrays import framework_of, to_framework, to_numpy
 from cablegrad.errors import InputError
+from cablegrad.frameworks import framework_of, to_framework, to_numpy
 
 # Relative width of the band accepted around a triangle's edges (barycentric units of the edge
 # functions' magnitude): far above float32 rounding of the edge functions, far below a pixel.
@@ -414,7 +414,7 @@ class Rasterizer:
         return jax.device_put(np.asarray(x), self.jax_device)
 
     def forward(self, vertices, faces, cameras):
-        from cablegrad.cameras import Cameras
+        from cablegrad.scene.cameras import Cameras
 
         self._check_dtype()
         if not isinstance(cameras, Cameras):

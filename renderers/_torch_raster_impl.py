@@ -51,7 +51,7 @@ def as_tensor(x, *, dtype, device, name: str) -> torch.Tensor:
     if isinstance(x, torch.Tensor):
         t = x
     else:
-        from cablegrad.arrays import to_framework
+        from cablegrad.frameworks import to_framework
 
         try:
             t = to_framework(x, "torch", "cpu")

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from cablegrad.interfaces import Renderer
+from cablegrad.plugin.interfaces import Renderer
 
 
 class JaxRasterizer(Renderer):

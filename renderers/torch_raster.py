@@ -10,9 +10,9 @@ from typing import Any
 
 import numpy as np
 
-from cablegrad.cameras import Cameras
 from cablegrad.errors import InputError
-from cablegrad.interfaces import Renderer
+from cablegrad.plugin.interfaces import Renderer
+from cablegrad.scene.cameras import Cameras
 
 _DTYPES = ("float32", "float64")
 
@@ -141,8 +141,8 @@ class TorchRasterizer(Renderer):
 
         **Returns:** ``(V, H, W, 3)`` uint8 numpy images (white background).
         """
-        from cablegrad.arrays import to_numpy
-        from cablegrad.shading import shade_faces
+        from cablegrad.frameworks import to_numpy
+        from cablegrad.scene.shading import shade_faces
 
         verts = np.asarray(to_numpy(vertices), dtype=np.float64)
         if verts.ndim != 2:

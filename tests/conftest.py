@@ -3,7 +3,7 @@ framework is installed here, so a new backend joins them by being registered."""
 
 from __future__ import annotations
 
-from cablegrad.registry import framework_available, registered
+from cablegrad.plugin.registry import framework_available, registered
 
 
 def available(kind: str) -> list[str]:

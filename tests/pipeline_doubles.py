@@ -13,7 +13,7 @@ import time
 import numpy as np
 
 import cablegrad as cg
-from cablegrad.arrays import to_numpy
+from cablegrad.frameworks import to_numpy
 
 
 def bending_modes(scene) -> np.ndarray:
@@ -248,7 +248,7 @@ class _Plugin:
 
 def register_doubles() -> str:
     """Register the doubles; returns the plugin name for ``cablegrad.unregister``."""
-    from cablegrad.registry import plugin_manager
+    from cablegrad.plugin.registry import plugin_manager
 
     if plugin_manager().get_plugin("pipeline-doubles") is None:
         cg.register(_Plugin(), name="pipeline-doubles")

@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from cablegrad.cli import build_parser, main
+from cablegrad.cli.main import build_parser, main
 
 
 def run(*args):

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import cablegrad as cg
-from cablegrad import metrics
+from cablegrad.run import metrics
 
 
 def _cylinder():
@@ -59,7 +59,7 @@ def test_starfish_fingers_are_parts_and_part_distance():
 
 
 def _run_quick(name, tmp_path):
-    from cablegrad.cli import main
+    from cablegrad.cli.main import main
 
     out = tmp_path / name
     assert main(["run", name, "--quick", "--no-progress", "--out", str(out)]) == 0
@@ -100,7 +100,7 @@ def test_egg_sdf_grid_matches_pointwise_and_is_cached():
 
 
 def test_egg_contact_runs_on_warp_and_torch_alike():
-    from cablegrad.compare import compare_simulators
+    from cablegrad.chain.compare import compare_simulators
     from cablegrad.testing import beam_scene
 
     def scene_with_egg(contact):

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import cablegrad as cg
-from cablegrad.registry import framework_available
+from cablegrad.plugin.registry import framework_available
 
 HAVE_BACKENDS = framework_available("warp") and framework_available("torch")
 needs_backends = pytest.mark.skipif(not HAVE_BACKENDS, reason="needs Warp and PyTorch")
@@ -57,7 +57,7 @@ def test_avoid_paper_variant_keeps_the_papers_objective():
 
 
 def _run_quick(name, tmp_path):
-    from cablegrad.cli import main
+    from cablegrad.cli.main import main
 
     out = tmp_path / name
     start = time.perf_counter()

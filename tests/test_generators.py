@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 import cablegrad
-from cablegrad.generators import starfish, trunk
-from cablegrad.objects import SceneObject, Shape, axis_rotation
+from cablegrad.scene.generators import starfish, trunk
+from cablegrad.scene.objects import SceneObject, Shape, axis_rotation
 
 PAPER = {"short": (2830, 10748), "long": (2559, 9407), "starfish": (764, 1753)}
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import cablegrad as cg
-from cablegrad.arrays import to_numpy
+from cablegrad.frameworks import to_numpy
 from cablegrad.testing import sphere_mesh
 
 jax = pytest.importorskip("jax")

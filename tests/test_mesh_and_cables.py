@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 import cablegrad as cg
-from cablegrad.cables import build_cable_model
-from cablegrad.generators import box_tet_mesh
-from cablegrad.mesh import signed_volumes
+from cablegrad.scene.cables import build_cable_model
+from cablegrad.scene.generators import box_tet_mesh
+from cablegrad.scene.mesh import signed_volumes
 
 UNIT_TET = (np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float), np.array([[0, 1, 2, 3]]))
 

@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 import cablegrad as cg
-from cablegrad.arrays import to_numpy
+from cablegrad.frameworks import to_numpy
+from cablegrad.plugin import registry
 from cablegrad.testing import beam_scene
 
 newton = pytest.importorskip("newton")
@@ -27,12 +28,13 @@ def test_registered_through_its_own_entry_point():
     eps = {ep.name: ep.value for ep in importlib.metadata.entry_points(group="cablegrad")}
     assert eps.get("newton") == "cablegrad.backends.newton_plugin"
     assert "newton" in cg.plugins()["simulators"]
-    cls = cg.registry.lookup("simulators", "newton")
+    cls = registry.lookup("simulators", "newton")
     assert (cls.framework, cls.extra) == ("warp", "newton")
 
 
 def test_registering_imports_neither_warp_nor_newton():
-    code = ("import sys, cablegrad as cg; cg.plugins(); cg.registry.lookup('simulators', "
+    code = ("import sys, cablegrad as cg; from cablegrad.plugin import registry; "
+            "cg.plugins(); registry.lookup('simulators', "
             "'newton'); print(sorted(m for m in ('warp', 'newton') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
                          text=True).stdout.strip()

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import cablegrad as cg
-from cablegrad.arrays import to_numpy
+from cablegrad.frameworks import to_numpy
 
 sys.path.insert(0, str(Path(__file__).parent))
 from objective_images import make_images  # noqa: E402

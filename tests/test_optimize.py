@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 
 import cablegrad as cg
-from cablegrad.cli import main
-from cablegrad.optimize import _step
-from cablegrad.registry import framework_available, registered
+from cablegrad.cli.main import main
+from cablegrad.plugin.registry import framework_available, registered
+from cablegrad.run.optimize import _step
 
 HERE = Path(__file__).parent
 sys.path.insert(0, str(HERE))
@@ -131,7 +131,7 @@ SCRIPT = textwrap.dedent("""
     import pipeline_doubles
     pipeline_doubles.register_doubles()
     pipeline_doubles.LinearSimulator.delay = {delay}
-    from cablegrad.cli import main
+    from cablegrad.cli.main import main
     sys.exit(main(sys.argv[1:]))
 """)
 

@@ -32,7 +32,7 @@ def test_wheel_holds_every_package(tmp_path):
     assert "cablegrad/data/scenes/example.toml" in names
     entry = next(n for n in names if n.endswith("entry_points.txt"))
     text = zipfile.ZipFile(wheel).read(entry).decode()
-    assert "[cablegrad]" in text and "cablegrad.builtin_plugins" in text
+    assert "[cablegrad]" in text and "cablegrad.plugin.builtins" in text
 
 
 def test_every_folder_is_a_package():
@@ -53,7 +53,8 @@ def test_no_module_imports_a_folder_name():
 
 
 def test_listing_plugins_imports_no_framework():
-    code = ("import sys, cablegrad as cg; cg.plugins(); cg.registry.describe(); "
+    code = ("import sys, cablegrad as cg; from cablegrad.plugin import registry; "
+            "cg.plugins(); registry.describe(); "
             "cg.load_scene('example'); "
             "print(sorted(m for m in ('torch', 'jax', 'warp') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,

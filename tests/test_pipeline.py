@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 
 import cablegrad as cg
-from cablegrad.gradcheck import gradcheck, relative_difference
-from cablegrad.registry import framework_available, registered
+from cablegrad.chain.gradcheck import gradcheck, relative_difference
+from cablegrad.plugin.registry import framework_available, registered
 
 sys.path.insert(0, str(Path(__file__).parent))
 import pipeline_doubles as doubles  # noqa: E402

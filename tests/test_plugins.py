@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import cablegrad as cg
-from cablegrad import registry
+from cablegrad.plugin import registry
 
 
 class _EchoSimulator(cg.Simulator):
@@ -101,7 +101,7 @@ def test_plugin_found_through_a_faked_entry_point(monkeypatch):
 
 def test_builtins_come_from_the_entry_point_group():
     eps = importlib.metadata.entry_points(group="cablegrad")
-    assert any(ep.value == "cablegrad.builtin_plugins" for ep in eps)
+    assert any(ep.value == "cablegrad.plugin.builtins" for ep in eps)
     assert "beam" in registry.registered("generators")
 
 

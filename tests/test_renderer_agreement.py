@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 import cablegrad as cg
-from cablegrad.arrays import to_numpy
-from cablegrad.registry import framework_available, registered
+from cablegrad.frameworks import to_numpy
+from cablegrad.plugin.registry import framework_available, registered
 from cablegrad.testing import sphere_mesh
 
 

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 import cablegrad as cg
-from cablegrad.generators import box_tet_mesh
-from cablegrad.scenefile import SCHEMA
+from cablegrad.scene.file import SCHEMA
+from cablegrad.scene.generators import box_tet_mesh
 
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "scene-format.md"
 

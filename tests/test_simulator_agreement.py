@@ -1,7 +1,7 @@
 """Cross-simulator agreement: the Warp and PyTorch backends implement docs/physics.md to rounding.
 
 The warp-vs-torch tests skip unless both simulators are registered and installed. The entry point
-(:func:`cablegrad.compare.compare_simulators`, ``cablegrad simcheck``) is tested with a
+(:func:`cablegrad.chain.compare.compare_simulators`, ``cablegrad simcheck``) is tested with a
 throw-away plugin registered from inside the test.
 """
 
@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 
 import cablegrad as cg
-from cablegrad.arrays import to_numpy
-from cablegrad.compare import compare_simulators
-from cablegrad.registry import framework_available, registered
+from cablegrad.chain.compare import compare_simulators
+from cablegrad.frameworks import to_numpy
+from cablegrad.plugin.registry import framework_available, registered
 from cablegrad.testing import beam_scene
 
 
@@ -51,7 +51,7 @@ class _Torch64:
 
     @staticmethod
     def make():
-        from cablegrad.interfaces import Simulator
+        from cablegrad.plugin.interfaces import Simulator
 
         class Torch64(Simulator):
             framework = "torch"
@@ -102,7 +102,7 @@ def test_compare_simulators_needs_two():
 
 
 def test_simcheck_cli(torch64, tmp_path, capsys):
-    from cablegrad.cli import main
+    from cablegrad.cli.main import main
 
     text = resources.files("cablegrad.data.scenes").joinpath("example.toml").read_text()
     short = tmp_path / "short.toml"

@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 import cablegrad as cg
-from cablegrad.arrays import to_numpy
+from cablegrad.frameworks import to_numpy
+from cablegrad.plugin import registry
 from cablegrad.testing import sphere_mesh
 
 # --------------------------------------------------------------------------------------------
@@ -24,7 +25,7 @@ from cablegrad.testing import sphere_mesh
 
 def devices_for(renderer_name):
     """The devices a renderer can be tested on here."""
-    cls = cg.registry.lookup("renderers", renderer_name)
+    cls = registry.lookup("renderers", renderer_name)
     found = ["cpu"]
     if "cuda" in cls.devices:
         try:
@@ -232,8 +233,8 @@ def test_batch_renders_each_mesh(renderer_name, device):
 # cube-map seams and orientation
 
 # The OpenGL cube-map table (spec section "Cube Map Texture Selection"), written out
-# independently of cablegrad.cameras: direction -> (face, sc, tc, ma); s = (sc/|ma| + 1)/2 runs
-# along the columns, t = (tc/|ma| + 1)/2 down the rows.
+# independently of cablegrad.scene.cameras: direction -> (face, sc, tc, ma);
+# s = (sc/|ma| + 1)/2 runs along the columns, t = (tc/|ma| + 1)/2 down the rows.
 GL_TABLE = {
     "+x": lambda r: (-r[2], -r[1], r[0]), "-x": lambda r: (r[2], -r[1], -r[0]),
     "+y": lambda r: (r[0], r[2], r[1]), "-y": lambda r: (r[0], -r[2], -r[1]),
@@ -506,7 +507,7 @@ def test_torch_cuda_matches_cpu():
 
 
 def test_shaded_snapshot_of_a_scene(tmp_path):
-    from cablegrad.shading import ROBOT_COLOR, render_scene, write_png
+    from cablegrad.scene.shading import ROBOT_COLOR, render_scene, write_png
     from cablegrad.testing import beam_scene
 
     scene = beam_scene()

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 import cablegrad as cg
-from cablegrad.arrays import to_numpy
-from cablegrad.objects import ContactSettings, SceneObject, Shape, axis_rotation
+from cablegrad.frameworks import to_numpy
+from cablegrad.scene.objects import ContactSettings, SceneObject, Shape, axis_rotation
 from cablegrad.testing import beam_scene
 
 torch = pytest.importorskip("torch")

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 import cablegrad as cg
-from cablegrad.arrays import to_numpy
-from cablegrad.generators import box_tet_mesh
-from cablegrad.objects import ContactSettings, RigSettings, SceneObject, Shape, axis_rotation
-from cablegrad.scene import FixedRegion, Material, Scene, SimulationSettings
+from cablegrad.frameworks import to_numpy
+from cablegrad.scene.generators import box_tet_mesh
+from cablegrad.scene.model import FixedRegion, Material, Scene, SimulationSettings
+from cablegrad.scene.objects import ContactSettings, RigSettings, SceneObject, Shape, axis_rotation
 from cablegrad.testing import beam_scene
 
 wp = pytest.importorskip("warp")

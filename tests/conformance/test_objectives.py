@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 import cablegrad as cg
-from cablegrad.arrays import to_framework, to_numpy
+from cablegrad.frameworks import to_framework, to_numpy
+from cablegrad.plugin import registry
 
 sys.path.insert(0, str(Path(__file__).parent.parent))
 from objective_images import make_images  # noqa: E402
@@ -26,7 +27,7 @@ def in_framework(images, fw):
 
 
 def test_declares_framework(objective_name):
-    cls = cg.registry.lookup("objectives", objective_name)
+    cls = registry.lookup("objectives", objective_name)
     assert issubclass(cls, cg.Objective)
     assert cls.framework in ("any", "numpy", "torch", "jax", "warp")
 
@@ -68,7 +69,7 @@ def test_vjp_scales_with_cotangent(objective_name):
 
 @pytest.mark.parametrize("framework", FRAMEWORKS)
 def test_same_result_in_every_framework(objective_name, framework):
-    cls = cg.registry.lookup("objectives", objective_name)
+    cls = registry.lookup("objectives", objective_name)
     if cls.framework not in ("any", framework):
         pytest.skip(f"{objective_name} is a {cls.framework} objective")
     images = make_images(3, dtype=np.float32)
@@ -78,7 +79,7 @@ def test_same_result_in_every_framework(objective_name, framework):
     obj = cg.objective(objective_name)
     loss = obj.forward(in_framework(images, framework))
     grads = obj.vjp(1.0)
-    from cablegrad.arrays import framework_of
+    from cablegrad.frameworks import framework_of
 
     assert framework_of(loss) == framework
     assert float(to_numpy(loss)) == pytest.approx(ref_loss, rel=1e-6)

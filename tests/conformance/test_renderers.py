@@ -6,12 +6,13 @@ import numpy as np
 import pytest
 
 import cablegrad as cg
-from cablegrad.arrays import to_numpy
+from cablegrad.frameworks import to_numpy
+from cablegrad.plugin import registry
 from cablegrad.testing import sphere_mesh
 
 
 def test_declares_framework_and_devices(renderer_name):
-    cls = cg.registry.lookup("renderers", renderer_name)
+    cls = registry.lookup("renderers", renderer_name)
     assert issubclass(cls, cg.Renderer)
     assert "cpu" in cls.devices
 

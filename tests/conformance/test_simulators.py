@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 import cablegrad as cg
-from cablegrad.arrays import to_numpy
+from cablegrad.frameworks import to_numpy
+from cablegrad.plugin import registry
 from cablegrad.testing import beam_scene
 
 
@@ -16,7 +17,7 @@ def scene():
 
 
 def test_declares_framework_and_devices(simulator_name):
-    cls = cg.registry.lookup("simulators", simulator_name)
+    cls = registry.lookup("simulators", simulator_name)
     assert issubclass(cls, cg.Simulator)
     assert cls.framework in ("warp", "torch", "jax", "numpy")
     assert "cpu" in cls.devices

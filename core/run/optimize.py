@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import CablegradError, InputError, SimulationError
+from cablegrad.errors import CablegradError, InputError, SimulationError
 
 METHODS = ("gd", "adam")
 ADAM_BETAS = (0.9, 0.999)
@@ -154,7 +154,7 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
     **Raises:** :class:`SimulationError` when the loss or its gradient is not finite (the run
     folder keeps the iterations before it).
     """
-    from . import __version__
+    from cablegrad._version import __version__
 
     s = pipe.scene.optimizer
     method = s.method if method is None else method
@@ -275,7 +275,7 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
     final_loss = pipe.forward(p)
     summary["final"] = {"p": p.tolist(), "loss": final_loss, "result": result}
     if artifacts:
-        from .runfolder import write_artifacts
+        from cablegrad.run.artifacts import write_artifacts
 
         summary["metrics"], summary["files"] = write_artifacts(
             pipe, out, history, np.asarray(state["p0"]), p, info["outputs"])
@@ -349,8 +349,8 @@ def resume(out: str | Path, *, progress: bool = True, iterations: int | None = N
 
     **Returns:** the :class:`OptimizeResult` of the whole run.
     """
-    from .pipeline import Pipeline
-    from .scenefile import load_scene, parse_scene, tomllib
+    from cablegrad.chain.pipeline import Pipeline
+    from cablegrad.scene.file import load_scene, parse_scene, tomllib
 
     out = Path(out)
     if not (out / "run.json").is_file() or not (out / "state.json").is_file():
@@ -368,7 +368,7 @@ def resume(out: str | Path, *, progress: bool = True, iterations: int | None = N
         scene = load_scene(info["scene_source"], variant=info.get("variant"))
     else:
         raise InputError(f"{out}: the run's scene was built in Python and not stored as a file; "
-                         f"resume it with cablegrad.optimize on the same pipeline")
+                         f"resume it with cablegrad.run.optimize on the same pipeline")
     opt = info["optimizer"]
     if iterations is not None:
         if iterations < state["iteration"]:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import SceneError, SceneWarning
+from cablegrad.errors import SceneError, SceneWarning
 
 # Faces of a positively oriented tetrahedron (a, b, c, d), each wound so its normal points out.
 _TET_FACES = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])

@@ -14,8 +14,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-from .errors import SceneError
-from .mesh import TetMesh
+from cablegrad.errors import SceneError
+from cablegrad.scene.mesh import TetMesh
 
 MAPPINGS = ("pinv", "transpose")
 

@@ -8,9 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .cameras import Cameras, cube_rig
-from .errors import SceneError, SceneWarning
-from .mesh import rotation_matrix
+from cablegrad.errors import SceneError, SceneWarning
+from cablegrad.scene.cameras import Cameras, cube_rig
+from cablegrad.scene.mesh import rotation_matrix
 
 ROLES = ("target", "obstacle")
 SHAPES = ("sphere", "cylinder", "box", "capsule", "ellipsoid", "egg", "mesh")

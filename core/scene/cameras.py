@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import InputError
+from cablegrad.errors import InputError
 
 # OpenGL cube-map faces: (name, forward, right, up). Right and up follow the OpenGL table
 # (s axis = right, t axis = down), so each face's image is what a cube-map texture stores.

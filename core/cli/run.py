@@ -6,13 +6,13 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from .errors import InputError
+from cablegrad.errors import InputError
 
 
 def _cmd_run(args) -> int:
-    from .optimize import optimize, resume
-    from .pipeline import Pipeline
-    from .scenefile import load_scene
+    from cablegrad.chain.pipeline import Pipeline
+    from cablegrad.run.optimize import optimize, resume
+    from cablegrad.scene.file import load_scene
 
     progress = not args.no_progress
     if args.resume:
@@ -66,8 +66,8 @@ def _parse_list(text):
 def _cmd_gradcheck(args) -> int:
     import numpy as np
 
-    from .gradcheck import gradcheck
-    from .scenefile import load_scene
+    from cablegrad.chain.gradcheck import gradcheck
+    from cablegrad.scene.file import load_scene
 
     scene = load_scene(args.scene, variant="quick" if args.quick else None)
     p = None

@@ -7,10 +7,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .cables import Cable, CableModel, build_cable_model
-from .errors import SceneError
-from .mesh import TetMesh
-from .objects import SceneObject
+from cablegrad.errors import SceneError
+from cablegrad.scene.cables import Cable, CableModel, build_cable_model
+from cablegrad.scene.mesh import TetMesh
+from cablegrad.scene.objects import SceneObject
 
 
 @dataclass(frozen=True)
@@ -97,7 +97,7 @@ class SimulationSettings:
     - `duration`: simulated time (s).
     - `frame_times`: ``(T,)`` times (s) at which node positions are returned, in (0, duration].
     - `gravity`: ``(3,)`` acceleration (m/s^2).
-    - `cable_mapping`: ``"pinv"`` or ``"transpose"`` (see :mod:`cablegrad.cables`).
+    - `cable_mapping`: ``"pinv"`` or ``"transpose"`` (see :mod:`cablegrad.scene.cables`).
     """
 
     dt: float = 5e-5
@@ -196,7 +196,7 @@ class Scene:
 
     Build it from a scene file with :func:`cablegrad.load_scene`, or directly; ``__post_init__``
     derives the fixed mask and embeds the cables. `parts` names groups of node indices that a
-    generator marked (the starfish's ``finger0..``); :mod:`cablegrad.metrics` reports per part.
+    generator marked (the starfish's ``finger0..``); :mod:`cablegrad.run.metrics` reports per part.
     """
 
     robot: TetMesh

@@ -8,10 +8,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from .cables import Cable
-from .generators import box_tet_mesh
-from .objects import ContactSettings, RigSettings, SceneObject, Shape
-from .scene import FixedRegion, Scene, SimulationSettings
+from cablegrad.scene.cables import Cable
+from cablegrad.scene.generators import box_tet_mesh
+from cablegrad.scene.model import FixedRegion, Scene, SimulationSettings
+from cablegrad.scene.objects import ContactSettings, RigSettings, SceneObject, Shape
 
 
 def beam_scene(*, cells=(2, 8, 2), size=(0.02, 0.08, 0.02), cables: int = 2, steps: int = 200,
@@ -54,7 +54,7 @@ def beam_scene(*, cells=(2, 8, 2), size=(0.02, 0.08, 0.02), cables: int = 2, ste
             ContactSettings(enabled=True, stiffness=500.0, damping=0.2, friction=0.3,
                             friction_velocity=0.1),
             RigSettings(resolution=resolution)))
-    from .scene import Material
+    from cablegrad.scene.model import Material
 
     return Scene(robot=mesh, material=Material(youngs_modulus=youngs_modulus, damping=damping,
                                                     mass_damping=mass_damping),

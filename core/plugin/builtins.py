@@ -7,7 +7,7 @@ imported when a backend is constructed.
 
 from __future__ import annotations
 
-from .hookspecs import hookimpl
+from cablegrad.plugin.hookspecs import hookimpl
 
 
 @hookimpl
@@ -35,6 +35,6 @@ def cablegrad_objectives():
 
 @hookimpl
 def cablegrad_generators():
-    from .generators import beam, starfish, trunk
+    from cablegrad.scene.generators import beam, starfish, trunk
 
     return {"beam": beam, "trunk": trunk, "starfish": starfish}

@@ -10,8 +10,8 @@ from typing import Any
 
 import numpy as np
 
-from .arrays import to_numpy
-from .errors import InputError
+from cablegrad.errors import InputError
+from cablegrad.frameworks import to_numpy
 
 
 def compare_simulators(scene, names=None, p=None, *, device: str = "cpu", seed: int = 0,
@@ -34,8 +34,7 @@ def compare_simulators(scene, names=None, p=None, *, device: str = "cpu", seed: 
     ``max_relative_gradient_difference`` (over pairs, relative to the largest gradient entry)
     and ``pairs`` (the same numbers for each pair).
     """
-    from . import simulator
-    from .registry import framework_available, registered
+    from cablegrad.plugin.registry import framework_available, registered, simulator
 
     if names is None:
         names = [n for n, cls in registered("simulators").items()

@@ -12,8 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .arrays import to_framework, to_numpy
-from .cameras import look_at
+from cablegrad.frameworks import to_framework, to_numpy
+from cablegrad.scene.cameras import look_at
 
 ROBOT_COLOR = np.array([0.95, 0.55, 0.2])
 ROLE_COLORS = {"target": np.array([0.3, 0.75, 0.35]), "obstacle": np.array([0.85, 0.25, 0.25])}
@@ -214,7 +214,7 @@ def write_artifacts(pipe, out: Path, history: list[dict], p0: np.ndarray, p: np.
     """Every end-of-run output; returns ``(metrics, files written)``."""
     import imageio
 
-    from .metrics import task_metrics
+    from cablegrad.run.metrics import task_metrics
 
     scene = pipe.scene
     files = write_convergence_plots(out, history, [c.name for c in scene.cables])

@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import importlib.util
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import pluggy
 
-from . import hookspecs
-from .errors import MissingFrameworkError, PluginError
+from cablegrad.errors import MissingFrameworkError, PluginError
+from cablegrad.plugin import hookspecs
+
+if TYPE_CHECKING:
+    from cablegrad.plugin.interfaces import Objective, Renderer, Simulator
+    from cablegrad.scene.model import Scene
 
 KINDS = ("simulators", "renderers", "objectives", "generators")
 _SINGULAR = {"simulators": "simulator", "renderers": "renderer", "objectives": "objective",
@@ -139,3 +143,53 @@ def describe() -> dict[str, list[dict[str, Any]]]:
                 rows[-1]["physics"] = getattr(cls, "physics", "cablegrad")
         out[kind] = rows
     return out
+
+
+# ---------------------------------------------------------------------- construction by name
+# Built-ins preferred when a scene or a call says "auto", in this order.
+AUTO_PREFERENCE = {"simulators": ("warp", "torch"), "renderers": ("torch", "jax")}
+
+
+def plugins() -> dict[str, list[str]]:
+    """Names of every registered plugin.
+
+    **Returns:** ``{"simulators": [...], "renderers": [...], "objectives": [...]}``.
+    """
+    return {kind: list(registered(kind)) for kind in ("simulators", "renderers", "objectives")}
+
+
+def resolve_name(kind: str, name: str) -> str:
+    """Resolve ``"auto"`` to the first installed built-in of `kind`; other names pass through."""
+    if name != "auto":
+        return name
+    entries = registered(kind)
+    for candidate in AUTO_PREFERENCE.get(kind, ()) + tuple(entries):
+        cls = entries.get(candidate)
+        if cls is not None and framework_available(getattr(cls, "framework", "numpy")):
+            return candidate
+    raise MissingFrameworkError(
+        f"no {kind[:-1]} with an installed framework is registered; install one with "
+        f"`pip install 'cablegrad[torch]'` (or [warp], [jax])")
+
+
+def simulator(name: str, scene: Scene, *, device: str = "cpu", **options: Any) -> Simulator:
+    """Construct the simulator registered as `name` for `scene`.
+
+    **Arguments:**
+
+    - `name`: a registered simulator (``cablegrad plugins`` lists them), or ``"auto"``.
+    - `scene`: the :class:`Scene`.
+    - `device`: ``"cpu"`` or ``"cuda:N"``.
+    - `**options`: passed to the backend.
+    """
+    return lookup("simulators", resolve_name("simulators", name))(scene, device=device, **options)
+
+
+def renderer(name: str, *, device: str = "cpu", **options: Any) -> Renderer:
+    """Construct the renderer registered as `name` (or ``"auto"``) on `device`."""
+    return lookup("renderers", resolve_name("renderers", name))(device=device, **options)
+
+
+def objective(name: str, **options: Any) -> Objective:
+    """Construct the objective registered as `name` with its options (e.g. ``alpha``)."""
+    return lookup("objectives", name)(**options)

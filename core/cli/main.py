@@ -7,11 +7,11 @@ import json
 import sys
 import warnings
 
-from .errors import CablegradError
+from cablegrad.errors import CablegradError
 
 
 def _cmd_plugins(args) -> int:
-    from .registry import describe
+    from cablegrad.plugin.registry import describe
 
     info = describe()
     if args.json:
@@ -30,7 +30,7 @@ def _cmd_plugins(args) -> int:
 
 
 def _cmd_scene_check(args) -> int:
-    from .scenefile import load_scene
+    from cablegrad.scene.file import load_scene
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -72,8 +72,8 @@ def _cmd_scene_check(args) -> int:
 
 
 def _cmd_simcheck(args) -> int:
-    from .compare import compare_simulators
-    from .scenefile import load_scene
+    from cablegrad.chain.compare import compare_simulators
+    from cablegrad.scene.file import load_scene
 
     names = args.simulators.split(",") if args.simulators else None
     report = compare_simulators(load_scene(args.scene), names, device=args.device)
@@ -114,7 +114,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--json", action="store_true", help="print the summary as JSON")
     c.set_defaults(func=_cmd_scene_check)
 
-    from .cli_run import add_run_parsers
+    from cablegrad.cli.run import add_run_parsers
 
     add_run_parsers(sub)
 
@@ -130,7 +130,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _version() -> str:
-    from . import __version__
+    from cablegrad._version import __version__
 
     return __version__
 

@@ -6,8 +6,8 @@ p --Simulator.forward--> X (T, N, 3) --gather surface nodes--> V (T, Ns, 3)
 dl/dp <--Simulator.vjp-- dX <--scatter-- dV <--sum of Renderer.vjp-- dI <--Objective.vjp-- 1
 ```
 
-Each hand-over between stages goes through :func:`cablegrad.arrays.to_framework` (DLPack: no copy
-when both sides share a device), so any simulator works with any renderer and any objective.
+Each hand-over between stages goes through :func:`cablegrad.frameworks.to_framework` (DLPack:
+no copy when both sides share a device), so any simulator works with any renderer and any objective.
 The gather happens in the renderer's framework and the scatter of its transpose too; the
 simulator only ever sees arrays of its own framework.
 
@@ -27,9 +27,9 @@ from typing import Any
 
 import numpy as np
 
-from .arrays import scatter_rows, synchronize, take_rows, to_framework, to_numpy
-from .errors import InputError, SceneError, SimulationError
-from .interfaces import ObjectImages, Objective, Renderer, Simulator
+from cablegrad.errors import InputError, SceneError, SimulationError
+from cablegrad.frameworks import scatter_rows, synchronize, take_rows, to_framework, to_numpy
+from cablegrad.plugin.interfaces import ObjectImages, Objective, Renderer, Simulator
 
 STAGES = ("simulate", "render", "objective", "backward")
 
@@ -83,11 +83,10 @@ class Pipeline:
                  device: str | None = None, simulator_options: dict | None = None,
                  renderer_options: dict | None = None, objective_options: dict | None = None,
                  fused: bool | str = "auto"):
-        from . import objective as make_objective
-        from . import renderer as make_renderer
-        from . import resolve_name
-        from . import simulator as make_simulator
-        from .registry import lookup
+        from cablegrad.plugin.registry import lookup, resolve_name
+        from cablegrad.plugin.registry import objective as make_objective
+        from cablegrad.plugin.registry import renderer as make_renderer
+        from cablegrad.plugin.registry import simulator as make_simulator
 
         self.scene = scene
         self.device = device or scene.backends.device
@@ -174,7 +173,7 @@ class Pipeline:
     def _check_objective(self) -> None:
         """Run the objective once on empty robot images, so a scene it cannot score (no target,
         say) fails here with the objective's message, before any simulation."""
-        from .arrays import device_of
+        from cablegrad.frameworks import device_of
 
         images = {}
         for obj, _ in self.rigs:
@@ -189,7 +188,7 @@ class Pipeline:
     def new_renderer(self) -> Renderer:
         """A fresh instance of this pipeline's renderer (for snapshots and other extra renders,
         which must not disturb the VJP state of the pipeline's own renderers)."""
-        from . import renderer as make_renderer
+        from cablegrad.plugin.registry import renderer as make_renderer
 
         return make_renderer(self.renderer_name, device=self.device, **self._renderer_options)
 
@@ -231,7 +230,7 @@ class Pipeline:
         return loss_value
 
     def _check_finite(self, X, p) -> None:
-        from .arrays import framework_of
+        from cablegrad.frameworks import framework_of
 
         kind = framework_of(X)
         if kind in ("numpy", "torch", "jax"):
@@ -331,7 +330,7 @@ class Pipeline:
     def _fused_value_and_grad(self, p) -> tuple[float, np.ndarray]:
         import torch
 
-        from ._torch_fused import render_fn, simulate_fn
+        from cablegrad.chain.fused_torch import render_fn, simulate_fn
 
         p_np = self._check_p(p)
         timings: dict[str, float] = {}
@@ -389,7 +388,7 @@ def _namespace(x):
 
 def _astype_like(x, like):
     """`x` cast to the dtype of `like` (both of one framework; warp arrays pass unchanged)."""
-    from .arrays import framework_of
+    from cablegrad.frameworks import framework_of
 
     if getattr(x, "dtype", None) == getattr(like, "dtype", None):
         return x

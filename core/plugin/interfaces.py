@@ -23,11 +23,11 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
-from .errors import InputError
+from cablegrad.errors import InputError
 
 if TYPE_CHECKING:
-    from .cameras import Cameras
-    from .scene import Scene
+    from cablegrad.scene.cameras import Cameras
+    from cablegrad.scene.model import Scene
 
 
 def check_device(cls: type, device: str) -> str:
@@ -92,7 +92,7 @@ class Simulator(abc.ABC):
 
     def check_pull_ratios(self, p: Any) -> np.ndarray:
         """Validate pull ratios and return them as a float64 numpy array ``(C,)`` or ``(K, C)``."""
-        from .arrays import to_numpy
+        from cablegrad.frameworks import to_numpy
 
         arr = np.asarray(to_numpy(p), dtype=np.float64)
         n_cables = len(self.scene.cables)

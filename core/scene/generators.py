@@ -10,10 +10,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .cables import Cable
-from .errors import SceneError
-from .mesh import TetMesh, signed_volumes
-from .scene import FixedRegion
+from cablegrad.errors import SceneError
+from cablegrad.scene.cables import Cable
+from cablegrad.scene.mesh import TetMesh, signed_volumes
+from cablegrad.scene.model import FixedRegion
 
 # Six tetrahedra of a cube (Kuhn / Freudenthal split along the 0-7 diagonal): conforming across
 # neighbouring cubes, so a grid of cubes gives a valid mesh.
@@ -206,7 +206,7 @@ def _design_to_world(points: np.ndarray) -> np.ndarray:
 
 
 def _quality(mesh: TetMesh) -> dict:
-    from .scene import Material
+    from cablegrad.scene.model import Material
 
     height = mesh.min_height()
     return {"vertices": mesh.num_nodes, "tetrahedra": mesh.num_tets,

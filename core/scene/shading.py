@@ -18,11 +18,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from cablegrad.cameras import Cameras, look_at
 from cablegrad.errors import InputError
+from cablegrad.scene.cameras import Cameras, look_at
 
 if TYPE_CHECKING:
-    from cablegrad.scene import Scene
+    from cablegrad.scene.model import Scene
 
 ROBOT_COLOR = (0.90, 0.45, 0.20)
 ROLE_COLORS = {"target": (0.25, 0.55, 0.90), "obstacle": (0.55, 0.55, 0.55)}
@@ -166,7 +166,7 @@ def render_scene(renderer, scene: Scene, positions=None, cameras: Cameras | None
 
     **Returns:** ``(H, W, 3)`` uint8 image.
     """
-    from cablegrad.arrays import to_numpy
+    from cablegrad.frameworks import to_numpy
 
     v, f, colors = scene_meshes(scene, positions)
     cams = framing_camera(v, **camera_options) if cameras is None else cameras

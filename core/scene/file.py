@@ -23,20 +23,10 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-from .cables import MAPPINGS, Cable
-from .errors import SceneError
-from .mesh import TetMesh
-from .objects import (
-    ROLES,
-    SHAPES,
-    ContactSettings,
-    RigSettings,
-    SceneObject,
-    Shape,
-    axis_rotation,
-    euler_rotation,
-)
-from .scene import (
+from cablegrad.errors import SceneError
+from cablegrad.scene.cables import MAPPINGS, Cable
+from cablegrad.scene.mesh import TetMesh
+from cablegrad.scene.model import (
     BackendSettings,
     FixedRegion,
     Material,
@@ -45,6 +35,16 @@ from .scene import (
     RenderSettings,
     Scene,
     SimulationSettings,
+)
+from cablegrad.scene.objects import (
+    ROLES,
+    SHAPES,
+    ContactSettings,
+    RigSettings,
+    SceneObject,
+    Shape,
+    axis_rotation,
+    euler_rotation,
 )
 
 
@@ -250,7 +250,7 @@ def _resolve(path: str, base: Path) -> Path:
 
 
 def _build_robot(r: dict, base: Path, where: str):
-    from .registry import registered
+    from cablegrad.plugin.registry import registered
 
     if (r["mesh"] is None) == (r["generator"] is None):
         raise SceneError(f"{where}: [robot] needs exactly one of 'mesh' (a file) or 'generator' "

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .errors import InputError
+from cablegrad.errors import InputError
 
 
 def relative_difference(a, b) -> float:
@@ -38,8 +38,8 @@ def gradcheck(scene, *, simulators=None, renderers=None, fd: bool = False, p=Non
     "reference", "pair_rel_diff", "fd_rel_diff", "max_rel_diff"}``; the relative differences
     are :func:`relative_difference` against the first pair.
     """
-    from .pipeline import Pipeline
-    from .registry import framework_available, lookup, registered
+    from cablegrad.chain.pipeline import Pipeline
+    from cablegrad.plugin.registry import framework_available, lookup, registered
 
     def names(kind, given):
         if given:

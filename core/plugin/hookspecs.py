@@ -38,5 +38,5 @@ def cablegrad_generators() -> dict[str, object]:
     """Return ``{name: callable(**params) -> TetMesh-building result}`` for robot generators.
 
     A generator is a callable taking keyword parameters (from a scene file's ``[robot]`` table)
-    and returning a :class:`cablegrad.generators.GeneratedRobot`.
+    and returning a :class:`cablegrad.scene.generators.GeneratedRobot`.
     """

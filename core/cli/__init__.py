@@ -1,0 +1,1 @@
+"""The ``cablegrad`` command line."""

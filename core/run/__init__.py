@@ -1,0 +1,1 @@
+"""Running an optimisation: the optimizer, the run folder and its artifacts, task metrics."""
