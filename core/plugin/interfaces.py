@@ -7,6 +7,20 @@ p --Simulator--> X --Renderer--> depth images --Objective--> loss
 dl/dp <--vjp-- dl/dX <--vjp-- dl/dI <--vjp-- 1
 ```
 
+Stages are stateless, in the pattern of ``jax.vjp``: ``forward(...)`` returns ``(output,
+residuals)``, where `residuals` is whatever the VJP needs (opaque to everyone but the backend),
+and ``vjp(residuals, cotangent)`` uses only those. Nothing about an evaluation is kept on the
+instance, so one instance serves any number of evaluations in flight (two forwards, then their
+VJPs in either order), and one renderer serves every camera rig and the snapshots. Residuals
+may be used for any number of VJPs.
+
+Each backend declares its options as a dataclass, ``Options``, whose fields are made by
+:func:`cablegrad.settings.option`; the base ``__init__`` checks the keyword options against it
+(unknown or ill-typed options are refused there, listing the accepted ones) and stores the
+instance as ``self.options``. One name per concept across backends: ``dtype``,
+``checkpoint_every`` (steps per checkpoint segment), ``graphs`` (capture work as CUDA graphs),
+``max_speed`` (the blow-up guard), ``max_pairs`` (a rasterizer's working-set bound).
+
 The classes here are abstract; concrete backends are final (subclass the abstract class, never a
 concrete backend). Each class states its ``framework`` (``"warp"``, ``"torch"``, ``"jax"``,
 ``"numpy"``, or ``"any"`` for code written against the Python array API), the pip extra that
@@ -24,6 +38,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 import numpy as np
 
 from cablegrad.errors import InputError
+from cablegrad.settings import NoOptions, parse_options
 
 if TYPE_CHECKING:
     from cablegrad.scene.cameras import Cameras
@@ -62,7 +77,7 @@ class Simulator(abc.ABC):
     - `scene`: the :class:`cablegrad.Scene` to simulate (mesh, material, cables, objects,
       time step and frame times).
     - `device`: where the rollout runs, ``"cpu"`` or ``"cuda:N"`` (see ``devices``).
-    - `**options`: backend-specific options (each backend documents its own).
+    - `**options`: the backend's options, checked against its ``Options`` dataclass.
 
     A rollout starts from the rest shape at rest and integrates the scene's duration with the
     scene's time step. Pull ratios ``p`` are ``(C,)`` (constant in time) or ``(K, C)``
@@ -79,11 +94,14 @@ class Simulator(abc.ABC):
     #: (simulators with it must agree with each other), or the engine's own name where its
     #: model differs (its docstring then states how).
     physics: ClassVar[str] = "cablegrad"
+    #: The backend's options (a dataclass declared with :func:`cablegrad.settings.option`).
+    Options: ClassVar[type] = NoOptions
 
     def __init__(self, scene: Scene, *, device: str = "cpu", **options: Any):
         self.scene = scene
         self.device = check_device(type(self), device)
-        self.options = options
+        self.options = parse_options(type(self).Options, options,
+                                     f"the {type(self).__name__} options")
 
     @property
     def frame_times(self) -> np.ndarray:
@@ -113,27 +131,33 @@ class Simulator(abc.ABC):
         return arr
 
     @abc.abstractmethod
-    def forward(self, p: Any) -> Any:
+    def forward(self, p: Any) -> tuple[Any, Any]:
         """Simulate with pull ratios `p`.
 
         **Arguments:**
 
         - `p`: pull ratios, ``(C,)`` or ``(K, C)``, numpy or any DLPack-capable array.
 
-        **Returns:** node positions ``X`` at the scene's frame times, shape ``(T, N, 3)``, as an
-        array of this backend's framework on its device.
+        **Returns:** ``(X, residuals)``: node positions ``X`` at the scene's frame times, shape
+        ``(T, N, 3)``, an array of this backend's framework on its device; and the residuals
+        :meth:`vjp` needs.
         """
 
     @abc.abstractmethod
-    def vjp(self, dX: Any) -> Any:
-        """The vector-Jacobian product of the last :meth:`forward`.
+    def vjp(self, residuals: Any, dX: Any) -> Any:
+        """The vector-Jacobian product of the forward that returned `residuals`.
 
         **Arguments:**
 
+        - `residuals`: what :meth:`forward` returned beside ``X``.
         - `dX`: the gradient of a scalar loss with respect to ``X``, shape ``(T, N, 3)``.
 
-        **Returns:** ``dl/dp`` with the shape of the `p` given to the last :meth:`forward`.
+        **Returns:** ``dl/dp`` with the shape of the `p` given to that forward.
         """
+
+    def simulate(self, p: Any) -> Any:
+        """``X`` alone, for a forward pass whose gradient is not wanted."""
+        return self.forward(p)[0]
 
 
 class Renderer(abc.ABC):
@@ -142,7 +166,7 @@ class Renderer(abc.ABC):
     **Arguments:**
 
     - `device`: ``"cpu"`` or ``"cuda:N"`` (see ``devices``).
-    - `**options`: backend-specific options.
+    - `**options`: the backend's options, checked against its ``Options`` dataclass.
 
     Depth is the view-space z of the nearest surface along each pixel's ray (perspective
     correct), with a boolean mask of covered pixels; uncovered pixels hold depth 0. There is no
@@ -152,13 +176,16 @@ class Renderer(abc.ABC):
     framework: ClassVar[str] = "numpy"
     extra: ClassVar[str | None] = None
     devices: ClassVar[tuple[str, ...]] = ("cpu",)
+    #: The backend's options (a dataclass declared with :func:`cablegrad.settings.option`).
+    Options: ClassVar[type] = NoOptions
 
     def __init__(self, *, device: str = "cpu", **options: Any):
         self.device = check_device(type(self), device)
-        self.options = options
+        self.options = parse_options(type(self).Options, options,
+                                     f"the {type(self).__name__} options")
 
     @abc.abstractmethod
-    def forward(self, vertices: Any, faces: Any, cameras: Cameras) -> tuple[Any, Any]:
+    def forward(self, vertices: Any, faces: Any, cameras: Cameras) -> tuple[tuple[Any, Any], Any]:
         """Render depth images of a batch of meshes sharing one face list.
 
         **Arguments:**
@@ -167,20 +194,26 @@ class Renderer(abc.ABC):
         - `faces`: ``(F, 3)`` integer vertex indices.
         - `cameras`: a :class:`cablegrad.Cameras` with ``V`` views of one resolution.
 
-        **Returns:** ``(depth, mask)``: ``(B, V, H, W)`` float depth and ``(B, V, H, W)``
-        boolean coverage, arrays of this backend's framework.
+        **Returns:** ``((depth, mask), residuals)``: ``(B, V, H, W)`` float depth and
+        ``(B, V, H, W)`` boolean coverage, arrays of this backend's framework; and the residuals
+        :meth:`vjp` needs.
         """
 
     @abc.abstractmethod
-    def vjp(self, d_depth: Any) -> Any:
-        """The vector-Jacobian product of the last :meth:`forward`.
+    def vjp(self, residuals: Any, d_depth: Any) -> Any:
+        """The vector-Jacobian product of the forward that returned `residuals`.
 
         **Arguments:**
 
+        - `residuals`: what :meth:`forward` returned beside the images.
         - `d_depth`: ``(B, V, H, W)`` gradient of a scalar with respect to the depth.
 
         **Returns:** ``(B, Nv, 3)`` gradient with respect to the vertices.
         """
+
+    def render(self, vertices: Any, faces: Any, cameras: Cameras) -> tuple[Any, Any]:
+        """``(depth, mask)`` alone, for a forward pass whose gradient is not wanted."""
+        return self.forward(vertices, faces, cameras)[0]
 
 
 @dataclass
@@ -208,30 +241,42 @@ class Objective(abc.ABC):
 
     **Arguments:**
 
-    - `**options`: objective-specific options (e.g. ``alpha`` for ``combined``).
+    - `**options`: the objective's options (e.g. ``alpha`` for ``combined``), checked against
+      its ``Options`` dataclass.
     """
 
     framework: ClassVar[str] = "any"
     extra: ClassVar[str | None] = None
     devices: ClassVar[tuple[str, ...]] = ("cpu", "cuda")
+    #: The objective's options (a dataclass declared with :func:`cablegrad.settings.option`).
+    Options: ClassVar[type] = NoOptions
 
     def __init__(self, **options: Any):
-        self.options = options
+        self.options = parse_options(type(self).Options, options,
+                                     f"the {getattr(type(self), 'name', type(self).__name__)!r} "
+                                     f"objective's options")
 
     @abc.abstractmethod
-    def forward(self, images: Mapping[str, ObjectImages]) -> Any:
+    def forward(self, images: Mapping[str, ObjectImages]) -> tuple[Any, Any]:
         """The loss.
 
         **Arguments:**
 
         - `images`: ``{object name: ObjectImages}`` for every object with a camera rig.
 
-        **Returns:** a scalar (0-d array of the images' framework).
+        **Returns:** ``(loss, residuals)``: a scalar (0-d array of the images' framework) and
+        the residuals :meth:`vjp` needs.
         """
 
     @abc.abstractmethod
-    def vjp(self, g: Any = 1.0) -> dict[str, Any]:
-        """The gradient of ``g * loss`` with respect to each object's ``robot_depth``.
+    def vjp(self, residuals: Any, g: Any = 1.0) -> dict[str, Any]:
+        """The gradient of ``g * loss`` with respect to each object's ``robot_depth``, for the
+        forward that returned `residuals`.
 
-        **Returns:** ``{object name: (T, V, H, W) array}``.
+        **Returns:** ``{object name: (T, V, H, W) array}`` (objects left out have zero
+        gradient).
         """
+
+    def loss(self, images: Mapping[str, ObjectImages]) -> Any:
+        """The loss alone, for a forward pass whose gradient is not wanted."""
+        return self.forward(images)[0]
