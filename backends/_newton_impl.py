@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import newton
 import numpy as np
 import warp as wp
@@ -102,11 +104,34 @@ def build_model(scene, device: str):
     return model
 
 
+@dataclass(frozen=True)
+class NewtonResiduals:
+    """What :meth:`NewtonRollout.vjp` needs of one forward pass.
+
+    **Fields:**
+
+    - `p_shape`: the shape of the pull ratios, ``(C,)`` or ``(K, C)``.
+    - `keys`: ``(K, C)`` float32 pull ratios at the keyframes (a copy: the pull buffer is
+      shared by every forward).
+    - `ckpt_q`, `ckpt_qd`: ``(segments * N,)`` positions and velocities at each segment's
+      start (allocated by that forward).
+    """
+
+    p_shape: tuple
+    keys: np.ndarray
+    ckpt_q: wp.array
+    ckpt_qd: wp.array
+
+
 class NewtonRollout:
-    """Forward rollouts with checkpoints, and their VJP by segment recomputation on a tape."""
+    """Forward rollouts with checkpoints, and their VJP by segment recomputation on a tape.
+
+    **Arguments:** the scene, the device, and the simulator's options as checked by
+    :class:`cablegrad.backends.newton_plugin.NewtonOptions`.
+    """
 
     def __init__(self, scene, device: str, *, checkpoint_every: int = 200,
-                 max_speed: float = 50.0, cuda_graph: bool = True):
+                 max_speed: float = 50.0, graphs: bool = True):
         if any(o.contact.enabled for o in scene.objects):
             names = [o.name for o in scene.objects if o.contact.enabled]
             raise InputError(
@@ -118,10 +143,6 @@ class NewtonRollout:
                 f"simulator 'newton' has no mass-proportional damping, but scene {scene.name!r} "
                 f"sets material.mass_damping = {scene.material.mass_damping:g} 1/s; set it to 0 or "
                 f"use the 'warp' or 'torch' simulator")
-        if not (isinstance(checkpoint_every, int) and checkpoint_every >= 1):
-            raise InputError(f"checkpoint_every must be an integer >= 1, got {checkpoint_every!r}")
-        if not (np.isfinite(max_speed) and max_speed > 0):
-            raise InputError(f"max_speed must be > 0 m/s, got {max_speed!r}")
         sim = scene.simulation
         stable = scene.stable_dt()
         if sim.dt > stable:
@@ -135,8 +156,9 @@ class NewtonRollout:
         self.frame_steps = sim.frame_steps.astype(np.int64)
         self.last_step = int(self.frame_steps[-1])
         self.duration = float(sim.duration)
-        self.use_graph = bool(cuda_graph) and wp.get_device(device).is_cuda
+        self.use_graph = bool(graphs) and wp.get_device(device).is_cuda
         self._graphs = {}
+        self._pull: dict[int, wp.array] = {}   # number of keyframes -> pull-ratio buffer
         with wp.ScopedDevice(device):
             self.model = build_model(scene, device)
             self.solver = newton.solvers.SolverSemiImplicit(self.model, enable_tri_contact=False)
@@ -150,7 +172,6 @@ class NewtonRollout:
         self.segment_len = int(np.diff(self.bounds).max())
         self._fwd_states = None
         self._tape_states = None
-        self._last = None
 
     # -- setup -----------------------------------------------------------------------------
 
@@ -183,15 +204,23 @@ class NewtonRollout:
 
     # -- one step --------------------------------------------------------------------------
 
+    def _key_interval(self, num_keys: int) -> float:
+        return self.duration / (num_keys - 1) if num_keys > 1 else 1.0
+
+    def _cable_inputs(self, x, v, pull, step_local: int):
+        num_keys = pull.shape[0]
+        return [x, v, pull, self.step_base, step_local, wp.float64(self.dt),
+                wp.float64(self._key_interval(num_keys)), num_keys, *self.cable_arrays]
+
     def _step(self, s_in, s_out, pull, step_local: int):
-        """Zero s_in's forces, add the cable forces at step base + step_local, then Newton's
-        elastic forces and semi-implicit Euler into s_out."""
+        """Zero s_in's forces, add the cable forces at step base + step_local (pull ratios at
+        the ``pull.shape[0]`` keyframes), then Newton's elastic forces and semi-implicit Euler
+        into s_out."""
         s_in.particle_f.zero_()
         if self.num_map:
             wp.launch(cable_forces, dim=self.num_map,
-                      inputs=[s_in.particle_q, s_in.particle_qd, pull, self.step_base,
-                              step_local, wp.float64(self.dt), wp.float64(self._key_interval),
-                              self._num_keys, *self.cable_arrays],
+                      inputs=self._cable_inputs(s_in.particle_q, s_in.particle_qd, pull,
+                                                step_local),
                       outputs=[s_in.particle_f], device=self.device)
         self.solver.step(s_in, s_out, self.control, None, self.dt)
 
@@ -206,7 +235,7 @@ class NewtonRollout:
     def _advance_segment(self, pull, steps: int):
         if not self.use_graph:
             return self._advance(pull, steps)
-        key = (steps, pull.ptr, self._num_keys)
+        key = (steps, pull.ptr, pull.shape[0])
         if key not in self._graphs:
             if not self._graphs:
                 # One uncaptured step on scratch states loads every module the step needs, so the
@@ -224,7 +253,7 @@ class NewtonRollout:
         """The cable kernel alone: node forces ``(N, 3)`` at positions `x`, velocities `v` and
         pull ratios `p` (``(C,)`` or ``(K, C)``, evaluated at time ``step * dt``)."""
         with wp.ScopedDevice(self.device):
-            pull = self._set_pull(np.asarray(p, dtype=np.float64))
+            pull = self._set_pull(self._keys(np.asarray(p, dtype=np.float64)))
             state = self.model.state()
             state.particle_q.assign(np.asarray(x, dtype=np.float32))
             state.particle_qd.assign(np.asarray(v, dtype=np.float32))
@@ -232,30 +261,38 @@ class NewtonRollout:
             self.step_base.fill_(int(step))
             if self.num_map:
                 wp.launch(cable_forces, dim=self.num_map,
-                          inputs=[state.particle_q, state.particle_qd, pull, self.step_base, 0,
-                                  wp.float64(self.dt), wp.float64(self._key_interval),
-                                  self._num_keys, *self.cable_arrays],
+                          inputs=self._cable_inputs(state.particle_q, state.particle_qd, pull, 0),
                           outputs=[state.particle_f])
             return state.particle_f.numpy()
 
     # -- forward ---------------------------------------------------------------------------
 
-    def _set_pull(self, p: np.ndarray):
-        keys = p[None, :] if p.ndim == 1 else p
-        self._num_keys = int(keys.shape[0])
-        self._key_interval = self.duration / (self._num_keys - 1) if self._num_keys > 1 else 1.0
-        keys32 = np.ascontiguousarray(keys, dtype=np.float32)
-        if getattr(self, "_pull", None) is None or self._pull.shape != keys32.shape:
-            self._pull = wp.array(keys32, dtype=wp.float32, device=self.device,
-                                  requires_grad=True)
+    @staticmethod
+    def _keys(p: np.ndarray) -> np.ndarray:
+        """``(K, C)`` float32 keyframe pull ratios (a copy) of `p` ``(C,)`` or ``(K, C)``."""
+        return np.array(p[None, :] if p.ndim == 1 else p, dtype=np.float32)
+
+    def _set_pull(self, keys: np.ndarray):
+        """Load `keys` ``(K, C)`` into the pull buffer of K keyframes (one per K, so that the
+        captured graphs that read it stay valid) and return the buffer."""
+        pull = self._pull.get(len(keys))
+        if pull is None:
+            pull = self._pull[len(keys)] = wp.array(keys, dtype=wp.float32, device=self.device,
+                                                    requires_grad=True)
         else:
-            self._pull.assign(keys32)
-        return self._pull
+            pull.assign(keys)
+        return pull
 
     def forward(self, p: np.ndarray):
+        """Roll out with pull ratios `p` (checked, ``(C,)`` or ``(K, C)``).
+
+        **Returns:** ``(X, residuals)``: ``(T, N, 3)`` float32 frames and the
+        :class:`NewtonResiduals` of this rollout.
+        """
         N, dev = self.num_nodes, self.device
+        keys = self._keys(p)
         with wp.ScopedDevice(dev):
-            pull = self._set_pull(p)
+            pull = self._set_pull(keys)
             if self._fwd_states is None:
                 self._fwd_states = self._states(2, requires_grad=False)
             s0 = self._fwd_states[0]
@@ -284,8 +321,8 @@ class NewtonRollout:
                 if n1 in frame_of:
                     wp.copy(frames, s.particle_q, dest_offset=frame_of[n1] * N, count=N)
             self._check_speeds(speeds.numpy())
-        self._last = {"shape": p.shape, "ckpt_q": ckpt_q, "ckpt_qd": ckpt_qd, "pull": pull}
-        return frames.reshape((T, N)).view(wp.float32)
+        residuals = NewtonResiduals(tuple(p.shape), keys, ckpt_q, ckpt_qd)
+        return frames.reshape((T, N)).view(wp.float32), residuals
 
     def _check_speeds(self, speeds: np.ndarray):
         bad = np.nonzero(~(speeds <= self.max_speed))[0]
@@ -317,21 +354,28 @@ class NewtonRollout:
                                device=self.device)
         if tuple(arr.shape) != (T, N, 3):
             raise InputError(f"dX has shape {tuple(arr.shape)}; expected ({T}, {N}, 3), the "
-                             f"shape of the last forward's X")
+                             f"shape of forward's X")
         return arr.reshape((T * N, 3)).view(wp.vec3)
 
-    def vjp(self, dX):
-        if self._last is None:
-            raise InputError("vjp called before forward; call forward(p) first")
+    def vjp(self, residuals: NewtonResiduals, dX):
+        """The gradient of ``sum(dX * X)`` with respect to the pull ratios of the forward that
+        returned `residuals` (its pull ratios loaded back into the shared buffer, each segment
+        recomputed from its checkpoint on a tape, last first)."""
+        if not isinstance(residuals, NewtonResiduals):
+            raise InputError(f"residuals must be what forward(p) returned beside X, got "
+                             f"{type(residuals).__name__}")
         N, dev = self.num_nodes, self.device
-        last = self._last
+        n_seg = len(self.bounds) - 1
+        if residuals.ckpt_q.shape != (n_seg * N,):
+            raise InputError("these residuals come from a forward of another simulator (a "
+                             "different mesh or segment layout)")
         with wp.ScopedDevice(dev):
             dframes = self._as_dX(dX)
             L = self.segment_len
             if self._tape_states is None:
                 self._tape_states = self._states(L + 1, requires_grad=True)
             states = self._tape_states
-            pull = last["pull"]
+            pull = self._set_pull(residuals.keys)
             # pull.grad accumulates over all segments: only the states' gradients are reset
             # between segments (no tape.zero(), which would reset pull.grad too).
             pull.grad.zero_()
@@ -344,8 +388,8 @@ class NewtonRollout:
                 if n1 in frame_of:
                     k = frame_of[n1]
                     wp.launch(_add_vec3, dim=N, inputs=[dframes, k * N, adj_q])
-                wp.copy(states[0].particle_q, last["ckpt_q"], src_offset=seg * N, count=N)
-                wp.copy(states[0].particle_qd, last["ckpt_qd"], src_offset=seg * N, count=N)
+                wp.copy(states[0].particle_q, residuals.ckpt_q, src_offset=seg * N, count=N)
+                wp.copy(states[0].particle_qd, residuals.ckpt_qd, src_offset=seg * N, count=N)
                 self.step_base.fill_(n0)
                 tape = wp.Tape()
                 with tape:
@@ -359,7 +403,8 @@ class NewtonRollout:
                     s.particle_q.grad.zero_()
                     s.particle_qd.grad.zero_()
                     s.particle_f.grad.zero_()
-            out = pull.grad if len(last["shape"]) == 2 else pull.grad.reshape(last["shape"])
+            shape = residuals.p_shape
+            out = pull.grad if len(shape) == 2 else pull.grad.reshape(shape)
             return wp.clone(out)
 
 

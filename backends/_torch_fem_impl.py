@@ -25,8 +25,7 @@ import torch
 
 from cablegrad.errors import InputError, SceneError, SimulationError
 
-_DTYPES = {"float32": torch.float32, "float64": torch.float64, torch.float32: torch.float32,
-           torch.float64: torch.float64}
+_DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
 
 def element_accelerations(u, v, idx, B, BV, invm, mu: float, lam: float, alpha: float,
@@ -219,21 +218,24 @@ def default_checkpoint_steps(num_steps: int, num_nodes: int, num_tets: int) -> i
 
 
 class TorchFEM:
-    """Every constant of a scene's FEM rollout on one device, and the rollout itself."""
+    """Every constant of a scene's FEM rollout on one device, and the rollout itself.
 
-    def __init__(self, scene, device: str = "cpu", dtype="float32", checkpoint_steps=None,
-                 max_speed: float = 50.0, compile: bool = False):
-        if dtype not in _DTYPES:
-            raise InputError(f"dtype {dtype!r} is not supported; pass 'float32' (default) or "
-                             f"'float64'")
+    **Arguments:** the scene, the device, and the simulator's options as checked by
+    :class:`cablegrad.backends.torch_fem.TorchOptions` (`dtype` a name in ``_DTYPES``,
+    `checkpoint_every` None or an integer >= 1, `max_speed` > 0, `compile`).
+
+    Holds nothing about an evaluation: each rollout's boundary states live in its autograd
+    graph.
+    """
+
+    def __init__(self, scene, device: str = "cpu", dtype: str = "float32",
+                 checkpoint_every: int | None = None, max_speed: float = 50.0,
+                 compile: bool = False):
         self.dtype = _DTYPES[dtype]
         if device.startswith("cuda") and not torch.cuda.is_available():
             raise InputError(f"device {device!r} was asked for, but this PyTorch build sees no "
                              f"CUDA device; pass device='cpu' or install a CUDA build of PyTorch")
         self.device = torch.device(device)
-        if isinstance(max_speed, bool) or not (isinstance(max_speed, int | float)
-                                               and max_speed > 0):
-            raise InputError(f"max_speed must be a positive speed in m/s, got {max_speed!r}")
         self.max_speed = float(max_speed)
         self.scene = scene
         sim = scene.simulation
@@ -249,15 +251,11 @@ class TorchFEM:
                 f"(or coarsen the mesh / soften the material)")
         self.frame_steps = sim.frame_steps
         self._frame_index = {int(s): k for k, s in enumerate(self.frame_steps)}
-        if checkpoint_steps is None:
-            checkpoint_steps = default_checkpoint_steps(self.num_steps, scene.robot.num_nodes,
+        if checkpoint_every is None:
+            checkpoint_every = default_checkpoint_steps(self.num_steps, scene.robot.num_nodes,
                                                         scene.robot.num_tets)
-        if isinstance(checkpoint_steps, bool) or not (
-                isinstance(checkpoint_steps, int | np.integer) and checkpoint_steps >= 0):
-            raise InputError(f"checkpoint_steps must be an integer >= 0 (0: one tape for the "
-                             f"whole rollout), got {checkpoint_steps!r}")
-        self.checkpoint_steps = int(checkpoint_steps)
-        L = self.checkpoint_steps if self.checkpoint_steps > 0 else self.num_steps
+        self.checkpoint_every = int(checkpoint_every)
+        L = self.checkpoint_every
         self.segments = [(n0, min(n0 + L, self.num_steps)) for n0 in range(0, self.num_steps, L)]
         self._build(scene)
         self._element_fn = element_accelerations
@@ -407,20 +405,7 @@ class TorchFEM:
     def rollout(self, p):
         """Node positions ``(T, N, 3)`` at the frame steps, differentiable in `p`."""
         p = p.to(dtype=self.dtype, device=self.device)
-        if self.checkpoint_steps == 0:
-            return self._rollout_full_tape(p)
         return _CheckpointedRollout.apply(p, self)
-
-    def _rollout_full_tape(self, p):
-        u, v = self.zeros_state()
-        frames = []
-        L = max(1, int(math.ceil(math.sqrt(self.num_steps))))
-        for n0 in range(0, self.num_steps, L):
-            n1 = min(n0 + L, self.num_steps)
-            u, v, fr = self.run_segment(u, v, p, n0, n1)
-            frames += fr
-            self.check_state(u.detach(), v.detach(), n1)
-        return self.X0 + torch.stack(frames).transpose(1, 2)
 
 
 class _CheckpointedRollout(torch.autograd.Function):

@@ -8,11 +8,18 @@ and runs its adjoint through a ``wp.Tape`` recorded once per segment length. Mem
 boundaries + one segment, whatever the number of steps. On CUDA every segment (forward, and
 recompute + adjoint) is one captured CUDA graph; on CPU the forward segment is a captured Warp
 CPU graph and the adjoint replays the tape.
+
+The graphs and tapes name fixed buffers, so every evaluation runs on the same ones. What the
+backward pass needs of one forward and a later forward overwrites -- the boundary states and
+the pull ratios -- is copied into that forward's :class:`WarpResiduals`, and :meth:`WarpEngine.vjp`
+loads it back into the buffers first; so any number of forwards may be in flight, their VJPs
+called in any order.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import warp as wp
@@ -33,6 +40,28 @@ def default_segment_steps(num_steps: int) -> int:
     return max(1, min(num_steps, int(math.ceil(math.sqrt(num_steps)))))
 
 
+@dataclass(frozen=True)
+class WarpResiduals:
+    """What :meth:`WarpEngine.vjp` needs of one forward pass.
+
+    **Fields:**
+
+    - `p_shape`: the shape of the pull ratios, ``(C,)`` or ``(K, C)``.
+    - `keys`: ``(K, C)`` pull ratios at the keyframes, in the engine's dtype.
+    - `bx`, `bv`: ``(segments + 1, N)`` positions and velocities at the segment boundaries
+      (copies: the engine's buffers are reused by the next forward).
+    """
+
+    p_shape: tuple
+    keys: np.ndarray
+    bx: wp.array
+    bv: wp.array
+
+    @property
+    def num_keys(self) -> int:
+        return len(self.keys)
+
+
 class WarpEngine:
     """Buffers, captured graphs and tapes of one scene on one device (see the module docstring).
 
@@ -41,12 +70,12 @@ class WarpEngine:
     - `scene`: the :class:`cablegrad.Scene`.
     - `device`: ``"cpu"`` or ``"cuda:N"``.
     - `dtype`: ``"float32"`` or ``"float64"``.
-    - `segment_steps`: steps per checkpoint segment (None: :func:`default_segment_steps`).
+    - `checkpoint_every`: steps per checkpoint segment (None: :func:`default_segment_steps`).
     - `max_speed`: the stability guard's speed limit (m/s).
     - `graphs`: capture segments as graphs (CUDA graphs on CUDA, Warp CPU graphs on CPU).
     """
 
-    def __init__(self, scene, device: str, dtype: str = "float32", segment_steps=None,
+    def __init__(self, scene, device: str, dtype: str = "float32", checkpoint_every=None,
                  max_speed: float = 50.0, graphs: bool = True):
         wp.init()
         self.scene = scene
@@ -59,7 +88,8 @@ class WarpEngine:
         sim = scene.simulation
         self.dt = float(sim.dt)
         self.num_steps = sim.num_steps
-        self.S = int(segment_steps) if segment_steps else default_segment_steps(self.num_steps)
+        self.S = (int(checkpoint_every) if checkpoint_every
+                  else default_segment_steps(self.num_steps))
         self.S = min(self.S, self.num_steps)
         self.num_segments = -(-self.num_steps // self.S)
         self.tail = self.num_steps - (self.num_segments - 1) * self.S
@@ -68,7 +98,6 @@ class WarpEngine:
         self._graphs: dict = {}
         self._tapes: dict = {}
         self._p: dict = {}
-        self._last = None
         with wp.ScopedDevice(self.device):
             wp.load_module(self.k["forces"].module, device=self.device)
 
@@ -315,20 +344,20 @@ class WarpEngine:
 
     # ----------------------------------------------------------------------------- rollout
     def forward(self, p: np.ndarray):
-        """Roll out with pull ratios `p` (checked, float64, ``(C,)`` or ``(K, C)``) and return
-        the frames as a ``(T, N, 3)`` warp array."""
-        keys = p[None] if p.ndim == 1 else p
+        """Roll out with pull ratios `p` (checked, float64, ``(C,)`` or ``(K, C)``).
+
+        **Returns:** ``(X, residuals)``: the frames as a ``(T, N, 3)`` warp array and the
+        :class:`WarpResiduals` of this rollout.
+        """
+        keys = np.array(p[None] if p.ndim == 1 else p, dtype=self.np_dtype)
         num_keys = len(keys)
-        pbuf = self._pull_buffer(num_keys)
-        if self.C:
-            pbuf.assign(keys.astype(self.np_dtype))
+        self._load_pull_ratios(keys)
         self.bx[0:1].assign(self.x0.reshape((1, self.N)))
         self.bv.zero_()
         self.speed2.zero_()
         self.bad.zero_()
         self.segment.zero_()
         self.frames.zero_()
-        self._last = None
         check_every = 1 if self.device.is_cpu else 32
         checked = 0
         for b in range(self.num_segments):
@@ -339,8 +368,13 @@ class WarpEngine:
                 self._check_guard(checked + 1, b + 1)
                 checked = b + 1
         self._check_guard(checked + 1, self.num_segments)
-        self._last = (p.shape, num_keys)
-        return wp.clone(self.frames).view(self.scalar)
+        residuals = WarpResiduals(tuple(p.shape), keys, wp.clone(self.bx), wp.clone(self.bv))
+        return wp.clone(self.frames).view(self.scalar), residuals
+
+    def _load_pull_ratios(self, keys: np.ndarray):
+        """Put the ``(K, C)`` keyframe pull ratios into the pull buffer the graphs read."""
+        if self.C:
+            self._pull_buffer(len(keys)).assign(keys)
 
     def _check_guard(self, first: int, last: int):
         if last < first:
@@ -362,12 +396,21 @@ class WarpEngine:
             f"[simulation] dt, lower the pull ratios or stiffnesses, or raise max_speed if the "
             f"motion is genuinely that fast")
 
-    def vjp(self, dX):
-        """The gradient of ``sum(dX * X)`` with respect to the last forward's pull ratios."""
-        if self._last is None:
-            raise InputError("vjp needs a forward pass first: call forward(p), then vjp(dX)")
-        p_shape, num_keys = self._last
+    def vjp(self, residuals: WarpResiduals, dX):
+        """The gradient of ``sum(dX * X)`` with respect to the pull ratios of the forward that
+        returned `residuals`: its boundary states and pull ratios are loaded back into the
+        rollout buffers, then every segment is recomputed and its adjoint run, last first."""
+        if not isinstance(residuals, WarpResiduals):
+            raise InputError(f"residuals must be what forward(p) returned beside X, got "
+                             f"{type(residuals).__name__}")
+        if residuals.bx.shape != self.bx.shape:
+            raise InputError("these residuals come from a forward of another simulator (a "
+                             "different mesh or checkpoint segment length)")
+        p_shape, num_keys = residuals.p_shape, residuals.num_keys
         self.d_frames.assign(self._frames_cotangent(dX))
+        self._load_pull_ratios(residuals.keys)
+        self.bx.assign(residuals.bx)
+        self.bv.assign(residuals.bv)
         pbuf = self._pull_buffer(num_keys)
         pbuf.grad.zero_()
         self.adj_x.zero_()

@@ -10,11 +10,25 @@ it is constructed. See ``docs/newton.md``.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
-from cablegrad.errors import InputError, MissingFrameworkError
+from cablegrad.errors import MissingFrameworkError
 from cablegrad.plugin.hookspecs import hookimpl
 from cablegrad.plugin.interfaces import Simulator
+from cablegrad.settings import option
+
+
+@dataclass(frozen=True)
+class NewtonOptions:
+    """The options of the ``newton`` simulator (float32 only: Newton's kernels are)."""
+
+    checkpoint_every: int = option(200, kind="posint",
+                                   doc="steps per checkpointed segment")
+    max_speed: float = option(50.0, kind="positive",
+                              doc="the stability guard's speed limit (m/s)")
+    graphs: bool = option(True, kind="bool",
+                          doc="on CUDA, capture each forward segment as a CUDA graph")
 
 
 class NewtonSimulator(Simulator):
@@ -54,48 +68,53 @@ class NewtonSimulator(Simulator):
       only the state at each segment start; the backward pass recomputes one segment at a time
       on a ``wp.Tape``, so gradient memory grows with this number, not with the rollout length.
     - `max_speed`: the stability guard's speed limit in m/s (default 50).
-    - `cuda_graph`: on CUDA, capture each forward segment as a CUDA graph (default True).
+    - `graphs`: on CUDA, capture each forward segment as a CUDA graph (default True).
+
+    The model, solver, pull-ratio buffer and states are shared by every evaluation; each
+    forward's residuals hold its own checkpoints and a copy of its pull ratios, which
+    :meth:`vjp` loads back before recomputing, so forwards may be in flight together.
     """
 
     framework = "warp"
     physics = "newton"  # Newton's volumetric damping differs from docs/physics.md
     extra = "newton"
     devices = ("cpu", "cuda")
+    Options = NewtonOptions
 
     def __init__(self, scene, *, device: str = "cpu", **options: Any):
         super().__init__(scene, device=device, **options)
-        known = {"checkpoint_every", "max_speed", "cuda_graph"}
-        unknown = sorted(set(options) - known)
-        if unknown:
-            raise InputError(f"newton simulator: unknown option(s) {unknown}; it takes "
-                             f"{sorted(known)}")
         try:
             from cablegrad.backends import _newton_impl
         except ImportError as err:
             raise MissingFrameworkError(
                 f"simulator 'newton' needs the Newton physics engine and Warp ({err}); install "
                 f"them with `pip install 'cablegrad[newton]'`") from err
-        self._impl = _newton_impl.NewtonRollout(scene, self.device, **options)
+        opts = self.options
+        self._impl = _newton_impl.NewtonRollout(scene, self.device,
+                                                checkpoint_every=opts.checkpoint_every,
+                                                max_speed=opts.max_speed, graphs=opts.graphs)
 
     @property
     def model(self):
         """The Newton ``Model`` this simulator built from the scene."""
         return self._impl.model
 
-    def forward(self, p: Any) -> Any:
+    def forward(self, p: Any) -> tuple[Any, Any]:
         """Simulate with pull ratios `p` (``(C,)`` or ``(K, C)``).
 
-        **Returns:** ``(T, N, 3)`` float32 ``wp.array`` of node positions at the frame times.
+        **Returns:** ``(X, residuals)``: ``(T, N, 3)`` float32 ``wp.array`` of node positions at
+        the frame times, and the residuals for :meth:`vjp`.
         """
         p = self.check_pull_ratios(p)
         return self._impl.forward(p)
 
-    def vjp(self, dX: Any) -> Any:
-        """``dl/dp`` for ``dl/dX`` of the last :meth:`forward` (segments recomputed on a tape).
+    def vjp(self, residuals: Any, dX: Any) -> Any:
+        """``dl/dp`` for ``dl/dX`` of the forward that returned `residuals` (segments
+        recomputed on a tape).
 
-        **Returns:** a float32 ``wp.array`` shaped like the last `p`.
+        **Returns:** a float32 ``wp.array`` shaped like that forward's `p`.
         """
-        return self._impl.vjp(dX)
+        return self._impl.vjp(residuals, dX)
 
 
 @hookimpl

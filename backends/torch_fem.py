@@ -6,10 +6,43 @@ This module imports no framework; PyTorch is imported when :class:`TorchSimulato
 
 from __future__ import annotations
 
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, NamedTuple
 
 from cablegrad.errors import InputError, MissingFrameworkError
 from cablegrad.plugin.interfaces import Simulator
+from cablegrad.settings import option
+
+
+@dataclass(frozen=True)
+class TorchOptions:
+    """The options of the ``torch`` simulator."""
+
+    dtype: str = option("float32", kind="str", choices=("float32", "float64"),
+                        doc="floating-point type of the rollout")
+    checkpoint_every: int | None = option(
+        None, kind="posint", optional=True,
+        doc="steps per checkpoint segment (none: the length that minimises memory)")
+    max_speed: float = option(50.0, kind="positive",
+                              doc="the stability guard's speed limit (m/s)")
+    compile: bool = option(False, kind="bool",
+                           doc="compile the element computation with torch.compile")
+
+
+class TorchResiduals(NamedTuple):
+    """What :meth:`TorchSimulator.vjp` needs of one forward pass.
+
+    **Fields:**
+
+    - `p`: the pull-ratio tensor the rollout was differentiated with respect to.
+    - `X`: ``(T, N, 3)`` the rollout's output, attached to its autograd graph (which holds the
+      segment boundary states).
+    - `p_shape`: the shape of the pull ratios given to forward.
+    """
+
+    p: Any
+    X: Any
+    p_shape: tuple
 
 
 class TorchSimulator(Simulator):
@@ -26,23 +59,26 @@ class TorchSimulator(Simulator):
 
     - `scene`: the :class:`cablegrad.Scene`.
     - `device`: ``"cpu"`` or ``"cuda:N"``.
-    - `dtype`: ``"float32"`` (default) or ``"float64"`` (a ``torch.dtype`` works too).
-    - `checkpoint_steps`: steps per checkpointed segment (default: about the square root of the
-      number of steps, which minimises memory). ``checkpoint_steps >= steps`` keeps one tape for
-      the whole rollout.
+    - `dtype`: ``"float32"`` (default) or ``"float64"`` (the names only, not ``torch.dtype``
+      objects: options are plain values, as a scene file writes them).
+    - `checkpoint_every`: steps per checkpointed segment (default: about the square root of the
+      number of steps, which minimises memory). ``checkpoint_every >= steps`` makes the whole
+      rollout one segment, recomputed once under one tape by the backward pass.
     - `max_speed`: the stability guard's speed limit (m/s, default 50).
     - `compile`: compile the element computation (gather, stress, scatter) and its autograd
       backward with ``torch.compile`` (default False; needs a C++ compiler on CPU and takes
       about half a minute once per simulator).
 
-    The forward pass returns a ``torch.Tensor`` ``(T, N, 3)``. When `p` is a ``torch.Tensor``
-    that requires grad, the result stays on PyTorch's autograd tape, so the rollout composes with
-    other PyTorch code directly.
+    :meth:`forward` returns a ``torch.Tensor`` ``(T, N, 3)`` and residuals holding the rollout's
+    autograd graph (so :meth:`vjp` may be called any number of times, in any order with other
+    forwards). When `p` is a ``torch.Tensor`` that requires grad, the result stays on PyTorch's
+    autograd tape, so the rollout composes with other PyTorch code directly.
     """
 
     framework = "torch"
     extra = "torch"
     devices = ("cpu", "cuda")
+    Options = TorchOptions
 
     def __init__(self, scene, *, device: str = "cpu", **options: Any):
         super().__init__(scene, device=device, **options)
@@ -52,24 +88,22 @@ class TorchSimulator(Simulator):
             raise MissingFrameworkError(
                 f"the torch simulator needs PyTorch ({exc}); install it with "
                 f"`pip install 'cablegrad[torch]'`") from exc
-        known = {"dtype", "checkpoint_steps", "max_speed", "compile"}
-        unknown = sorted(set(options) - known)
-        if unknown:
-            raise InputError(f"unknown option(s) {unknown} for the torch simulator; it accepts "
-                             f"{sorted(known)}")
-        self.model = _torch_fem_impl.TorchFEM(scene, self.device, **options)
-        self._last = None
+        opts = self.options
+        self.model = _torch_fem_impl.TorchFEM(scene, self.device, dtype=opts.dtype,
+                                              checkpoint_every=opts.checkpoint_every,
+                                              max_speed=opts.max_speed, compile=opts.compile)
 
     @property
     def dtype(self):
         """The ``torch.dtype`` of the rollout."""
         return self.model.dtype
 
-    def forward(self, p: Any) -> Any:
+    def forward(self, p: Any) -> tuple[Any, TorchResiduals]:
         """Simulate with pull ratios `p` ``(C,)`` or ``(K, C)``.
 
-        **Returns:** node positions ``(T, N, 3)`` at the scene's frame times, a ``torch.Tensor``
-        on this simulator's device.
+        **Returns:** ``(X, residuals)``: node positions ``(T, N, 3)`` at the scene's frame
+        times, a ``torch.Tensor`` on this simulator's device (attached to the caller's graph
+        when `p` is a tensor requiring grad, detached otherwise); `residuals` for :meth:`vjp`.
         """
         import torch
 
@@ -82,12 +116,12 @@ class TorchSimulator(Simulator):
             p_leaf.requires_grad_(True)
             attached = False
         X = self.model.rollout(p_leaf)
-        self._last = (p_leaf, X, p_checked.shape)
-        return X if attached else X.detach()
+        residuals = TorchResiduals(p_leaf, X, tuple(p_checked.shape))
+        return (X if attached else X.detach()), residuals
 
-    def vjp(self, dX: Any) -> Any:
-        """``dl/dp`` for ``dl/dX`` = `dX` ``(T, N, 3)`` (numpy, torch or any DLPack array) after
-        the last :meth:`forward`.
+    def vjp(self, residuals: TorchResiduals, dX: Any) -> Any:
+        """``dl/dp`` for ``dl/dX`` = `dX` ``(T, N, 3)`` (numpy, torch or any DLPack array) of the
+        forward that returned `residuals`.
 
         **Returns:** a ``torch.Tensor`` shaped like that forward's `p`.
         """
@@ -95,9 +129,10 @@ class TorchSimulator(Simulator):
 
         from cablegrad.frameworks import to_framework
 
-        if self._last is None:
-            raise InputError("vjp was called before forward; call forward(p) first")
-        p_leaf, X, p_shape = self._last
+        if not isinstance(residuals, TorchResiduals):
+            raise InputError(f"residuals must be what forward(p) returned beside X, got "
+                             f"{type(residuals).__name__}")
+        p_leaf, X, p_shape = residuals
         try:
             g = to_framework(dX, "torch", self.device)
         except TypeError as exc:
@@ -107,5 +142,6 @@ class TorchSimulator(Simulator):
             raise InputError(f"dX has shape {tuple(g.shape)}; expected {tuple(X.shape)} "
                              f"(frames, nodes, 3), the shape forward returned")
         g = g.to(dtype=X.dtype)
+        # retain_graph: the residuals serve any number of VJPs.
         (dp,) = torch.autograd.grad(X, p_leaf, g, retain_graph=True)
         return dp.reshape(p_shape)

@@ -6,12 +6,29 @@ kernels live in ``_warp_fem_kernels``, the engine in ``_warp_fem_impl``).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from cablegrad.errors import InputError, MissingFrameworkError
 from cablegrad.plugin.interfaces import Simulator
+from cablegrad.settings import option
+
+
+@dataclass(frozen=True)
+class WarpOptions:
+    """The options of the ``warp`` simulator."""
+
+    dtype: str = option("float32", kind="str", choices=("float32", "float64"),
+                        doc="floating-point type of the rollout")
+    checkpoint_every: int | None = option(
+        None, kind="posint", optional=True,
+        doc="steps per checkpoint segment (none: about the square root of the number of steps)")
+    max_speed: float = option(50.0, kind="positive",
+                              doc="the stability guard's speed limit (m/s)")
+    graphs: bool = option(True, kind="bool",
+                          doc="capture every segment as a graph (a CUDA graph on CUDA)")
 
 
 class WarpSimulator(Simulator):
@@ -36,31 +53,19 @@ class WarpSimulator(Simulator):
     **Raises:** :class:`cablegrad.SceneError` if the scene's dt exceeds ``scene.stable_dt()``;
     :class:`cablegrad.SimulationError` from :meth:`forward` when the rollout becomes unstable.
 
-    :meth:`forward` returns a ``(T, N, 3)`` ``warp.array`` on the simulator's device;
-    :meth:`vjp` accepts numpy, warp or any DLPack array and returns a ``warp.array`` shaped like
-    the last `p`.
+    :meth:`forward` returns a ``(T, N, 3)`` ``warp.array`` on the simulator's device and the
+    residuals (a copy of the segment boundary states and the pull ratios: the rollout's scratch
+    buffers, graphs and tapes are shared by every evaluation); :meth:`vjp` accepts numpy, warp
+    or any DLPack array and returns a ``warp.array`` shaped like that forward's `p`.
     """
 
     framework = "warp"
     extra = "warp"
     devices = ("cpu", "cuda")
+    Options = WarpOptions
 
-    def __init__(self, scene, *, device: str = "cpu", dtype: str = "float32",
-                 checkpoint_every: int | None = None, max_speed: float = 50.0,
-                 graphs: bool = True, **options: Any):
-        super().__init__(scene, device=device, dtype=dtype, checkpoint_every=checkpoint_every,
-                         max_speed=max_speed, graphs=graphs, **options)
-        if options:
-            raise InputError(f"unknown option(s) {sorted(options)} for the warp simulator; it "
-                             f"takes dtype, checkpoint_every, max_speed and graphs")
-        if dtype not in ("float32", "float64"):
-            raise InputError(f"dtype must be 'float32' or 'float64', got {dtype!r}")
-        if checkpoint_every is not None and (not isinstance(checkpoint_every, int | np.integer)
-                                             or checkpoint_every < 1):
-            raise InputError(f"checkpoint_every must be a whole number of steps >= 1, got "
-                             f"{checkpoint_every!r}")
-        if not (isinstance(max_speed, int | float) and np.isfinite(max_speed) and max_speed > 0):
-            raise InputError(f"max_speed must be a finite speed > 0 m/s, got {max_speed!r}")
+    def __init__(self, scene, *, device: str = "cpu", **options: Any):
+        super().__init__(scene, device=device, **options)
         try:
             import warp  # noqa: F401
         except ImportError as exc:
@@ -78,29 +83,32 @@ class WarpSimulator(Simulator):
                     wp.get_cuda_device_count():
                 raise InputError(f"device {self.device!r} is not available here (CUDA devices: "
                                  f"{wp.get_cuda_device_count()}); pass device='cpu'")
-        self.dtype = dtype
-        self._engine = _warp_fem_impl.WarpEngine(scene, self.device, dtype, checkpoint_every,
-                                                 max_speed, graphs)
+        opts = self.options
+        self._engine = _warp_fem_impl.WarpEngine(scene, self.device, opts.dtype,
+                                                 opts.checkpoint_every, opts.max_speed,
+                                                 opts.graphs)
 
     @property
     def checkpoint_every(self) -> int:
-        """Steps per checkpoint segment."""
+        """Steps per checkpoint segment (the option, or the default it resolved to)."""
         return self._engine.S
 
-    def forward(self, p: Any) -> Any:
+    def forward(self, p: Any) -> tuple[Any, Any]:
         """Simulate with pull ratios `p` ``(C,)`` or ``(K, C)``.
 
-        **Returns:** ``X`` ``(T, N, 3)`` node positions at the scene's frame times
-        (``warp.array`` of this simulator's dtype and device).
+        **Returns:** ``(X, residuals)``: ``X`` ``(T, N, 3)`` node positions at the scene's frame
+        times (``warp.array`` of this simulator's dtype and device); `residuals` for
+        :meth:`vjp`.
         """
         return self._engine.forward(self.check_pull_ratios(p))
 
-    def vjp(self, dX: Any) -> Any:
-        """``dl/dp`` for the cotangent ``dX = dl/dX`` ``(T, N, 3)`` of the last forward.
+    def vjp(self, residuals: Any, dX: Any) -> Any:
+        """``dl/dp`` for the cotangent ``dX = dl/dX`` ``(T, N, 3)`` of the forward that returned
+        `residuals`.
 
-        **Returns:** a ``warp.array`` with the shape of the last forward's `p`.
+        **Returns:** a ``warp.array`` with the shape of that forward's `p`.
         """
-        return self._engine.vjp(dX)
+        return self._engine.vjp(residuals, dX)
 
     def node_forces(self, x, v, p, *, step: int = 0,
                     terms=("elastic", "cables", "contact")) -> np.ndarray:

@@ -80,7 +80,7 @@ def test_forward_256(benchmark, device):
     ren, verts, faces, cams, _ = _setup(device, 256)
 
     def run():
-        depth, mask = ren.forward(verts, faces, cams)
+        depth, mask = ren.render(verts, faces, cams)
         depth.block_until_ready()
         return depth, mask
 
@@ -94,8 +94,8 @@ def test_forward_vjp_256(benchmark, device):
     ren, verts, faces, cams, d_depth = _setup(device, 256)
 
     def run():
-        ren.forward(verts, faces, cams)
-        g = ren.vjp(d_depth)
+        _, residuals = ren.forward(verts, faces, cams)
+        g = ren.vjp(residuals, d_depth)
         g.block_until_ready()
         return g
 
@@ -111,8 +111,8 @@ def test_forward_vjp_scaling(benchmark, device, resolution):
     benchmark.group = f"scaling-{device}"
 
     def run():
-        ren.forward(verts, faces, cams)
-        g = ren.vjp(d_depth)
+        _, residuals = ren.forward(verts, faces, cams)
+        g = ren.vjp(residuals, d_depth)
         g.block_until_ready()
         return g
 
@@ -145,8 +145,8 @@ def test_side_by_side_forward_vjp_256_cpu(benchmark, name):
     benchmark.group = "side-by-side-cpu-256"
 
     def run():
-        ren.forward(verts, faces, cams)
-        g = ren.vjp(d_depth)
+        _, residuals = ren.forward(verts, faces, cams)
+        g = ren.vjp(residuals, d_depth)
         if name == "jax":
             g.block_until_ready()
         return g

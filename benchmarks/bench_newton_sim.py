@@ -32,9 +32,9 @@ def _simulator(device):
     # One segment per rollout: forward stores one checkpoint, backward records one tape.
     sim = cg.simulator("newton", scene, device=device, checkpoint_every=steps)
     p = np.array([1.0, 0.5])
-    X = sim.forward(p)                      # warm-up: compiles kernels, captures the graph
+    X, residuals = sim.forward(p)           # warm-up: compiles kernels, captures the graph
     dX = np.ones(X.shape, dtype=np.float32)
-    sim.vjp(dX)
+    sim.vjp(residuals, dX)
     return sim, scene, p, dX, steps
 
 
@@ -51,7 +51,7 @@ def _record(benchmark, scene, steps, device):
 def test_newton_forward_step(benchmark, device):
     sim, scene, p, _, steps = _simulator(device)
     # forward reads the stability guard back to the host, so it returns after the GPU is done.
-    benchmark.pedantic(sim.forward, args=(p,), rounds=5, iterations=1)
+    benchmark.pedantic(sim.simulate, args=(p,), rounds=5, iterations=1)
     _record(benchmark, scene, steps, device)
 
 
@@ -60,8 +60,8 @@ def test_newton_forward_backward_step(benchmark, device):
     sim, scene, p, dX, steps = _simulator(device)
 
     def forward_backward():
-        sim.forward(p)
-        return sim.vjp(dX).numpy()
+        _, residuals = sim.forward(p)
+        return sim.vjp(residuals, dX).numpy()
 
     benchmark.pedantic(forward_backward, rounds=3, iterations=1)
     _record(benchmark, scene, steps, device)

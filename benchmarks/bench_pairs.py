@@ -75,11 +75,13 @@ def test_iteration(benchmark, pair, scene_variant, device):
     # One round where an iteration takes minutes (the full scene; the eager PyTorch simulator's
     # 8000 steps on CPU), three otherwise.
     slow = variant is None or (pair[0] == "torch" and device == "cpu")
-    benchmark.pedantic(pipe.value_and_grad, args=(p,), rounds=1 if slow else 3, iterations=1)
+    evaluations = []
+    benchmark.pedantic(lambda: evaluations.append(pipe.evaluate(p)), rounds=1 if slow else 3,
+                       iterations=1)
     memory = subprocess.run([sys.executable, "-c", _MEMORY, name, variant or "full", *pair,
                              device], capture_output=True, text=True, check=True)
     benchmark.extra_info.update({
         "simulator": pair[0], "renderer": pair[1], "scene": name, "variant": variant or "full",
         "device": device, "steps": scene.simulation.num_steps,
         "frames": len(scene.simulation.frame_times), "path": "fused" if pipe.fused else "generic",
-        "timings": pipe.last.timings, **json.loads(memory.stdout.strip().splitlines()[-1])})
+        "timings": evaluations[-1].timings, **json.loads(memory.stdout.strip().splitlines()[-1])})

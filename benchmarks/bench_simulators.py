@@ -27,9 +27,9 @@ def _warm(name, device):
     steps = STEPS[device]
     scene = trunk_scene(steps)
     sim = cg.simulator(name, scene, device=device)
-    X = sim.forward(PULL)
+    X, residuals = sim.forward(PULL)
     dX = np.ones(to_numpy(X).shape, np.float32)
-    sim.vjp(dX)
+    sim.vjp(residuals, dX)
     return sim, dX, steps
 
 
@@ -50,7 +50,7 @@ def test_forward(benchmark, name, device):
     sim, _, steps = _warm(name, device)
 
     def forward():
-        X = sim.forward(PULL)
+        X = sim.simulate(PULL)
         synchronize(X)
 
     benchmark.pedantic(forward, rounds=5, iterations=1)
@@ -63,8 +63,8 @@ def test_forward_backward(benchmark, name, device):
     sim, dX, steps = _warm(name, device)
 
     def forward_backward():
-        sim.forward(PULL)
-        to_numpy(sim.vjp(dX))
+        _, residuals = sim.forward(PULL)
+        to_numpy(sim.vjp(residuals, dX))
 
     benchmark.pedantic(forward_backward, rounds=3, iterations=1)
     _record(benchmark, name, device, "forward+backward", steps)

@@ -44,7 +44,7 @@ def test_forward_256(benchmark, device):
     ren, verts, faces, cams, _ = _setup(device, 256)
 
     def run():
-        out = ren.forward(verts, faces, cams)
+        out = ren.render(verts, faces, cams)
         _sync(device)
         return out
 
@@ -57,8 +57,8 @@ def test_forward_vjp_256(benchmark, device):
     ren, verts, faces, cams, d_depth = _setup(device, 256)
 
     def run():
-        ren.forward(verts, faces, cams)
-        g = ren.vjp(d_depth)
+        _, residuals = ren.forward(verts, faces, cams)
+        g = ren.vjp(residuals, d_depth)
         _sync(device)
         return g
 
@@ -73,8 +73,8 @@ def test_forward_vjp_scaling(benchmark, device, resolution):
     benchmark.group = f"scaling-{device}"
 
     def run():
-        ren.forward(verts, faces, cams)
-        g = ren.vjp(d_depth)
+        _, residuals = ren.forward(verts, faces, cams)
+        g = ren.vjp(residuals, d_depth)
         _sync(device)
         return g
 

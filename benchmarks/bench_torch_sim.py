@@ -81,12 +81,12 @@ def test_forward_per_step(benchmark, scene, device, compile, threads):
 def test_backward_per_step(benchmark, scene, device, compile, threads):
     sim = cg.simulator("torch", scene, device=device, compile=compile)
     p = np.array([0.05, 0.02])
-    X = sim.forward(p)
+    X, residuals = sim.forward(p)
     dX = torch.ones_like(X)
-    sim.vjp(dX)  # warm-up (and compilation)
+    sim.vjp(residuals, dX)  # warm-up (and compilation)
 
     def run():
-        sim.vjp(dX)
+        sim.vjp(residuals, dX)
         _sync(device)
 
     benchmark.pedantic(run, rounds=5, iterations=1)
@@ -105,15 +105,15 @@ def test_peak_memory_of_long_gradient(benchmark, device):
     steps = 40_000 if device.startswith("cuda") else 2_000
     scene = trunk_scene(steps=steps)
     L = default_checkpoint_steps(40_000, scene.robot.num_nodes, scene.robot.num_tets)
-    sim = cg.simulator("torch", scene, device=device, checkpoint_steps=L)
+    sim = cg.simulator("torch", scene, device=device, checkpoint_every=L)
     p = np.array([0.05, 0.02])
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     if device.startswith("cuda"):
         torch.cuda.reset_peak_memory_stats()
 
     def run():
-        X = sim.forward(p)
-        sim.vjp(torch.ones_like(X))
+        X, residuals = sim.forward(p)
+        sim.vjp(residuals, torch.ones_like(X))
         _sync(device)
 
     benchmark.pedantic(run, rounds=1, iterations=1)
@@ -122,7 +122,7 @@ def test_peak_memory_of_long_gradient(benchmark, device):
     else:
         peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - before
     benchmark.extra_info["steps"] = steps
-    benchmark.extra_info["checkpoint_steps"] = L
+    benchmark.extra_info["checkpoint_every"] = L
     benchmark.extra_info["missing_boundary_mb"] = (40_000 - steps) / L * 6 * 2825 * 4 / 2**20
     benchmark.extra_info["peak_mb"] = peak_mb
     benchmark.extra_info["ms_per_step"] = benchmark.stats.stats.mean / steps * 1e3

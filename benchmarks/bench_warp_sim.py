@@ -59,8 +59,8 @@ def _sim(device, steps=STEPS):
 
     scene = trunk_scene(steps)
     sim = cg.simulator("warp", scene, device=device)
-    sim.forward(P)                                  # compile, capture graphs, record tapes
-    sim.vjp(np.ones((1, scene.robot.num_nodes, 3), np.float32))
+    _, residuals = sim.forward(P)                   # compile, capture graphs, record tapes
+    sim.vjp(residuals, np.ones((1, scene.robot.num_nodes, 3), np.float32))
     return scene, sim
 
 
@@ -95,8 +95,8 @@ def test_forward_backward_time_per_step(benchmark, device):
         _sync(device)
 
     def run():
-        sim.forward(P)
-        sim.vjp(dX)
+        _, residuals = sim.forward(P)
+        sim.vjp(residuals, dX)
         _sync(device)
 
     import time
@@ -126,9 +126,9 @@ device = {device!r}
 scene = b.trunk_scene({steps})
 sim = cg.simulator("warp", scene, device=device)
 t0 = time.perf_counter()
-X = sim.forward(b.P)
+X, residuals = sim.forward(b.P)
 t1 = time.perf_counter()
-dp = sim.vjp(np.ones((1, scene.robot.num_nodes, 3), np.float32))
+dp = sim.vjp(residuals, np.ones((1, scene.robot.num_nodes, 3), np.float32))
 wp.synchronize()
 t2 = time.perf_counter()
 out = dict(rss_peak_bytes=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,

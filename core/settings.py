@@ -12,8 +12,11 @@ are generated from them (:func:`markdown_table`).
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
+import numbers
+import re
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -54,16 +57,18 @@ class Key:
     def expected(self) -> str:
         """What a valid value is, in words (for error messages)."""
         if self.choices is not None:
-            return "one of " + ", ".join(repr(c) for c in self.choices)
+            return "one of " + ", ".join(c if isinstance(c, str) else repr(c)
+                                         for c in self.choices)
         return KINDS[self.kind][1]
 
 
 def _is_num(v):
-    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+    # numbers.Real: numpy scalars count too (an iteration count read back from numpy, say).
+    return isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v)
 
 
 def _is_int(v):
-    return isinstance(v, int) and not isinstance(v, bool)
+    return isinstance(v, numbers.Integral) and not isinstance(v, bool)
 
 
 def _vec3(v):
@@ -90,6 +95,8 @@ KINDS: dict[str, tuple[Callable[[Any], bool], str]] = {
                                                    all(_is_num(x) and x > 0 for x in v)),
               "a number > 0 or a list of numbers > 0, one per cable"),
     "table": (lambda v: isinstance(v, dict), "a table"),
+    "tables": (lambda v: isinstance(v, list) and all(isinstance(x, dict) for x in v),
+               "an array of tables"),
     "list[number]": (lambda v: isinstance(v, list) and all(_is_num(x) for x in v),
                      "a list of numbers"),
 }
@@ -118,6 +125,10 @@ def option(default: Any = REQUIRED, *, kind: str, doc: str, choices: tuple | Non
     key = Key(kind, default, doc, choices, optional)
     if default is REQUIRED:
         return dataclasses.field(metadata={"key": key})
+    if isinstance(default, list | dict | set):
+        # A dataclass may not share a mutable default: every instance gets its own copy.
+        return dataclasses.field(default_factory=lambda: copy.deepcopy(default),
+                                 metadata={"key": key})
     return dataclasses.field(default=default, metadata={"key": key})
 
 
@@ -134,8 +145,29 @@ def schema_of(options_type: type) -> dict[str, Key]:
     return out
 
 
-def check_table(schema: Mapping[str, Key], given: Mapping[str, Any], where: str, *,
+def check_value(name: str, key: Key, value: Any, where: str = "", *,
                 error: type[Exception] = InputError) -> None:
+    """Reject an invalid value of one declared setting.
+
+    **Arguments:**
+
+    - `name`: the setting's name.
+    - `key`: its declaration.
+    - `value`: the value a user gave.
+    - `where`: what the setting belongs to, for the message (empty: the name alone).
+    - `error`: the exception class raised.
+
+    **Raises:** `error` with ``"<where>: <name> must be <expected>, got <value> (<doc>)"``: the
+    one message every reader of settings (scene file, optimizer, command line, plugins) gives.
+    """
+    if (key.default is REQUIRED and value is None) or not key.accepts(value):
+        expected = key.expected() + (" or none" if key.optional else "")
+        prefix = f"{where}: " if where else ""
+        raise error(f"{prefix}{name} must be {expected}, got {value!r} ({key.doc})")
+
+
+def check_table(schema: Mapping[str, Key], given: Mapping[str, Any], where: str, *,
+                error: type[Exception] = InputError, see: str | None = None) -> None:
     """Reject unknown names and invalid values of `given` against `schema`.
 
     **Arguments:**
@@ -145,6 +177,8 @@ def check_table(schema: Mapping[str, Key], given: Mapping[str, Any], where: str,
     - `where`: what the settings belong to, for the messages (``"[optimizer]"``,
       ``"the torch simulator's options"``).
     - `error`: the exception class raised.
+    - `see`: where the settings are documented, appended to the message of an unknown name
+      (``"docs/scene-format.md"``).
     """
     if not isinstance(given, Mapping):
         raise error(f"{where} must be a table of settings, got {type(given).__name__}")
@@ -154,14 +188,25 @@ def check_table(schema: Mapping[str, Key], given: Mapping[str, Any], where: str,
             if name in RENAMED and RENAMED[name] in schema:
                 hint = f" ({name!r} is now called {RENAMED[name]!r})"
             accepted = ", ".join(schema) or "none"
-            raise error(f"{where}: unknown setting {name!r}{hint}; accepted: {accepted}")
-        key = schema[name]
-        if key.default is REQUIRED and value is None or not key.accepts(value):
-            raise error(f"{where}: {name} = {value!r} is not valid; expected {key.expected()} "
-                        f"({key.doc})")
+            tail = f" (see {see})" if see else ""
+            raise error(f"{where}: unknown setting {name!r}{hint}; accepted: {accepted}{tail}")
+        check_value(name, schema[name], value, where, error=error)
     missing = [n for n, k in schema.items() if k.default is REQUIRED and n not in given]
     if missing:
-        raise error(f"{where}: missing required setting(s) {', '.join(missing)}")
+        raise error(f"{where}: missing required setting(s) "
+                    + "; ".join(f"{n} ({schema[n].doc})" for n in missing))
+
+
+def resolve_table(schema: Mapping[str, Key], given: Mapping[str, Any], where: str, *,
+                  error: type[Exception] = InputError, see: str | None = None) -> dict[str, Any]:
+    """Check `given` against `schema` (:func:`check_table`) and fill in the defaults.
+
+    **Returns:** ``{name: value}`` for every name of `schema`, in its order; defaults are copies,
+    so changing a returned list leaves the declaration alone.
+    """
+    check_table(schema, given, where, error=error, see=see)
+    return {name: given[name] if name in given else copy.deepcopy(key.default)
+            for name, key in schema.items()}
 
 
 def parse_options(options_type: type, given: Mapping[str, Any], where: str) -> Any:
@@ -183,15 +228,71 @@ def options_dict(options: Any) -> dict[str, Any]:
     return {f.name: getattr(options, f.name) for f in dataclasses.fields(options)}
 
 
-def markdown_table(schema: Mapping[str, Key]) -> str:
-    """A Markdown table of `schema`: name, accepted values, default, meaning."""
-    rows = ["| option | accepts | default | meaning |", "| --- | --- | --- | --- |"]
+def toml_value(value: Any) -> str:
+    """`value` written as in a TOML file (``true``, ``"gd"``, ``[0.0, 1.0]``, ``{}``)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(toml_value(v) for v in value) + "]"
+    if isinstance(value, Mapping):
+        return "{" + ", ".join(f"{k} = {toml_value(v)}" for k, v in value.items()) + "}"
+    return repr(value)
+
+
+def markdown_table(schema: Mapping[str, Key], *, heading: str = "option") -> str:
+    """A Markdown table of `schema`: name, accepted values, default, meaning.
+
+    **Arguments:**
+
+    - `schema`: ``{name: Key}``.
+    - `heading`: the first column's heading (``"key"`` for a scene file's table).
+    """
+    rows = [f"| {heading} | accepts | default | meaning |", "| --- | --- | --- | --- |"]
     for name, key in schema.items():
         accepts = key.expected() + (" or none" if key.optional else "")
-        default = "required" if key.default is REQUIRED else (
-            "none" if key.default is None else repr(key.default).replace("'", '"'))
-        rows.append(f"| `{name}` | {accepts} | {default} | {key.doc} |")
+        default = "**required**" if key.default is REQUIRED else (
+            "none" if key.default is None else f"`{toml_value(key.default)}`")
+        doc = key.doc.replace("|", "\\|")
+        rows.append(f"| `{name}` | {accepts} | {default} | {doc} |")
     return "\n".join(rows)
+
+
+def _marker(name: str, end: str) -> str:
+    return f"<!-- generated: {name}-{end} -->"
+
+
+def replace_generated(text: str, blocks: Mapping[str, str], *, source: str = "the text") -> str:
+    """`text` with every generated block replaced by its new contents.
+
+    A block is the text between ``<!-- generated: NAME-begin -->`` and
+    ``<!-- generated: NAME-end -->`` (each on its own line); the markers stay.
+
+    **Arguments:**
+
+    - `text`: a Markdown document.
+    - `blocks`: ``{NAME: contents}``; every NAME must have its markers in `text`, and every
+      block of `text` must be in `blocks`.
+    - `source`: what `text` is, for the messages.
+
+    **Raises:** ``ValueError`` naming a block without its markers, or a block of `text` that
+    `blocks` lacks (a stale one).
+    """
+    found = re.findall(r"<!-- generated: (.+?)-begin -->", text)
+    stale = [n for n in found if n not in blocks]
+    if stale:
+        raise ValueError(f"{source} has generated block(s) {', '.join(stale)} that nothing "
+                         f"generates; remove their markers")
+    for name, contents in blocks.items():
+        begin, end = _marker(name, "begin"), _marker(name, "end")
+        if text.count(begin) != 1 or text.count(end) != 1 or text.index(begin) > text.index(end):
+            raise ValueError(f"{source} needs the lines {begin} and {end}, once each and in "
+                             f"that order, around the generated {name!r} block")
+        head, rest = text.split(begin, 1)
+        _, tail = rest.split(end, 1)
+        text = f"{head}{begin}\n{contents.strip()}\n{end}{tail}"
+    return text
 
 
 @dataclass(frozen=True)

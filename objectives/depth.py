@@ -37,6 +37,7 @@ the subgradient 0. The masks carry no gradient.
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any
 
 import array_api_compat
@@ -44,6 +45,44 @@ import numpy as np
 
 from cablegrad.errors import InputError
 from cablegrad.plugin.interfaces import ObjectImages, Objective
+from cablegrad.settings import option
+
+_MARGIN_DOC = ("distance in metres within which an obstacle's gap enters as a hinge penalty, "
+               "costing nothing beyond it; leave it out for the paper's unbounded term")
+_PUSH_OUT_DOC = ("sign each obstacle's gap, so that a robot seen inside an obstacle is pushed "
+                 "out; equation 4 gives no gradient there")
+
+
+@dataclass(frozen=True)
+class AvoidOptions:
+    """The options of the ``avoid`` objective (module docstring)."""
+
+    margin: float | None = option(None, kind="positive", optional=True, doc=_MARGIN_DOC)
+    push_out: bool = option(False, kind="bool", doc=_PUSH_OUT_DOC)
+
+
+@dataclass(frozen=True)
+class CombinedOptions:
+    """The options of the ``combined`` objective (module docstring)."""
+
+    alpha: float = option(0.7, kind="fraction",
+                          doc="the weight of grip against avoid in equation 7; 1 - alpha "
+                              "weighs the mean avoid term")
+    margin: float | None = option(None, kind="positive", optional=True, doc=_MARGIN_DOC)
+    push_out: bool = option(False, kind="bool", doc=_PUSH_OUT_DOC)
+    target_frames: int | None = option(
+        None, kind="posint", optional=True,
+        doc="how many of the last loss frames the grip term averages, where the robot should "
+            "have arrived; leave it out to use every frame")
+
+
+@dataclass(frozen=True)
+class _GapResiduals:
+    """What :meth:`_DepthGapObjective.vjp` needs of one forward: per contributing object, the
+    pixels where its term's derivative in the robot's depth is nonzero, that derivative (the
+    object's weight over its pixel count) and the depth's dtype."""
+
+    terms: dict[str, tuple[Any, float, Any]]
 
 
 def _namespace(*arrays):
@@ -58,19 +97,6 @@ class _DepthGapObjective(Objective):
 
     framework = "any"
     name = "depth-gap"
-
-    def __init__(self, **options: Any):
-        unknown = sorted(set(options) - set(self._accepted_options()))
-        if unknown:
-            accepted = ", ".join(self._accepted_options()) or "none"
-            raise InputError(f"objective {self.name!r} takes no option {unknown[0]!r}; "
-                             f"its options: {accepted}")
-        super().__init__(**options)
-        self._saved: dict[str, tuple[Any, float]] = {}
-
-    @classmethod
-    def _accepted_options(cls) -> tuple[str, ...]:
-        return ()
 
     def weights(self, images: Mapping[str, ObjectImages]) -> dict[str, float]:
         """``{object name: weight}`` of each object's mean gap in the loss (signs included)."""
@@ -139,12 +165,20 @@ class _DepthGapObjective(Objective):
         xp = _namespace(delta)
         return xp.sum(delta) / _count(delta)
 
-    def forward(self, images: Mapping[str, ObjectImages]) -> Any:
-        """The loss, a 0-d array of the images' framework (see the module docstring)."""
+    def forward(self, images: Mapping[str, ObjectImages]) -> tuple[Any, _GapResiduals]:
+        """The loss (see the module docstring).
+
+        **Arguments:**
+
+        - `images`: ``{object name: ObjectImages}`` for every object with a camera rig.
+
+        **Returns:** ``(loss, residuals)``: a 0-d array of the images' framework, and what
+        :meth:`vjp` needs of this evaluation.
+        """
         self._check(images)
         weights = self.weights(images)
         loss = None
-        self._saved = {}
+        terms = {}
         for name, w in weights.items():
             signed, covered = self.signed_gap(images[name])
             xp = _namespace(signed)
@@ -167,24 +201,28 @@ class _DepthGapObjective(Objective):
                 count = count // T * n_last
             term = xp.sum(delta) * (w / count)
             loss = term if loss is None else loss + term
-            self._saved[name] = (positive, w / count, delta.dtype)
-        return loss
+            terms[name] = (positive, w / count, delta.dtype)
+        return loss, _GapResiduals(terms)
 
-    def vjp(self, g: Any = 1.0) -> dict[str, Any]:
-        """The gradient of ``g * loss`` with respect to each contributing object's robot depth.
+    def vjp(self, residuals: _GapResiduals, g: Any = 1.0) -> dict[str, Any]:
+        """The gradient of ``g * loss`` with respect to each contributing object's robot depth,
+        for the forward that returned `residuals` (usable for any number of VJPs).
 
         **Arguments:**
 
+        - `residuals`: what :meth:`forward` returned beside the loss.
         - `g`: the incoming scalar cotangent (a number or a 0-d array).
 
         **Returns:** ``{object name: (T, V, H, W) array}`` for each object that enters the loss;
         objects left out have zero gradient.
         """
-        if not self._saved:
-            raise InputError(f"objective {self.name!r}: call forward before vjp")
+        if not isinstance(residuals, _GapResiduals):
+            raise InputError(f"objective {self.name!r}: vjp takes the residuals that forward "
+                             f"returned (loss, residuals = objective.forward(images); then "
+                             f"vjp(residuals, g)), got {type(residuals).__name__}")
         g = float(g)
         out = {}
-        for name, (positive, scale, dtype) in self._saved.items():
+        for name, (positive, scale, dtype) in residuals.terms.items():
             xp = _namespace(positive)
             out[name] = xp.astype(positive, dtype) * (g * scale)
         return out
@@ -223,39 +261,14 @@ class Reach(Grip):
     name = "reach"
 
 
-def _check_margin(objective: str, margin) -> float | None:
-    if margin is None:
-        return None
-    try:
-        ok = float(margin) > 0 and float(margin) < float("inf")
-    except (TypeError, ValueError):
-        ok = False
-    if not ok:
-        raise InputError(f"objective {objective!r}: margin must be a distance > 0 in metres (the "
-                         f"gap beyond which an obstacle's term stops rewarding distance), got "
-                         f"{margin!r}; leave it out for the paper's unbounded term")
-    return float(margin)
-
-
 class _ObstacleMargin:
-    """The optional ``margin`` and ``push_out`` of the obstacle terms (module docstring)."""
-
-    def _set_margin(self, margin, push_out):
-        self.margin = _check_margin(self.name, margin)
-        if self.margin is not None:
-            self.options["margin"] = self.margin
-        if not isinstance(push_out, bool):
-            raise InputError(f"objective {self.name!r}: push_out must be true or false, got "
-                             f"{push_out!r}")
-        self.push_out = push_out
-        if push_out:
-            self.options["push_out"] = True
+    """The ``margin`` and ``push_out`` options of the obstacle terms (module docstring)."""
 
     def clip(self, image):
-        return self.margin if image.role == "obstacle" else None
+        return self.options.margin if image.role == "obstacle" else None
 
     def signed(self, image):
-        return self.push_out and image.role == "obstacle"
+        return self.options.push_out and image.role == "obstacle"
 
 
 class Avoid(_ObstacleMargin, _DepthGapObjective):
@@ -270,10 +283,7 @@ class Avoid(_ObstacleMargin, _DepthGapObjective):
     """
 
     name = "avoid"
-
-    def __init__(self, margin: float | None = None, push_out: bool = False, **options: Any):
-        super().__init__(**options)
-        self._set_margin(margin, push_out)
+    Options = AvoidOptions
 
     def weights(self, images):
         obstacles = self._need(images, "obstacle", self.name)
@@ -293,36 +303,15 @@ class Combined(_ObstacleMargin, _DepthGapObjective):
     """
 
     name = "combined"
-
-    def __init__(self, alpha: float = 0.7, margin: float | None = None, push_out: bool = False,
-                 target_frames: int | None = None, **options: Any):
-        try:
-            ok = 0.0 <= float(alpha) <= 1.0
-        except (TypeError, ValueError):
-            ok = False
-        if not ok:
-            raise InputError(f"objective 'combined': alpha must be a number in [0, 1] (the weight "
-                             f"of grip against avoid, equation 7), got {alpha!r}")
-        super().__init__(**options)
-        self.alpha = float(alpha)
-        self.options["alpha"] = self.alpha
-        self._set_margin(margin, push_out)
-        if target_frames is not None and not (isinstance(target_frames, int) and
-                                              not isinstance(target_frames, bool) and
-                                              target_frames >= 1):
-            raise InputError(f"objective 'combined': target_frames must be a whole number >= 1 "
-                             f"(how many of the last loss frames the grip term averages), got "
-                             f"{target_frames!r}; leave it out to use every frame")
-        self.target_frames = target_frames
-        if target_frames is not None:
-            self.options["target_frames"] = target_frames
+    Options = CombinedOptions
 
     def last_frames(self, image):
-        return self.target_frames if image.role == "target" else None
+        return self.options.target_frames if image.role == "target" else None
 
     def weights(self, images):
         targets = self._need(images, "target", self.name)
         obstacles = [n for n, im in images.items() if im.role == "obstacle"]
-        w = {n: self.alpha / len(targets) for n in targets}
-        w.update({n: -(1.0 - self.alpha) / len(obstacles) for n in obstacles})
+        alpha = self.options.alpha
+        w = {n: alpha / len(targets) for n in targets}
+        w.update({n: -(1.0 - alpha) / len(obstacles) for n in obstacles})
         return w

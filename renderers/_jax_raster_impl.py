@@ -1,13 +1,13 @@
 """JAX code of the ``jax`` depth rasterizer (imported only when a :class:`JaxRasterizer` is built).
 
-Two stages, as in DESIGN.md "Rendering":
+Two stages, as in the PyTorch rasterizer (cablegrad.renderers._torch_raster_impl):
 
 1. **Visibility, no gradient.** Every (mesh, view, triangle) gets the pixel bounding box of its part
    in front of the near plane (the triangle clipped at ``z = near`` and projected); the box is cut
    into square tiles of ``tile x tile`` pixels. The (triangle, tile) pairs form one bucket whose
    fixed capacity comes from a short host-side count, rounded up (and reused while it suffices) so
    that nearby counts share one compiled program. A ``lax.scan`` over chunks of at most
-   ``fragment_budget`` (triangle, pixel) pairs tests each triangle against its tiles' pixels only,
+   ``max_pairs`` (triangle, pixel) pairs tests each triangle against its tiles' pixels only,
    so memory stays bounded at any resolution and the work follows the triangles' screen area. A
    pixel is inside a triangle when the camera ray through its centre crosses it (Plucker edge
    tests against the view-space vertices), which handles triangles that cross the near plane or
@@ -32,6 +32,7 @@ shared edge never fall between the two triangles.
 from __future__ import annotations
 
 from functools import partial
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -333,17 +334,32 @@ def _depth_vjp(vertices, faces, rotations, centers, face_index, depth, inv_den, 
     return pull(d_planes.reshape(B, V, F, 4))[0]
 
 
-class Rasterizer:
-    """The state behind :class:`cablegrad.renderers.jax_raster.JaxRasterizer` (see there)."""
+class Residuals(NamedTuple):
+    """What :meth:`Rasterizer.vjp` needs of one forward (``face_index is None``: no faces, so
+    the depth is constant and the gradient zero)."""
 
-    def __init__(self, device: str, dtype: str, fragment_budget: int | None):
-        if dtype not in ("float32", "float64"):
-            raise InputError(f"JaxRasterizer dtype must be 'float32' or 'float64', got {dtype!r}")
-        if fragment_budget is None:  # GPUs want wide steps; CPUs want cache-sized ones
-            fragment_budget = 1 << 18 if device == "cpu" else 1 << 22
-        if not isinstance(fragment_budget, int) or fragment_budget < 1:
-            raise InputError(f"fragment_budget must be a positive integer (triangle-pixel pairs "
-                             f"per step), got {fragment_budget!r}")
+    vertices: Any
+    faces: Any
+    rotations: Any
+    centers: Any
+    face_index: Any
+    depth: Any
+    inv_den: Any
+    rx: Any
+    ry: Any
+
+
+class Rasterizer:
+    """The code behind :class:`cablegrad.renderers.jax_raster.JaxRasterizer` (see there).
+
+    It holds the device, the dtype, the step size of stage one and the bucket capacities last
+    compiled per input shapes (a cache of compiled programs' sizes, which never changes a
+    result); nothing of an evaluation.
+    """
+
+    def __init__(self, device: str, dtype: str, max_pairs: int | None):
+        if max_pairs is None:  # GPUs want wide steps; CPUs want cache-sized ones
+            max_pairs = 1 << 18 if device == "cpu" else 1 << 22
         kind = "cpu" if device == "cpu" else "gpu"
         try:
             devices = jax.devices(kind)
@@ -358,11 +374,9 @@ class Rasterizer:
         self.jax_device = devices[index]
         self.platform = kind
         self.dtype = np.dtype(dtype)
-        self.fragment_budget = fragment_budget
+        self.max_pairs = max_pairs
         self.tile = TILE
         self._caps: dict[tuple, tuple[int, int]] = {}
-        self._last = None
-        self.face_index = None
 
     # ---------------------------------------------------------------- input checks
     def _check_dtype(self):
@@ -413,7 +427,12 @@ class Rasterizer:
     def _put(self, x):
         return jax.device_put(np.asarray(x), self.jax_device)
 
-    def forward(self, vertices, faces, cameras):
+    def _stage_one(self, vertices, faces, cameras):
+        """Checked inputs on the device and stage one's result.
+
+        **Returns:** ``(v, faces_j, rot, cen, rx, ry, data, face_index)``; ``faces_j``, ``data``
+        and ``face_index`` are None when there are no faces.
+        """
         from cablegrad.scene.cameras import Cameras
 
         self._check_dtype()
@@ -423,14 +442,12 @@ class Rasterizer:
         f_np = self._faces(faces, v.shape[1])
         res = cameras.resolution
         dt = self.dtype
-        if len(f_np) == 0:  # nothing to draw: an empty image, and a zero gradient
-            shape = (v.shape[0], cameras.num_views, res, res)
-            self._last = ("empty", v)
-            return jnp.zeros(shape, dt), jnp.zeros(shape, bool)
-        faces_j = self._put(f_np)
         rot = self._put(cameras.rotations.astype(dt))
         cen = self._put(cameras.centers.astype(dt))
         rx, ry = (self._put(a) for a in ray_tables(res, cameras.tan_half_fov, dt))
+        if len(f_np) == 0:
+            return v, None, rot, cen, rx, ry, None, None
+        faces_j = self._put(f_np)
         tan_half, near, far = (dt.type(x) for x in (cameras.tan_half_fov, cameras.near,
                                                      cameras.far))
         B, V, F = v.shape[0], cameras.num_views, f_np.shape[0]
@@ -451,39 +468,59 @@ class Rasterizer:
                                     resolution=res, tile=self.tile, n_faces=F,
                                     capacity=capacity, chunk=chunk, platform=self.platform)
         face_index = face_index.reshape(B, V, res, res)
+        return v, faces_j, rot, cen, rx, ry, data, face_index
+
+    def forward(self, vertices, faces, cameras):
+        v, faces_j, rot, cen, rx, ry, data, face_index = self._stage_one(vertices, faces,
+                                                                          cameras)
+        if face_index is None:  # nothing to draw: an empty image, and a zero gradient
+            res = cameras.resolution
+            shape = (v.shape[0], cameras.num_views, res, res)
+            depth = jnp.zeros(shape, self.dtype)
+            return ((depth, jnp.zeros(shape, bool)),
+                    Residuals(v, None, rot, cen, None, depth, None, rx, ry))
         depth, mask, inv_den = _depth(data, face_index, rx, ry)
-        self.face_index = face_index
-        self._last = (v, faces_j, rot, cen, face_index, depth, inv_den, rx, ry)
-        return depth, mask
+        return (depth, mask), Residuals(v, faces_j, rot, cen, face_index, depth, inv_den, rx, ry)
+
+    def face_ids(self, vertices, faces, cameras):
+        v, _, _, _, _, _, _, face_index = self._stage_one(vertices, faces, cameras)
+        if face_index is None:
+            res = cameras.resolution
+            return jnp.full((v.shape[0], cameras.num_views, res, res), -1, jnp.int32)
+        return face_index
 
     def _capacity(self, key, n_pairs: int) -> tuple[int, int]:
         """The static number of (triangle, tile) pairs to process and the pairs per scan step.
 
         The capacity is :func:`pair_capacity` of `n_pairs`, split into equal steps of at most
-        ``fragment_budget`` pixels; the last one compiled for these shapes is reused while it
+        ``max_pairs`` pixels; the last one compiled for these shapes is reused while it
         suffices and wastes at most a third, so a deforming mesh rarely recompiles.
         """
         cap = pair_capacity(n_pairs)
         prev = self._caps.get(key)
         if prev is not None and n_pairs <= prev[0] <= 1.34 * cap:
             return prev
-        most = max(1, self.fragment_budget // (self.tile * self.tile))
+        most = max(1, self.max_pairs // (self.tile * self.tile))
         steps = -(-cap // most)
         chunk = -(-cap // steps)
         self._caps[key] = (steps * chunk, chunk)
         return self._caps[key]
 
-    def vjp(self, d_depth):
-        if self._last is None:
-            raise InputError("vjp needs a forward first: call forward(vertices, faces, cameras)")
-        if self._last[0] == "empty":
-            return jnp.zeros_like(self._last[1])
-        v, faces_j, rot, cen, face_index, depth, inv_den, rx, ry = self._last
-        shape = depth.shape
+    def vjp(self, residuals, d_depth):
+        if not isinstance(residuals, Residuals):
+            raise InputError(f"vjp takes the residuals that forward returned (call "
+                             f"(depth, mask), residuals = renderer.forward(vertices, faces, "
+                             f"cameras), then vjp(residuals, d_depth)), got "
+                             f"{type(residuals).__name__}")
+        shape = residuals.depth.shape
         if framework_of(d_depth) == "numpy" or not hasattr(d_depth, "shape"):
             d_depth = np.asarray(d_depth)
         if tuple(d_depth.shape) != tuple(shape):
             raise InputError(f"d_depth must have the depth's shape {tuple(shape)} (B, V, H, W), "
                              f"got {tuple(d_depth.shape)}")
+        if residuals.face_index is None:
+            return jnp.zeros_like(residuals.vertices)
         g = to_framework(d_depth, "jax", self.device).astype(self.dtype)
-        return _depth_vjp(v, faces_j, rot, cen, face_index, depth, inv_den, rx, ry, g)
+        r = residuals
+        return _depth_vjp(r.vertices, r.faces, r.rotations, r.centers, r.face_index, r.depth,
+                          r.inv_den, r.rx, r.ry, g)

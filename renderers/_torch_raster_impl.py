@@ -1,6 +1,6 @@
 """PyTorch code of the ``torch`` depth rasterizer (imported only when the renderer is built).
 
-Two stages, as in DESIGN.md "Rendering":
+Two stages, as in the JAX rasterizer (cablegrad.renderers._jax_raster_impl):
 
 1. **Visibility, no gradient** (:func:`winning_faces`). Every triangle of every image (batch x
    view) gets a screen bounding box; the box's rows are cut to the triangle's exact span of

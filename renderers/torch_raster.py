@@ -6,15 +6,35 @@ algorithm and its treatment of the near plane are described in ``_torch_raster_i
 
 from __future__ import annotations
 
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from cablegrad.errors import InputError
 from cablegrad.plugin.interfaces import Renderer
 from cablegrad.scene.cameras import Cameras
+from cablegrad.settings import option
 
-_DTYPES = ("float32", "float64")
+
+@dataclass(frozen=True)
+class TorchRasterOptions:
+    """The options of the ``torch`` renderer."""
+
+    dtype: str = option("float32", kind="str", choices=("float32", "float64"),
+                        doc="floating-point type of the rendering; inputs are converted to it")
+    max_pairs: int | None = option(
+        None, kind="posint", optional=True,
+        doc="how many triangle-pixel pairs stage one tests at once; it bounds the memory, about "
+            "100 bytes a pair, never the result; none: 2^21")
+
+
+class _Residuals(NamedTuple):
+    """What :meth:`TorchRasterizer.vjp` needs of one forward: the vertices the depth was
+    computed from (a tensor requiring grad) and that depth, with its autograd graph."""
+
+    vertices: Any
+    depth: Any
 
 
 class TorchRasterizer(Renderer):
@@ -29,19 +49,18 @@ class TorchRasterizer(Renderer):
 
     Depth is exact for the winning triangle of each pixel, and so is its gradient; the winner
     itself is piecewise constant, so gradients ignore silhouette motion (a documented
-    limitation of hard rasterization).
+    limitation of hard rasterization). The renderer keeps nothing of an evaluation: each
+    :meth:`forward` returns the residuals its :meth:`vjp` needs (the depth's autograd graph),
+    so one instance serves any number of rigs and evaluations in flight.
     """
 
     framework = "torch"
     extra = "torch"
     devices = ("cpu", "cuda")
+    Options = TorchRasterOptions
 
-    def __init__(self, *, device: str = "cpu", dtype: str = "float32",
-                 max_pairs: int | None = None, **options: Any):
+    def __init__(self, *, device: str = "cpu", **options: Any):
         super().__init__(device=device, **options)
-        if options:
-            raise InputError(f"unknown option(s) {sorted(options)} for the torch renderer; it "
-                             f"takes dtype and max_pairs")
         try:
             import torch
         except ImportError as e:
@@ -52,18 +71,14 @@ class TorchRasterizer(Renderer):
                 "`pip install 'cablegrad[torch]'`") from e
         from cablegrad.renderers import _torch_raster_impl as impl
 
-        if dtype not in _DTYPES:
-            raise InputError(f"dtype must be one of {_DTYPES}, got {dtype!r}")
         if self.device.startswith("cuda") and not torch.cuda.is_available():
             raise InputError(f"device {self.device!r} asked for, but PyTorch sees no CUDA "
                              f"device; use device='cpu'")
-        if max_pairs is not None and (not isinstance(max_pairs, int) or max_pairs < 1):
-            raise InputError(f"max_pairs must be a positive integer, got {max_pairs!r}")
         self._torch = torch
         self._impl = impl
-        self.dtype = getattr(torch, dtype)
-        self.max_pairs = impl.DEFAULT_MAX_PAIRS if max_pairs is None else max_pairs
-        self._last = None
+        self._dtype = getattr(torch, self.options.dtype)
+        self._max_pairs = (impl.DEFAULT_MAX_PAIRS if self.options.max_pairs is None
+                           else self.options.max_pairs)
 
     # -- inputs -----------------------------------------------------------------------------
 
@@ -72,7 +87,7 @@ class TorchRasterizer(Renderer):
             raise InputError(f"cameras must be a cablegrad.Cameras (cube_rig or look_at), got "
                              f"{type(cameras).__name__}")
         impl = self._impl
-        v = impl.as_tensor(vertices, dtype=self.dtype, device=self.device, name="vertices")
+        v = impl.as_tensor(vertices, dtype=self._dtype, device=self.device, name="vertices")
         impl.check_vertices(v)
         f = impl.as_tensor(faces, dtype=None, device=self.device, name="faces")
         f = impl.check_faces(f, v.shape[1])
@@ -90,7 +105,8 @@ class TorchRasterizer(Renderer):
         - `faces`: ``(F, 3)`` integer vertex indices.
         - `cameras`: :class:`cablegrad.Cameras`.
 
-        **Returns:** depth (float, 0 where uncovered) and mask (bool).
+        **Returns:** ``((depth, mask), residuals)``: depth (float, 0 where uncovered) and mask
+        (bool), and what :meth:`vjp` needs of this evaluation.
         """
         torch = self._torch
         v, f = self._inputs(vertices, faces, cameras)
@@ -99,25 +115,31 @@ class TorchRasterizer(Renderer):
             if not user_graph:
                 v = v.detach().requires_grad_(True)
             tri = self._impl.gather_triangles(self._impl.to_view(v, cameras), f)
-            ids = self._impl.winning_faces(tri.detach(), cameras, self.max_pairs)
+            ids = self._impl.winning_faces(tri.detach(), cameras, self._max_pairs)
             depth = self._impl.depth_from_triangles(tri, ids, cameras)
-        self._last = (v, depth)
         mask = ids >= 0
-        return (depth if user_graph else depth.detach()), mask
+        return (depth if user_graph else depth.detach(), mask), _Residuals(v, depth)
 
-    def vjp(self, d_depth):
-        """``(B, Nv, 3)`` gradient with respect to the vertices of the last :meth:`forward`."""
+    def vjp(self, residuals, d_depth):
+        """``(B, Nv, 3)`` gradient with respect to the vertices of the forward that returned
+        `residuals`, for the upstream gradient `d_depth` ``(B, V, H, W)``.
+
+        The residuals may be used for any number of VJPs, in any order with other forwards'.
+        """
         torch = self._torch
-        if self._last is None:
-            raise InputError("vjp needs a forward pass first; call forward(vertices, faces, "
-                             "cameras) before vjp")
-        v, depth = self._last
-        g = self._impl.as_tensor(d_depth, dtype=self.dtype, device=self.device, name="d_depth")
+        if not isinstance(residuals, _Residuals):
+            raise InputError(f"vjp takes the residuals that forward returned (call "
+                             f"(depth, mask), residuals = renderer.forward(vertices, faces, "
+                             f"cameras), then vjp(residuals, d_depth)), got "
+                             f"{type(residuals).__name__}")
+        v, depth = residuals
+        g = self._impl.as_tensor(d_depth, dtype=self._dtype, device=self.device, name="d_depth")
         if tuple(g.shape) != tuple(depth.shape):
             raise InputError(f"d_depth must have the depth's shape {tuple(depth.shape)}, got "
                              f"{tuple(g.shape)}")
         if not depth.requires_grad:  # nothing covered: the depth is constant
             return torch.zeros_like(v, requires_grad=False)
+        # retain_graph: the residuals serve any number of VJPs.
         (grad,) = torch.autograd.grad(depth, v, g, retain_graph=True, allow_unused=True)
         return torch.zeros_like(v).detach() if grad is None else grad.detach()
 
@@ -128,7 +150,7 @@ class TorchRasterizer(Renderer):
         v, f = self._inputs(vertices, faces, cameras)
         with self._torch.no_grad():
             tri = self._impl.gather_triangles(self._impl.to_view(v, cameras), f)
-            return self._impl.winning_faces(tri, cameras, self.max_pairs)
+            return self._impl.winning_faces(tri, cameras, self._max_pairs)
 
     def shade(self, vertices, faces, cameras: Cameras, face_colors=None) -> np.ndarray:
         """A Lambert-shaded colour image of one mesh, for snapshots.

@@ -1,18 +1,28 @@
-"""Shared fixtures. The conformance suites are parametrised over every registered plugin whose
-framework is installed here, so a new backend joins them by being registered."""
+"""Shared test configuration.
+
+The built-in backends are checked against the stage contract by tests/conformance, which
+subclasses the conformance kit's classes (cablegrad.testing) once per backend, as a plugin
+author does. tests/test_torch_raster.py's renderer tests take `renderer_name` and run on every
+registered renderer whose framework is installed here.
+"""
 
 from __future__ import annotations
 
-from cablegrad.plugin.registry import framework_available, registered
+from cablegrad.frameworks import framework_available
+from cablegrad.plugin.registry import registered
+
+# The walkthrough plugin of docs/plugins.md is a package of its own, with its own pytest
+# configuration: CI installs it and runs `python -m pytest tests/thirdparty_renderer/tests`
+# after the project's tests, so the project's run leaves it alone.
+collect_ignore = ["thirdparty_renderer"]
 
 
 def available(kind: str) -> list[str]:
+    """Names of the registered plugins of `kind` whose framework is installed here."""
     return [name for name, cls in registered(kind).items()
             if framework_available(getattr(cls, "framework", "numpy"))]
 
 
 def pytest_generate_tests(metafunc):
-    for fixture, kind in (("simulator_name", "simulators"), ("renderer_name", "renderers"),
-                          ("objective_name", "objectives")):
-        if fixture in metafunc.fixturenames:
-            metafunc.parametrize(fixture, available(kind))
+    if "renderer_name" in metafunc.fixturenames:
+        metafunc.parametrize("renderer_name", available("renderers"))

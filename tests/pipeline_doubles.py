@@ -9,11 +9,13 @@ Register them with ``register_doubles()`` (returns the plugin name to unregister
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
 import cablegrad as cg
 from cablegrad.frameworks import to_numpy
+from cablegrad.settings import option
 
 
 def bending_modes(scene) -> np.ndarray:
@@ -39,17 +41,26 @@ def bending_modes(scene) -> np.ndarray:
     return np.stack(modes)
 
 
+@dataclass(frozen=True)
+class LinearOptions:
+    delay: float = option(0.0, kind="nonneg", doc="seconds each forward sleeps (to kill a "
+                          "subprocess mid-run)")
+    nan_above: float | None = option(None, kind="number", optional=True,
+                                     doc="forward returns NaN when any p exceeds this (a "
+                                     "blow-up stand-in)")
+
+
 class LinearSimulator(cg.Simulator):
     """X(p) = X0 + sum_c p_c B_c (keyframes interpolated at each frame time); exact VJP."""
 
     framework = "numpy"
-    delay = 0.0          # seconds each forward sleeps (to kill a subprocess mid-run)
-    nan_above = np.inf   # forward returns NaN when any p exceeds this (a blow-up stand-in)
+    Options = LinearOptions
+    delay = 0.0          # class-wide default delay (a subprocess test sets it)
 
     def __init__(self, scene, *, device="cpu", **options):
         super().__init__(scene, device=device, **options)
-        self.delay = options.get("delay", self.delay)
-        self.nan_above = options.get("nan_above", self.nan_above)
+        self.delay = self.options.delay or type(self).delay
+        self.nan_above = np.inf if self.options.nan_above is None else self.options.nan_above
         self.modes = bending_modes(scene).astype(np.float32)
         self.x0 = scene.robot.nodes.astype(np.float32)
 
@@ -65,20 +76,19 @@ class LinearSimulator(cg.Simulator):
         p = self.check_pull_ratios(p)
         if self.delay:
             time.sleep(self.delay)
-        self._p_shape = p.shape
-        self._p = p
         w = self._weights(p).astype(np.float32)
         X = self.x0[None] + np.einsum("tc,ctnk->tnk", w, self.modes)
         if np.any(p > self.nan_above):
             X = X * np.nan
-        return X
+        return X, p.shape
 
-    def vjp(self, dX):
+    def vjp(self, residuals, dX):
+        p_shape = residuals
         dX = to_numpy(dX).astype(np.float64)
         per_frame = np.einsum("tnk,ctnk->tc", dX, self.modes.astype(np.float64))  # dl/dw (T, C)
-        if len(self._p_shape) == 1:
+        if len(p_shape) == 1:
             return per_frame.sum(0)
-        K = self._p_shape[0]
+        K = p_shape[0]
         key_t = np.linspace(0, self.scene.simulation.duration, K)
         eye = np.eye(K)
         # w_t = sum_k interp_k(t) p_k: the interpolation weights are the interp of the identity.
@@ -98,11 +108,12 @@ class TorchLinearSimulator(LinearSimulator):
         self._torch = torch
 
     def forward(self, p):
-        return self._torch.from_numpy(super().forward(to_numpy(p)))
+        X, res = super().forward(to_numpy(p))
+        return self._torch.from_numpy(X), res
 
-    def vjp(self, dX):
+    def vjp(self, residuals, dX):
         assert isinstance(dX, self._torch.Tensor), "the pipeline must hand torch arrays"
-        return self._torch.from_numpy(super().vjp(dX))
+        return self._torch.from_numpy(super().vjp(residuals, dX))
 
 
 def raycast_depth(vertices, faces, cameras):
@@ -172,11 +183,10 @@ class RaycastRenderer(cg.Renderer):
                 _CACHE.clear()
             _CACHE[key] = raycast_depth(v, f, cameras)
         depth, mask, winner, bary = _CACHE[key]
-        self._saved = (v, f, cameras, winner, bary)
-        return depth.astype(np.float32), mask
+        return (depth.astype(np.float32), mask), (v, f, cameras, winner, bary)
 
-    def vjp(self, d_depth):
-        v, f, cams, winner, bary = self._saved
+    def vjp(self, residuals, d_depth):
+        v, f, cams, winner, bary = residuals
         g = to_numpy(d_depth).astype(np.float64)
         out = np.zeros_like(v, dtype=np.float64)
         rays = cams.pixel_rays()
@@ -202,14 +212,14 @@ class TorchRaycastRenderer(RaycastRenderer):
         import torch
 
         assert isinstance(vertices, torch.Tensor), "the pipeline must hand torch arrays"
-        d, m = super().forward(vertices, faces, cameras)
-        return torch.from_numpy(d), torch.from_numpy(m)
+        (d, m), res = super().forward(vertices, faces, cameras)
+        return (torch.from_numpy(d), torch.from_numpy(m)), res
 
-    def vjp(self, d_depth):
+    def vjp(self, residuals, d_depth):
         import torch
 
         assert isinstance(d_depth, torch.Tensor)
-        return torch.from_numpy(super().vjp(d_depth))
+        return torch.from_numpy(super().vjp(residuals, d_depth))
 
 
 class JaxRaycastRenderer(RaycastRenderer):
@@ -220,15 +230,15 @@ class JaxRaycastRenderer(RaycastRenderer):
         import jax.numpy as jnp
 
         assert isinstance(vertices, jax.Array), "the pipeline must hand jax arrays"
-        d, m = super().forward(vertices, faces, cameras)
-        return jnp.asarray(d), jnp.asarray(m)
+        (d, m), res = super().forward(vertices, faces, cameras)
+        return (jnp.asarray(d), jnp.asarray(m)), res
 
-    def vjp(self, d_depth):
+    def vjp(self, residuals, d_depth):
         import jax
         import jax.numpy as jnp
 
         assert isinstance(d_depth, jax.Array)
-        return jnp.asarray(super().vjp(d_depth))
+        return jnp.asarray(super().vjp(residuals, d_depth))
 
 
 DOUBLE_SIMULATORS = {"test-linear": LinearSimulator, "test-linear-torch": TorchLinearSimulator}

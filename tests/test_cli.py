@@ -7,7 +7,9 @@ import subprocess
 import sys
 
 import pytest
+import tomllib
 
+import cablegrad as cg
 from cablegrad.cli.main import build_parser, main
 
 
@@ -52,7 +54,38 @@ def test_scene_check_rejects_bad_input_with_a_message(tmp_path):
     bad.write_text('[robot]\ngenerator = "beam"\nspeed = 3\n')
     out = run("scene", "check", str(bad))
     assert out.returncode == 2
-    assert "unknown key 'speed' in [robot]" in out.stderr and "Traceback" not in out.stderr
+    assert "[robot]: unknown setting 'speed'; accepted: mesh, generator" in out.stderr
+    assert "Traceback" not in out.stderr
+
+
+@pytest.mark.parametrize("flag, value, setting", [
+    ("--method", "sgd", {"method": "sgd"}),
+    ("--result", "first", {"result": "first"}),
+    ("--lr", "-1", {"lr": -1.0}),
+    ("--iterations", "0", {"iterations": 0}),
+])
+def test_run_checks_optimizer_options_as_the_scene_file_does(flag, value, setting, capsys):
+    # One declaration (OptimizerSettings), one message: the command line's equals the scene
+    # file's [optimizer] message after the part saying where the setting was written.
+    with pytest.raises(SystemExit) as exc:
+        main(["run", "example", flag, value])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    (name, v), = setting.items()
+    data = tomllib.loads(cg.load_scene("example").source_text)
+    data["optimizer"][name] = v
+    with pytest.raises(cg.SceneError) as from_file:
+        cg.parse_scene(data)
+    message = str(from_file.value).split("[optimizer]: ", 1)[1]
+    assert f"argument {flag}: {message}" in err
+    assert f"{name} must be" in message
+
+
+def test_run_help_lists_the_declared_choices(capsys):
+    with pytest.raises(SystemExit):
+        main(["run", "--help"])
+    out = capsys.readouterr().out
+    assert "--method {gd,adam}" in out and "--result {last,best}" in out
 
 
 def _commands(parser, prefix=()):

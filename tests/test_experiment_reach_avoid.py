@@ -24,8 +24,8 @@ QUICK_SECONDS = 300.0
 @pytest.mark.parametrize("name", ["reach", "avoid"])
 @pytest.mark.parametrize("variant", [None, "quick"])
 def test_shipped_scene_layout(name, variant):
-    """Both variants load with Table 1 material, the EXPERIMENTS.md ball and a stable time step;
-    the full variant keeps the paper's fidelity."""
+    """Both variants load with Table 1 material, the paper's ball (docs/experiments.md) and a
+    stable time step; the full variant keeps the paper's fidelity."""
     scene = cg.load_scene(name, variant=variant)
     m = scene.material
     assert (m.youngs_modulus, m.poisson_ratio, m.density, m.damping) == (149e3, 0.4, 1080.0, 0.4)

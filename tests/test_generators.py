@@ -1,4 +1,5 @@
-"""The trunk and starfish generators and the egg shape (EXPERIMENTS.md's robots and objects)."""
+"""The trunk and starfish generators and the egg shape (the paper's robots and objects,
+docs/experiments.md)."""
 
 from __future__ import annotations
 
@@ -78,7 +79,8 @@ def test_trunk_cables_per_block_and_order(robots):
                  for i in range(9)]
     assert [sum(v > 0 for v in b) for b in per_block] == [3, 3, 3, 3, 3, 2, 2, 1, 1]
     assert all(v in (0, 2) for b in per_block for v in b)
-    # EXPERIMENTS.md's first via point of cable 0: z = h_cone - c_0 + 0.5, c_0 = 7.5 * 5 / 25.
+    # The paper's first via point of cable 0 (docs/experiments.md): z = h_cone - c_0 + 0.5,
+    # c_0 = 7.5 * 5 / 25.
     assert np.allclose(short.cables[0].via_points[0], [0.015, -(7.5 - 1.5 + 0.5) * 1e-3, 0])
 
 

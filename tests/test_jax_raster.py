@@ -32,10 +32,12 @@ DEVICES = ["cpu", pytest.param("cuda", marks=[pytest.mark.gpu, pytest.mark.skipi
 
 
 def render(vertices, faces, cameras, **options):
+    """The pullback ``d_depth -> d_vertices`` of one evaluation (the renderer's vjp with its
+    residuals), and its depth and mask as numpy."""
     ren = cg.renderer("jax", **options)
-    depth, mask = ren.forward(np.asarray(vertices)[None] if np.ndim(vertices) == 2 else vertices,
-                              faces, cameras)
-    return ren, to_numpy(depth), to_numpy(mask)
+    (depth, mask), residuals = ren.forward(
+        np.asarray(vertices)[None] if np.ndim(vertices) == 2 else vertices, faces, cameras)
+    return lambda d_depth: ren.vjp(residuals, d_depth), to_numpy(depth), to_numpy(mask)
 
 
 def reference(vertices, faces, cameras):
@@ -104,7 +106,7 @@ def test_sphere_from_centre_covers_every_pixel_within_tessellation_bound(device)
     R = 0.05
     v, f = sphere_mesh(R, center=(0.0, 0.0, 0.0), subdivisions=3)
     cams = cg.cube_rig(np.zeros(3), resolution=RES)
-    ren, depth, mask = render(v, f, cams, device=device)
+    _, depth, mask = render(v, f, cams, device=device)
     assert depth.shape == (1, 6, RES, RES) and mask.dtype == bool
     assert mask.all()
     # Every facet lies between its plane's distance h_f from the centre and the sphere: along a
@@ -118,7 +120,7 @@ def test_sphere_from_centre_covers_every_pixel_within_tessellation_bound(device)
     assert np.all(depth[0] <= R / ray_len * (1 + 1e-6))
     assert np.all(depth[0] >= h_min / ray_len * (1 - 1e-6))
     # And each pixel's depth is exactly its winning facet's plane along the ray.
-    face = to_numpy(ren.face_index)[0]
+    face = to_numpy(cg.renderer("jax", device=device).face_ids(v[None], f, cams))[0]
     rays = cams.pixel_rays()
     for view in range(6):
         p = (v - cams.centers[view]) @ cams.rotations[view].T
@@ -167,7 +169,7 @@ def test_matches_float64_brute_force_on_random_triangles_and_near_plane_crossing
                     [0.02, -1.0, 0.04], [0.01, 1.0, 0.05], [0.5, 0.0, 1.5]])
     verts = np.concatenate([verts, big + cams.centers[0]])
     faces = np.concatenate([faces, len(verts) - 6 + np.arange(6).reshape(2, 3)])
-    ren, depth, mask = render(verts, faces, cams, device=device)
+    _, depth, mask = render(verts, faces, cams, device=device)
     ref_d, ref_m, margin = reference(verts, faces, cams)
     sure = margin > 1e-4
     assert sure.mean() > 0.95
@@ -179,20 +181,22 @@ def test_matches_float64_brute_force_on_random_triangles_and_near_plane_crossing
 
 
 def test_chunked_scan_gives_the_same_images():
-    """A tiny fragment budget runs stage one as a scan over many chunks: same result."""
+    """A tiny max_pairs runs stage one as a scan over many chunks: same result."""
     v, f = sphere_mesh(0.05, center=(0.005, 0.0, -0.003), subdivisions=3)
     cams = cg.cube_rig(np.zeros(3), resolution=RES)
-    ren_a, depth_a, mask_a = render(v, f, cams)
-    ren_b, depth_b, mask_b = render(v, f, cams, fragment_budget=256)
-    assert np.array_equal(mask_a, mask_b)
-    assert np.array_equal(to_numpy(ren_a.face_index), to_numpy(ren_b.face_index))
-    np.testing.assert_array_equal(depth_a, depth_b)
+    ren_a, ren_b = cg.renderer("jax"), cg.renderer("jax", max_pairs=256)
+    (depth_a, mask_a), _ = ren_a.forward(v[None], f, cams)
+    (depth_b, mask_b), _ = ren_b.forward(v[None], f, cams)
+    face_a = to_numpy(ren_a.face_ids(v[None], f, cams))
+    assert np.array_equal(to_numpy(mask_a), to_numpy(mask_b))
+    assert np.array_equal(face_a, to_numpy(ren_b.face_ids(v[None], f, cams)))
+    np.testing.assert_array_equal(to_numpy(depth_a), to_numpy(depth_b))
     # The GPU code path (parallel prefix sums instead of sequential ones), run here on the CPU.
-    ren_c = cg.renderer("jax", fragment_budget=256)
+    ren_c = cg.renderer("jax", max_pairs=256)
     ren_c._impl.platform = "gpu"
-    depth_c, _ = ren_c.forward(v[None], f, cams)
-    assert np.array_equal(to_numpy(ren_c.face_index), to_numpy(ren_a.face_index))
-    np.testing.assert_array_equal(to_numpy(depth_c), depth_a)
+    (depth_c, _), _ = ren_c.forward(v[None], f, cams)
+    assert np.array_equal(to_numpy(ren_c.face_ids(v[None], f, cams)), face_a)
+    np.testing.assert_array_equal(to_numpy(depth_c), to_numpy(depth_a))
 
 
 def test_batch_renders_each_mesh_as_alone():
@@ -200,9 +204,9 @@ def test_batch_renders_each_mesh_as_alone():
     cams = cg.cube_rig(np.array([0.0, 0.0, 0.2]), resolution=RES)
     batch = np.stack([v + [0.0, 0.0, 0.3], 1.3 * v + [0.05, 0.0, 0.25]])
     ren = cg.renderer("jax")
-    depth, mask = (to_numpy(a) for a in ren.forward(batch, f, cams))
+    depth, mask = (to_numpy(a) for a in ren.render(batch, f, cams))
     for b in range(2):
-        d1, m1 = (to_numpy(a) for a in ren.forward(batch[b:b + 1], f, cams))
+        d1, m1 = (to_numpy(a) for a in ren.render(batch[b:b + 1], f, cams))
         assert np.array_equal(mask[b], m1[0])
         np.testing.assert_array_equal(depth[b], d1[0])
 
@@ -288,9 +292,9 @@ def test_scaling_about_the_camera_gives_dz_ds_equal_z_over_s(camera, device):
     c = cams.centers[0]
     s = 1.3
     vs = c + s * (v - c)
-    ren, depth, mask = render(vs, f, cams, device=device)
+    pullback, depth, mask = render(vs, f, cams, device=device)
     w = rng.normal(size=depth.shape).astype(np.float32)
-    g = to_numpy(ren.vjp(w))[0]
+    g = to_numpy(pullback(w))[0]
     # L(s) = sum w z(s) with z(s) = s z(1): dL/ds = L / s, and dL/ds = sum_i g_i . (v_i - c).
     lhs = float(np.sum(g * (v - c)))
     rhs = float(np.sum(w * depth)) / s
@@ -302,14 +306,14 @@ def test_translating_a_fronto_parallel_plane_along_the_view_axis_gives_one():
     fwd = cams.rotations[0, 2]
     verts, faces = plane_grid(cams.centers[0] + 0.4 * fwd, cams.rotations[0, 0],
                               cams.rotations[0, 1], half=0.5, cells=3)
-    ren, depth, mask = render(verts, faces, cams)
+    pullback, depth, mask = render(verts, faces, cams)
     assert mask.all()
     np.testing.assert_allclose(depth, 0.4, rtol=1e-6)
     # d depth(pixel) / d t for a translation t along the view axis is 1 at every pixel.
     for i, j in ((0, 0), (RES // 2, RES // 3), (RES - 1, 5)):
         onehot = np.zeros(depth.shape, np.float32)
         onehot[0, 0, i, j] = 1.0
-        g = to_numpy(ren.vjp(onehot))[0]
+        g = to_numpy(pullback(onehot))[0]
         assert np.isclose(float(np.sum(g @ fwd)), 1.0, rtol=1e-5)
         # A translation within the plane leaves the depth unchanged.
         assert abs(float(np.sum(g @ cams.rotations[0, 0]))) < 1e-5
@@ -324,10 +328,11 @@ def test_stage_two_gradcheck_in_float64_with_winning_faces_fixed():
     cams = cg.look_at([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], resolution=RES, fov=40)
     with jax.enable_x64(True):
         ren = cg.renderer("jax", dtype="float64")
-        depth, _ = ren.forward(v[None], f, cams)
+        (depth, _), residuals = ren.forward(v[None], f, cams)
         rx, ry = ray_tables(RES, cams.tan_half_fov, np.float64)
         args = (jnp.asarray(f, jnp.int32), jnp.asarray(cams.rotations),
-                jnp.asarray(cams.centers), ren.face_index, jnp.asarray(rx), jnp.asarray(ry))
+                jnp.asarray(cams.centers), ren.face_ids(v[None], f, cams), jnp.asarray(rx),
+                jnp.asarray(ry))
 
         @jax.jit
         def depth_of(vertices):
@@ -340,7 +345,7 @@ def test_stage_two_gradcheck_in_float64_with_winning_faces_fixed():
         # autodiff of stage two.
         w = jnp.asarray(np.random.default_rng(4).normal(size=depth.shape))
         autodiff = to_numpy(jax.vjp(depth_of, x)[1](w)[0])
-        np.testing.assert_allclose(to_numpy(ren.vjp(w)), autodiff, rtol=1e-9,
+        np.testing.assert_allclose(to_numpy(ren.vjp(residuals, w)), autodiff, rtol=1e-9,
                                    atol=1e-12 * np.abs(autodiff).max())
     assert not jax.config.jax_enable_x64  # the global default is left alone
 
@@ -354,14 +359,15 @@ def test_whole_renderer_matches_finite_differences_away_from_silhouettes():
     eps = 1e-6
     with jax.enable_x64(True):
         ren = cg.renderer("jax", dtype="float64")
-        depth, mask = (to_numpy(a) for a in ren.forward(v[None], f, cams))
+        (depth, mask), residuals = ren.forward(v[None], f, cams)
+        depth, mask = to_numpy(depth), to_numpy(mask)
         assert depth.dtype == np.float64
-        face0 = to_numpy(ren.face_index)
-        probe = cg.renderer("jax", dtype="float64")
-        d_plus = to_numpy(probe.forward((v + eps * direction)[None], f, cams)[0])
-        face_plus = to_numpy(probe.face_index)
-        d_minus = to_numpy(probe.forward((v - eps * direction)[None], f, cams)[0])
-        face_minus = to_numpy(probe.face_index)
+        face0 = to_numpy(ren.face_ids(v[None], f, cams))
+        v_plus, v_minus = (v + eps * direction)[None], (v - eps * direction)[None]
+        d_plus = to_numpy(ren.render(v_plus, f, cams)[0])
+        face_plus = to_numpy(ren.face_ids(v_plus, f, cams))
+        d_minus = to_numpy(ren.render(v_minus, f, cams)[0])
+        face_minus = to_numpy(ren.face_ids(v_minus, f, cams))
         # Pixels whose winning face does not change and whose neighbours are all covered.
         pad = np.pad(mask[0, 0], 1)
         interior = np.all([pad[1 + di:1 + di + RES, 1 + dj:1 + dj + RES]
@@ -369,7 +375,7 @@ def test_whole_renderer_matches_finite_differences_away_from_silhouettes():
         keep = interior[None, None] & (face0 == face_plus) & (face0 == face_minus)
         assert keep.sum() > 50
         w = np.where(keep, rng.normal(size=depth.shape), 0.0)
-        g = to_numpy(ren.vjp(w))
+        g = to_numpy(ren.vjp(residuals, w))  # after the probes: their forwards leave it alone
     fd = float(np.sum(w * (d_plus - d_minus)) / (2 * eps))
     assert np.isclose(float(np.sum(g[0] * direction)), fd, rtol=1e-5)
     assert not jax.config.jax_enable_x64
@@ -381,15 +387,17 @@ def test_whole_renderer_matches_finite_differences_away_from_silhouettes():
 def test_accepts_jax_and_torch_arrays_and_returns_jax_arrays():
     v, f = sphere_mesh(0.05, subdivisions=3)
     cams = cg.cube_rig(np.zeros(3), resolution=RES)
-    ren, depth, _ = render(v, f, cams)
-    from_jax = ren.forward(jnp.asarray(v[None], jnp.float32), jnp.asarray(f), cams)
+    _, depth, _ = render(v, f, cams)
+    ren = cg.renderer("jax")
+    from_jax = ren.render(jnp.asarray(v[None], jnp.float32), jnp.asarray(f), cams)
     assert isinstance(from_jax[0], jax.Array) and isinstance(from_jax[1], jax.Array)
     assert from_jax[1].dtype == jnp.bool_ and from_jax[0].dtype == jnp.float32
     np.testing.assert_array_equal(to_numpy(from_jax[0]), depth)
     torch = pytest.importorskip("torch")
-    from_torch = ren.forward(torch.from_numpy(v[None]), torch.from_numpy(f), cams)
-    np.testing.assert_array_equal(to_numpy(from_torch[0]), depth)
-    g = ren.vjp(torch.ones(depth.shape))
+    (from_torch, _), residuals = ren.forward(torch.from_numpy(v[None]), torch.from_numpy(f),
+                                             cams)
+    np.testing.assert_array_equal(to_numpy(from_torch), depth)
+    g = ren.vjp(residuals, torch.ones(depth.shape))
     assert isinstance(g, jax.Array) and g.shape == (1, len(v), 3)
 
     class DLPackOnly:  # an array type the renderer knows only through the DLPack protocol
@@ -403,7 +411,7 @@ def test_accepts_jax_and_torch_arrays_and_returns_jax_arrays():
         def __dlpack_device__(self):
             return self.a.__dlpack_device__()
 
-    from_dlpack = ren.forward(DLPackOnly(v[None].astype(np.float32)), DLPackOnly(f), cams)
+    from_dlpack = ren.render(DLPackOnly(v[None].astype(np.float32)), DLPackOnly(f), cams)
     np.testing.assert_array_equal(to_numpy(from_dlpack[0]), depth)
 
 
@@ -414,14 +422,15 @@ def test_compiled_programs_are_reused_for_the_same_shapes():
     v, f = sphere_mesh(0.05, subdivisions=3)
     cams = cg.cube_rig(np.zeros(3), resolution=RES)
     ren = cg.renderer("jax")
-    depth, _ = ren.forward(v[None], f, cams)
-    ren.vjp(np.ones(depth.shape, np.float32))
+    (depth, _), residuals = ren.forward(v[None], f, cams)
+    ren.vjp(residuals, np.ones(depth.shape, np.float32))
     functions = (impl._prepare, impl._rasterize, impl._depth, impl._depth_vjp)
     sizes = [fn._cache_size() for fn in functions]
     for _ in range(3):  # a deforming mesh and moving cameras: same programs
         moved = cg.cube_rig(rng.normal(size=3) * 0.005, resolution=RES)
-        depth, _ = ren.forward((v * (1 + 0.02 * rng.random((len(v), 1))))[None], f, moved)
-        ren.vjp(np.ones(depth.shape, np.float32))
+        (depth, _), residuals = ren.forward((v * (1 + 0.02 * rng.random((len(v), 1))))[None], f,
+                                            moved)
+        ren.vjp(residuals, np.ones(depth.shape, np.float32))
     assert [fn._cache_size() for fn in functions] == sizes
 
 
@@ -431,14 +440,15 @@ def test_nothing_in_view_gives_empty_images_and_zero_gradients():
     ren = cg.renderer("jax")
     big = 100 * v  # radius 5 m
     for offset in ([0.0, 0.0, 20.0], [0.0, -30.0, 0.0]):  # beyond the far plane
-        depth, mask = (to_numpy(a) for a in ren.forward((big + offset)[None], f, cams))
+        (depth, mask), residuals = ren.forward((big + offset)[None], f, cams)
+        depth, mask = to_numpy(depth), to_numpy(mask)
         assert not mask.any() and np.all(depth == 0)
-        assert np.all(to_numpy(ren.vjp(np.ones(depth.shape, np.float32))) == 0)
+        assert np.all(to_numpy(ren.vjp(residuals, np.ones(depth.shape, np.float32))) == 0)
     # Straddling the far plane (from 9 m to 19 m): only hits in front of it count, exactly as a
     # brute-force reference with that far plane, and fewer than without it.
     cams = cg.cube_rig(np.zeros(3), resolution=RES, far=10.0)
     moved = big + [0.0, 0.0, 14.0]
-    depth, mask = (to_numpy(a) for a in ren.forward(moved[None], f, cams))
+    depth, mask = (to_numpy(a) for a in ren.render(moved[None], f, cams))
     ref_d, ref_m, margin = reference(moved, f, cams)
     _, ref_m_far, _ = reference(moved, f, cg.cube_rig(np.zeros(3), resolution=RES, far=100.0))
     assert mask.any() and ref_m_far.sum() > ref_m.sum()
@@ -455,8 +465,8 @@ def test_bad_input_is_rejected_with_a_clear_message():
     v, f = sphere_mesh(0.05, subdivisions=1)
     cams = cg.cube_rig(np.zeros(3), resolution=8)
     ren = cg.renderer("jax")
-    with pytest.raises(cg.InputError, match="vjp needs a forward"):
-        ren.vjp(np.zeros((1, 6, 8, 8)))
+    with pytest.raises(cg.InputError, match="residuals that forward returned"):
+        ren.vjp(np.zeros((1, 6, 8, 8)), np.zeros((1, 6, 8, 8)))
     with pytest.raises(cg.InputError, match="face 0 indexes"):
         ren.forward(v[None], f + len(v), cams)
     with pytest.raises(cg.InputError, match="face"):
@@ -475,15 +485,39 @@ def test_bad_input_is_rejected_with_a_clear_message():
         cg.cube_rig(np.zeros(3), resolution=0)
     with pytest.raises(cg.InputError, match="resolution"):
         cg.Cameras(cams.rotations, cams.centers, (8, 6))  # images are square
-    depth, _ = ren.forward(v[None], f, cams)
+    _, residuals = ren.forward(v[None], f, cams)
     with pytest.raises(cg.InputError, match="d_depth must have"):
-        ren.vjp(np.zeros((1, 6, 8, 9)))
+        ren.vjp(residuals, np.zeros((1, 6, 8, 9)))
     with pytest.raises(cg.InputError, match="64-bit"):
         cg.renderer("jax", dtype="float64").forward(v[None], f, cams)
     with pytest.raises(cg.InputError, match="dtype"):
         cg.renderer("jax", dtype="float16")
+    # Options are declared: unknown ones are refused, naming the accepted ones.
+    with pytest.raises(cg.InputError, match="unknown setting 'tile'.*accepted: dtype, max_pairs"):
+        cg.renderer("jax", tile=8)
+    with pytest.raises(cg.InputError, match="'fragment_budget' is now called 'max_pairs'"):
+        cg.renderer("jax", fragment_budget=2**18)
+    with pytest.raises(cg.InputError, match="max_pairs"):
+        cg.renderer("jax", max_pairs=0)
     with pytest.raises(cg.InputError, match="runs on"):
         cg.renderer("jax", device="tpu")
     if not any(d.platform == "gpu" for d in jax.devices()):
         with pytest.raises(cg.InputError, match="cuda|gpu|GPU"):
             cg.renderer("jax", device="cuda:0")
+
+
+def test_the_renderer_keeps_no_arrays_of_an_evaluation():
+    """Everything an evaluation's VJP needs travels in its residuals: after forwards and VJPs
+    the renderer holds no array (only its settings and the compiled capacities per shape)."""
+    v, f = sphere_mesh(0.05, subdivisions=1)
+    cams = cg.cube_rig(np.zeros(3), resolution=8)
+    ren = cg.renderer("jax")
+    before = {k: repr(x) for k, x in vars(ren._impl).items() if k != "_caps"}
+    (depth, _), residuals = ren.forward(v[None], f, cams)
+    ren.vjp(residuals, np.ones(depth.shape, np.float32))
+    ren.face_ids(v[None], f, cams)
+    for obj in (ren, ren._impl):
+        assert not [k for k, x in vars(obj).items() if isinstance(x, jax.Array | np.ndarray)]
+    assert {k: repr(x) for k, x in vars(ren._impl).items() if k != "_caps"} == before
+    assert all(isinstance(k, tuple) and all(isinstance(n, int) for n in cap)
+               for k, cap in ren._impl._caps.items())

@@ -15,6 +15,7 @@ import pytest
 import cablegrad as cg
 from cablegrad.frameworks import to_numpy
 from cablegrad.plugin import registry
+from cablegrad.settings import options_dict
 from cablegrad.testing import beam_scene
 
 newton = pytest.importorskip("newton")
@@ -125,7 +126,7 @@ def test_elasticity_matches_physics_md_exactly_without_material_damping():
     scene = beam_scene(steps=200, frames=2, damping=0.0)
     p = np.array([3.0, 0.5])
     ref = reference_rollout(scene, p)
-    got = to_numpy(cg.simulator("newton", scene).forward(p))
+    got = to_numpy(cg.simulator("newton", scene).simulate(p))
     disp = np.abs(ref - scene.robot.nodes).max()
     assert disp > 1e-3
     assert np.abs(got - ref).max() < 1e-4 * disp
@@ -134,7 +135,7 @@ def test_elasticity_matches_physics_md_exactly_without_material_damping():
 def test_newton_differs_from_physics_md_only_by_its_volumetric_damping():
     scene = beam_scene(steps=200, frames=2, damping=0.4)
     p = np.array([3.0, 0.5])
-    got = to_numpy(cg.simulator("newton", scene).forward(p))
+    got = to_numpy(cg.simulator("newton", scene).simulate(p))
     with_newton_term = reference_rollout(scene, p, newton_volumetric_damping=True)
     contract = reference_rollout(scene, p)
     disp = np.abs(contract - scene.robot.nodes).max()
@@ -154,10 +155,10 @@ def _fd_check(sim, scene, p, h=0.05):
     w = rng.standard_normal((len(scene.simulation.frame_times), scene.robot.num_nodes, 3))
 
     def loss(q):
-        return float(np.sum(w * to_numpy(sim.forward(q)).astype(np.float64)))
+        return float(np.sum(w * to_numpy(sim.simulate(q)).astype(np.float64)))
 
-    loss(p)
-    g = to_numpy(sim.vjp(w.astype(np.float32))).astype(np.float64)
+    _, residuals = sim.forward(p)
+    g = to_numpy(sim.vjp(residuals, w.astype(np.float32))).astype(np.float64)
     fd = np.zeros_like(p)
     for idx in np.ndindex(p.shape):
         e = np.zeros_like(p)
@@ -183,12 +184,44 @@ def test_checkpointed_gradient_equals_single_tape_gradient():
     grads = []
     for every in (1000, 17):
         sim = cg.simulator("newton", scene, checkpoint_every=every)
-        X = to_numpy(sim.forward(p))
-        grads.append(to_numpy(sim.vjp(w)))
+        X, residuals = sim.forward(p)
+        grads.append(to_numpy(sim.vjp(residuals, w)))
+        X = to_numpy(X)
     # Same steps in the same order: the checkpointed forward is bit-identical, the gradient
     # equal to float32 rounding of its per-segment accumulation.
     np.testing.assert_allclose(grads[1], grads[0], rtol=1e-5, atol=1e-7)
     assert X.shape == (3, scene.robot.num_nodes, 3)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_forwards_in_flight_have_independent_vjps(device):
+    """The pull-ratio buffer, states and graphs are shared; each forward's residuals carry its
+    checkpoints and pull ratios, so VJPs in any order, and repeated, equal those of a fresh
+    single forward, and neither forward's X changes."""
+    scene = beam_scene(steps=90, frames=3)
+    p1 = np.array([[0.3, 0.2], [1.5, 0.5]])
+    p2 = np.array([[1.2, 0.8], [0.2, 2.0]])
+    w = np.random.default_rng(9).standard_normal((3, scene.robot.num_nodes, 3)).astype(np.float32)
+    sim = cg.simulator("newton", scene, device=device, checkpoint_every=20)
+    X1, r1 = sim.forward(p1)
+    X1_then = to_numpy(X1).copy()
+    X2, r2 = sim.forward(p2)
+    X2_then = to_numpy(X2).copy()
+    g2 = to_numpy(sim.vjp(r2, w))
+    g1 = to_numpy(sim.vjp(r1, w))
+    g1_again = to_numpy(sim.vjp(r1, w))
+    for p, X, X_then, grads in ((p1, X1, X1_then, (g1, g1_again)), (p2, X2, X2_then, (g2,))):
+        single = cg.simulator("newton", scene, device=device, checkpoint_every=20)
+        X_ref, r_ref = single.forward(p)
+        g_ref = to_numpy(single.vjp(r_ref, w))
+        assert np.array_equal(to_numpy(X), X_then)
+        # Bit for bit on CPU; CUDA's atomic adds may sum in another order.
+        exact = device == "cpu"
+        np.testing.assert_allclose(X_then, to_numpy(X_ref), rtol=0, atol=0 if exact else 1e-7)
+        for g in grads:
+            np.testing.assert_allclose(g, g_ref, rtol=0 if exact else 1e-5,
+                                       atol=0 if exact else 1e-6 * np.abs(g_ref).max())
+    assert not np.allclose(g1, g2)    # the two evaluations really differ
 
 
 # -- errors --------------------------------------------------------------------------------
@@ -199,10 +232,18 @@ def test_rejects_a_scene_with_contact():
         cg.simulator("newton", beam_scene(steps=10, contact=True))
 
 
-def test_rejects_unknown_options_and_a_too_large_time_step():
+def test_rejects_bad_options_and_a_too_large_time_step():
     scene = beam_scene(steps=10)
-    with pytest.raises(cg.InputError, match="unknown option"):
+    with pytest.raises(cg.InputError, match="unknown setting 'substeps'"):
         cg.simulator("newton", scene, substeps=3)
+    with pytest.raises(cg.InputError, match="'cuda_graph' is now called 'graphs'"):
+        cg.simulator("newton", scene, cuda_graph=False)
+    for options, name in (({"checkpoint_every": 0}, "checkpoint_every"),
+                          ({"checkpoint_every": None}, "checkpoint_every"),
+                          ({"max_speed": -1.0}, "max_speed"), ({"graphs": "no"}, "graphs"),
+                          ({"dtype": "float64"}, "unknown setting 'dtype'")):
+        with pytest.raises(cg.InputError, match=name):
+            cg.simulator("newton", scene, **options)
     with pytest.raises(cg.SceneError, match="stable time step"):
         cg.simulator("newton", beam_scene(steps=10, dt=5e-3))
 
@@ -214,13 +255,25 @@ def test_stability_guard_names_the_step():
         sim.forward(np.zeros(2))
 
 
-def test_vjp_before_forward_and_bad_dX():
+def test_options_round_trip_through_options_dict():
+    scene = beam_scene(steps=20, frames=1)
+    sim = cg.simulator("newton", scene, checkpoint_every=7, max_speed=20.0, graphs=False)
+    again = type(sim)(scene, device="cpu", **options_dict(sim.options))
+    assert again.options == sim.options
+    assert options_dict(again.options) == {"checkpoint_every": 7, "max_speed": 20.0,
+                                           "graphs": False}
+
+
+def test_bad_residuals_and_bad_dX():
     sim = cg.simulator("newton", beam_scene(steps=20, frames=1))
-    with pytest.raises(cg.InputError, match="before forward"):
-        sim.vjp(np.zeros((1, sim.scene.robot.num_nodes, 3)))
-    sim.forward(np.zeros(2))
+    with pytest.raises(cg.InputError, match="residuals must be what forward"):
+        sim.vjp(None, np.zeros((1, sim.scene.robot.num_nodes, 3)))
+    _, residuals = sim.forward(np.zeros(2))
     with pytest.raises(cg.InputError, match="shape"):
-        sim.vjp(np.zeros((2, 5, 3)))
+        sim.vjp(residuals, np.zeros((2, 5, 3)))
+    other = cg.simulator("newton", beam_scene(steps=20, frames=1), checkpoint_every=5)
+    with pytest.raises(cg.InputError, match="another simulator"):
+        other.vjp(residuals, np.zeros((1, sim.scene.robot.num_nodes, 3)))
 
 
 # -- agreement with the warp backend -------------------------------------------------------
@@ -238,7 +291,7 @@ def test_agrees_with_the_warp_backend():
     p = np.array([3.0, 0.5])
     for damping, tol in ((0.4, 1e-2), (0.0, 1e-4)):
         scene = beam_scene(steps=200, frames=2, damping=damping)
-        a = to_numpy(cg.simulator("newton", scene).forward(p))
-        b = to_numpy(cg.simulator("warp", scene).forward(p))
+        a = to_numpy(cg.simulator("newton", scene).simulate(p))
+        b = to_numpy(cg.simulator("warp", scene).simulate(p))
         disp = np.abs(b - scene.robot.nodes).max()
         assert np.abs(a - b).max() < tol * disp, damping

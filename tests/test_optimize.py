@@ -204,11 +204,11 @@ def test_result_best_keeps_the_lowest_loss_iterate(tmp_path):
     assert best.summary["final"]["result"] == "best"
     assert np.array_equal(last.p, np.asarray(json.loads(
         (tmp_path / "last" / "state.json").read_text())["p"]))
-    with pytest.raises(cg.InputError, match="result must be 'last'"):
+    with pytest.raises(cg.InputError, match="result must be one of last, best, got 'first'"):
         cg.optimize(pipe, result="first", out=tmp_path / "c")
     import tomllib
 
     data = tomllib.loads(scene.source_text)
     data["optimizer"] = {**data.get("optimizer", {}), "result": "first"}
-    with pytest.raises(cg.SceneError, match="result must be last or best"):
+    with pytest.raises(cg.SceneError, match="result must be one of last, best, got 'first'"):
         cg.parse_scene(data)

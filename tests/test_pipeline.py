@@ -70,7 +70,7 @@ def test_keyframes_gradient_matches_finite_differences(scene):
     for i in np.ndindex(p.shape):
         e = np.zeros_like(p)
         e[i] = 2e-3
-        fd[i] = (pipe.forward(p + e) - pipe.forward(p - e)) / 4e-3
+        fd[i] = (pipe.loss(p + e) - pipe.loss(p - e)) / 4e-3
     assert relative_difference(grad, fd) < 1e-2
 
 
@@ -79,10 +79,11 @@ def test_fused_path_equals_generic_path_doubles(scene):
     pipe = cg.Pipeline(scene, simulator="test-linear-torch", renderer="test-raycast-torch")
     assert pipe.fused
     p = np.array([0.3, 0.2])
-    lf, gf = pipe.value_and_grad(p, path="fused")
-    assert pipe.last.path == "fused"
-    lg, gg = pipe.value_and_grad(p, path="generic")
-    assert pipe.last.path == "generic"
+    fused = pipe.evaluate(p, path="fused")
+    assert fused.path == "fused"
+    generic = pipe.evaluate(p, path="generic")
+    assert generic.path == "generic"
+    lf, gf, lg, gg = fused.loss, fused.grad, generic.loss, generic.grad
     assert lf == pytest.approx(lg, rel=1e-6)
     np.testing.assert_allclose(gf, gg, rtol=1e-5)
 
@@ -92,9 +93,9 @@ def test_timings_and_object_images_once(scene, monkeypatch):
     calls = []
     monkeypatch.setattr(cg.Pipeline, "_render_objects", lambda self: calls.append(1))
     for p in ([0.1, 0.0], [0.2, 0.1]):
-        pipe.value_and_grad(np.array(p))
+        ev = pipe.evaluate(np.array(p))
     assert calls == []  # rendered in __init__ only, never per evaluation
-    t = pipe.last.timings
+    t = ev.timings
     for key in ("simulate", "render", "objective", "backward", "total"):
         assert t[key] >= 0
     assert t["total"] == pytest.approx(sum(t[k] for k in ("simulate", "render", "objective",
@@ -153,3 +154,44 @@ def test_alpha_from_the_scene_is_validated(scene):
 def test_fused_required_but_unavailable(scene):
     with pytest.raises(cg.InputError, match="no fused path"):
         cg.Pipeline(scene, simulator="test-linear", renderer="test-raycast", fused=True)
+
+
+def test_pipeline_is_reentrant(scene):
+    """Two evaluations in flight: their VJPs, taken in either order and twice, equal fresh
+    single evaluations (the pipeline and its stages keep no state of an evaluation)."""
+    pipe = cg.Pipeline(scene, simulator="test-linear", renderer="test-raycast")
+    p1, p2 = np.array([0.4, 0.1]), np.array([0.1, 0.35])
+    fresh1, fresh2 = pipe.evaluate(p1), pipe.evaluate(p2)
+    l1, r1 = pipe.forward(p1)
+    l2, r2 = pipe.forward(p2)
+    assert (l1, l2) == (fresh1.loss, fresh2.loss)
+    np.testing.assert_array_equal(pipe.vjp(r2), fresh2.grad)
+    np.testing.assert_array_equal(pipe.vjp(r1), fresh1.grad)
+    np.testing.assert_array_equal(pipe.vjp(r1), fresh1.grad)
+    np.testing.assert_array_equal(cg.frameworks.to_numpy(r1.X), fresh1.positions())
+    with pytest.raises(cg.InputError, match="residuals Pipeline.forward returned"):
+        pipe.vjp(None)
+
+
+def test_one_renderer_call_per_camera_group(scene, monkeypatch):
+    """Rigs of one resolution are rendered in one batched call, and the images it returns for
+    each rig equal rendering that rig alone."""
+    two = dataclasses.replace(scene, objects=[
+        scene.objects[0],
+        dataclasses.replace(scene.objects[0], name="ball2", _cache={})])
+    pipe = cg.Pipeline(two, simulator="test-linear", renderer="test-raycast")
+    assert len(pipe.camera_groups) == 1
+    assert pipe.camera_groups[0].cameras.num_views == 12
+    calls = []
+    forward = type(pipe.renderer).forward
+    monkeypatch.setattr(type(pipe.renderer), "forward",
+                        lambda self, *a: calls.append(1) or forward(self, *a))
+    ev = pipe.evaluate(np.array([0.3, 0.1]))
+    assert len(calls) == 1
+    single = cg.Pipeline(scene, simulator="test-linear", renderer="test-raycast")
+    ev1 = single.evaluate(np.array([0.3, 0.1]))
+    for name in ("ball", "ball2"):
+        np.testing.assert_array_equal(ev.images[name].robot_depth, ev1.images["ball"].robot_depth)
+    # Two identical rigs: the loss is the same, the gradient too (each rig weighs 1/2).
+    assert ev.loss == pytest.approx(ev1.loss, rel=1e-6)
+    np.testing.assert_allclose(ev.grad, ev1.grad, rtol=1e-5)

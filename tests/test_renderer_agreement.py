@@ -71,9 +71,10 @@ def test_torch_and_jax_renderers_agree(scene, device):
     results = {}
     for name in ("torch", "jax"):
         ren = cg.renderer(name, device=device)
-        depth, mask = ren.forward(vertices.astype(np.float32), faces, cams)
-        results[name] = (ren, to_numpy(depth), to_numpy(mask))
-    (ren_t, depth_t, mask_t), (ren_j, depth_j, mask_j) = results["torch"], results["jax"]
+        (depth, mask), residuals = ren.forward(vertices.astype(np.float32), faces, cams)
+        results[name] = (lambda g, ren=ren, res=residuals: ren.vjp(res, g), to_numpy(depth),
+                         to_numpy(mask))
+    (vjp_t, depth_t, mask_t), (vjp_j, depth_j, mask_j) = results["torch"], results["jax"]
     assert depth_t.shape == depth_j.shape == mask_t.shape == mask_j.shape
     assert mask_t.any()
     assert (mask_t == mask_j).mean() >= 0.999
@@ -82,7 +83,7 @@ def test_torch_and_jax_renderers_agree(scene, device):
     # The same upstream gradient (on the pixels both cover, so that a silhouette pixel covered by
     # one renderer only does not count) gives the same vertex gradient.
     w = np.random.default_rng(2).normal(size=depth_t.shape).astype(np.float32) * both
-    g_t = to_numpy(ren_t.vjp(w))
-    g_j = to_numpy(ren_j.vjp(w))
+    g_t = to_numpy(vjp_t(w))
+    g_j = to_numpy(vjp_j(w))
     assert g_t.shape == g_j.shape == vertices.shape
     assert np.linalg.norm(g_t - g_j) <= 1e-4 * np.linalg.norm(g_j)

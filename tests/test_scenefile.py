@@ -147,16 +147,22 @@ def test_object_from_a_mesh_file_and_the_watertight_warning(tmp_path):
 
 
 BAD = [
-    ('[robot]\ncolour = "red"', r"unknown key 'colour' in \[robot\]; valid "
-                                                    r"keys are generator, mesh, params"),
-    ('[material]\nyoungs_modulus = -5.0', r"\[material\] youngs_modulus must be a number > 0"),
+    ('[robot]\ncolour = "red"', r"\[robot\]: unknown setting 'colour'; accepted: mesh, "
+                               r"generator, params, .* \(see docs/scene-format.md\)"),
+    ('[material]\nyoungs_modulus = -5.0', r"\[material\]: youngs_modulus must be a number > 0, "
+                                          r"got -5.0 \(Young's modulus"),
     ('[material]\npoisson_ratio = "0.3"', r"poisson_ratio must be a number >= 0"),
-    ('[simulation]\ndt = 0', r"\[simulation\] dt must be a number > 0"),
+    ('[simulation]\ndt = 0', r"\[simulation\]: dt must be a number > 0"),
     ('[simulation]\nframes = 2.5', r"frames must be an integer > 0"),
+    ('[simulation]\ncable_mapping = "nearest"', r"cable_mapping must be one of pinv, transpose"),
     ('[objective]\nalpha = 1.5', r"alpha must be a number in \[0, 1\]"),
-    ('[optimizer]\nmethod = "sgd"', "method must be gd or adam"),
+    ('[optimizer]\nmethod = "sgd"', r"\[optimizer\]: method must be one of gd, adam, got 'sgd'"),
+    ('[optimizer]\nresult = "first"', r"result must be one of last, best, got 'first'"),
+    ('[optimizer]\niterations = 0', r"iterations must be an integer > 0"),
     ('[render]\nresolution = 0', "resolution must be an integer > 0"),
-    ('wobble = 3', "unknown key 'wobble' in the top level"),
+    ('[backends]\nsimulator_options = 3', r"\[backends\]: simulator_options must be a table"),
+    ('wobble = 3', r"\(top level\): unknown setting 'wobble'"),
+    ('cables = 3', r"cables must be an array of tables"),
 ]
 
 
@@ -175,7 +181,8 @@ def test_bad_keys_and_values_are_named(tmp_path, change, match):
 
 def test_unknown_key_in_an_object_subtable(tmp_path):
     text = BASE + "[objects.contact]\nenabled = true\nstifness = 10.0\n"
-    with pytest.raises(cg.SceneError, match=r"unknown key 'stifness' in \[objects.contact\]"):
+    with pytest.raises(cg.SceneError,
+                       match=r"\[objects.contact\]: unknown setting 'stifness'; accepted: enabled"):
         cg.load_scene(write(tmp_path, text))
 
 
@@ -226,13 +233,54 @@ def test_camera_centre_outside_the_object(tmp_path):
         scene.objects[0].cameras()
 
 
-def test_every_schema_key_is_documented():
+def test_object_shape_and_role_are_closed_sets(tmp_path):
+    with pytest.raises(cg.SceneError, match=r"\[\[objects\]\]: shape must be one of sphere, "):
+        cg.load_scene(write(tmp_path, BASE.replace('"sphere"', '"cube"')))
+    with pytest.raises(cg.SceneError, match=r"role must be one of target, obstacle, got 'goal'"):
+        cg.load_scene(write(tmp_path, BASE.replace('shape = "sphere"',
+                                                   'shape = "sphere"\nrole = "goal"')))
+
+
+def test_every_schema_section_has_its_generated_table():
+    # The tables themselves are generated from SCHEMA (tests/test_settings.py checks they are up
+    # to date); each section also needs its heading and prose.
     doc = DOCS.read_text()
-    for section, keys in SCHEMA.items():
+    for section in SCHEMA:
         if section:
-            assert f"[{section}]" in doc or f"[[{section}]]" in doc, section
-        for key in keys:
-            assert f"`{key}`" in doc, f"[{section}] {key} is not in docs/scene-format.md"
+            assert f"## [{section}]" in doc or f"## [[{section}]]" in doc, section
+        block = f"keys-{section or 'top'}"
+        assert f"<!-- generated: {block}-begin -->" in doc, block
+
+
+def test_optimizer_section_is_the_optimizer_settings_declaration():
+    from cablegrad.scene.model import OptimizerSettings
+    from cablegrad.settings import schema_of
+
+    assert SCHEMA["optimizer"] == schema_of(OptimizerSettings)
+    assert SCHEMA["optimizer"]["method"].choices == ("gd", "adam")
+    assert SCHEMA["optimizer"]["result"].choices == ("last", "best")
+
+
+def test_plugin_options_are_kept_and_checked(tmp_path):
+    good = BASE + '[backends]\nsimulator = "torch"\nsimulator_options = { dtype = "float64" }\n' \
+                  'renderer = "jax"\nrenderer_options = { max_pairs = 4096 }\n'
+    backends = cg.load_scene(write(tmp_path, good)).backends
+    assert backends.simulator_options == {"dtype": "float64"}
+    assert backends.renderer_options == {"max_pairs": 4096}
+    with pytest.raises(cg.SceneError, match=r"simulator_options of simulator 'torch': unknown "
+                                            r"setting 'checkpoint_steps' \('checkpoint_steps' "
+                                            r"is now called 'checkpoint_every'\); accepted: "):
+        cg.load_scene(write(tmp_path, good.replace('dtype = "float64"', "checkpoint_steps = 10")))
+    with pytest.raises(cg.SceneError, match=r"renderer_options of renderer 'jax': max_pairs "
+                                            r"must be an integer > 0"):
+        cg.load_scene(write(tmp_path, good.replace("4096", "-1")))
+    objective = BASE + '[objective]\nname = "avoid"\noptions = { margin = 0.01, wobble = 1 }\n'
+    with pytest.raises(cg.SceneError, match=r"\[objective\] options of objective 'avoid': "
+                                            r"unknown setting 'wobble'; accepted: margin"):
+        cg.load_scene(write(tmp_path, objective))
+    # "auto" names no plugin yet: its options are checked when the pipeline builds it.
+    auto = BASE + '[backends]\nsimulator_options = { anything = 1 }\n'
+    assert cg.load_scene(write(tmp_path, auto)).backends.simulator_options == {"anything": 1}
 
 
 def test_example_has_no_warnings():

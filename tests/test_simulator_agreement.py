@@ -64,8 +64,8 @@ class _Torch64:
             def forward(self, p):
                 return self.inner.forward(p)
 
-            def vjp(self, dX):
-                return self.inner.vjp(dX)
+            def vjp(self, residuals, dX):
+                return self.inner.vjp(residuals, dX)
 
         return Torch64
 
@@ -120,6 +120,6 @@ def test_simcheck_cli(torch64, tmp_path, capsys):
 def test_frames_of_torch_match_a_longer_rollout():
     """Frame k of a rollout is the state after frame_steps[k] steps, whatever the frame count."""
     pytest.importorskip("torch")
-    a = to_numpy(cg.simulator("torch", beam_scene(steps=100, frames=4)).forward(np.ones(2)))
-    b = to_numpy(cg.simulator("torch", beam_scene(steps=100, frames=2)).forward(np.ones(2)))
+    a = to_numpy(cg.simulator("torch", beam_scene(steps=100, frames=4)).simulate(np.ones(2)))
+    b = to_numpy(cg.simulator("torch", beam_scene(steps=100, frames=2)).simulate(np.ones(2)))
     np.testing.assert_array_equal(a[[1, 3]], b)

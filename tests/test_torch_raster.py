@@ -46,11 +46,13 @@ def device(request, renderer_name):
 
 
 def render(renderer_name, vertices, faces, cameras, device="cpu", **options):
-    """Depth and mask as numpy (B, V, H, W), plus the renderer (for its vjp)."""
+    """Depth and mask as numpy (B, V, H, W), plus the pullback ``d_depth -> d_vertices`` of
+    this evaluation (the renderer's vjp with its residuals)."""
     ren = cg.renderer(renderer_name, device=device, **options)
-    depth, mask = ren.forward(np.asarray(vertices)[None] if np.ndim(vertices) == 2 else vertices,
-                              faces, cameras)
-    return to_numpy(depth).astype(np.float64), to_numpy(mask), ren
+    (depth, mask), residuals = ren.forward(
+        np.asarray(vertices)[None] if np.ndim(vertices) == 2 else vertices, faces, cameras)
+    return (to_numpy(depth).astype(np.float64), to_numpy(mask),
+            lambda d_depth: ren.vjp(residuals, d_depth))
 
 
 def reference_depth(vertices, faces, cameras):
@@ -315,9 +317,9 @@ def test_scaling_about_the_camera(renderer_name, device):
     v, f = sphere_mesh(0.05, center=(0.003, -0.002, 0.001), subdivisions=3)
     center = np.array([0.01, 0.005, -0.004])
     cams = cg.cube_rig(center, resolution=16)
-    depth, mask, ren = render(renderer_name, v, f, cams, device)
+    depth, mask, pullback = render(renderer_name, v, f, cams, device)
     w = np.random.default_rng(0).uniform(0.5, 1.5, size=depth.shape).astype(np.float32)
-    g = to_numpy(ren.vjp(w)).astype(np.float64)
+    g = to_numpy(pullback(w)).astype(np.float64)
     assert g.shape == (1, len(v), 3)
     np.testing.assert_allclose((g[0] * (v - center)).sum(), (w * depth).sum(), rtol=1e-4)
 
@@ -331,12 +333,12 @@ def test_translating_a_plane_along_the_view_axis(renderer_name, device, view):
         n_view = np.asarray(normal_view) / np.linalg.norm(normal_view)
         normal = cams.rotations[view].T @ n_view
         v, f = quad(cams.centers[view] + 0.4 * axis, normal, 5.0)
-        depth, mask, ren = render(renderer_name, v, f, cams, device)
+        depth, mask, pullback = render(renderer_name, v, f, cams, device)
         assert mask[0, view].all()
         for i, j in [(0, 0), (5, 7), (11, 3)]:
             w = np.zeros(depth.shape, np.float32)
             w[0, view, i, j] = 1
-            g = to_numpy(ren.vjp(w)).astype(np.float64)
+            g = to_numpy(pullback(w)).astype(np.float64)
             expected = n_view[2] / (cams.pixel_rays()[i, j] @ n_view)
             np.testing.assert_allclose((g[0] @ axis).sum(), expected, rtol=1e-4)
 
@@ -356,7 +358,7 @@ def _finite_difference_check(renderer_name, device, v, f, cams, interior_only):
 
 
 def _finite_difference_check_float64(renderer_name, device, v, f, cams, interior_only):
-    depth, mask, ren = render(renderer_name, v, f, cams, device, dtype="float64")
+    depth, mask, pullback = render(renderer_name, v, f, cams, device, dtype="float64")
     keep = mask.copy()
     if interior_only:  # drop pixels next to a silhouette (their winner may change)
         pad = np.pad(mask, ((0, 0), (0, 0), (1, 1), (1, 1)))
@@ -366,7 +368,7 @@ def _finite_difference_check_float64(renderer_name, device, v, f, cams, interior
                 keep &= pad[:, :, 1 + di:1 + di + n, 1 + dj:1 + dj + n]
     rng = np.random.default_rng(1)
     w = np.where(keep, rng.normal(size=depth.shape), 0.0)
-    g = to_numpy(ren.vjp(w))
+    g = to_numpy(pullback(w))
     u = rng.normal(size=v.shape)
     eps = 1e-7
     dp, _, _ = render(renderer_name, v + eps * u, f, cams, device, dtype="float64")
@@ -431,19 +433,84 @@ def test_rejects_bad_vjp_input(renderer_name):
     v, f = sphere_mesh(0.05, subdivisions=1)
     cams = cg.cube_rig(np.zeros(3), resolution=8)
     ren = cg.renderer(renderer_name)
-    with pytest.raises(cg.InputError, match="forward"):
-        ren.vjp(np.zeros((1, 6, 8, 8)))
-    ren.forward(v[None], f, cams)
+    # Not residuals of a forward (the old call vjp(d_depth) is the likely mistake).
+    for not_residuals in (None, np.zeros((1, 6, 8, 8))):
+        with pytest.raises(cg.InputError, match="residuals that forward returned"):
+            ren.vjp(not_residuals, np.zeros((1, 6, 8, 8)))
+    _, residuals = ren.forward(v[None], f, cams)
     with pytest.raises(cg.InputError, match="shape"):
-        ren.vjp(np.zeros((1, 6, 8, 9)))
+        ren.vjp(residuals, np.zeros((1, 6, 8, 9)))
 
 
 def test_empty_mesh_renders_nothing(renderer_name):
     cams = cg.cube_rig(np.zeros(3), resolution=8)
     ren = cg.renderer(renderer_name)
-    depth, mask = ren.forward(np.zeros((2, 3, 3)), np.zeros((0, 3), np.int64), cams)
+    (depth, mask), residuals = ren.forward(np.zeros((2, 3, 3)), np.zeros((0, 3), np.int64), cams)
     assert to_numpy(depth).shape == (2, 6, 8, 8) and not to_numpy(mask).any()
-    assert np.all(to_numpy(ren.vjp(np.ones((2, 6, 8, 8)))) == 0)
+    assert np.all(to_numpy(ren.vjp(residuals, np.ones((2, 6, 8, 8)))) == 0)
+    ids = to_numpy(ren.face_ids(np.zeros((2, 3, 3)), np.zeros((0, 3), np.int64), cams))
+    assert ids.shape == (2, 6, 8, 8) and np.all(ids == -1)
+
+
+# --------------------------------------------------------------------------------------------
+# options
+
+
+def test_options_are_declared_and_checked(renderer_name):
+    ren = cg.renderer(renderer_name, dtype="float32", max_pairs=1000)
+    assert (ren.options.dtype, ren.options.max_pairs) == ("float32", 1000)
+    assert cg.renderer(renderer_name).options.max_pairs is None  # the backend's default
+    with pytest.raises(cg.InputError, match=r"unknown setting 'colour'.*accepted: dtype, "
+                                            r"max_pairs"):
+        cg.renderer(renderer_name, colour=True)
+    # The JAX renderer's old name of the same concept gets a hint.
+    with pytest.raises(cg.InputError, match="'fragment_budget' is now called 'max_pairs'"):
+        cg.renderer(renderer_name, fragment_budget=256)
+    for bad in (0, -5, 2.5, True):
+        with pytest.raises(cg.InputError, match="max_pairs"):
+            cg.renderer(renderer_name, max_pairs=bad)
+    with pytest.raises(cg.InputError, match="dtype.*float32.*float64"):
+        cg.renderer(renderer_name, dtype="float16")
+
+
+# --------------------------------------------------------------------------------------------
+# statelessness: evaluations in flight
+
+
+def test_two_forwards_in_flight_give_their_own_vjps(renderer_name, device):
+    # Two evaluations with different meshes, batch sizes, rigs, view counts and resolutions;
+    # their VJPs, taken in reverse order and repeated, equal those of fresh single forwards.
+    v, f = sphere_mesh(0.05, subdivisions=2)
+    rng = np.random.default_rng(7)
+    v1 = (v * (1 + 0.05 * rng.random((len(v), 1))))[None]
+    v2 = np.stack([v * 1.2 + [0.01, 0.0, 0.0], v * 0.9])
+    cams1 = cg.cube_rig([0.004, -0.003, 0.002], resolution=12)
+    cams2 = cg.look_at([0.0, 0.0, -0.2], [0.0, 0.0, 0.0], resolution=20, fov=40)
+    g1 = rng.normal(size=(1, 6, 12, 12)).astype(np.float32)
+    g2 = rng.normal(size=(2, 1, 20, 20)).astype(np.float32)
+
+    def fresh(vertices, cams, g):
+        ren = cg.renderer(renderer_name, device=device)
+        (depth, mask), residuals = ren.forward(vertices, f, cams)
+        return to_numpy(depth), to_numpy(mask), to_numpy(ren.vjp(residuals, g))
+
+    ren = cg.renderer(renderer_name, device=device)
+    (depth1, mask1), r1 = ren.forward(v1, f, cams1)
+    (depth2, mask2), r2 = ren.forward(v2, f, cams2)
+    d_v2 = to_numpy(ren.vjp(r2, g2))
+    d_v1 = to_numpy(ren.vjp(r1, g1))
+    d_v1_again = to_numpy(ren.vjp(r1, g1))
+    for (depth, mask, d_v), args in (((depth1, mask1, d_v1), (v1, cams1, g1)),
+                                     ((depth2, mask2, d_v2), (v2, cams2, g2))):
+        ref_depth, ref_mask, ref_d_v = fresh(*args)
+        assert to_numpy(mask).any() and np.abs(ref_d_v).max() > 0
+        np.testing.assert_array_equal(to_numpy(depth), ref_depth)
+        np.testing.assert_array_equal(to_numpy(mask), ref_mask)
+        np.testing.assert_array_equal(d_v, ref_d_v)
+    np.testing.assert_array_equal(d_v1_again, d_v1)
+    # Visibility of one rig with the instance that rendered the other.
+    ids = to_numpy(ren.face_ids(v1, f, cams1))
+    assert ids.shape == (1, 6, 12, 12) and np.array_equal(ids >= 0, to_numpy(mask1))
 
 
 # --------------------------------------------------------------------------------------------
@@ -482,8 +549,9 @@ def test_torch_keeps_a_callers_graph():
     cams = cg.cube_rig(np.zeros(3), resolution=8)
     vt = torch.tensor(v[None], dtype=torch.float32, requires_grad=True)
     ren = cg.renderer("torch")
-    depth, mask = ren.forward(vt, f, cams)
-    g = ren.vjp(np.ones(tuple(depth.shape), np.float32))  # keeps the graph for the caller
+    (depth, mask), residuals = ren.forward(vt, f, cams)
+    assert depth.requires_grad
+    g = ren.vjp(residuals, np.ones(tuple(depth.shape), np.float32))  # keeps the caller's graph
     depth.sum().backward()
     torch.testing.assert_close(vt.grad, g)
 
@@ -492,12 +560,12 @@ def test_torch_keeps_a_callers_graph():
 def test_torch_cuda_matches_cpu():
     v, f = sphere_mesh(0.05, subdivisions=3)
     cams = cg.cube_rig([0.01, 0.0, 0.0], resolution=32)
-    d1, m1, r1 = render("torch", v, f, cams, "cpu")
-    d2, m2, r2 = render("torch", v, f, cams, "cuda")
+    d1, m1, pullback1 = render("torch", v, f, cams, "cpu")
+    d2, m2, pullback2 = render("torch", v, f, cams, "cuda")
     np.testing.assert_array_equal(m1, m2)
     np.testing.assert_allclose(d1, d2, rtol=1e-6)
     w = np.ones(d1.shape, np.float32)
-    g1, g2 = to_numpy(r1.vjp(w)), to_numpy(r2.vjp(w))
+    g1, g2 = to_numpy(pullback1(w)), to_numpy(pullback2(w))
     # Components that cancel to ~0 differ by float32 summation order: compare against the scale.
     np.testing.assert_allclose(g1, g2, rtol=1e-4, atol=1e-5 * np.abs(g1).max())
 
@@ -506,12 +574,12 @@ def test_torch_cuda_matches_cpu():
 # snapshots
 
 
-def test_shaded_snapshot_of_a_scene(tmp_path):
+def test_shaded_snapshot_of_a_scene(tmp_path, renderer_name):
     from cablegrad.scene.shading import ROBOT_COLOR, render_scene, write_png
     from cablegrad.testing import beam_scene
 
     scene = beam_scene()
-    ren = cg.renderer("torch")
+    ren = cg.renderer(renderer_name)
     image = render_scene(ren, scene, resolution=64)
     assert image.shape == (64, 64, 3) and image.dtype == np.uint8
     white = (image == 255).all(-1)

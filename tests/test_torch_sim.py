@@ -8,6 +8,7 @@ import pytest
 import cablegrad as cg
 from cablegrad.frameworks import to_numpy
 from cablegrad.scene.objects import ContactSettings, SceneObject, Shape, axis_rotation
+from cablegrad.settings import options_dict
 from cablegrad.testing import beam_scene
 
 torch = pytest.importorskip("torch")
@@ -76,14 +77,14 @@ def scene_nodes(sim):
 
 def test_rest_shape_is_force_free_for_1000_steps():
     scene = beam_scene(steps=1000, frames=4, gravity=(0.0, 0.0, 0.0))
-    X = to_numpy(make(scene).forward(np.zeros(2)))
+    X = to_numpy(make(scene).simulate(np.zeros(2)))
     assert np.abs(X - scene.robot.nodes).max() < 1e-7
 
 
 @pytest.mark.parametrize("contact", [False, True])
 def test_fixed_nodes_never_move(contact):
     scene = beam_scene(steps=150, frames=3, contact=contact)
-    X = to_numpy(make(scene).forward(np.array([[0.0, 0.0], [3.0, 1.0]])))
+    X = to_numpy(make(scene).simulate(np.array([[0.0, 0.0], [3.0, 1.0]])))
     fixed = scene.fixed_mask
     assert fixed.sum() > 0
     assert np.array_equal(X[:, fixed], np.broadcast_to(scene.robot.nodes[fixed].astype(np.float32),
@@ -238,7 +239,7 @@ def test_cantilever_settles_at_its_static_deflection():
     steps = 1500
     scene = beam_scene(cells=(3, 9, 3), size=(h, L, h), cables=1, steps=steps, frames=steps // 10,
                        gravity=(-9.8, 0.0, 0.0), dt=1e-4)
-    X = to_numpy(make(scene).forward(np.zeros(1))).astype(np.float64)
+    X = to_numpy(make(scene).simulate(np.zeros(1))).astype(np.float64)
     X0 = scene.robot.nodes
     tip = np.abs(X0[:, 1] + L) < 1e-9
     ux = (X[:, tip, 0] - X0[tip, 0]).mean(1)
@@ -276,7 +277,7 @@ def test_each_cable_bends_toward_its_side_more_for_larger_p():
     tip = scene.robot.nodes[:, 1].argmin()
 
     def tip_x(p):
-        return float(to_numpy(sim.forward(np.asarray(p)))[-1, tip, 0])
+        return float(to_numpy(sim.simulate(np.asarray(p)))[-1, tip, 0])
 
     x0 = tip_x([0.0, 0.0])
     assert x0 < tip_x([2.0, 0.0]) < tip_x([4.0, 0.0])
@@ -289,8 +290,8 @@ def test_contact_wall_pushes_back():
     X0 = free_scene.robot.nodes
     tip = np.lexsort((-X0[:, 0], X0[:, 1]))[0]    # lowest node on the +x face
     p = np.array([6.0, 0.0])
-    free_x = to_numpy(make(free_scene).forward(p))[-1, tip, 0]
-    wall_x = to_numpy(make(wall_scene).forward(p))[-1, tip, 0]
+    free_x = to_numpy(make(free_scene).simulate(p))[-1, tip, 0]
+    wall_x = to_numpy(make(wall_scene).simulate(p))[-1, tip, 0]
     wall = wall_scene.objects[1]
     assert wall.sdf(np.array([[free_x, *X0[tip, 1:]]]))[0] < 0  # would enter the wall
     assert wall_x < free_x
@@ -304,12 +305,12 @@ def fd_check(scene, p, h=1e-4, **options):
                                                   scene.robot.num_nodes, 3))
 
     def loss(q):
-        return float(np.sum(w * to_numpy(sim.forward(q))))
+        return float(np.sum(w * to_numpy(sim.simulate(q))))
 
-    loss(p)
-    g = to_numpy(sim.vjp(w))
+    X, residuals = sim.forward(p)
+    g = to_numpy(sim.vjp(residuals, w))
     if len(scene.objects) > 1:   # the contact scene: the gradient must see the wall for real
-        X = to_numpy(sim.forward(p))
+        X = to_numpy(X)
         assert (scene.objects[1].sdf(X.reshape(-1, 3)) < 0).any()
     fd = np.zeros_like(p)
     for i in np.ndindex(p.shape):
@@ -326,19 +327,19 @@ def fd_check(scene, p, h=1e-4, **options):
 def test_gradient_matches_central_differences(contact, keyframes):
     scene = beam_scene(steps=150, frames=2, contact=contact)
     p = np.array([[2.0, 0.2], [8.0, 0.6]]) if keyframes else np.array([6.0, 0.5])
-    fd_check(scene, p, checkpoint_steps=30)
+    fd_check(scene, p, checkpoint_every=30)
 
 
 @pytest.mark.parametrize("contact", [False, True])
-def test_checkpointed_gradient_equals_full_tape(contact):
+def test_checkpointed_gradient_equals_one_segment_gradient(contact):
     scene = beam_scene(steps=100, frames=3, contact=contact)
     p = np.array([[1.0, 0.2], [8.0, 0.7]])
     w = np.random.default_rng(7).standard_normal((3, scene.robot.num_nodes, 3))
     grads = []
-    for steps in (7, 0):   # segments of 7 steps (a partial one at the end), one tape
-        sim = make(scene, checkpoint_steps=steps)
-        sim.forward(p)
-        grads.append(to_numpy(sim.vjp(w)).astype(np.float64))
+    for steps in (7, 100):   # segments of 7 steps (a partial one at the end), one tape
+        sim = make(scene, checkpoint_every=steps)
+        _, residuals = sim.forward(p)
+        grads.append(to_numpy(sim.vjp(residuals, w)).astype(np.float64))
     np.testing.assert_allclose(grads[0], grads[1], rtol=1e-5, atol=1e-5 * np.abs(grads[1]).max())
 
 
@@ -346,11 +347,41 @@ def test_torch_autograd_through_forward_equals_vjp():
     scene = beam_scene(steps=60, frames=2)
     sim = make(scene, dtype="float64")
     p = torch.tensor([1.0, 2.0], dtype=torch.float64, requires_grad=True)
-    X = sim.forward(p)
+    X, residuals = sim.forward(p)
     assert X.requires_grad and X.dtype == torch.float64
-    dp = sim.vjp(2 * X.detach())
+    dp = sim.vjp(residuals, 2 * X.detach())
     (X ** 2).sum().backward()
     torch.testing.assert_close(p.grad, dp)
+    # A detached input gives a detached output; the residuals still hold the graph.
+    X2, residuals2 = sim.forward(p.detach())
+    assert not X2.requires_grad
+    torch.testing.assert_close(sim.vjp(residuals2, 2 * X2), dp)
+
+
+def test_forwards_in_flight_have_independent_vjps():
+    """Each forward's residuals hold its own autograd graph (and boundary states): VJPs in any
+    order, and repeated, equal those of a fresh single forward, and neither X changes."""
+    scene = beam_scene(steps=80, frames=3, contact=True)
+    p1 = np.array([[1.0, 0.2], [6.0, 0.5]])
+    p2 = np.array([[0.3, 1.5], [0.8, 4.0]])
+    w = np.random.default_rng(9).standard_normal((3, scene.robot.num_nodes, 3)).astype(np.float32)
+    sim = make(scene, checkpoint_every=15)
+    X1, r1 = sim.forward(p1)
+    X1_then = to_numpy(X1).copy()
+    X2, r2 = sim.forward(p2)
+    X2_then = to_numpy(X2).copy()
+    g2 = to_numpy(sim.vjp(r2, w))
+    g1 = to_numpy(sim.vjp(r1, w))
+    g1_again = to_numpy(sim.vjp(r1, w))
+    for p, X, X_then, grads in ((p1, X1, X1_then, (g1, g1_again)), (p2, X2, X2_then, (g2,))):
+        single = make(scene, checkpoint_every=15)
+        X_ref, r_ref = single.forward(p)
+        g_ref = to_numpy(single.vjp(r_ref, w))
+        assert np.array_equal(to_numpy(X), X_then)
+        assert np.array_equal(X_then, to_numpy(X_ref))
+        for g in grads:
+            assert np.array_equal(g, g_ref)
+    assert not np.allclose(g1, g2)    # the two evaluations really differ
 
 
 # --- options, devices, inputs ----------------------------------------------------------------
@@ -358,13 +389,13 @@ def test_torch_autograd_through_forward_equals_vjp():
 @pytest.mark.parametrize("device", DEVICES)
 def test_dtypes_and_devices(device):
     scene = beam_scene(steps=50, frames=1)
-    X32 = make(scene, device=device).forward(np.array([1.0, 0.0]))
-    X64 = make(scene, device=device, dtype="float64").forward(np.array([1.0, 0.0]))
+    X32 = make(scene, device=device).simulate(np.array([1.0, 0.0]))
+    X64 = make(scene, device=device, dtype="float64").simulate(np.array([1.0, 0.0]))
     assert X32.dtype == torch.float32 and X64.dtype == torch.float64
     assert X32.device.type == device
     np.testing.assert_allclose(to_numpy(X32), to_numpy(X64), atol=1e-7)
     if device != "cpu":
-        Xc = make(scene).forward(np.array([1.0, 0.0]))
+        Xc = make(scene).simulate(np.array([1.0, 0.0]))
         np.testing.assert_allclose(to_numpy(X32), to_numpy(Xc), atol=1e-6)
 
 
@@ -377,13 +408,13 @@ def test_rejects_bad_pull_ratios(bad, match):
         make(beam_scene(steps=10, frames=1)).forward(bad)
 
 
-def test_rejects_bad_dx_and_vjp_before_forward():
+def test_rejects_bad_dx_and_residuals():
     sim = make(beam_scene(steps=10, frames=1))
-    with pytest.raises(cg.InputError, match="before forward"):
-        sim.vjp(np.zeros((1, 10, 3)))
-    X = sim.forward(np.zeros(2))
+    with pytest.raises(cg.InputError, match="residuals must be what forward"):
+        sim.vjp(None, np.zeros((1, 10, 3)))
+    X, residuals = sim.forward(np.zeros(2))
     with pytest.raises(cg.InputError, match="shape"):
-        sim.vjp(np.zeros((X.shape[0], X.shape[1], 2)))
+        sim.vjp(residuals, np.zeros((X.shape[0], X.shape[1], 2)))
 
 
 def test_rejects_dt_past_stability_estimate():
@@ -393,12 +424,25 @@ def test_rejects_dt_past_stability_estimate():
 
 
 @pytest.mark.parametrize("options, match", [
-    ({"dtype": "float16"}, "dtype"), ({"checkpoint_steps": -1}, "checkpoint_steps"),
-    ({"max_speed": 0}, "max_speed"), ({"nonsense": 1}, "unknown option"),
+    ({"dtype": "float16"}, "dtype.*float16"), ({"dtype": torch.float64}, "dtype"),
+    ({"checkpoint_every": 0}, "checkpoint_every"), ({"checkpoint_every": 2.5}, "checkpoint_every"),
+    ({"max_speed": 0}, "max_speed"), ({"compile": "yes"}, "compile"),
+    ({"nonsense": 1}, "unknown setting 'nonsense'"),
+    ({"checkpoint_steps": 10}, "'checkpoint_steps' is now called 'checkpoint_every'"),
 ])
 def test_rejects_bad_options(options, match):
     with pytest.raises(cg.InputError, match=match):
         make(beam_scene(steps=10, frames=1), **options)
+
+
+def test_options_round_trip_through_options_dict():
+    scene = beam_scene(steps=20, frames=1)
+    sim = make(scene, dtype="float64", checkpoint_every=7, max_speed=20.0)
+    again = type(sim)(scene, device="cpu", **options_dict(sim.options))
+    assert again.options == sim.options
+    assert (again.dtype, again.model.checkpoint_every) == (torch.float64, 7)
+    default = make(scene)
+    assert type(default)(scene, **options_dict(default.options)).options == default.options
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
@@ -409,7 +453,7 @@ def test_cuda_without_cuda_is_an_input_error():
 
 def test_runaway_rollout_raises_simulation_error_naming_step_and_stable_dt():
     scene = beam_scene(steps=100, frames=1)
-    sim = make(scene, max_speed=1e-3, checkpoint_steps=25)
+    sim = make(scene, max_speed=1e-3, checkpoint_every=25)
     with pytest.raises(cg.SimulationError, match=r"step 25 \(t = 0.00125 s\).*"
                                                  f"{scene.stable_dt():.3g} s"):
         sim.forward(np.array([5.0, 0.0]))

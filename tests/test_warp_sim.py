@@ -12,6 +12,7 @@ from cablegrad.frameworks import to_numpy
 from cablegrad.scene.generators import box_tet_mesh
 from cablegrad.scene.model import FixedRegion, Material, Scene, SimulationSettings
 from cablegrad.scene.objects import ContactSettings, RigSettings, SceneObject, Shape, axis_rotation
+from cablegrad.settings import options_dict
 from cablegrad.testing import beam_scene
 
 wp = pytest.importorskip("warp")
@@ -24,7 +25,7 @@ def sim_of(scene, **options):
 
 
 def final(sim, p):
-    return to_numpy(sim.forward(p)).astype(np.float64)
+    return to_numpy(sim.simulate(p)).astype(np.float64)
 
 
 # --------------------------------------------------------------------------- rest and fixed nodes
@@ -37,7 +38,7 @@ def test_rest_shape_is_force_free_for_1000_steps(device):
 
 def test_fixed_nodes_never_move_even_in_contact():
     scene = beam_scene(steps=200, frames=4, contact=True)
-    X = to_numpy(sim_of(scene).forward(np.array([[0.0, 0.0], [4.0, 1.0]])))
+    X = to_numpy(sim_of(scene).simulate(np.array([[0.0, 0.0], [4.0, 1.0]])))
     fixed = scene.fixed_mask
     assert fixed.sum() > 0
     assert np.array_equal(X[:, fixed], np.broadcast_to(
@@ -215,9 +216,10 @@ def test_pulled_cable_bends_toward_its_side_more_for_larger_p():
 # --------------------------------------------------------------------------- gradients
 def fd_check(scene, p, seed=0, h=1e-4, **options):
     sim = sim_of(scene, dtype="float64", **options)
-    X = final(sim, p)
+    X, residuals = sim.forward(p)
+    X = to_numpy(X).astype(np.float64)
     w = np.random.default_rng(seed).standard_normal(X.shape)
-    g = to_numpy(sim.vjp(w)).astype(np.float64)
+    g = to_numpy(sim.vjp(residuals, w)).astype(np.float64)
     assert g.shape == p.shape
     fd = np.zeros_like(p)
     for idx in np.ndindex(p.shape):
@@ -247,8 +249,8 @@ def test_checkpointed_gradient_equals_full_tape_gradient():
     grads = []
     for every in (240, 17, 1):          # one tape over all steps; uneven segments; every step
         sim = sim_of(scene, dtype="float64", checkpoint_every=every)
-        sim.forward(p)
-        grads.append(to_numpy(sim.vjp(w)))
+        _, residuals = sim.forward(p)
+        grads.append(to_numpy(sim.vjp(residuals, w)))
     for g in grads[1:]:
         assert np.abs(g - grads[0]).max() <= 1e-5 * np.abs(grads[0]).max()
 
@@ -256,14 +258,42 @@ def test_checkpointed_gradient_equals_full_tape_gradient():
 def test_vjp_accepts_warp_and_dlpack_arrays():
     scene = beam_scene(steps=60, frames=2)
     sim = sim_of(scene)
-    X = sim.forward(np.array([1.0, 0.5]))
+    X, residuals = sim.forward(np.array([1.0, 0.5]))
     w = np.random.default_rng(0).standard_normal(X.shape).astype(np.float32)
-    g_np = to_numpy(sim.vjp(w))
-    g_wp = to_numpy(sim.vjp(wp.array(w, dtype=wp.float32)))
+    g_np = to_numpy(sim.vjp(residuals, w))
+    g_wp = to_numpy(sim.vjp(residuals, wp.array(w, dtype=wp.float32)))
     assert np.array_equal(g_np, g_wp)
     torch = pytest.importorskip("torch")
-    g_t = to_numpy(sim.vjp(torch.from_numpy(w)))
+    g_t = to_numpy(sim.vjp(residuals, torch.from_numpy(w)))
     assert np.array_equal(g_np, g_t)
+
+
+def test_forwards_in_flight_have_independent_vjps():
+    """Two forwards share the engine's buffers, graphs and tapes; each one's residuals carry its
+    boundary states and pull ratios, so VJPs in any order, and repeated, are those of a fresh
+    single forward, bit for bit, and neither forward's X changes."""
+    scene = beam_scene(steps=120, frames=3, contact=True)
+    p1 = np.array([[1.0, 0.2], [3.5, 0.5]])
+    p2 = np.array([[0.3, 1.5], [0.8, 2.5]])
+    w = np.random.default_rng(9).standard_normal((3, scene.robot.num_nodes, 3)).astype(np.float32)
+
+    sim = sim_of(scene, checkpoint_every=25)
+    X1, r1 = sim.forward(p1)
+    X1_then = to_numpy(X1).copy()
+    X2, r2 = sim.forward(p2)
+    X2_then = to_numpy(X2).copy()
+    g2 = to_numpy(sim.vjp(r2, w))
+    g1 = to_numpy(sim.vjp(r1, w))
+    g1_again = to_numpy(sim.vjp(r1, w))
+    for p, X, X_then, grads in ((p1, X1, X1_then, (g1, g1_again)), (p2, X2, X2_then, (g2,))):
+        single = sim_of(scene, checkpoint_every=25)
+        X_ref, r_ref = single.forward(p)
+        g_ref = to_numpy(single.vjp(r_ref, w))
+        assert np.array_equal(to_numpy(X), X_then)
+        assert np.array_equal(X_then, to_numpy(X_ref))
+        for g in grads:
+            assert np.array_equal(g, g_ref)
+    assert not np.allclose(g1, g2)    # the two evaluations really differ
 
 
 # --------------------------------------------------------------------------- bad input
@@ -281,19 +311,37 @@ def test_rejects_bad_pull_ratios(bad, match):
 def test_rejects_bad_cotangents_and_options():
     scene = beam_scene(steps=20, frames=1)
     sim = sim_of(scene)
-    with pytest.raises(cg.InputError, match="forward"):
-        sim.vjp(np.zeros((1, scene.robot.num_nodes, 3)))
-    sim.forward(np.zeros(2))
+    with pytest.raises(cg.InputError, match="residuals must be what forward"):
+        sim.vjp(None, np.zeros((1, scene.robot.num_nodes, 3)))
+    _, residuals = sim.forward(np.zeros(2))
     with pytest.raises(cg.InputError, match="shape"):
-        sim.vjp(np.zeros((2, scene.robot.num_nodes, 3)))
+        sim.vjp(residuals, np.zeros((2, scene.robot.num_nodes, 3)))
     with pytest.raises(cg.InputError, match="finite"):
-        sim.vjp(np.full((1, scene.robot.num_nodes, 3), np.nan))
-    for options, match in (({"dtype": "float16"}, "dtype"), ({"checkpoint_every": 0}, "checkpoint"),
-                           ({"max_speed": -1.0}, "max_speed"), ({"colour": 1}, "unknown")):
+        sim.vjp(residuals, np.full((1, scene.robot.num_nodes, 3), np.nan))
+    with pytest.raises(cg.InputError, match="another simulator"):
+        sim_of(beam_scene(steps=20, frames=1, cells=(2, 6, 2))).vjp(
+            residuals, np.zeros((1, scene.robot.num_nodes, 3)))
+    for options, match in (({"dtype": "float16"}, "dtype.*float16"),
+                           ({"checkpoint_every": 0}, "checkpoint_every"),
+                           ({"max_speed": -1.0}, "max_speed"), ({"graphs": 1}, "graphs"),
+                           ({"colour": 1}, "unknown setting 'colour'"),
+                           ({"segment_steps": 10}, "'segment_steps' is now called "
+                                                   "'checkpoint_every'")):
         with pytest.raises(cg.InputError, match=match):
             sim_of(scene, **options)
     with pytest.raises(cg.InputError, match="cpu"):
         sim_of(scene, device="tpu")
+
+
+def test_options_round_trip_through_options_dict():
+    scene = beam_scene(steps=20, frames=1)
+    sim = sim_of(scene, dtype="float64", checkpoint_every=7, max_speed=20.0, graphs=False)
+    again = type(sim)(scene, device="cpu", **options_dict(sim.options))
+    assert again.options == sim.options
+    assert (again.options.dtype, again.checkpoint_every, again.options.graphs) == \
+        ("float64", 7, False)
+    default = sim_of(scene)
+    assert type(default)(scene, **options_dict(default.options)).options == default.options
 
 
 def test_rejects_dt_beyond_the_stability_estimate():

@@ -51,9 +51,11 @@ def compare_simulators(scene, names=None, p=None, *, device: str = "cpu", seed: 
     positions, grads = {}, {}
     for name in names:
         sim = simulator(name, scene, device=device, **options.get(name, {}))
-        X = np.asarray(to_numpy(sim.forward(p)), dtype=np.float64)
+        X, residuals = sim.forward(p)
+        X = np.asarray(to_numpy(X), dtype=np.float64)
         positions[name] = X
-        grads[name] = np.asarray(to_numpy(sim.vjp(w.astype(X.dtype))), dtype=np.float64)
+        grads[name] = np.asarray(to_numpy(sim.vjp(residuals, w.astype(X.dtype))),
+                                 dtype=np.float64)
     pairs = []
     for i, a in enumerate(names):
         for b in names[i + 1:]:

@@ -1,9 +1,10 @@
 """``dl/dp`` from several simulator-renderer pairs (and central finite differences), compared.
 
-Hard rasterization has no silhouette gradient (DESIGN.md), so finite differences agree with the
-analytic gradient only where the robot's outline does not sweep over pixels where it matters:
-the shipped ``gradcheck`` scene places the target inside the robot, so every pixel of its rig
-sees the robot and the loss is smooth in p.
+Hard rasterization has no silhouette gradient (which triangle wins a pixel is piecewise
+constant in the vertices), so finite differences agree with the analytic gradient only where the
+robot's outline does not sweep over pixels where it matters: the shipped ``gradcheck`` scene
+places the target inside the robot, so every pixel of its rig sees the robot and the loss is
+smooth in p.
 """
 
 from __future__ import annotations
@@ -77,7 +78,7 @@ def gradcheck(scene, *, simulators=None, renderers=None, fd: bool = False, p=Non
             step[i] = eps
             lo = np.maximum(p - step, 0.0)  # p stays >= 0: one-sided near 0
             hi = p + step
-            g[i] = (first.forward(hi) - first.forward(lo)) / float((hi - lo)[i])
+            g[i] = (first.loss(hi) - first.loss(lo)) / float((hi - lo)[i])
         out["fd"] = g.tolist()
         out["fd_rel_diff"] = max(relative_difference(q["grad"], g) for q in pairs)
     out["max_rel_diff"] = max(pair_diff, out["fd_rel_diff"] or 0.0)

@@ -2,14 +2,21 @@
 
 ```
 p --Simulator.forward--> X (T, N, 3) --gather surface nodes--> V (T, Ns, 3)
-  --Renderer.forward (one per object rig)--> robot depth (T, 6, H, W) --Objective.forward--> l
-dl/dp <--Simulator.vjp-- dX <--scatter-- dV <--sum of Renderer.vjp-- dI <--Objective.vjp-- 1
+  --Renderer.forward (one call per camera group)--> robot depth (T, V, H, W)
+  --Objective.forward--> l
+dl/dp <--Simulator.vjp-- dX <--scatter-- dV <--Renderer.vjp-- dI <--Objective.vjp-- 1
 ```
 
+Every stage is stateless (``forward -> (out, residuals)``, ``vjp(residuals, cotangent)``), and
+so is the pipeline: :meth:`Pipeline.forward` returns the loss and a :class:`PipelineResiduals`
+holding every stage's residuals, and :meth:`Pipeline.vjp` takes them back. Two evaluations can
+be in flight at once. One renderer instance serves every camera rig and the snapshots; the rigs
+that share a resolution, field of view and clip range are rendered in one batched call.
+
 Each hand-over between stages goes through :func:`cablegrad.frameworks.to_framework` (DLPack:
-no copy when both sides share a device), so any simulator works with any renderer and any objective.
-The gather happens in the renderer's framework and the scatter of its transpose too; the
-simulator only ever sees arrays of its own framework.
+no copy when both sides share a device), so any simulator works with any renderer and any
+objective. The gather happens in the renderer's framework and the scatter of its transpose too;
+the simulator only ever sees arrays of its own framework.
 
 When simulator and renderer are both PyTorch and the objective is framework-agnostic, a fused
 path builds one PyTorch autograd graph instead: the stages become ``torch.autograd.Function``
@@ -20,7 +27,6 @@ numbers.
 
 from __future__ import annotations
 
-import inspect
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -28,25 +34,38 @@ from typing import Any
 import numpy as np
 
 from cablegrad.errors import InputError, SceneError, SimulationError
-from cablegrad.frameworks import scatter_rows, synchronize, take_rows, to_framework, to_numpy
+from cablegrad.frameworks import (
+    adapter_of,
+    all_finite,
+    astype_like,
+    scatter_rows,
+    synchronize,
+    take_rows,
+    to_framework,
+    to_numpy,
+)
 from cablegrad.plugin.interfaces import ObjectImages, Objective, Renderer, Simulator
+from cablegrad.scene.cameras import Cameras
+from cablegrad.settings import options_dict, schema_of
 
 STAGES = ("simulate", "render", "objective", "backward")
 
 
 @dataclass
 class Evaluation:
-    """What one forward (and backward) pass left behind.
+    """One evaluation of the pipeline: the loss, its gradient and what the stages produced.
 
     **Fields:**
 
     - `loss`: the loss as a Python float.
-    - `grad`: ``dl/dp`` as a float64 numpy array shaped like ``p`` (None after a forward only).
+    - `grad`: ``dl/dp`` as a float64 numpy array shaped like ``p`` (None for a forward only).
     - `p`: the pull ratios evaluated (float64 numpy).
     - `timings`: seconds per stage: ``simulate``, ``render``, ``objective``, ``backward`` (and,
       on the generic path, its parts ``backward_objective``, ``backward_render``,
       ``backward_simulate``), plus ``total``.
     - `path`: ``"generic"`` or ``"fused"``.
+    - `X`: node positions ``(T, N, 3)`` in the simulator's framework.
+    - `images`: ``{object name: ObjectImages}`` in the renderer's framework.
     """
 
     loss: float
@@ -54,6 +73,57 @@ class Evaluation:
     p: np.ndarray
     timings: dict[str, float] = field(default_factory=dict)
     path: str = "generic"
+    X: Any = field(default=None, repr=False)
+    images: dict[str, ObjectImages] | None = field(default=None, repr=False)
+
+    def positions(self) -> np.ndarray:
+        """Node positions ``(T, N, 3)`` as numpy."""
+        return to_numpy(self.X)
+
+    def images_as(self, framework: str = "numpy", device: str = "cpu") -> dict[str, ObjectImages]:
+        """The depth images with every array handed to `framework` (numpy by default)."""
+        return {n: ObjectImages(im.name, im.role, *(to_framework(a, framework, device) for a in (
+            im.robot_depth, im.robot_mask, im.object_depth, im.object_mask)))
+            for n, im in self.images.items()}
+
+
+@dataclass
+class PipelineResiduals:
+    """What :meth:`Pipeline.vjp` needs from one :meth:`Pipeline.forward`: every stage's
+    residuals, the images and positions, and the forward's timings."""
+
+    p: np.ndarray
+    X: Any
+    simulator: Any
+    renderer: list[Any]
+    objective: Any
+    images: dict[str, ObjectImages]
+    timings: dict[str, float]
+
+
+@dataclass(frozen=True)
+class CameraGroup:
+    """Rigs rendered in one call: their views concatenated, with each rig's slice of them."""
+
+    cameras: Cameras
+    slices: dict[str, slice]
+
+
+def group_rigs(rigs: list[tuple[Any, Cameras]]) -> list[CameraGroup]:
+    """Group camera rigs that share a resolution, field of view and clip range, so each group is
+    one batched renderer call (rigs keep the scene's order within a group)."""
+    groups: dict[tuple, list[tuple[str, Cameras]]] = {}
+    for obj, cams in rigs:
+        groups.setdefault((cams.resolution, cams.fov, cams.near, cams.far), []).append(
+            (obj.name, cams))
+    out = []
+    for members in groups.values():
+        start, slices = 0, {}
+        for name, cams in members:
+            slices[name] = slice(start, start + cams.num_views)
+            start += cams.num_views
+        out.append(CameraGroup(Cameras.concat([c for _, c in members]), slices))
+    return out
 
 
 class Pipeline:
@@ -64,22 +134,24 @@ class Pipeline:
     - `scene`: the :class:`cablegrad.Scene`.
     - `simulator`: a registered simulator's name (``"auto"`` picks the first installed
       built-in), or a constructed :class:`Simulator`. Default: the scene's ``[backends]``.
-    - `renderer`: a registered renderer's name (or ``"auto"``); default: the scene's
-      ``[backends]``. One renderer instance is made per object rig, since a renderer's VJP
-      belongs to its last forward.
+    - `renderer`: a registered renderer's name (or ``"auto"``) or a constructed
+      :class:`Renderer`; default: the scene's ``[backends]``. One instance serves every rig.
     - `objective`: a registered objective's name or a constructed :class:`Objective`. Default:
-      the scene's ``[objective]`` (its ``alpha`` goes to objectives that take one).
+      the scene's ``[objective]`` (its ``alpha`` goes to objectives that declare one).
     - `device`: ``"cpu"`` or ``"cuda:N"`` for every stage. Default: the scene's ``[backends]``.
     - `simulator_options`, `renderer_options`, `objective_options`: keyword options for the
-      plugins (the scene's ``[objective] options`` are used when `objective_options` is None).
+      plugins (default: the scene's ``[backends] simulator_options``, ``renderer_options`` and
+      ``[objective] options``).
     - `fused`: ``"auto"`` (take the fused single-framework path where one exists), ``True``
       (require it) or ``False`` (always the generic path).
 
-    Object depth images are rendered once, here, since objects do not move.
+    Object depth images are rendered once, here, since objects do not move. The pipeline keeps
+    no state of any evaluation: :meth:`forward` and :meth:`vjp` pass residuals, and
+    :meth:`evaluate` returns an :class:`Evaluation`.
     """
 
     def __init__(self, scene, *, simulator: str | Simulator | None = None,
-                 renderer: str | None = None, objective: str | Objective | None = None,
+                 renderer: str | Renderer | None = None, objective: str | Objective | None = None,
                  device: str | None = None, simulator_options: dict | None = None,
                  renderer_options: dict | None = None, objective_options: dict | None = None,
                  fused: bool | str = "auto"):
@@ -88,16 +160,21 @@ class Pipeline:
         from cablegrad.plugin.registry import renderer as make_renderer
         from cablegrad.plugin.registry import simulator as make_simulator
 
+        if fused not in (True, False, "auto"):
+            raise InputError(f"fused must be True, False or 'auto', got {fused!r}")
         self.scene = scene
-        self.device = device or scene.backends.device
+        backends = scene.backends
+        self.device = device or backends.device
         # Simulator.
         if isinstance(simulator, Simulator):
             self.simulator = simulator
             self.simulator_name = type(simulator).__name__
         else:
-            self.simulator_name = resolve_name("simulators", simulator or scene.backends.simulator)
+            self.simulator_name = resolve_name("simulators", simulator or backends.simulator)
+            options = (getattr(backends, "simulator_options", None) or {}) \
+                if simulator_options is None else simulator_options
             self.simulator = make_simulator(self.simulator_name, scene, device=self.device,
-                                            **(simulator_options or {}))
+                                            **options)
         # Objective.
         if isinstance(objective, Objective):
             self.objective = objective
@@ -107,22 +184,26 @@ class Pipeline:
             options = dict(scene.objective.options if objective_options is None
                            else objective_options)
             cls = lookup("objectives", self.objective_name)
-            if "alpha" in inspect.signature(cls.__init__).parameters and "alpha" not in options:
+            if "alpha" in schema_of(cls.Options) and "alpha" not in options:
                 options["alpha"] = scene.objective.alpha
             self.objective = make_objective(self.objective_name, **options)
-        # Renderers: one per rigged object.
-        self.renderer_name = resolve_name("renderers", renderer or scene.backends.renderer)
-        self._renderer_options = dict(renderer_options or {})
+        # One renderer for every rig, the object images and the snapshots.
+        if isinstance(renderer, Renderer):
+            self.renderer = renderer
+            self.renderer_name = type(renderer).__name__
+        else:
+            self.renderer_name = resolve_name("renderers", renderer or backends.renderer)
+            options = (getattr(backends, "renderer_options", None) or {}) \
+                if renderer_options is None else renderer_options
+            self.renderer = make_renderer(self.renderer_name, device=self.device, **options)
         self.rigs = [(obj, obj.cameras()) for obj in scene.objects if obj.rig.enabled]
         if not self.rigs:
             raise SceneError(
                 f"scene {scene.name!r} has no object with a camera rig, so no objective can see "
                 f"the robot; add an [[objects]] entry (role = \"target\") with its camera "
                 f"enabled")
-        self.renderers = {obj.name: make_renderer(self.renderer_name, device=self.device,
-                                                  **self._renderer_options)
-                          for obj, _ in self.rigs}
-        self.render_framework = next(iter(self.renderers.values())).framework
+        self.camera_groups = group_rigs(self.rigs)
+        self.render_framework = self.renderer.framework
         self.sim_framework = self.simulator.framework
         obj_fw = self.objective.framework
         self.objective_framework = self.render_framework if obj_fw == "any" else obj_fw
@@ -144,24 +225,18 @@ class Pipeline:
                 f"renderer {self.renderer_name!r} ({self.render_framework}) and objective "
                 f"{self.objective_name!r} ({obj_fw}): it needs all stages in PyTorch; pass "
                 f"fused='auto' or False")
-        if fused not in (True, False, "auto"):
-            raise InputError(f"fused must be True, False or 'auto', got {fused!r}")
         self.fused = fusable and fused is not False
-        self.last: Evaluation | None = None
-        self._X = None
-        self._images: dict[str, ObjectImages] | None = None
 
     # ----------------------------------------------------------------------------------------
     def _render_objects(self) -> dict[str, tuple[Any, Any]]:
         """Each rigged object's own depth and mask ``(V, H, W)``, rendered once."""
         out = {}
         fw = self.render_framework
-        ren = self.new_renderer()
         for obj, cams in self.rigs:
             m = obj.mesh()
             verts = to_framework(np.asarray(m.vertices, np.float32)[None], fw, self.device)
             faces = to_framework(np.asarray(m.faces, np.int64), fw, self.device)
-            depth, mask = ren.forward(verts, faces, cams)
+            depth, mask = self.renderer.render(verts, faces, cams)
             if not bool(to_numpy(mask).all()):
                 raise SceneError(
                     f"object {obj.name!r}: its interior cameras do not see its surface in every "
@@ -185,13 +260,6 @@ class Pipeline:
             images[obj.name] = ObjectImages(obj.name, obj.role, zeros, empty, od, om)
         self.objective.forward(self._objective_images(images))
 
-    def new_renderer(self) -> Renderer:
-        """A fresh instance of this pipeline's renderer (for snapshots and other extra renders,
-        which must not disturb the VJP state of the pipeline's own renderers)."""
-        from cablegrad.plugin.registry import renderer as make_renderer
-
-        return make_renderer(self.renderer_name, device=self.device, **self._renderer_options)
-
     @property
     def num_cables(self) -> int:
         return self.scene.num_cables
@@ -202,58 +270,66 @@ class Pipeline:
         return {"simulator": self.simulator_name, "renderer": self.renderer_name,
                 "objective": self.objective_name}
 
+    @property
+    def simulator_options(self) -> dict:
+        """The simulator's options as a plain dict (what :func:`cablegrad.resume` restores)."""
+        return options_dict(self.simulator.options)
+
     # ----------------------------------------------------------------------------------------
-    def _check_p(self, p) -> np.ndarray:
-        return self.simulator.check_pull_ratios(p)
+    def forward(self, p) -> tuple[float, PipelineResiduals]:
+        """Run the three stages forward at pull ratios `p`.
 
-    def forward(self, p) -> float:
-        """Run the three stages forward at pull ratios `p`; remember what the VJPs need.
+        **Arguments:**
 
-        **Returns:** the loss as a Python float (see :attr:`last` for the stage timings).
+        - `p`: ``(C,)`` or ``(K, C)`` pull ratios (numpy or any DLPack-capable array).
+
+        **Returns:** ``(loss, residuals)``: the loss as a Python float and what :meth:`vjp`
+        needs (also the positions ``residuals.X`` and images ``residuals.images``).
         """
-        p = self._check_p(p)
+        p = self.simulator.check_pull_ratios(p)
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
-        X = self.simulator.forward(p)
+        X, sim_res = self.simulator.forward(p)
         synchronize(X)
         t1 = time.perf_counter()
         timings["simulate"] = t1 - t0
         self._check_finite(X, p)
-        images = self._render(to_framework(X, self.render_framework, self.device))
+        images, ren_res = self._render(to_framework(X, self.render_framework, self.device))
         t2 = time.perf_counter()
         timings["render"] = t2 - t1
-        loss = self.objective.forward(self._objective_images(images))
+        loss, obj_res = self.objective.forward(self._objective_images(images))
         loss_value = float(to_numpy(loss))
         timings["objective"] = time.perf_counter() - t2
-        self._X, self._images = X, images
-        self.last = Evaluation(loss_value, None, p, timings, "generic")
-        return loss_value
+        return loss_value, PipelineResiduals(p, X, sim_res, ren_res, obj_res, images, timings)
+
+    def loss(self, p) -> float:
+        """The loss alone at pull ratios `p` (a forward pass)."""
+        return self.forward(p)[0]
 
     def _check_finite(self, X, p) -> None:
-        from cablegrad.frameworks import framework_of
-
-        kind = framework_of(X)
-        if kind in ("numpy", "torch", "jax"):
-            xp = _namespace(X)
-            ok = bool(xp.all(xp.isfinite(X)))
-        else:
-            ok = bool(np.all(np.isfinite(to_numpy(X))))
-        if not ok:
+        if not all_finite(X):
             raise SimulationError(
                 f"simulator {self.simulator_name!r} returned non-finite node positions for "
                 f"pull ratios {np.round(p, 6).tolist()}: the rollout blew up (pull ratios too "
                 f"large for the time step {self.scene.simulation.dt:g} s); use smaller pull "
                 f"ratios (a lower learning rate, or [optimizer] upper) or a smaller dt")
 
-    def _render(self, X) -> dict[str, ObjectImages]:
+    def _render(self, X, render=None) -> tuple[dict[str, ObjectImages], list[Any]]:
+        """Robot images of every rig, one renderer call per camera group."""
+        render = render or self.renderer.forward
         V = take_rows(X, self._gather_index, axis=1)
-        images = {}
-        for obj, cams in self.rigs:
-            depth, mask = self.renderers[obj.name].forward(V, self._faces, cams)
-            od, om = self.object_images[obj.name]
-            images[obj.name] = ObjectImages(obj.name, obj.role, depth, mask, od, om)
+        images, residuals, depth = {}, [], None
+        for group in self.camera_groups:
+            (depth, mask), res = render(V, self._faces, group.cameras)
+            residuals.append(res)
+            for obj, _ in self.rigs:
+                if obj.name in group.slices:
+                    views = group.slices[obj.name]
+                    od, om = self.object_images[obj.name]
+                    images[obj.name] = ObjectImages(obj.name, obj.role, depth[:, views],
+                                                    mask[:, views], od, om)
         synchronize(depth)
-        return images
+        return images, residuals
 
     def _objective_images(self, images):
         fw = self.objective_framework
@@ -263,36 +339,50 @@ class Pipeline:
             im.robot_depth, im.robot_mask, im.object_depth, im.object_mask)))
             for n, im in images.items()}
 
-    def backward(self) -> np.ndarray:
-        """The VJPs of the last :meth:`forward`, in reverse order.
+    def vjp(self, residuals: PipelineResiduals, g: float = 1.0) -> np.ndarray:
+        """``g * dl/dp`` for the forward that returned `residuals`.
 
-        **Returns:** ``dl/dp`` as a float64 numpy array shaped like that forward's ``p``.
+        **Returns:** a float64 numpy array shaped like that forward's ``p``; the backward's
+        timings are added to ``residuals.timings``.
         """
-        if self._X is None:
-            raise InputError("Pipeline.backward needs a forward first; call value_and_grad(p)")
+        if not isinstance(residuals, PipelineResiduals):
+            raise InputError(f"Pipeline.vjp takes the residuals Pipeline.forward returned, got "
+                             f"{type(residuals).__name__}")
         t0 = time.perf_counter()
-        d_images = self.objective.vjp(1.0)
+        d_images = self.objective.vjp(residuals.objective, g)
         t1 = time.perf_counter()
-        rfw = self.render_framework
         dV = None
-        for name, g in d_images.items():
-            d = self.renderers[name].vjp(to_framework(g, rfw, self.device))
+        for group, res in zip(self.camera_groups, residuals.renderer, strict=True):
+            d_depth = self._group_cotangent(group, residuals.images, d_images)
+            d = self.renderer.vjp(res, d_depth)
             dV = d if dV is None else dV + d
         n_nodes = self.scene.robot.num_nodes
-        dX = scatter_rows(dV[None] if len(dV.shape) == 2 else dV, self._gather_index, n_nodes,
-                          axis=1)
+        dX = scatter_rows(dV, self._gather_index, n_nodes, axis=1)
         synchronize(dX)
         t2 = time.perf_counter()
-        dX = to_framework(dX, self.sim_framework, self.device)
-        dX = _astype_like(dX, self._X)
-        dp = to_numpy(self.simulator.vjp(dX)).astype(np.float64)
+        dX = astype_like(to_framework(dX, self.sim_framework, self.device), residuals.X)
+        dp = to_numpy(self.simulator.vjp(residuals.simulator, dX)).astype(np.float64)
         t3 = time.perf_counter()
-        tm = self.last.timings
+        tm = residuals.timings
         tm.update(backward_objective=t1 - t0, backward_render=t2 - t1, backward_simulate=t3 - t2,
                   backward=t3 - t0)
         tm["total"] = sum(tm[s] for s in STAGES)
-        self.last.grad = dp.reshape(self.last.p.shape)
-        return self.last.grad
+        return dp.reshape(residuals.p.shape)
+
+    def _group_cotangent(self, group: CameraGroup, images, d_images):
+        """``(T, V, H, W)`` depth cotangent of one camera group: each rig's objective gradient
+        in its slice of the views, zero for rigs the objective left out."""
+        rfw = self.render_framework
+        parts = []
+        for name in group.slices:
+            g = d_images.get(name)
+            like = images[name].robot_depth
+            if g is None:
+                g = like * 0
+            else:
+                g = astype_like(to_framework(g, rfw, self.device), like)
+            parts.append(g)
+        return parts[0] if len(parts) == 1 else adapter_of(parts[0]).concat(parts, axis=1)
 
     def value_and_grad(self, p, *, path: str = "auto") -> tuple[float, np.ndarray]:
         """The loss and ``dl/dp`` at pull ratios `p`.
@@ -304,35 +394,34 @@ class Pipeline:
           ``"fused"``.
 
         **Returns:** ``(loss, grad)``: a Python float and a float64 numpy array shaped like `p`.
-        Per-stage timings are in ``self.last.timings``.
         """
+        ev = self.evaluate(p, path=path)
+        return ev.loss, ev.grad
+
+    def evaluate(self, p, *, grad: bool = True, path: str = "auto") -> Evaluation:
+        """The loss (and with `grad`, ``dl/dp``) at `p`, with the positions, images and stage
+        timings, as an :class:`Evaluation`."""
         if path not in ("auto", "generic", "fused"):
             raise InputError(f"path must be 'auto', 'generic' or 'fused', got {path!r}")
         if path == "fused" and not self.fused:
             raise InputError(f"this pipeline ({self.sim_framework} simulator, "
                              f"{self.render_framework} renderer) has no fused path; use "
                              f"path='generic'")
-        if self.fused and path != "generic":
-            return self._fused_value_and_grad(p)
-        loss = self.forward(p)
-        return loss, self.backward()
-
-    def evaluate(self, p, *, grad: bool = True, path: str = "auto") -> Evaluation:
-        """Like :meth:`value_and_grad` (or :meth:`forward` when `grad` is False), returning the
-        whole :class:`Evaluation`."""
-        if grad:
-            self.value_and_grad(p, path=path)
-        else:
-            self.forward(p)
-        return self.last
+        if grad and self.fused and path != "generic":
+            return self._fused_evaluate(p)
+        loss, res = self.forward(p)
+        dp = self.vjp(res) if grad else None
+        if not grad:
+            res.timings["total"] = sum(res.timings.get(s, 0.0) for s in STAGES)
+        return Evaluation(loss, dp, res.p, res.timings, "generic", res.X, res.images)
 
     # ----------------------------------------------------------------------------------------
-    def _fused_value_and_grad(self, p) -> tuple[float, np.ndarray]:
+    def _fused_evaluate(self, p) -> Evaluation:
         import torch
 
         from cablegrad.chain.fused_torch import render_fn, simulate_fn
 
-        p_np = self._check_p(p)
+        p_np = self.simulator.check_pull_ratios(p)
         timings: dict[str, float] = {}
         p_t = torch.tensor(p_np, dtype=torch.float64, requires_grad=True)
         t0 = time.perf_counter()
@@ -340,15 +429,10 @@ class Pipeline:
         synchronize(X)
         t1 = time.perf_counter()
         self._check_finite(X, p_np)
-        V = X.index_select(1, self._gather_index)
-        images = {}
-        for obj, cams in self.rigs:
-            depth, mask = render_fn(self.renderers[obj.name], V, self._faces, cams)
-            od, om = self.object_images[obj.name]
-            images[obj.name] = ObjectImages(obj.name, obj.role, depth, mask, od, om)
-        synchronize(depth)
+        images, _ = self._render(X, render=lambda v, f, c: (
+            render_fn(self.renderer, v, f, c), None))
         t2 = time.perf_counter()
-        loss = self.objective.forward(images)
+        loss = self.objective.loss(images)
         loss_value = float(loss.detach().cpu())
         t3 = time.perf_counter()
         loss.backward()
@@ -356,45 +440,7 @@ class Pipeline:
         t4 = time.perf_counter()
         timings.update(simulate=t1 - t0, render=t2 - t1, objective=t3 - t2, backward=t4 - t3)
         timings["total"] = t4 - t0
-        self._X = X.detach()
-        self._images = {n: ObjectImages(im.name, im.role, im.robot_depth.detach(), im.robot_mask,
-                                        im.object_depth, im.object_mask)
-                        for n, im in images.items()}
-        self.last = Evaluation(loss_value, grad.reshape(p_np.shape), p_np, timings, "fused")
-        return loss_value, self.last.grad
-
-    # ----------------------------------------------------------------------------------------
-    def positions(self) -> np.ndarray:
-        """Node positions ``(T, N, 3)`` of the last forward, as numpy."""
-        if self._X is None:
-            raise InputError("no forward has run yet")
-        return to_numpy(self._X)
-
-    def images(self, framework: str = "numpy") -> dict[str, ObjectImages]:
-        """The depth images of the last forward, as numpy arrays unless `framework` is named."""
-        if self._images is None:
-            raise InputError("no forward has run yet")
-        return {n: ObjectImages(im.name, im.role, *(to_framework(a, framework, self.device) for a
-                                                    in (im.robot_depth, im.robot_mask,
-                                                        im.object_depth, im.object_mask)))
-                for n, im in self._images.items()}
-
-
-def _namespace(x):
-    import array_api_compat
-
-    return array_api_compat.array_namespace(x)
-
-
-def _astype_like(x, like):
-    """`x` cast to the dtype of `like` (both of one framework; warp arrays pass unchanged)."""
-    from cablegrad.frameworks import framework_of
-
-    if getattr(x, "dtype", None) == getattr(like, "dtype", None):
-        return x
-    kind = framework_of(x)
-    if kind == "torch":
-        return x.to(like.dtype)
-    if kind in ("numpy", "jax"):
-        return x.astype(like.dtype)
-    return x
+        images = {n: ObjectImages(im.name, im.role, im.robot_depth.detach(), im.robot_mask,
+                                  im.object_depth, im.object_mask) for n, im in images.items()}
+        return Evaluation(loss_value, grad.reshape(p_np.shape), p_np, timings, "fused",
+                          X.detach(), images)

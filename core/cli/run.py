@@ -94,6 +94,37 @@ def _cmd_gradcheck(args) -> int:
     return 0
 
 
+def _optimizer_argument(name: str, text: str) -> dict:
+    """The ``add_argument`` keywords of the option setting the optimizer's `name`.
+
+    The value is checked against the declaration of `name` in
+    :class:`cablegrad.scene.model.OptimizerSettings` (its kind, and its ``choices`` as argparse
+    ``choices``), with the message the scene file's ``[optimizer]`` and
+    :func:`cablegrad.optimize` give.
+    """
+    import argparse
+
+    from cablegrad.scene.model import OptimizerSettings
+    from cablegrad.settings import check_value, schema_of
+
+    key = schema_of(OptimizerSettings)[name]
+    convert = {"posint": int, "positive": float, "nonneg": float, "number": float}.get(key.kind,
+                                                                                       str)
+
+    def parse(text: str):
+        try:
+            value = convert(text)
+        except ValueError:
+            value = text  # the check names what was expected
+        check_value(name, key, value, error=argparse.ArgumentTypeError)
+        return value
+
+    parse.__name__ = name  # argparse names the type in some of its messages
+    shown = "" if key.choices else f"; {key.expected()}"
+    return {"type": parse, "choices": key.choices,
+            "help": f"{text}{shown} (default: the scene's [optimizer] {name})"}
+
+
 def add_run_parsers(sub) -> None:
     """Add ``run`` and ``gradcheck`` to the ``cablegrad`` subparsers `sub`."""
     p = sub.add_parser(
@@ -109,12 +140,15 @@ def add_run_parsers(sub) -> None:
     p.add_argument("--simulator", help="simulator plugin (default: the scene's, or auto)")
     p.add_argument("--renderer", help="renderer plugin (default: the scene's, or auto)")
     p.add_argument("--objective", help="objective plugin (default: the scene's)")
-    p.add_argument("--iterations", type=int, help="number of iterations")
-    p.add_argument("--lr", type=float, help="learning rate")
-    p.add_argument("--method", choices=("gd", "adam"), help="gd (the paper) or adam")
-    p.add_argument("--result", choices=("last", "best"),
-                   help="the run's result: the pull ratios after the last step (last) or the "
-                        "iterate of lowest loss (best); default: the scene's")
+    # The optimizer's options are checked against OptimizerSettings' declarations, as the
+    # scene file's [optimizer] and cablegrad.optimize are.
+    p.add_argument("--iterations", **_optimizer_argument("iterations", "number of iterations"))
+    p.add_argument("--lr", **_optimizer_argument("lr", "learning rate"))
+    p.add_argument("--method", **_optimizer_argument(
+        "method", "gd (the paper's gradient descent) or adam"))
+    p.add_argument("--result", **_optimizer_argument(
+        "result", "the run's result: the pull ratios after the last step (last) or the "
+                  "iterate of lowest loss (best)"))
     p.add_argument("--device", help="cpu or cuda:N")
     p.add_argument("--out", type=Path, help="run folder (default runs/<scene>-<date>-<time>)")
     p.add_argument("--resume", type=Path, metavar="DIR",

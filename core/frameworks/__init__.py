@@ -1,46 +1,87 @@
-"""Moving arrays between frameworks through DLPack, importing each framework only when used."""
+"""Arrays across frameworks: one small adapter per framework, importing each only when used.
+
+Each framework cablegrad hands arrays between (numpy, PyTorch, JAX, Warp) has one adapter in
+this package (einops' ``_backends`` pattern): :class:`~cablegrad.frameworks._base.
+FrameworkAdapter` lists what an adapter does (to and from numpy, DLPack hand-over, gathering
+and scattering rows, synchronising, finiteness, dtype casts), and the functions below dispatch
+on the array's framework. A new framework is one adapter module registered in
+:data:`ADAPTERS`. An adapter never imports its framework to recognise an array: an array of a
+framework that has not been imported cannot exist.
+"""
 
 from __future__ import annotations
 
-import sys
+import importlib.util
 from typing import Any
 
 import numpy as np
 
-FRAMEWORKS = ("numpy", "torch", "jax", "warp")
+from cablegrad.frameworks._base import ADAPTERS, FrameworkAdapter
+from cablegrad.frameworks._jax import JaxAdapter
+from cablegrad.frameworks._numpy import NumpyAdapter
+from cablegrad.frameworks._torch import TorchAdapter
+from cablegrad.frameworks._warp import WarpAdapter
+
+
+class _OtherAdapter(NumpyAdapter):
+    """Any other array with ``__array__`` or ``__dlpack__``: read through numpy."""
+
+    name = "other"
+
+    def is_array(self, x: Any) -> bool:
+        return hasattr(x, "__dlpack__") or hasattr(x, "__array__")
+
+    def from_array(self, x, source, device):
+        raise ValueError("arrays are handed to numpy, torch, jax or warp, not to 'other'")
+
+
+for _adapter in (NumpyAdapter(), TorchAdapter(), JaxAdapter(), WarpAdapter()):
+    ADAPTERS[_adapter.name] = _adapter
+_OTHER = _OtherAdapter()
+
+#: The frameworks arrays can be handed to.
+FRAMEWORKS = tuple(ADAPTERS)
+
+#: What a plugin's ``framework`` needs importable: "any" is code written against the Python
+#: array API, which needs only array-api-compat.
+_MODULES = {"any": "array_api_compat"}
+
+
+def adapter(framework: str) -> FrameworkAdapter:
+    """The adapter of `framework` (``"numpy"``, ``"torch"``, ``"jax"`` or ``"warp"``)."""
+    try:
+        return ADAPTERS[framework]
+    except KeyError:
+        raise ValueError(f"framework {framework!r} is not one of {', '.join(FRAMEWORKS)}") \
+            from None
+
+
+def adapter_of(x: Any) -> FrameworkAdapter:
+    """The adapter of the framework `x` belongs to (never imports a framework)."""
+    for a in ADAPTERS.values():
+        if a.is_array(x):
+            return a
+    if _OTHER.is_array(x):
+        return _OTHER
+    raise TypeError(f"expected an array (numpy or DLPack-capable), got {type(x).__name__}")
+
+
+def framework_available(framework: str) -> bool:
+    """Whether a framework's Python package can be imported here, without importing it."""
+    module = ADAPTERS[framework].module if framework in ADAPTERS else \
+        _MODULES.get(framework, framework)
+    return importlib.util.find_spec(module) is not None
 
 
 def framework_of(x: Any) -> str:
-    """The framework an array belongs to: ``"numpy"``, ``"torch"``, ``"jax"`` or ``"warp"``.
-
-    Looks only at modules already imported, so it never imports a framework itself.
-    """
-    if isinstance(x, np.ndarray | np.generic):
-        return "numpy"
-    torch = sys.modules.get("torch")
-    if torch is not None and isinstance(x, torch.Tensor):
-        return "torch"
-    jax = sys.modules.get("jax")
-    if jax is not None and isinstance(x, jax.Array):
-        return "jax"
-    wp = sys.modules.get("warp")
-    if wp is not None and isinstance(x, wp.array):
-        return "warp"
-    if hasattr(x, "__dlpack__") or hasattr(x, "__array__"):
-        return "other"
-    raise TypeError(f"expected an array (numpy or DLPack-capable), got {type(x).__name__}")
+    """The framework an array belongs to: ``"numpy"``, ``"torch"``, ``"jax"``, ``"warp"`` (or
+    ``"other"`` for another array with ``__array__``/``__dlpack__``)."""
+    return adapter_of(x).name
 
 
 def to_numpy(x: Any) -> np.ndarray:
     """Any supported array as a numpy array (a copy from GPU memory, a view where possible)."""
-    kind = framework_of(x)
-    if kind == "numpy":
-        return np.asarray(x)
-    if kind == "torch":
-        return x.detach().cpu().numpy()
-    if kind == "warp":
-        return x.numpy()
-    return np.asarray(x)
+    return adapter_of(x).to_numpy(x)
 
 
 def to_framework(x: Any, framework: str, device: str = "cpu") -> Any:
@@ -54,137 +95,56 @@ def to_framework(x: Any, framework: str, device: str = "cpu") -> Any:
 
     **Returns:** the array in the target framework; no copy when source and target share a device.
     """
-    source = framework_of(x)
-    if framework == "numpy":
-        return to_numpy(x)
-    on_cpu = device == "cpu"
-    if framework == "torch":
-        import torch
-
-        if source == "torch":
-            return x.to(device)
-        if source == "numpy" or (source == "warp" and on_cpu and not x.device.is_cuda):
-            return torch.from_numpy(np.ascontiguousarray(to_numpy(x))).to(device)
-        return torch.utils.dlpack.from_dlpack(x).to(device)
-    if framework == "jax":
-        import jax
-
-        target = jax.devices("cpu" if on_cpu else "gpu")[_index(device)]
-        if source == "jax":
-            return jax.device_put(x, target)
-        if source in ("numpy", "other"):
-            return jax.device_put(np.asarray(x), target)
-        if source == "torch":
-            x = x.detach().contiguous()
-            if x.device.type == "cpu" and on_cpu:
-                return jax.device_put(x.numpy(), target)
-        return jax.device_put(jax.dlpack.from_dlpack(x), target)
-    if framework == "warp":
-        import warp as wp
-
-        if source == "warp":
-            return x.to(device)
-        if source == "numpy":
-            return wp.array(np.ascontiguousarray(x), device=device)
-        if source == "torch":
-            return wp.from_torch(x.detach().contiguous().to(device))
-        return wp.from_dlpack(x)
-    raise ValueError(f"framework {framework!r} is not one of {', '.join(FRAMEWORKS)}")
-
-
-def _index(device: str) -> int:
-    return int(device.split(":")[1]) if ":" in device else 0
+    target = adapter(framework)
+    return target.from_array(x, adapter_of(x), device)
 
 
 def take_rows(x: Any, index: Any, axis: int = 1) -> Any:
-    """Gather ``x[..., index, ...]`` along `axis`, staying in `x`'s framework (and on its device).
+    """Gather ``x[..., index, ...]`` along `axis`, staying in `x`'s framework and on its device.
 
     **Arguments:**
 
-    - `x`: a numpy, torch or jax array (others go through numpy).
+    - `x`: an array of any supported framework.
     - `index`: integer indices (numpy, or an array of `x`'s framework on its device).
     - `axis`: the axis to gather along.
 
     **Returns:** an array of `x`'s framework.
     """
-    kind = framework_of(x)
-    if kind == "numpy":
-        return np.take(x, to_numpy(index), axis=axis)
-    if kind == "torch":
-        import torch
-
-        idx = index if isinstance(index, torch.Tensor) else torch.as_tensor(np.asarray(index))
-        return torch.index_select(x, axis, idx.to(device=x.device, dtype=torch.long))
-    if kind == "jax":
-        import jax.numpy as jnp
-
-        return jnp.take(x, index if framework_of(index) == "jax" else jnp.asarray(index),
-                        axis=axis)
-    return to_framework(np.take(to_numpy(x), to_numpy(index), axis=axis), kind,
-                        device_of(x))
+    return adapter_of(x).take_rows(x, index, axis)
 
 
 def scatter_rows(values: Any, index: Any, size: int, axis: int = 1) -> Any:
     """The transpose of :func:`take_rows` for unique indices: a zero array with ``size`` rows
     along `axis` whose rows `index` hold `values`.
 
-    **Arguments:**
-
-    - `values`: a numpy, torch or jax array (others go through numpy).
-    - `index`: unique integer indices, one per row of `values` along `axis`.
-    - `size`: the length of the result along `axis`.
-
     **Returns:** an array of `values`' framework on its device.
     """
-    kind = framework_of(values)
-    if kind == "torch":
-        import torch
-
-        idx = index if isinstance(index, torch.Tensor) else torch.as_tensor(np.asarray(index))
-        shape = list(values.shape)
-        shape[axis] = size
-        out = torch.zeros(shape, dtype=values.dtype, device=values.device)
-        return out.index_copy_(axis, idx.to(device=values.device, dtype=torch.long), values)
-    if kind == "jax":
-        import jax.numpy as jnp
-
-        shape = list(values.shape)
-        shape[axis] = size
-        where = (slice(None),) * (axis % values.ndim) + (jnp.asarray(index),)
-        return jnp.zeros(shape, values.dtype).at[where].set(values)
-    v = to_numpy(values)
-    shape = list(v.shape)
-    shape[axis] = size
-    out = np.zeros(shape, dtype=v.dtype)
-    out[(slice(None),) * (axis % v.ndim) + (to_numpy(index),)] = v
-    return out if kind == "numpy" else to_framework(out, kind, device_of(values))
+    return adapter_of(values).scatter_rows(values, index, size, axis)
 
 
 def synchronize(x: Any) -> None:
     """Wait until the computation producing `x` has finished (for honest per-stage timings on
     asynchronous devices). A no-op for numpy."""
-    kind = framework_of(x)
-    if kind == "torch":
-        import torch
-
-        if x.device.type == "cuda":
-            torch.cuda.synchronize(x.device)
-    elif kind == "jax":
-        x.block_until_ready()
-    elif kind == "warp":
-        import warp as wp
-
-        wp.synchronize_device(x.device)
+    adapter_of(x).synchronize(x)
 
 
 def device_of(x: Any) -> str:
     """``"cpu"`` or ``"cuda:N"`` for an array of any supported framework."""
-    kind = framework_of(x)
-    if kind == "torch":
-        return "cpu" if x.device.type == "cpu" else f"cuda:{x.device.index or 0}"
-    if kind == "jax":
-        dev = next(iter(x.devices()))
-        return "cpu" if dev.platform == "cpu" else f"cuda:{dev.id}"
-    if kind == "warp":
-        return "cpu" if not x.device.is_cuda else f"cuda:{x.device.ordinal}"
-    return "cpu"
+    return adapter_of(x).device_of(x)
+
+
+def all_finite(x: Any) -> bool:
+    """Whether every element of `x` is finite (computed in `x`'s framework, on its device)."""
+    return adapter_of(x).all_finite(x)
+
+
+def astype_like(x: Any, like: Any) -> Any:
+    """`x` cast to the dtype of `like` (both of one framework; unchanged where they match)."""
+    if getattr(x, "dtype", None) == getattr(like, "dtype", None):
+        return x
+    return adapter_of(x).astype_like(x, like)
+
+
+__all__ = ["ADAPTERS", "FRAMEWORKS", "FrameworkAdapter", "adapter", "adapter_of", "all_finite",
+           "astype_like", "device_of", "framework_available", "framework_of", "scatter_rows",
+           "synchronize", "take_rows", "to_framework", "to_numpy"]

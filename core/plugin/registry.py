@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import importlib.util
 from typing import TYPE_CHECKING, Any
 
 import pluggy
 
 from cablegrad.errors import MissingFrameworkError, PluginError
+from cablegrad.frameworks import framework_available
 from cablegrad.plugin import hookspecs
 
 if TYPE_CHECKING:
@@ -86,14 +86,6 @@ def registered(kind: str) -> dict[str, Any]:
         raise PluginError(f"plugin kind {kind!r} does not exist; expected one of "
                           f"{', '.join(KINDS)}")
     return dict(sorted(_collect(kind).items()))
-
-
-def framework_available(framework: str) -> bool:
-    """Whether a framework's Python package can be imported here, without importing it."""
-    # "any": code written against the Python array API, which needs only array-api-compat.
-    module = {"warp": "warp", "torch": "torch", "jax": "jax", "numpy": "numpy",
-              "any": "array_api_compat"}.get(framework, framework)
-    return importlib.util.find_spec(module) is not None
 
 
 def lookup(kind: str, name: str) -> Any:

@@ -115,19 +115,19 @@ def exterior_camera(scene, positions: np.ndarray, resolution: int):
 def shaded_frames(pipe, positions: np.ndarray, camera) -> np.ndarray:
     """Shaded RGB renders ``(F, H, W, 3)`` uint8 of the robot at each frame of
     ``positions (F, N, 3)`` with every scene object, seen through `camera`."""
-    ren = pipe.new_renderer()
+    ren = pipe.renderer
     fw, dev = pipe.render_framework, pipe.device
     res = camera.resolution
     # Static objects: rendered once.
     layers = []
     for obj in pipe.scene.objects:
         m = obj.mesh()
-        d, k = ren.forward(to_framework(np.asarray(m.vertices, np.float32)[None], fw, dev),
-                           to_framework(np.asarray(m.faces, np.int64), fw, dev), camera)
+        d, k = ren.render(to_framework(np.asarray(m.vertices, np.float32)[None], fw, dev),
+                          to_framework(np.asarray(m.faces, np.int64), fw, dev), camera)
         layers.append((to_numpy(d)[0, 0], to_numpy(k)[0, 0], ROLE_COLORS[obj.role]))
     surf = np.asarray(positions, np.float32)[:, pipe.surface_nodes]
-    d, k = ren.forward(to_framework(surf, fw, dev),
-                       to_framework(pipe.surface_triangles, fw, dev), camera)
+    d, k = ren.render(to_framework(surf, fw, dev),
+                      to_framework(pipe.surface_triangles, fw, dev), camera)
     d, k = to_numpy(d)[:, 0], to_numpy(k)[:, 0]
     rays = camera.pixel_rays()
     frames = []
@@ -190,8 +190,8 @@ def dense_rollout(pipe, p: np.ndarray, frames: int) -> tuple[np.ndarray, np.ndar
     frames = max(1, min(frames, steps))
     times = np.unique(np.round(np.linspace(0, steps, frames + 1)[1:]).astype(np.int64)) * sim.dt
     dense = dataclasses.replace(scene, simulation=dataclasses.replace(sim, frame_times=times))
-    simulator = type(pipe.simulator)(dense, device=pipe.device, **pipe.simulator.options)
-    X = to_numpy(simulator.forward(p)).astype(np.float64)
+    simulator = type(pipe.simulator)(dense, device=pipe.device, **pipe.simulator_options)
+    X = to_numpy(simulator.simulate(p)).astype(np.float64)
     return np.concatenate([[0.0], times]), np.concatenate([scene.robot.nodes[None], X])
 
 
@@ -209,24 +209,33 @@ def penetration_rollout(pipe, p: np.ndarray) -> np.ndarray:
     return dense_rollout(pipe, p, frames)[1]
 
 
-def write_artifacts(pipe, out: Path, history: list[dict], p0: np.ndarray, p: np.ndarray,
+def write_artifacts(pipe, out: Path, history: list[dict], p0: np.ndarray, final,
                     outputs: dict) -> tuple[dict, list[str]]:
-    """Every end-of-run output; returns ``(metrics, files written)``."""
+    """Every end-of-run output.
+
+    **Arguments:**
+
+    - `pipe`: the run's :class:`cablegrad.Pipeline`.
+    - `out`: the run folder; `history`: the log's rows; `p0`: the start.
+    - `final`: the :class:`cablegrad.chain.pipeline.Evaluation` of the result.
+    - `outputs`: the run's output settings (snapshot times, resolution, trajectory frames).
+
+    **Returns:** ``(metrics, files written)``.
+    """
     import imageio
 
     from cablegrad.run.metrics import task_metrics
 
     scene = pipe.scene
     files = write_convergence_plots(out, history, [c.name for c in scene.cables])
-    pipe.forward(p0)
-    before = pipe.images()
-    pipe.forward(p)
-    after = pipe.images()
-    last = pipe.positions()[-1]
+    p = final.p
+    before = pipe.evaluate(p0, grad=False).images_as("numpy")
+    after = final.images_as("numpy")
+    last = final.positions()[-1]
     files += write_distance_maps(out, before, after)
 
     times, traj = dense_rollout(pipe, p, outputs["trajectory_frames"])
-    all_frames = np.concatenate([traj, pipe.positions()])
+    all_frames = np.concatenate([traj, final.positions()])
     if any(obj.role == "obstacle" for obj in scene.objects):
         all_frames = np.concatenate([all_frames, penetration_rollout(pipe, p)])
     metrics = task_metrics(scene, last, all_frames, before, after)

@@ -19,8 +19,10 @@ from typing import Any
 import numpy as np
 
 from cablegrad.errors import CablegradError, InputError, SimulationError
+from cablegrad.scene.model import OPTIMIZER_METHODS, OptimizerSettings
+from cablegrad.settings import check_table, options_dict, schema_of
 
-METHODS = ("gd", "adam")
+METHODS = OPTIMIZER_METHODS
 ADAM_BETAS = (0.9, 0.999)
 ADAM_EPS = 1e-8
 
@@ -71,26 +73,19 @@ def _read_log(path: Path) -> list[dict]:
 
 def _check_settings(method, lr, iterations, tolerance, upper, keyframes, n_cables,
                     result="last"):
-    if method not in METHODS:
-        raise InputError(f"optimizer method must be one of {', '.join(METHODS)}, got {method!r}")
-    if not (isinstance(lr, int | float) and np.isfinite(lr) and lr > 0):
-        raise InputError(f"learning rate must be a finite number > 0, got {lr!r}")
-    if not (isinstance(iterations, int | np.integer) and iterations >= 1):
-        raise InputError(f"iterations must be an integer >= 1, got {iterations!r}")
-    if not (isinstance(tolerance, int | float) and tolerance >= 0):
-        raise InputError(f"tolerance must be a number >= 0 (0: never stop early), got "
-                         f"{tolerance!r}")
-    if not (isinstance(keyframes, int | np.integer) and keyframes >= 1):
-        raise InputError(f"keyframes must be 1 (constant pull ratios) or an integer K >= 2, got "
-                         f"{keyframes!r}")
-    if result not in ("last", "best"):
-        raise InputError(f"result must be 'last' (the pull ratios after the last step) or "
-                         f"'best' (the iterate of lowest loss), got {result!r}")
+    # The declarations of OptimizerSettings are the ones the scene file and the command line
+    # check against: one set of checks, one set of messages.
+    given = {"method": method, "lr": lr, "iterations": iterations, "tolerance": tolerance,
+             # A Python caller may bound p with a tuple or an array: check it as a list.
+             "upper": upper if upper is None or np.ndim(upper) == 0
+             else np.asarray(upper).tolist(),
+             "keyframes": keyframes, "result": result}
+    check_table(schema_of(OptimizerSettings), given, "optimizer settings", error=InputError)
     if upper is not None:
         u = np.asarray(upper, dtype=np.float64)
-        if u.ndim > 1 or (u.ndim == 1 and u.size != n_cables) or np.any(~(u > 0)):
-            raise InputError(f"upper bound must be one number > 0 or one per cable "
-                             f"({n_cables}), got {upper!r}")
+        if u.ndim > 1 or (u.ndim == 1 and u.size != n_cables):
+            raise InputError(f"optimizer settings: upper must be one number > 0 or one per "
+                             f"cable ({n_cables}), got {upper!r}")
 
 
 def _step(method, p, grad, lr, adam, upper):
@@ -188,8 +183,9 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
             "scene_file": "scene.toml" if scene.source_text is not None else None,
             "variant": getattr(scene, "variant", None),
             **pipe.names, "device": pipe.device,
-            "objective_options": dict(pipe.objective.options),
-            "simulator_options": _jsonable(pipe.simulator.options),
+            "objective_options": _jsonable(options_dict(pipe.objective.options)),
+            "simulator_options": _jsonable(options_dict(pipe.simulator.options)),
+            "renderer_options": _jsonable(options_dict(pipe.renderer.options)),
             "optimizer": {"method": method, "lr": lr, "iterations": int(iterations),
                           "tolerance": tolerance,
                           "upper": None if upper is None else np.asarray(upper).tolist(),
@@ -272,13 +268,14 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
     summary = _summary(info, history, status="complete", stopped=stopped)
     if result == "best" and history:
         p = np.asarray(summary["best"]["p"], dtype=np.float64)
-    final_loss = pipe.forward(p)
+    final = pipe.evaluate(p, grad=False)
+    final_loss = final.loss
     summary["final"] = {"p": p.tolist(), "loss": final_loss, "result": result}
     if artifacts:
         from cablegrad.run.artifacts import write_artifacts
 
         summary["metrics"], summary["files"] = write_artifacts(
-            pipe, out, history, np.asarray(state["p0"]), p, info["outputs"])
+            pipe, out, history, np.asarray(state["p0"]), final, info["outputs"])
     else:
         summary["metrics"], summary["files"] = {}, []
     summary["files"] = sorted(set(summary["files"]) | {"run.json", "log.jsonl", "state.json",
@@ -381,6 +378,7 @@ def resume(out: str | Path, *, progress: bool = True, iterations: int | None = N
             state["stopped"] = None
     options = dict(pipeline_options or {})
     options.setdefault("simulator_options", info.get("simulator_options") or None)
+    options.setdefault("renderer_options", info.get("renderer_options") or None)
     pipe = Pipeline(scene, simulator=info["simulator"], renderer=info["renderer"],
                     objective=info["objective"], device=info["device"],
                     objective_options=info.get("objective_options"), **options)

@@ -107,6 +107,26 @@ class Cameras:
         """World-space ray directions ``(V, H, W, 3)`` (forward component 1 in view space)."""
         return np.einsum("vji,hwj->vhwi", self.rotations, self.pixel_rays())
 
+    @classmethod
+    def concat(cls, cameras: list[Cameras]) -> Cameras:
+        """The views of several camera sets in one (they must share resolution, field of view
+        and clip range), so one renderer call renders them all."""
+        if not cameras:
+            raise InputError("Cameras.concat needs at least one set of cameras")
+        first = cameras[0]
+        for c in cameras[1:]:
+            if (c.resolution, c.fov, c.near, c.far) != (first.resolution, first.fov, first.near,
+                                                        first.far):
+                raise InputError(
+                    f"cameras of resolution {c.resolution}, fov {c.fov}, clip {c.near}-{c.far} "
+                    f"cannot join cameras of resolution {first.resolution}, fov {first.fov}, "
+                    f"clip {first.near}-{first.far} in one call; render them separately")
+        if len(cameras) == 1:
+            return first
+        return cls(np.concatenate([c.rotations for c in cameras]),
+                   np.concatenate([c.centers for c in cameras]), first.resolution, first.fov,
+                   first.near, first.far, tuple(n for c in cameras for n in c.names))
+
     def select(self, views) -> Cameras:
         """A subset of the views (an index, slice or list of indices)."""
         idx = np.atleast_1d(np.arange(self.num_views)[views])

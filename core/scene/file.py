@@ -1,17 +1,20 @@
 """Scene files (TOML) describing a whole task, and the shipped scenes.
 
-Every key is listed in :data:`SCHEMA` with its type, default and meaning; ``docs/scene-format.md``
-documents the same keys (a test keeps the two in step). Unknown keys are errors that name the key
-and the valid ones; values of the wrong type or sign are errors that name the key and the
-expected value.
+Every key is declared in :data:`SCHEMA` as a :class:`cablegrad.settings.Key` (what it accepts,
+its default and meaning); the tables that map one to one onto a settings dataclass
+(``[render]``, ``[objective]``, ``[optimizer]``, ``[backends]``) take their keys from that
+dataclass's declarations, which the optimizer and the command line check against too. Every
+table is checked by :func:`cablegrad.settings.check_table`: unknown keys are errors that name
+the key and the accepted ones, values of the wrong type or sign errors that name the key and the
+expected value. The plugin options in ``[backends]`` and ``[objective]`` are checked against the
+named plugin's ``Options`` declaration. ``docs/scene-format.md``'s tables are generated from
+these declarations (``python -m cablegrad.cli.doctables``; a test fails when they drift).
 """
 
 from __future__ import annotations
 
-import math
 import sys
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Mapping
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -46,48 +49,11 @@ from cablegrad.scene.objects import (
     axis_rotation,
     euler_rotation,
 )
+from cablegrad.settings import REQUIRED, Key, check_table, resolve_table, schema_of
 
+#: Where the scene keys are documented (named in the message of an unknown key).
+DOC = "docs/scene-format.md"
 
-@dataclass(frozen=True)
-class Key:
-    kind: str          # see _CHECKS
-    default: Any
-    doc: str
-
-
-def _is_num(v):
-    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-
-
-def _vec3(v):
-    return isinstance(v, list) and len(v) == 3 and all(_is_num(x) for x in v)
-
-
-_CHECKS: dict[str, tuple[Callable[[Any], bool], str]] = {
-    "number": (_is_num, "a finite number"),
-    "positive": (lambda v: _is_num(v) and v > 0, "a number > 0"),
-    "nonneg": (lambda v: _is_num(v) and v >= 0, "a number >= 0"),
-    "fraction": (lambda v: _is_num(v) and 0 <= v <= 1, "a number in [0, 1]"),
-    "posint": (lambda v: isinstance(v, int) and not isinstance(v, bool) and v > 0,
-               "an integer > 0"),
-    "bool": (lambda v: isinstance(v, bool), "true or false"),
-    "str": (lambda v: isinstance(v, str) and v != "", "a non-empty string"),
-    "vec3": (_vec3, "a list of three numbers [x, y, z]"),
-    "points": (lambda v: isinstance(v, list) and all(_vec3(p) for p in v),
-               "a list of [x, y, z] points"),
-    "times": (lambda v: isinstance(v, list) and len(v) > 0 and all(_is_num(x) for x in v),
-              "a non-empty list of numbers"),
-    "nodes": (lambda v: isinstance(v, list) and all(isinstance(x, int) and x >= 0 for x in v),
-              "a list of node indices >= 0"),
-    "bound": (lambda v: (_is_num(v) and v > 0) or (isinstance(v, list) and len(v) > 0 and
-                                                   all(_is_num(x) and x > 0 for x in v)),
-              "a number > 0 or a list of numbers > 0, one per cable"),
-    "table": (lambda v: isinstance(v, dict), "a table"),
-    "list[number]": (lambda v: isinstance(v, list) and all(_is_num(x) for x in v),
-                     "a list of numbers"),
-}
-
-REQUIRED = object()
 
 # section name -> {key: Key}. "objects.contact" and "objects.camera" are sub-tables of each
 # [[objects]] entry; "cables" and "objects" are arrays of tables.
@@ -98,8 +64,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "robot": Key("table", REQUIRED, "the [robot] table"),
         "material": Key("table", {}, "the [material] table"),
         "fixed": Key("table", None, "the [fixed] table (optional with a generator)"),
-        "cables": Key("table", [], "the [[cables]] array of tables"),
-        "objects": Key("table", [], "the [[objects]] array of tables"),
+        "cables": Key("tables", [], "the [[cables]] array of tables"),
+        "objects": Key("tables", [], "the [[objects]] array of tables"),
         "simulation": Key("table", {}, "the [simulation] table"),
         "render": Key("table", {}, "the [render] table"),
         "objective": Key("table", {}, "the [objective] table"),
@@ -141,8 +107,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
     },
     "objects": {
         "name": Key("str", None, "unique label (default object0, ...)"),
-        "shape": Key("str", REQUIRED, f"one of {', '.join(SHAPES)}"),
-        "role": Key("str", "target", f"one of {', '.join(ROLES)}"),
+        "shape": Key("str", REQUIRED, "the kind of object", choices=tuple(SHAPES)),
+        "role": Key("str", "target", "target (to reach or grip) or obstacle (to avoid)",
+                    choices=tuple(ROLES)),
         "center": Key("vec3", [0.0, 0.0, 0.0], "translation (m); the centre of a primitive"),
         "rotation": Key("vec3", [0.0, 0.0, 0.0], "X, Y, Z Euler angles in degrees"),
         "axis": Key("vec3", None, "cylinder or capsule axis (overrides rotation)"),
@@ -182,66 +149,43 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "frames": Key("posint", 1, "number of frames, evenly spaced, the last at the end"),
         "frame_times": Key("times", None, "explicit frame times (s), instead of frames"),
         "gravity": Key("vec3", [0.0, -9.8, 0.0], "gravitational acceleration (m/s^2)"),
-        "cable_mapping": Key("str", "pinv", f"via-point to node forces: {' or '.join(MAPPINGS)}"),
+        "cable_mapping": Key("str", "pinv", "how via-point forces map to node forces "
+                             "(docs/physics.md)", choices=tuple(MAPPINGS)),
     },
-    "render": {
-        "resolution": Key("posint", 64, "default image side of every interior camera (pixels)"),
-        "fov": Key("positive", 90.0, "default field of view (degrees)"),
-        "near": Key("positive", 1e-3, "default near clip (m)"),
-        "far": Key("positive", 10.0, "default far clip (m)"),
-    },
-    "objective": {
-        "name": Key("str", "grip", "registered objective: grip, avoid, reach, combined, ..."),
-        "alpha": Key("fraction", 0.7, "weight of grip against avoid in combined (paper's eq. 7)"),
-        "options": Key("table", {}, "further keyword options passed to the objective"),
-    },
-    "optimizer": {
-        "method": Key("str", "gd", "gd (plain gradient descent, as the paper) or adam"),
-        "lr": Key("positive", 0.1, "learning rate"),
-        "iterations": Key("posint", 50, "maximum iterations"),
-        "tolerance": Key("nonneg", 0.0, "stop when the loss changes by less (0: never)"),
-        "upper": Key("bound", None, "upper bound on pull ratios (one number or one per cable)"),
-        "keyframes": Key("posint", 1, "1: constant pull ratios; K >= 2: K keyframes in time"),
-        "result": Key("str", "last", "the run's result: last (the pull ratios after the last "
-                      "step) or best (the iterate of lowest loss)"),
-    },
-    "backends": {
-        "simulator": Key("str", "auto", "simulator plugin name (auto: first installed built-in)"),
-        "renderer": Key("str", "auto", "renderer plugin name (auto: first installed built-in)"),
-        "device": Key("str", "cpu", "cpu or cuda:N"),
-    },
+    # These tables are settings dataclasses of cablegrad.scene.model, declared there once.
+    "render": schema_of(RenderSettings),
+    "objective": schema_of(ObjectiveSettings),
+    "optimizer": schema_of(OptimizerSettings),
+    "backends": schema_of(BackendSettings),
 }
 
 
+def _label(section: str) -> str:
+    if section in ("cables", "objects"):
+        return f"[[{section}]]"
+    return f"[{section}]" if section else "(top level)"
+
+
 def _section(table: Any, section: str, where: str) -> dict[str, Any]:
-    """Check a table against SCHEMA[section]; return every key with defaults filled in."""
-    spec = SCHEMA[section]
-    label = f"[{section}]" if section else "the top level"
-    if not isinstance(table, dict):
-        raise SceneError(f"{where}: {label} must be a table, got {type(table).__name__}")
-    unknown = sorted(set(table) - set(spec))
-    if unknown:
-        raise SceneError(
-            f"{where}: unknown key {unknown[0]!r} in {label}; valid keys are "
-            f"{', '.join(sorted(spec))} (see docs/scene-format.md)")
-    out = {}
-    for key, k in spec.items():
-        if key not in table:
-            if k.default is REQUIRED:
-                raise SceneError(f"{where}: {label} needs the key {key!r} ({k.doc})")
-            out[key] = k.default
-            continue
-        value = table[key]
-        if section == "" and key in ("cables", "objects"):
-            ok, expected = isinstance(value, list) and all(isinstance(v, dict) for v in value), \
-                f"an array of tables [[{key}]]"
-        else:
-            check, expected = _CHECKS[k.kind]
-            ok = check(value)
-        if not ok:
-            raise SceneError(f"{where}: {label} {key} must be {expected}, got {value!r}")
-        out[key] = value
-    return out
+    """Check a table against ``SCHEMA[section]``; return every key with defaults filled in."""
+    return resolve_table(SCHEMA[section], table, f"{where} {_label(section)}", error=SceneError,
+                         see=DOC)
+
+
+def _check_plugin_options(kind: str, name: str, options: Mapping[str, Any], where: str) -> None:
+    """Check a named plugin's options from the scene file against its ``Options`` declaration.
+
+    Only where the name is registered (``auto`` and unknown names are left to the pipeline,
+    which reports them when it builds the plugin): looking the class up imports the plugin's
+    module, which imports no framework, and ``Options`` is a class attribute.
+    """
+    from cablegrad.plugin.registry import registered
+
+    cls = registered(kind).get(name)
+    options_type = getattr(cls, "Options", None)
+    if options_type is None:
+        return
+    check_table(schema_of(options_type), options, where, error=SceneError)
 
 
 def _resolve(path: str, base: Path) -> Path:
@@ -290,10 +234,6 @@ def _build_object(o: dict, i: int, render: RenderSettings, base: Path, where: st
     name = o["name"] or f"object{i}"
     w = f"{where}: object {name!r}"
     kind = o["shape"]
-    if kind not in SHAPES:
-        raise SceneError(f"{w}: shape {kind!r} is not one of {', '.join(SHAPES)}")
-    if o["role"] not in ROLES:
-        raise SceneError(f"{w}: role {o['role']!r} is not one of {', '.join(ROLES)}")
     need = {"sphere": ["radius"], "cylinder": ["radius", "length"], "capsule": ["radius", "length"],
             "egg": ["radius", "length"], "box": ["extents"], "ellipsoid": ["radii"],
             "mesh": ["path"]}[kind]
@@ -412,9 +352,6 @@ def parse_scene(data: dict, *, source: Path | None = None, text: str | None = No
     s = _section(top["simulation"], "simulation", where)
     if s["frame_times"] is not None and "frames" in top["simulation"]:
         raise SceneError(f"{where}: [simulation] takes frames or frame_times, not both")
-    if s["cable_mapping"] not in MAPPINGS:
-        raise SceneError(f"{where}: [simulation] cable_mapping must be one of "
-                         f"{', '.join(MAPPINGS)}, got {s['cable_mapping']!r}")
     dt, duration = s["dt"], s["duration"]
     if s["frame_times"] is not None:
         frame_times = np.asarray(s["frame_times"], float)
@@ -428,17 +365,18 @@ def parse_scene(data: dict, *, source: Path | None = None, text: str | None = No
     objects = [_build_object(_section(o, "objects", f"{where}: object {i}"), i, render, base,
                              where) for i, o in enumerate(top["objects"])]
     objective = ObjectiveSettings(**_section(top["objective"], "objective", where))
+    _check_plugin_options("objectives", objective.name, objective.options,
+                          f"{where} [objective] options of objective {objective.name!r}")
     opt = _section(top["optimizer"], "optimizer", where)
-    if opt["method"] not in ("gd", "adam"):
-        raise SceneError(f"{where}: [optimizer] method must be gd or adam, got {opt['method']!r}")
-    if opt["result"] not in ("last", "best"):
-        raise SceneError(f"{where}: [optimizer] result must be last or best, got "
-                         f"{opt['result']!r}")
     if isinstance(opt["upper"], list) and len(opt["upper"]) != len(cables):
-        raise SceneError(f"{where}: [optimizer] upper has {len(opt['upper'])} values for "
+        raise SceneError(f"{where} [optimizer]: upper has {len(opt['upper'])} values for "
                          f"{len(cables)} cables")
     optimizer = OptimizerSettings(**opt)
     backends = BackendSettings(**_section(top["backends"], "backends", where))
+    for kind, name, options in (("simulators", backends.simulator, backends.simulator_options),
+                                ("renderers", backends.renderer, backends.renderer_options)):
+        _check_plugin_options(kind, name, options,
+                              f"{where} [backends] {kind[:-1]}_options of {kind[:-1]} {name!r}")
     name = top["name"] or (source.stem if source else "scene")
     return Scene(robot=mesh, material=material, fixed=fixed, cables=cables, objects=objects,
                  simulation=sim, render=render, objective=objective, optimizer=optimizer,

@@ -245,7 +245,7 @@ def trunk(variant: str = "short", *, diameters=None, heights=None, cables_per_bl
           cable_inset: float = 2.5, via_inset: float = 0.5, fixed_height: float = 10.0,
           frame: str = "world", cable_stiffness: float = 100.0,
           cable_damping: float = 0.01) -> GeneratedRobot:
-    """The paper's trunk ("caterpillar"): a stack of blocks bent by cables (EXPERIMENTS.md).
+    """The paper's trunk ("caterpillar"): a stack of blocks bent by cables (docs/experiments.md).
 
     Block i is a cylinder of diameter ``D_i`` and height ``H_i`` with a cone of height
     `cone_height` below and above it tapering to a neck of `neck_diameter`; block i starts at
@@ -422,7 +422,7 @@ def starfish(*, fingers: int = 5, resolution: float = 1.0, finger_length: float 
              cable_height: float = 36.0, via_inset: float = 0.5, frame: str = "world",
              fixed_box=((-0.04, 0.0, -0.0291), (0.0495, 0.0, 0.0471)),
              cable_stiffness: float = 100.0, cable_damping: float = 0.01) -> GeneratedRobot:
-    """The paper's starfish gripper (Egg experiment; EXPERIMENTS.md): a body and five toothed
+    """The paper's starfish gripper (Egg experiment; docs/experiments.md): a body and five toothed
     fingers, one cable per finger.
 
     Design frame (mm, along +z from z = 0): the body is the convex hull of `fingers` boxes

@@ -11,6 +11,7 @@ from cablegrad.errors import SceneError
 from cablegrad.scene.cables import Cable, CableModel, build_cable_model
 from cablegrad.scene.mesh import TetMesh
 from cablegrad.scene.objects import SceneObject
+from cablegrad.settings import option
 
 
 @dataclass(frozen=True)
@@ -135,28 +136,52 @@ class SimulationSettings:
         return np.round(self.frame_times / self.dt).astype(np.int64)
 
 
+#: The optimizer's methods: plain gradient descent (the paper's) and Adam.
+OPTIMIZER_METHODS = ("gd", "adam")
+#: What an optimisation run returns: the pull ratios after the last step, or the best iterate.
+OPTIMIZER_RESULTS = ("last", "best")
+
+
 @dataclass(frozen=True)
 class RenderSettings:
-    """Default camera settings of the scene's interior rigs."""
+    """Default camera settings of the scene's interior rigs (the ``[render]`` table; each field is
+    declared once, with :func:`cablegrad.settings.option`, for the scene file and its docs)."""
 
-    resolution: int = 64
-    fov: float = 90.0
-    near: float = 1e-3
-    far: float = 10.0
+    resolution: int = option(64, kind="posint",
+                             doc="default image side of every interior camera (pixels)")
+    fov: float = option(90.0, kind="positive", doc="default field of view (degrees)")
+    near: float = option(1e-3, kind="positive", doc="default near clip (m)")
+    far: float = option(10.0, kind="positive", doc="default far clip (m)")
 
 
 @dataclass(frozen=True)
 class ObjectiveSettings:
-    """Which objective to optimise and its options (``alpha`` for ``combined``)."""
+    """Which objective to optimise and its options (the ``[objective]`` table).
 
-    name: str = "grip"
-    alpha: float = 0.7
-    options: dict = field(default_factory=dict)
+    **Fields:**
+
+    - `name`: a registered objective.
+    - `alpha`: the target's weight in ``combined``; given to every objective that takes one.
+    - `options`: further keyword options of the objective, checked against its ``Options``.
+    """
+
+    name: str = option("grip", kind="str",
+                       doc="registered objective: grip, avoid, reach, combined, ...")
+    alpha: float = option(0.7, kind="fraction",
+                          doc="weight of grip against avoid in combined (paper's eq. 7)")
+    options: dict = option({}, kind="table",
+                           doc="further options of the objective (its table under "
+                               "\"Plugin options\")")
 
 
 @dataclass(frozen=True)
 class OptimizerSettings:
     """Gradient descent settings (the paper: plain gradient descent from p = 0, clipped at 0).
+
+    The ``[optimizer]`` table of a scene file, the keyword arguments of
+    :func:`cablegrad.optimize` and the options of ``cablegrad run`` are all checked against these
+    declarations (:func:`cablegrad.settings.schema_of`), so they accept the same values and
+    give the same messages.
 
     **Fields:**
 
@@ -171,23 +196,46 @@ class OptimizerSettings:
       good basin).
     """
 
-    method: str = "gd"
-    lr: float = 0.1
-    iterations: int = 50
-    tolerance: float = 0.0
-    upper: object = None
-    keyframes: int = 1
-    result: str = "last"
+    method: str = option("gd", kind="str", choices=OPTIMIZER_METHODS,
+                         doc="gd (plain gradient descent, as the paper) or adam")
+    lr: float = option(0.1, kind="positive", doc="learning rate")
+    iterations: int = option(50, kind="posint", doc="maximum iterations")
+    tolerance: float = option(0.0, kind="nonneg",
+                              doc="stop when the loss changes by less (0: never)")
+    upper: object = option(None, kind="bound", optional=True,
+                           doc="upper bound on pull ratios (one number or one per cable)")
+    keyframes: int = option(1, kind="posint",
+                            doc="1: constant pull ratios; K >= 2: K keyframes in time")
+    result: str = option("last", kind="str", choices=OPTIMIZER_RESULTS,
+                         doc="the run's result: last (the pull ratios after the last step) or "
+                             "best (the iterate of lowest loss)")
 
 
 @dataclass(frozen=True)
 class BackendSettings:
-    """Which plugins a run uses: names as listed by ``cablegrad plugins`` (``auto`` picks the first
-    installed built-in)."""
+    """Which plugins a run uses and their options (the ``[backends]`` table).
 
-    simulator: str = "auto"
-    renderer: str = "auto"
-    device: str = "cpu"
+    **Fields:**
+
+    - `simulator`, `renderer`: names as listed by ``cablegrad plugins`` (``auto`` picks the
+      first installed built-in).
+    - `device`: ``"cpu"`` or ``"cuda:N"``.
+    - `simulator_options`, `renderer_options`: keyword options of those plugins, checked
+      against their ``Options`` when the scene is read (for a named plugin) and again when the
+      plugin is built.
+    """
+
+    simulator: str = option("auto", kind="str",
+                            doc="simulator plugin name (auto: first installed built-in)")
+    renderer: str = option("auto", kind="str",
+                           doc="renderer plugin name (auto: first installed built-in)")
+    device: str = option("cpu", kind="str", doc="cpu or cuda:N")
+    simulator_options: dict = option({}, kind="table",
+                                     doc="options of the simulator (its table under \"Plugin "
+                                         "options\")")
+    renderer_options: dict = option({}, kind="table",
+                                    doc="options of the renderer (its table under \"Plugin "
+                                        "options\")")
 
 
 @dataclass

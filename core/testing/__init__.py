@@ -1,69 +1,45 @@
-"""Small programmatic scenes for tests, the conformance suite and plugin authors.
+"""Testing tools for cablegrad and its plugins: the conformance kit and small scenes.
 
-A plugin author checks a new backend against the built-ins on these scenes (``cablegrad
-gradcheck`` and the conformance tests use them too).
+- :class:`SimulatorContract`, :class:`RendererContract`, :class:`ObjectiveContract`
+  (:mod:`cablegrad.testing.contracts`): test classes a plugin author subclasses, supplying a
+  factory fixture, to check a backend against the stage contract (docs/plugins.md).
+- :func:`beam_scene`, :func:`sphere_mesh`, :func:`synthetic_images`
+  (:mod:`cablegrad.testing.scenes`): the tiny inputs the checks run on.
+- :func:`ray_cast_depth` (:mod:`cablegrad.testing.reference`): a numpy ray caster.
+
+The package is also a pytest plugin (:mod:`cablegrad.testing.pytest_plugin`, entry point
+``pytest11``), inert unless a test subclasses a contract. Names are imported on first use, so
+loading the plugin imports neither pytest's assertion-rewritten kit nor any framework.
 """
 
 from __future__ import annotations
 
-import numpy as np
+import importlib
+from typing import Any
 
-from cablegrad.scene.cables import Cable
-from cablegrad.scene.generators import box_tet_mesh
-from cablegrad.scene.model import FixedRegion, Scene, SimulationSettings
-from cablegrad.scene.objects import ContactSettings, RigSettings, SceneObject, Shape
+_EXPORTS = {
+    "SimulatorContract": "cablegrad.testing.contracts",
+    "RendererContract": "cablegrad.testing.contracts",
+    "ObjectiveContract": "cablegrad.testing.contracts",
+    "beam_scene": "cablegrad.testing.scenes",
+    "sphere_mesh": "cablegrad.testing.scenes",
+    "synthetic_images": "cablegrad.testing.scenes",
+    "ray_cast_depth": "cablegrad.testing.reference",
+}
 
-
-def beam_scene(*, cells=(2, 8, 2), size=(0.02, 0.08, 0.02), cables: int = 2, steps: int = 200,
-               dt: float = 5e-5, frames: int = 2, gravity=(0.0, -9.8, 0.0),
-               contact: bool = False, mapping: str = "pinv", resolution: int = 16,
-               youngs_modulus: float = 149e3, damping: float = 0.4,
-               mass_damping: float = 0.0) -> Scene:
-    """A beam hanging along -y from y = 0 with one or two cables (on its +x and -x sides).
-
-    **Arguments:**
-
-    - `cells`, `size`: the structured mesh (cubes along x, y, z; metres).
-    - `cables`: 1 (on +x) or 2 (+x and -x).
-    - `steps`, `dt`, `frames`: the rollout; frames are evenly spaced, the last at the end.
-    - `gravity`: acceleration (m/s^2).
-    - `contact`: if True, a box the beam's tip rests against on its +x side, with contact on.
-    - `mapping`: ``"pinv"`` or ``"transpose"``.
-    - `resolution`: the interior cameras' image side.
-    - `youngs_modulus`, `damping`, `mass_damping`: the material's E, k_d and alpha.
-    """
-    sx, sy, sz = size
-    mesh = box_tet_mesh([-sx / 2, -sy, -sz / 2], [sx / 2, 0.0, sz / 2], cells)
-    ys = np.linspace(-0.1 * sy, -0.95 * sy, 5)
-    sides = [1.0, -1.0][:cables]
-    cable_list = [Cable(f"cable{i}", np.stack([np.full(5, s * 0.3 * sx), ys,
-                                               np.full(5, 1e-4 * (i + 1))], 1), 100.0, 0.01)
-                  for i, s in enumerate(sides)]
-    fixed = FixedRegion(box_min=np.array([-sx, -1e-6, -sz]), box_max=np.array([sx, 1.0, sz]))
-    duration = steps * dt
-    frame_times = np.round(np.linspace(0, steps, frames + 1)[1:]) * dt
-    sim = SimulationSettings(dt, duration, frame_times, np.asarray(gravity, float), mapping)
-    objects = [SceneObject("ball", Shape("sphere", center=np.array([0.6 * sx, -0.9 * sy, 0.0]),
-                                         radius=0.2 * sx), "target",
-                           rig=RigSettings(resolution=resolution))]
-    if contact:
-        # A box touching the beam's +x face near the tip, so pulling cable0 presses into it.
-        objects.append(SceneObject(
-            "wall", Shape("box", center=np.array([sx / 2 + 0.25 * sx + 1e-4, -0.85 * sy, 0.0]),
-                          extents=np.array([0.5 * sx, 0.3 * sy, 2 * sz])), "obstacle",
-            ContactSettings(enabled=True, stiffness=500.0, damping=0.2, friction=0.3,
-                            friction_velocity=0.1),
-            RigSettings(resolution=resolution)))
-    from cablegrad.scene.model import Material
-
-    return Scene(robot=mesh, material=Material(youngs_modulus=youngs_modulus, damping=damping,
-                                                    mass_damping=mass_damping),
-                 fixed=fixed, cables=cable_list, objects=objects, simulation=sim, name="beam-test")
+__all__ = sorted(_EXPORTS)
 
 
-def sphere_mesh(radius: float = 0.05, center=(0.0, 0.0, 0.0), subdivisions: int = 3):
-    """A closed icosphere ``(vertices (Nv, 3), faces (F, 3))`` for renderer tests."""
-    import trimesh
+def __getattr__(name: str) -> Any:
+    # Lazy, so that the pytest plugin can mark the kit for assertion rewriting before it is
+    # imported, and so that `import cablegrad.testing` does not need pytest.
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'cablegrad.testing' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
 
-    m = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
-    return np.asarray(m.vertices) + np.asarray(center), np.asarray(m.faces, dtype=np.int64)
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))

@@ -61,8 +61,9 @@ def main(keyframes: int = 5, penalty: float = 30.0, lr: float = 0.05, iterations
     p = np.zeros((keyframes, len(scene.cables)))
     m, v = np.zeros_like(p), np.zeros_like(p)
     for it in range(iterations):
-        loss, gX, d, inside = loss_and_grad(sim.forward(p))
-        g = np.asarray(sim.vjp(gX))
+        X, residuals = sim.forward(p)
+        loss, gX, d, inside = loss_and_grad(X)
+        g = np.asarray(sim.vjp(residuals, gX))
         print(f"{it:3d} loss {loss:.5f}  d {d * 1e3:5.1f} mm  in {inside * 1e3:4.1f} mm  "
               f"p {np.round(p, 2).tolist()}", flush=True)
         m = 0.9 * m + 0.1 * g
@@ -73,7 +74,7 @@ def main(keyframes: int = 5, penalty: float = 30.0, lr: float = 0.05, iterations
     every_step = dataclasses.replace(sim_settings, frame_times=np.arange(
         1, sim_settings.num_steps + 1) * sim_settings.dt)
     X = np.asarray(cg.simulator("warp", dataclasses.replace(scene, simulation=every_step),
-                                device="cpu").forward(p))
+                                device="cpu").simulate(p))
     d = max(0.0, float(ball.sdf(X[-1][scene.robot.surface_nodes]).min()))
     inside = max(0.0, max(-float(o.sdf(X.reshape(-1, 3)).min()) for o in obstacles))
     print(f"last iterate, every time step: {d * 1e3:.1f} mm from the ball, "
