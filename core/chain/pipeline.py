@@ -140,8 +140,8 @@ class Pipeline:
       the scene's ``[objective]`` (its ``alpha`` goes to objectives that declare one).
     - `device`: ``"cpu"`` or ``"cuda:N"`` for every stage. Default: the scene's ``[backends]``.
     - `simulator_options`, `renderer_options`, `objective_options`: keyword options for the
-      plugins (default: the scene's ``[backends] simulator_options``, ``renderer_options`` and
-      ``[objective] options``).
+      plugins (default: the scene's ``[backends] simulator_options`` and ``renderer_options``
+      when the plugin is the scene's own, and ``[objective] options``).
     - `fused`: ``"auto"`` (take the fused single-framework path where one exists), ``True``
       (require it) or ``False`` (always the generic path).
 
@@ -171,8 +171,12 @@ class Pipeline:
             self.simulator_name = type(simulator).__name__
         else:
             self.simulator_name = resolve_name("simulators", simulator or backends.simulator)
-            options = (getattr(backends, "simulator_options", None) or {}) \
-                if simulator_options is None else simulator_options
+            options = simulator_options
+            if options is None:
+                # The scene's options belong to the scene's simulator, not to another one
+                # chosen in its place.
+                own = resolve_name("simulators", backends.simulator) == self.simulator_name
+                options = dict(backends.simulator_options) if own else {}
             self.simulator = make_simulator(self.simulator_name, scene, device=self.device,
                                             **options)
         # Objective.
@@ -193,8 +197,10 @@ class Pipeline:
             self.renderer_name = type(renderer).__name__
         else:
             self.renderer_name = resolve_name("renderers", renderer or backends.renderer)
-            options = (getattr(backends, "renderer_options", None) or {}) \
-                if renderer_options is None else renderer_options
+            options = renderer_options
+            if options is None:
+                own = resolve_name("renderers", backends.renderer) == self.renderer_name
+                options = dict(backends.renderer_options) if own else {}
             self.renderer = make_renderer(self.renderer_name, device=self.device, **options)
         self.rigs = [(obj, obj.cameras()) for obj in scene.objects if obj.rig.enabled]
         if not self.rigs:

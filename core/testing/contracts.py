@@ -116,7 +116,7 @@ class SimulatorContract:
     def make_simulator(self):
         _missing_factory("SimulatorContract", "make_simulator", "(scene, **options)")
 
-    @pytest.fixture(scope="class")
+    @pytest.fixture
     def scene(self):
         return beam_scene(steps=100, frames=2)
 
@@ -178,10 +178,10 @@ class SimulatorContract:
         assert Xn.shape == (len(scene.simulation.frame_times), scene.robot.num_nodes, 3)
         assert to_numpy(sim.vjp(residuals, self.cotangent(sim, X, np.ones(Xn.shape)))).shape \
             == p.shape
-        # Two equal keyframes are constant pull ratios.
+        # Two equal keyframes are constant pull ratios (to float32 rounding of the positions).
         np.testing.assert_allclose(to_numpy(sim.simulate(np.array([[0.4, 0.1], [0.4, 0.1]]))),
                                    to_numpy(sim.simulate(np.array([0.4, 0.1]))),
-                                   rtol=1e-5, atol=1e-9)
+                                   rtol=1e-5, atol=1e-7)
 
     # -- physics every simulator shares -----------------------------------------------------
 
@@ -223,12 +223,12 @@ class SimulatorContract:
                              self.finite_differences(sim, p, w, directions))
 
     @pytest.mark.parametrize("case", ["free", "contact"])
-    def test_agrees_with_the_reference_physics(self, make_simulator, case):
+    def test_agrees_with_the_reference_physics(self, make_simulator, scene, case):
+        physics = type(make_simulator(scene)).physics
+        if physics != "cablegrad":
+            pytest.skip(f"physics {physics!r}: the engine's own model, not docs/physics.md")
         scene = beam_scene(steps=200, frames=4, contact=case == "contact")
         sim = make_simulator(scene)
-        if type(sim).physics != "cablegrad":
-            pytest.skip(f"physics {type(sim).physics!r}: the engine's own model, not "
-                        f"docs/physics.md")
         if importlib.util.find_spec("torch") is None:
             pytest.skip("the reference (the torch simulator in float64) needs PyTorch")
         from cablegrad.backends.torch_fem import TorchSimulator
@@ -279,7 +279,8 @@ class SimulatorContract:
             drop.append(drop[-1] + dt * v if drop else dt * v)
         expected = np.array(drop)[scene.simulation.frame_steps - 1]
         fall = X[:, -4:, 1] - scene.robot.nodes[-4:, 1]
-        np.testing.assert_allclose(fall, -expected[:, None], rtol=2e-4, atol=1e-7)
+        np.testing.assert_allclose(fall, np.broadcast_to(-expected[:, None], fall.shape),
+                                   rtol=2e-4, atol=1e-7)
         assert np.abs(X[:, -4:, [0, 2]] - scene.robot.nodes[-4:, [0, 2]]).max() < 1e-6
         if alpha:
             assert abs(v - 9.8 / alpha) / (9.8 / alpha) < 0.02  # near terminal after 4 tau
