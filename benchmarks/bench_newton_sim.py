@@ -39,6 +39,8 @@ def _simulator(device):
 
 
 def _record(benchmark, scene, steps, device):
+    if benchmark.stats is None:   # --benchmark-disable: the code ran once, untimed
+        return
     benchmark.extra_info.update({
         "device": device, "nodes": scene.robot.num_nodes, "tets": scene.robot.num_tets,
         "dt": DT, "steps_per_round": steps,

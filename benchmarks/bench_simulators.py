@@ -34,6 +34,8 @@ def _warm(name, device):
 
 
 def _record(benchmark, name, device, what, steps):
+    if benchmark.stats is None:   # --benchmark-disable: the code ran once, untimed
+        return
     per_step = benchmark.stats.stats.mean / steps
     benchmark.extra_info.update({"simulator": name, "device": device, "measurement": what,
                                  "steps_per_round": steps, "mean_s_per_step": per_step,

@@ -72,6 +72,8 @@ def test_forward_per_step(benchmark, scene, device, compile, threads):
         _sync(device)
 
     benchmark.pedantic(run, rounds=5, iterations=1)
+    if benchmark.stats is None:   # --benchmark-disable: the code ran once, untimed
+        return
     benchmark.extra_info["ms_per_step"] = benchmark.stats.stats.mean / STEPS * 1e3
     benchmark.extra_info["threads"] = torch.get_num_threads()
 
@@ -90,6 +92,8 @@ def test_backward_per_step(benchmark, scene, device, compile, threads):
         _sync(device)
 
     benchmark.pedantic(run, rounds=5, iterations=1)
+    if benchmark.stats is None:   # --benchmark-disable: the code ran once, untimed
+        return
     benchmark.extra_info["ms_per_step"] = benchmark.stats.stats.mean / STEPS * 1e3
     benchmark.extra_info["threads"] = torch.get_num_threads()
 
@@ -125,5 +129,6 @@ def test_peak_memory_of_long_gradient(benchmark, device):
     benchmark.extra_info["checkpoint_every"] = L
     benchmark.extra_info["missing_boundary_mb"] = (40_000 - steps) / L * 6 * 2825 * 4 / 2**20
     benchmark.extra_info["peak_mb"] = peak_mb
-    benchmark.extra_info["ms_per_step"] = benchmark.stats.stats.mean / steps * 1e3
+    if benchmark.stats is not None:   # None under --benchmark-disable (untimed)
+        benchmark.extra_info["ms_per_step"] = benchmark.stats.stats.mean / steps * 1e3
     assert peak_mb < 1536

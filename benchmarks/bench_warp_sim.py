@@ -78,6 +78,8 @@ def test_forward_time_per_step(benchmark, device):
         _sync(device)
 
     benchmark.pedantic(run, rounds=5, warmup_rounds=1)
+    if benchmark.stats is None:   # --benchmark-disable: the code ran once, untimed
+        return
     per_step = benchmark.stats.stats.median / STEPS
     benchmark.extra_info.update(ms_per_step=per_step * 1e3, nodes=scene.robot.num_nodes,
                                 tets=scene.robot.num_tets, steps=STEPS)
@@ -107,6 +109,8 @@ def test_forward_backward_time_per_step(benchmark, device):
         forward()
     forward_time = (time.perf_counter() - t0) / 3
     benchmark.pedantic(run, rounds=3, warmup_rounds=1)
+    if benchmark.stats is None:   # --benchmark-disable: the code ran once, untimed
+        return
     per_step = benchmark.stats.stats.median / STEPS
     ratio = benchmark.stats.stats.median / forward_time
     benchmark.extra_info.update(ms_per_step=per_step * 1e3, ratio_to_forward=ratio,

@@ -119,8 +119,8 @@ def test_egg_contact_runs_on_warp_and_torch_alike():
     egg = scene.objects[-1]
     p = np.array([0.5, 0.0], np.float32)
     depth_at_rest = -egg.sdf(scene.robot.nodes).min()
-    pushed = -egg.sdf(np.asarray(cg.simulator("warp", scene).forward(p))[-1]).min()
-    free = -egg.sdf(np.asarray(cg.simulator("warp", scene_with_egg(False)).forward(p))[-1]).min()
+    pushed = -egg.sdf(np.asarray(cg.simulator("warp", scene).simulate(p))[-1]).min()
+    free = -egg.sdf(np.asarray(cg.simulator("warp", scene_with_egg(False)).simulate(p))[-1]).min()
     assert depth_at_rest > 0.5e-3
     # Pulling cable0 bends the beam into the egg: contact holds it near its starting depth,
     # without contact it goes about four times as deep (0.75 against 3.3 mm).

@@ -96,7 +96,7 @@ def test_avoid_quick_reaches_without_entering_obstacles(tmp_path):
         scene, simulation=dataclasses.replace(sim, frame_times=np.arange(1, sim.num_steps + 1)
                                               * sim.dt))
     x = np.asarray(cg.simulator(summary["simulator"], every_step, device="cpu")
-                   .forward(np.asarray(summary["final"]["p"])))
+                   .simulate(np.asarray(summary["final"]["p"])))
     for obj in scene.objects:
         if obj.role == "obstacle":
             assert float(np.min(obj.sdf(x.reshape(-1, 3)))) > 0.0, obj.name

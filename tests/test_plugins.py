@@ -20,13 +20,13 @@ class _EchoSimulator(cg.Simulator):
     framework = "numpy"
 
     def forward(self, p):
-        self._p = self.check_pull_ratios(p)
+        p = self.check_pull_ratios(p)
         X = np.repeat(self.scene.robot.nodes[None], len(self.frame_times), 0).copy()
-        X[..., 0] += self._p.reshape(-1, self.scene.num_cables)[-1, 0]
-        return X
+        X[..., 0] += p.reshape(-1, self.scene.num_cables)[-1, 0]
+        return X, p.shape
 
-    def vjp(self, dX):
-        g = np.zeros(self._p.shape)
+    def vjp(self, residuals, dX):
+        g = np.zeros(residuals)
         g.reshape(-1, g.shape[-1])[-1, 0] = np.asarray(dX)[..., 0].sum()
         return g
 
@@ -65,9 +65,9 @@ def test_plugin_registered_from_a_test(plugin):
 
     scene = beam_scene(steps=10, frames=1)
     sim = cg.simulator("echo", scene)
-    X = sim.forward(np.array([0.25, 0.0]))
+    X, residuals = sim.forward(np.array([0.25, 0.0]))
     assert np.allclose(X[0, :, 0], scene.robot.nodes[:, 0] + 0.25)
-    assert np.allclose(sim.vjp(np.ones_like(X)), [scene.robot.num_nodes, 0.0])
+    assert np.allclose(sim.vjp(residuals, np.ones_like(X)), [scene.robot.num_nodes, 0.0])
     rows = {r["name"]: r for r in registry.describe()["simulators"]}
     assert rows["echo"]["framework"] == "numpy" and rows["echo"]["available"]
 

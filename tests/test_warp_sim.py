@@ -268,16 +268,17 @@ def test_vjp_accepts_warp_and_dlpack_arrays():
     assert np.array_equal(g_np, g_t)
 
 
-def test_forwards_in_flight_have_independent_vjps():
+@pytest.mark.parametrize("device", DEVICES)
+def test_forwards_in_flight_have_independent_vjps(device):
     """Two forwards share the engine's buffers, graphs and tapes; each one's residuals carry its
     boundary states and pull ratios, so VJPs in any order, and repeated, are those of a fresh
-    single forward, bit for bit, and neither forward's X changes."""
+    single forward (bit for bit on CPU), and neither forward's X changes."""
     scene = beam_scene(steps=120, frames=3, contact=True)
     p1 = np.array([[1.0, 0.2], [3.5, 0.5]])
     p2 = np.array([[0.3, 1.5], [0.8, 2.5]])
     w = np.random.default_rng(9).standard_normal((3, scene.robot.num_nodes, 3)).astype(np.float32)
 
-    sim = sim_of(scene, checkpoint_every=25)
+    sim = sim_of(scene, device=device, checkpoint_every=25)
     X1, r1 = sim.forward(p1)
     X1_then = to_numpy(X1).copy()
     X2, r2 = sim.forward(p2)
@@ -286,13 +287,16 @@ def test_forwards_in_flight_have_independent_vjps():
     g1 = to_numpy(sim.vjp(r1, w))
     g1_again = to_numpy(sim.vjp(r1, w))
     for p, X, X_then, grads in ((p1, X1, X1_then, (g1, g1_again)), (p2, X2, X2_then, (g2,))):
-        single = sim_of(scene, checkpoint_every=25)
+        single = sim_of(scene, device=device, checkpoint_every=25)
         X_ref, r_ref = single.forward(p)
         g_ref = to_numpy(single.vjp(r_ref, w))
         assert np.array_equal(to_numpy(X), X_then)
-        assert np.array_equal(X_then, to_numpy(X_ref))
+        # CUDA's atomic adds may sum in another order from one rollout to the next.
+        exact = device == "cpu"
+        np.testing.assert_allclose(X_then, to_numpy(X_ref), rtol=0, atol=0 if exact else 1e-7)
         for g in grads:
-            assert np.array_equal(g, g_ref)
+            np.testing.assert_allclose(g, g_ref, rtol=0 if exact else 1e-5,
+                                       atol=0 if exact else 1e-6 * np.abs(g_ref).max())
     assert not np.allclose(g1, g2)    # the two evaluations really differ
 
 

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from cablegrad.errors import SceneError
+from cablegrad.errors import SceneError, SceneWarning
 from cablegrad.scene.cables import Cable, CableModel, build_cable_model
 from cablegrad.scene.mesh import TetMesh
 from cablegrad.scene.objects import SceneObject
@@ -99,6 +100,10 @@ class SimulationSettings:
     - `frame_times`: ``(T,)`` times (s) at which node positions are returned, in (0, duration].
     - `gravity`: ``(3,)`` acceleration (m/s^2).
     - `cable_mapping`: ``"pinv"`` or ``"transpose"`` (see :mod:`cablegrad.scene.cables`).
+    - `enforce_stable_dt`: refuse a `dt` above :meth:`Scene.stable_dt` when a simulator is built
+      (False: run anyway; the blow-up guard still stops a rollout that diverges).
+    - `memory_budget_gb`: the most memory (GB) a run's estimate may need
+      (:mod:`cablegrad.scene.sizes`); None: ``CABLEGRAD_MEMORY_BUDGET_GB`` or the default.
     """
 
     dt: float = 5e-5
@@ -106,6 +111,8 @@ class SimulationSettings:
     frame_times: np.ndarray = field(default_factory=lambda: np.array([1.0]))
     gravity: np.ndarray = field(default_factory=lambda: np.array([0.0, -9.8, 0.0]))
     cable_mapping: str = "pinv"
+    enforce_stable_dt: bool = True
+    memory_budget_gb: float | None = None
 
     def __post_init__(self):
         if not (np.isfinite(self.dt) and self.dt > 0):
@@ -266,6 +273,7 @@ class Scene:
     cable_model: CableModel = field(init=False, repr=False)
 
     def __post_init__(self):
+        self._cache = {}
         self.fixed_mask = self.fixed.mask(self.robot)
         if not self.fixed_mask.any():
             raise SceneError(
@@ -281,6 +289,14 @@ class Scene:
             raise SceneError(f"scene {self.name!r}: object names must be unique, got {onames}")
         self.cable_model = build_cable_model(self.robot, self.cables,
                                              self.simulation.cable_mapping)
+        orphans = self.robot.unused_nodes()
+        if orphans.size:
+            # A node of no element has no mass and feels no force: the simulators divide by
+            # its mass, so it is held at rest (fixed) instead of blowing the rollout up.
+            self.fixed_mask = self.fixed_mask.copy()
+            self.fixed_mask[orphans] = True
+            warnings.warn(f"scene {self.name!r}: {_orphan_message(self.robot, orphans)}",
+                          SceneWarning, stacklevel=2)
 
     @property
     def num_cables(self) -> int:
@@ -294,9 +310,52 @@ class Scene:
         return m
 
     def stable_dt(self) -> float:
-        """An estimate of the largest stable explicit time step: the smallest element height
-        (:meth:`TetMesh.min_height`) over the dilatational wave speed."""
+        """The largest stable explicit time step (s), from the largest eigenvalue of ``M^-1 K``
+        at rest and the damping (:mod:`cablegrad.scene.stability`); for meshes of more than
+        ``MAX_TETS_FOR_EIGENVALUES`` elements, the element-height bound
+        (:meth:`stable_dt_bound`)."""
+        return self.stable_dt_estimates()["dt"]
+
+    def stable_dt_bound(self) -> float:
+        """The quick, cautious estimate of the largest stable time step (s): the smallest
+        element height (:meth:`TetMesh.min_height`) over the dilatational wave speed."""
         return self.robot.min_height() / self.material.wave_speed()
+
+    def stable_dt_estimates(self) -> dict:
+        """Both estimates of the largest stable time step.
+
+        **Returns:** ``{"dt": the one enforced, "method": "eigenvalue" or "element height",
+        "eigenvalue": dt from M^-1 K (None for too large a mesh), "element_height": the quick
+        bound, "lambda_K", "lambda_C": the largest eigenvalues (1/s^2, 1/s)}``.
+        """
+        from cablegrad.scene.stability import MAX_TETS_FOR_EIGENVALUES, eigenvalue_dt
+
+        mat, mesh = self.material, self.robot
+        # Kept on the mesh (shared by the copies dataclasses.replace makes of a scene).
+        key = ("stable_dt", mat.youngs_modulus, mat.poisson_ratio, mat.density, mat.damping,
+               self.fixed_mask.tobytes())
+        if key not in mesh._cache:
+            bound = self.stable_dt_bound()
+            out = {"dt": bound, "method": "element height", "eigenvalue": None,
+                   "element_height": bound, "lambda_K": None, "lambda_C": None}
+            if mesh.num_tets <= MAX_TETS_FOR_EIGENVALUES:
+                eig = eigenvalue_dt(mesh.nodes, mesh.tets, self.node_masses(), self.fixed_mask,
+                                    mat.mu, mat.lam, mat.damping)
+                out.update(dt=eig["dt"], method="eigenvalue", eigenvalue=eig["dt"],
+                           lambda_K=eig["lambda_K"], lambda_C=eig["lambda_C"])
+            mesh._cache[key] = out
+        return dict(mesh._cache[key])
+
+    def check_time_step(self) -> None:
+        """Refuse a time step above :meth:`stable_dt` unless ``[simulation] enforce_stable_dt``
+        is false (what every simulator calls when it is built).
+
+        **Raises:** :class:`SceneError` with both estimates and what to do.
+        """
+        est = self.stable_dt_estimates()
+        dt = self.simulation.dt
+        if dt > est["dt"] and self.simulation.enforce_stable_dt:
+            raise SceneError(time_step_message(self.name, dt, est))
 
     def targets(self) -> list[SceneObject]:
         return [o for o in self.objects if o.role == "target"]
@@ -341,10 +400,33 @@ class Scene:
             "simulation": {"dt": sim.dt, "duration": sim.duration, "steps": sim.num_steps,
                            "frames": len(sim.frame_times),
                            "frame_times": sim.frame_times.round(9).tolist(),
-                           "stable_dt_estimate": self.stable_dt()},
+                           "stable_dt_estimate": self.stable_dt(),
+                           "stable_dt": _json_ready(self.stable_dt_estimates()),
+                           "enforce_stable_dt": sim.enforce_stable_dt},
             "objective": {"name": self.objective.name, "alpha": self.objective.alpha},
             "optimizer": {"method": self.optimizer.method, "lr": self.optimizer.lr,
                           "iterations": self.optimizer.iterations},
             "backends": {"simulator": self.backends.simulator, "renderer": self.backends.renderer,
                          "device": self.backends.device},
         }
+
+
+def time_step_message(name: str, dt: float, est: dict) -> str:
+    """The message of a time step above the stable estimate `est` (``stable_dt_estimates``)."""
+    how = ("largest eigenvalue of M^-1 K at rest" if est["method"] == "eigenvalue"
+           else "smallest element height over the wave speed")
+    return (f"scene {name!r}: [simulation] dt = {dt:g} s exceeds the largest stable time step, "
+            f"estimated at {est['dt']:.3g} s ({how}; the element-height bound is "
+            f"{est['element_height']:.3g} s); use dt <= {est['dt']:.3g} s, or set "
+            f"[simulation] enforce_stable_dt = false to run anyway (the blow-up guard still "
+            f"stops a rollout that diverges)")
+
+
+def _orphan_message(mesh: TetMesh, orphans: np.ndarray) -> str:
+    return (f"{orphans.size} node(s) of the mesh {mesh.source} belong to no tetrahedron "
+            f"(first: {orphans[:5].tolist()}); they have no mass, so they are held at rest and "
+            f"take no part in the simulation. Remove them from the mesh")
+
+
+def _json_ready(d: dict) -> dict:
+    return {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in d.items()}

@@ -1,8 +1,8 @@
 """Small programmatic scenes and inputs for tests, the conformance kit and plugin authors.
 
-The contract classes of :mod:`cablegrad.testing.contracts` run on these (``cablegrad gradcheck``
-and the project's tests use them too): a tiny beam for simulators, an icosphere for renderers
-and random depth images for objectives.
+The contract classes of :mod:`cablegrad.testing.contracts` run on these (the project's tests
+use them too): a tiny beam for simulators, an icosphere for renderers and random depth images
+for objectives.
 """
 
 from __future__ import annotations
