@@ -243,12 +243,9 @@ class TorchFEM:
         self.decay = 1.0 / (1.0 + scene.material.mass_damping * self.dt)
         self.num_steps = sim.num_steps
         self.stable_dt = scene.stable_dt()
-        if self.dt > self.stable_dt:
-            raise SceneError(
-                f"simulation dt = {self.dt:g} s is larger than the largest stable time step "
-                f"estimated from the smallest element and the material's wave speed, "
-                f"{self.stable_dt:.3g} s; set [simulation] dt <= {self.stable_dt:.3g} "
-                f"(or coarsen the mesh / soften the material)")
+        # Refused above the estimate unless [simulation] enforce_stable_dt = false; the
+        # guard (check_state) still stops a rollout that diverges.
+        scene.check_time_step()
         self.frame_steps = sim.frame_steps
         self._frame_index = {int(s): k for k, s in enumerate(self.frame_steps)}
         if checkpoint_every is None:
@@ -392,8 +389,8 @@ class TorchFEM:
                 f"a node moves at {speed:.3g} m/s, above max_speed = {self.max_speed:g} m/s")
         raise SimulationError(
             f"the rollout became unstable by step {n} (t = {n * self.dt:.6g} s): {what}. The "
-            f"largest stable time step estimated from the smallest element and the material's "
-            f"wave speed is {self.stable_dt:.3g} s (dt = {self.dt:g} s); reduce dt, lower the "
+            f"largest stable time step estimated at rest (Scene.stable_dt) is "
+            f"{self.stable_dt:.3g} s (dt = {self.dt:g} s); reduce dt, lower the "
             f"pull ratios or the cable/contact stiffness, or raise max_speed if such speeds are "
             f"expected")
 

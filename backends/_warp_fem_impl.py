@@ -25,7 +25,7 @@ import numpy as np
 import warp as wp
 
 from cablegrad.backends import _warp_fem_kernels as K
-from cablegrad.errors import InputError, SceneError, SimulationError
+from cablegrad.errors import InputError, SimulationError
 
 wp.config.quiet = True
 
@@ -392,7 +392,7 @@ class WarpEngine:
         raise SimulationError(
             f"the rollout became unstable by step {step} (t = {step * self.dt:.6g} s): {what}. "
             f"The time step is {self.dt:g} s; the largest stable time step is estimated at "
-            f"{self.scene.stable_dt():.3g} s (smallest element over the wave speed). Reduce "
+            f"{self.scene.stable_dt():.3g} s (Scene.stable_dt, at rest). Reduce "
             f"[simulation] dt, lower the pull ratios or stiffnesses, or raise max_speed if the "
             f"motion is genuinely that fast")
 
@@ -479,11 +479,7 @@ class WarpEngine:
 
 
 def check_stable_dt(scene) -> None:
-    """Reject a scene whose time step exceeds the explicit stability estimate."""
-    limit = scene.stable_dt()
-    dt = scene.simulation.dt
-    if dt > limit:
-        raise SceneError(
-            f"scene {scene.name!r}: [simulation] dt = {dt:g} s exceeds the largest stable time "
-            f"step, estimated at {limit:.3g} s (smallest element height over the wave speed "
-            f"{scene.material.wave_speed():.3g} m/s); use dt <= {limit:.3g} s")
+    """Reject a scene whose time step exceeds the explicit stability estimate
+    (:meth:`cablegrad.Scene.check_time_step`), unless ``[simulation] enforce_stable_dt`` is
+    false; the guard of every rollout still stops one that diverges."""
+    scene.check_time_step()

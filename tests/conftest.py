@@ -3,7 +3,8 @@
 The built-in backends are checked against the stage contract by tests/conformance, which
 subclasses the conformance kit's classes (cablegrad.testing) once per backend, as a plugin
 author does. tests/test_torch_raster.py's renderer tests take `renderer_name` and run on every
-registered renderer whose framework is installed here.
+built-in renderer whose framework is installed here (a third-party renderer installed alongside
+is checked by its own tests with the kit, not by these).
 """
 
 from __future__ import annotations
@@ -17,12 +18,13 @@ from cablegrad.plugin.registry import registered
 collect_ignore = ["thirdparty_renderer"]
 
 
-def available(kind: str) -> list[str]:
-    """Names of the registered plugins of `kind` whose framework is installed here."""
+def builtins_available(kind: str) -> list[str]:
+    """Names of cablegrad's own plugins of `kind` whose framework is installed here."""
     return [name for name, cls in registered(kind).items()
-            if framework_available(getattr(cls, "framework", "numpy"))]
+            if cls.__module__.startswith("cablegrad.")
+            and framework_available(getattr(cls, "framework", "numpy"))]
 
 
 def pytest_generate_tests(metafunc):
     if "renderer_name" in metafunc.fixturenames:
-        metafunc.parametrize("renderer_name", available("renderers"))
+        metafunc.parametrize("renderer_name", builtins_available("renderers"))

@@ -22,10 +22,12 @@ def test_plugins_json_has_the_three_groups():
     out = run("plugins", "--json")
     assert out.returncode == 0, out.stderr
     info = json.loads(out.stdout)
-    assert set(info) == {"simulators", "renderers", "objectives"}
-    for rows in info.values():
-        for row in rows:
-            assert {"name", "framework", "available"} <= set(row)
+    assert set(info) == {"simulators", "renderers", "objectives", "plugins"}
+    for kind in ("simulators", "renderers", "objectives"):
+        for row in info[kind]:
+            assert {"name", "framework", "available", "error"} <= set(row)
+    builtins = next(p for p in info["plugins"] if p["name"] == "builtins")
+    assert builtins["available"] and builtins["builtin"] and builtins["problems"] == []
 
 
 def test_plugins_table(capsys):
@@ -49,11 +51,41 @@ def test_scene_check_json(capsys):
     assert summary["cables"][0]["via_points"] == 6
 
 
+def test_scene_check_checks_every_variant_and_reports_both_time_step_estimates(capsys):
+    assert main(["scene", "check", "reach"]) == 0
+    out = capsys.readouterr().out
+    assert "variant quick: ok" in out
+    assert "eigenvalue of M^-1 K: 9.17e-05 s; element-height bound: 5.32e-05 s" in out
+    assert main(["scene", "check", "reach", "--quick", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["checked"] == ["variant quick"] and report["variants"] == {}
+    assert report["simulation"]["stable_dt"]["method"] == "eigenvalue"
+
+
+def test_json_output_is_alone_on_stdout_even_if_something_prints(capsys, monkeypatch):
+    import cablegrad.cli.main as cli_main
+
+    real = cli_main._cmd_plugins
+
+    def noisy(args):
+        print("Warp 1.20.1 initialized:")   # as a framework's banner would
+        return real(args)
+
+    monkeypatch.setattr(cli_main, "_cmd_plugins", noisy)
+    parser = build_parser()
+    monkeypatch.setattr(cli_main, "build_parser", lambda: parser)
+    parser._subparsers._group_actions[0].choices["plugins"].set_defaults(func=noisy)
+    assert main(["plugins", "--json"]) == 0
+    captured = capsys.readouterr()
+    assert json.loads(captured.out)["plugins"]
+    assert "Warp 1.20.1 initialized:" in captured.err
+
+
 def test_scene_check_rejects_bad_input_with_a_message(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('[robot]\ngenerator = "beam"\nspeed = 3\n')
     out = run("scene", "check", str(bad))
-    assert out.returncode == 2
+    assert out.returncode == 3  # an input error (docs/cli.md)
     assert "[robot]: unknown setting 'speed'; accepted: mesh, generator" in out.stderr
     assert "Traceback" not in out.stderr
 

@@ -147,9 +147,71 @@ def test_scene_masses_and_stable_dt():
 
     scene = beam_scene()
     assert scene.node_masses().sum() == pytest.approx(1080 * 0.02 * 0.08 * 0.02)
-    # The estimate scales with element size: halve the cells, halve the stable dt.
+    # Both estimates scale with element size: halve the cells, halve the stable dt (exactly
+    # for the element-height bound, nearly for the eigenvalue, which sees the boundary too).
     fine = beam_scene(cells=(4, 16, 4), size=(0.02, 0.08, 0.02))
-    assert fine.stable_dt() == pytest.approx(scene.stable_dt() / 2)
+    assert fine.stable_dt_bound() == pytest.approx(scene.stable_dt_bound() / 2)
+    assert fine.stable_dt() == pytest.approx(scene.stable_dt() / 2, rel=0.1)
+    # The eigenvalue estimate is the tighter one: it is larger than the bound.
+    assert scene.stable_dt() > scene.stable_dt_bound()
+
+
+def test_eigenvalue_estimate_matches_a_dense_eigensolve():
+    # lambda_max(M^-1 K) of the free nodes by Lanczos equals numpy's dense answer, and
+    # dt = (sqrt(lambda_C^2 + 4 lambda_K) - lambda_C) / lambda_K.
+    from cablegrad.scene.stability import laplacian, linear_stiffness
+    from cablegrad.testing import beam_scene
+
+    scene = beam_scene(cells=(1, 3, 1), size=(0.01, 0.03, 0.01))
+    mat, mesh = scene.material, scene.robot
+    free = ~scene.fixed_mask
+    m = scene.node_masses()
+    K = linear_stiffness(mesh.nodes, mesh.tets, 0.75 * mat.mu, mat.lam - 0.625 * mat.mu)
+    f3 = np.repeat(free, 3)
+    Kf = K.toarray()[np.ix_(f3, f3)] / np.sqrt(np.outer(np.repeat(m, 3)[f3],
+                                                         np.repeat(m, 3)[f3]))
+    L = laplacian(mesh.nodes, mesh.tets).toarray()[np.ix_(free, free)] / np.sqrt(
+        np.outer(m[free], m[free]))
+    lam_K, lam_C = np.linalg.eigvalsh(Kf).max(), mat.damping * np.linalg.eigvalsh(L).max()
+    est = scene.stable_dt_estimates()
+    assert est["method"] == "eigenvalue"
+    assert est["lambda_K"] == pytest.approx(lam_K, rel=1e-4)
+    assert est["lambda_C"] == pytest.approx(lam_C, rel=1e-4)
+    assert est["dt"] == pytest.approx((np.sqrt(lam_C**2 + 4 * lam_K) - lam_C) / lam_K,
+                                      rel=1e-4)
+
+
+def test_stiffness_is_the_neo_hookean_linearised_at_rest():
+    # K u equals minus the change of the rest-stable Neo-Hookean forces (docs/physics.md) under
+    # a small displacement u, by central differences.
+    from cablegrad.scene.generators import box_tet_mesh
+    from cablegrad.scene.stability import linear_stiffness
+
+    mesh = box_tet_mesh([0, 0, 0], [0.02, 0.03, 0.01], (2, 3, 1))
+    mat = cg.Material()
+    mu, lam = mat.mu, mat.lam
+    X0, T = mesh.nodes, mesh.tets
+    Dm_inv = np.linalg.inv(np.transpose(X0[T][:, 1:] - X0[T][:, :1], (0, 2, 1)))
+    V = mesh.rest_volumes
+
+    def forces(x):
+        F = np.transpose(x[T][:, 1:] - x[T][:, :1], (0, 2, 1)) @ Dm_inv
+        f = np.zeros_like(x)
+        alpha = 1 + mu / lam - mu / (4 * lam)
+        for e, Fe in enumerate(F):
+            IC, J = np.trace(Fe.T @ Fe), np.linalg.det(Fe)
+            cof = np.stack([np.cross(Fe[:, 1], Fe[:, 2]), np.cross(Fe[:, 2], Fe[:, 0]),
+                            np.cross(Fe[:, 0], Fe[:, 1])], 1)
+            H = -V[e] * (mu * (1 - 1 / (IC + 1)) * Fe + lam * (J - alpha) * cof) @ Dm_inv[e].T
+            f[T[e, 1:]] += H.T
+            f[T[e, 0]] -= H.sum(1)
+        return f
+
+    u = np.random.default_rng(0).normal(size=X0.shape) * 1e-7
+    K = linear_stiffness(X0, T, 0.75 * mu, lam - 0.625 * mu)
+    Ku = K @ u.ravel()
+    assert np.allclose(-(forces(X0 + u) - forces(X0 - u)).ravel() / 2, Ku,
+                       atol=1e-8 * np.abs(Ku).max())
 
 
 def test_scene_without_fixed_nodes_is_an_error():

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 import cablegrad as cg
-from cablegrad.cli.main import main
+from cablegrad.cli.main import EXIT_INPUT, main
 from cablegrad.plugin.registry import framework_available, registered
 from cablegrad.run.optimize import _step
 
@@ -183,9 +183,9 @@ def test_cli_gradcheck_json_and_errors(capsys):
     assert len(out["fd"]) == 2 and out["max_rel_diff"] < 1e-2
     rc = main(["run", "gradcheck", "--simulator", "nope", "--no-progress"])
     err = capsys.readouterr().err
-    assert rc == 2 and "unknown simulator 'nope'" in err and "test-linear" in err
+    assert rc == EXIT_INPUT and "unknown simulator 'nope'" in err and "test-linear" in err
     rc = main(["run", "--no-progress"])
-    assert rc == 2 and "needs a SCENE" in capsys.readouterr().err
+    assert rc == EXIT_INPUT and "needs a SCENE" in capsys.readouterr().err
 
 
 def test_result_best_keeps_the_lowest_loss_iterate(tmp_path):

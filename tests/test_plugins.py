@@ -122,3 +122,30 @@ def test_missing_framework_names_the_extra(plugin):
 def test_bad_plugin_kind():
     with pytest.raises(cg.PluginError, match="expected one of"):
         registry.registered("shaders")
+
+
+def test_register_refuses_a_hook_with_arguments_the_hook_does_not_have():
+    class Bad:
+        @cg.hookimpl
+        def cablegrad_simulators(self, extra):  # pragma: no cover - never called
+            return {}
+
+    with pytest.raises(cg.PluginError, match="plugin 'bad-args' could not be registered: "
+                                             "PluginValidationError"):
+        cg.register(Bad(), name="bad-args")
+    assert "bad-args" not in [p["name"] for p in registry.describe()["plugins"]]
+    assert registry.plugin_manager().get_plugin("bad-args") is None
+
+
+def test_every_entry_has_a_qualified_name(plugin):
+    qualified = registry.registered("simulators", qualified=True)
+    assert qualified["builtins:warp"] is qualified["warp"]
+    assert qualified["test-plugin:echo"] is qualified["echo"]
+    assert "builtins:warp" not in registry.registered("simulators")  # listed only on clashes
+    assert cg.simulator("test-plugin:echo", beam_scene_for_echo()).scene.num_cables == 2
+
+
+def beam_scene_for_echo():
+    from cablegrad.testing import beam_scene
+
+    return beam_scene(steps=10, frames=1)

@@ -4,39 +4,97 @@
 from __future__ import annotations
 
 import json
+import sys
+import warnings
 from pathlib import Path
 
-from cablegrad.errors import InputError
+from cablegrad.errors import CablegradError, InputError
+
+#: Exit codes of ``cablegrad run`` besides 0 and the input errors' (2, from main).
+EXIT_RUN_FAILED = 1
+EXIT_INTERRUPTED = 130
+
+#: What ``--resume`` may change, and what it refuses (the run's own settings).
+RESUME_MAY_CHANGE = ("--iterations", "--lr", "--no-artifacts", "--no-progress")
+RESUME_REFUSES = ("simulator", "renderer", "objective", "device", "method", "result", "variant")
+
+
+def _refused_on_resume(args) -> list[str]:
+    given = [f"--{f}" for f in RESUME_REFUSES if getattr(args, f) is not None]
+    given += ["--quick"] if args.quick else []
+    if args.out is not None and Path(args.out).absolute() != Path(args.resume).absolute():
+        given.append("--out")
+    if args.scene:
+        given.insert(0, f"SCENE ({args.scene})")
+    return given
+
+
+def _note(message, category, filename, lineno, file=None, line=None):
+    # Warnings of a run (a stale lock taken over, a torn log line dropped) as one line each.
+    print(f"cablegrad: note: {message}", file=sys.stderr)
 
 
 def _cmd_run(args) -> int:
+    """``cablegrad run``: a failed run, or one interrupted by Ctrl-C, ends with one line on
+    stderr saying how to finish it (exit codes ``EXIT_RUN_FAILED``, ``EXIT_INTERRUPTED``)."""
+    out = Path(args.resume) if args.resume else args.out
+    try:
+        with warnings.catch_warnings():
+            warnings.showwarning = _note
+            return _run_or_resume(args, out)
+    except KeyboardInterrupt:
+        print(f"cablegrad: {_interrupted(args, out)}", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except CablegradError as exc:
+        if getattr(exc, "run_folder", None) is None:
+            raise  # an input error: main prints it (exit 2)
+        print(f"cablegrad: error: {exc}", file=sys.stderr)
+        return EXIT_RUN_FAILED
+
+
+def _interrupted(args, out) -> str:
+    from cablegrad.run.optimize import resume_command
+
+    folder = out if out is not None else getattr(args, "_default_out", None)
+    state = Path(folder) / "state.json" if folder is not None else None
+    if state is None or not state.is_file():
+        return "interrupted before the run folder was created; nothing to resume, run the " \
+               "same command again"
+    try:
+        done = json.loads(state.read_text())["iteration"]
+    except (OSError, ValueError, KeyError):
+        done = "?"
+    return f"interrupted after {done} iterations; resume with: {resume_command(folder)}"
+
+
+def _run_or_resume(args, out):
     from cablegrad.chain.pipeline import Pipeline
-    from cablegrad.run.optimize import optimize, resume
+    from cablegrad.run.optimize import default_out, optimize, resume
     from cablegrad.scene.file import load_scene
 
     progress = not args.no_progress
     if args.resume:
-        if args.scene:
-            print(f"cablegrad: resuming {args.resume} with the scene as run there "
-                  f"(scene.toml); {args.scene} is not read")
-        given = [f for f in ("simulator", "renderer", "lr", "device", "method", "objective",
-                             "variant") if getattr(args, f) is not None]
-        given += ["quick"] if args.quick else []
-        if given:
-            raise InputError(f"--resume continues a run with its own settings; drop "
-                             f"{', '.join('--' + g for g in given)} (only --iterations may "
-                             f"extend it)")
-        result = resume(args.resume, progress=progress, iterations=args.iterations)
+        refused = _refused_on_resume(args)
+        if refused:
+            raise InputError(f"--resume continues {args.resume} with the settings it was "
+                             f"started with, so it cannot honour {', '.join(refused)}; drop "
+                             f"them (on resume only {', '.join(RESUME_MAY_CHANGE)} may be "
+                             f"given), or start a new run with another --out")
+        result = resume(args.resume, progress=progress, iterations=args.iterations, lr=args.lr,
+                        artifacts=False if args.no_artifacts else None)
     else:
         if not args.scene:
             raise InputError("cablegrad run needs a SCENE (a scene file or a shipped scene's "
                              "name, e.g. 'example') or --resume DIR")
         variant = "quick" if args.quick else args.variant
         scene = load_scene(args.scene, variant=variant)
+        if out is None:
+            # Chosen here so that Ctrl-C can name it.
+            out = args._default_out = default_out(scene.name)
         pipe = Pipeline(scene, simulator=args.simulator, renderer=args.renderer,
                         objective=args.objective, device=args.device)
         result = optimize(pipe, iterations=args.iterations, lr=args.lr, method=args.method,
-                          result=args.result, out=args.out, progress=progress,
+                          result=args.result, out=out, progress=progress,
                           artifacts=not args.no_artifacts)
     s = result.summary
     print(f"run folder: {result.out}")
@@ -152,7 +210,8 @@ def add_run_parsers(sub) -> None:
     p.add_argument("--device", help="cpu or cuda:N")
     p.add_argument("--out", type=Path, help="run folder (default runs/<scene>-<date>-<time>)")
     p.add_argument("--resume", type=Path, metavar="DIR",
-                   help="continue the interrupted run in DIR with its own settings")
+                   help="continue the interrupted or failed run in DIR with its own settings "
+                        "(only --iterations, --lr and --no-artifacts may change them)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--no-artifacts", action="store_true",
                    help="skip plots, maps, snapshots, GIF and ParaView output")

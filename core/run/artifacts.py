@@ -3,6 +3,8 @@
 All figures use matplotlib's object API on the Agg canvas (no pyplot, no global state).
 Snapshots and GIF frames are depth renders of the pipeline's own renderer from an exterior
 look-at camera, shaded by the normals of the depth image, so they need no extra dependency.
+Every path written goes through :func:`cablegrad.run.folder.inside`, so none leaves the run
+folder (an object's name is checked when the scene is read, and again here).
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from cablegrad.frameworks import to_framework, to_numpy
+from cablegrad.run.folder import inside, subfolder
 from cablegrad.scene.cameras import look_at
 
 ROBOT_COLOR = np.array([0.95, 0.55, 0.2])
@@ -31,8 +34,7 @@ def _figure(rows=1, cols=1, size=(6, 4)):
 def write_convergence_plots(out: Path, history: list[dict], cable_names: list[str]) -> list[str]:
     """``plots/loss.png``, ``plots/pull_ratios.png`` and ``plots/gradients.png`` (one line per
     cable, and per keyframe when p has keyframes)."""
-    folder = out / "plots"
-    folder.mkdir(exist_ok=True)
+    subfolder(out, "plots")
     it = [r["iteration"] for r in history]
     files = []
     fig, ax = _figure()
@@ -40,7 +42,7 @@ def write_convergence_plots(out: Path, history: list[dict], cable_names: list[st
     ax[0, 0].set(xlabel="iteration", ylabel="loss", title="loss")
     ax[0, 0].grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(folder / "loss.png")
+    fig.savefig(inside(out, "plots/loss.png"))
     files.append("plots/loss.png")
     for key, label, name in (("p", "pull ratio", "pull_ratios"), ("grad", "dl/dp", "gradients")):
         fig, ax = _figure()
@@ -56,7 +58,7 @@ def write_convergence_plots(out: Path, history: list[dict], cable_names: list[st
         ax[0, 0].grid(alpha=0.3)
         ax[0, 0].legend(fontsize=7)
         fig.tight_layout()
-        fig.savefig(folder / f"{name}.png")
+        fig.savefig(inside(out, f"plots/{name}.png"))
         files.append(f"plots/{name}.png")
     return files
 
@@ -65,8 +67,7 @@ def write_distance_maps(out: Path, before: dict, after: dict) -> list[str]:
     """``distance_maps/<object>.png``: the six views of equation 4's gap (mm) at the last frame,
     before (top row) and after (bottom row) optimisation; grey where robot or object is not
     seen."""
-    folder = out / "distance_maps"
-    folder.mkdir(exist_ok=True)
+    subfolder(out, "distance_maps")
     files = []
     for name, im_after in after.items():
         rows = []
@@ -90,7 +91,7 @@ def write_distance_maps(out: Path, before: dict, after: dict) -> list[str]:
             ax[r, 0].set_ylabel(label)
         fig.colorbar(img, ax=ax, shrink=0.8, label="gap (mm)")
         fig.suptitle(f"{name}: robot-to-object gap seen from inside (last frame)")
-        fig.savefig(folder / f"{name}.png")
+        fig.savefig(inside(out, f"distance_maps/{name}.png"))
         files.append(f"distance_maps/{name}.png")
     return files
 
@@ -161,18 +162,17 @@ def write_paraview_series(out: Path, scene, times: np.ndarray, positions: np.nda
     """``trajectory/trajectory.pvd`` with one ``.vtu`` per frame (tetrahedra, displacement)."""
     import meshio
 
-    folder = out / "trajectory"
-    folder.mkdir(exist_ok=True)
+    subfolder(out, "trajectory")
     rest = scene.robot.nodes
     entries, files = [], []
     for i, (t, x) in enumerate(zip(times, positions, strict=True)):
         name = f"frame_{i:04d}.vtu"
-        meshio.write(folder / name, meshio.Mesh(np.asarray(x, np.float64),
+        meshio.write(inside(out, f"trajectory/{name}"), meshio.Mesh(np.asarray(x, np.float64),
                                                 [("tetra", scene.robot.tets)],
                                                 point_data={"displacement": x - rest}))
         entries.append(f'    <DataSet timestep="{t:.9g}" part="0" file="{name}"/>')
         files.append(f"trajectory/{name}")
-    (folder / "trajectory.pvd").write_text(
+    inside(out, "trajectory/trajectory.pvd").write_text(
         '<?xml version="1.0"?>\n<VTKFile type="Collection" version="0.1">\n  <Collection>\n'
         + "\n".join(entries) + "\n  </Collection>\n</VTKFile>\n")
     return ["trajectory/trajectory.pvd"] + files
@@ -242,14 +242,13 @@ def write_artifacts(pipe, out: Path, history: list[dict], p0: np.ndarray, final,
 
     camera = exterior_camera(scene, traj, outputs["render_resolution"])
     rgb = shaded_frames(pipe, traj, camera)
-    snap = out / "snapshots"
-    snap.mkdir(exist_ok=True)
+    subfolder(out, "snapshots")
     for t in outputs["snapshot_times"]:
         i = int(np.argmin(np.abs(times - t)))
         name = f"snapshots/t{times[i]:.4f}s.png"
-        _save_png(out / name, rgb[i])
+        _save_png(inside(out, name), rgb[i])
         files.append(name)
-    imageio.mimsave(out / "trajectory.gif", list(rgb), duration=0.1, loop=0)
+    imageio.mimsave(inside(out, "trajectory.gif"), list(rgb), duration=0.1, loop=0)
     files.append("trajectory.gif")
     files += write_paraview_series(out, scene, times, traj)
     return metrics, files

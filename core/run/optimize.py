@@ -10,16 +10,29 @@ DIR``) from its last whole iteration and ends with the same result as an uninter
 from __future__ import annotations
 
 import json
-import os
+import shlex
 import time
+import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from cablegrad.errors import CablegradError, InputError, SimulationError
+from cablegrad.run.folder import (
+    FolderExists,
+    RunFailed,
+    RunFolderError,
+    acquire_lock,
+    append_line,
+    create_folder,
+    inside,
+    read_json,
+    reconcile,
+    write_json,
+)
 from cablegrad.scene.model import OPTIMIZER_METHODS, OptimizerSettings
+from cablegrad.scene.names import check_distinct, check_name
 from cablegrad.settings import check_table, options_dict, schema_of
 
 METHODS = OPTIMIZER_METHODS
@@ -47,28 +60,6 @@ class OptimizeResult:
     out: Path | None = None
     stopped: str = "iterations"
     summary: dict = field(default_factory=dict)
-
-
-def _write_json(path: Path, data: Any) -> None:
-    """Write JSON atomically: a reader (or a resumed run) never sees half a file."""
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as fh:
-        json.dump(data, fh, indent=1)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-
-
-def _read_log(path: Path) -> list[dict]:
-    if not path.is_file():
-        return []
-    rows = []
-    for line in path.read_text().splitlines():
-        try:
-            rows.append(json.loads(line))
-        except json.JSONDecodeError:
-            break  # a line cut by a kill; the state file decides what counts anyway
-    return rows
 
 
 def _check_settings(method, lr, iterations, tolerance, upper, keyframes, n_cables,
@@ -109,6 +100,7 @@ def _step(method, p, grad, lr, adam, upper):
 
 def default_out(scene_name: str) -> Path:
     """``runs/<scene>-<date>-<time>`` under the current folder (a suffix if it exists)."""
+    check_name(scene_name, "scene name", "the default run folder")
     base = Path("runs") / f"{scene_name}-{time.strftime('%Y%m%d-%H%M%S')}"
     out, i = base, 1
     while out.exists():
@@ -117,13 +109,32 @@ def default_out(scene_name: str) -> Path:
     return out
 
 
+def resume_command(out: Path, **options) -> str:
+    """The shell command that resumes the run in `out` (options given as ``--name value``)."""
+    extra = "".join(f" --{k.replace('_', '-')} {shlex.quote(str(v))}" for k, v in
+                    options.items())
+    return f"cablegrad run --resume {shlex.quote(str(out))}{extra}"
+
+
+def _check_names(scene, default_out_used: bool, artifacts: bool) -> None:
+    """Names that become file names, checked also for scenes built in Python (a scene file's
+    are checked when it is read)."""
+    where = f"scene {scene.name!r}" if isinstance(scene.name, str) else "scene"
+    if default_out_used:
+        check_name(scene.name, "scene name", where)
+    if artifacts:
+        for i, obj in enumerate(scene.objects):
+            check_name(obj.name, "object name", f"{where}: object {i}")
+        check_distinct([o.name for o in scene.objects], "object name", where)
+
+
 def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
              method: str | None = None, upper=None, tolerance: float | None = None,
              out: str | Path | None = None, keyframes: int | None = None,
              result: str | None = None, snapshot_times=None, progress: bool = True,
              artifacts: bool = True,
              render_resolution: int = 256, trajectory_frames: int = 24,
-             _resume_state: dict | None = None, _run_info: dict | None = None) -> OptimizeResult:
+             _resume: tuple | None = None, _run_info: dict | None = None) -> OptimizeResult:
     """Optimise the pull ratios of `pipe`'s scene, writing a run folder.
 
     **Arguments:**
@@ -134,20 +145,24 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
       `keyframes` (1: constant p; K >= 2: K keyframes in time), `result` (``"last"``: the
       pull ratios after the last step; ``"best"``: the evaluated iterate of lowest loss):
       default to the scene's ``[optimizer]`` table.
-    - `out`: the run folder (created; must not hold a run already). Default
-      ``runs/<scene>-<date>-<time>``.
+    - `out`: the run folder (created atomically with its first state; it may exist if empty).
+      Default ``runs/<scene>-<date>-<time>``.
     - `snapshot_times`: times (s) of the exterior snapshots (default: start, middle, end).
     - `progress`: show a tqdm progress bar.
     - `artifacts`: write the plots, maps, snapshots, GIF and ParaView series at the end.
     - `render_resolution`, `trajectory_frames`: size of the snapshots and GIF, and the number of
       frames of the final trajectory (GIF and ParaView series).
 
-    Starts from p = 0; every step is clipped at 0 (and at `upper`).
+    Starts from p = 0; every step is clipped at 0 (and at `upper`). The folder is locked while
+    the run goes on (docs/running.md says what a run folder guarantees).
 
     **Returns:** an :class:`OptimizeResult`.
 
-    **Raises:** :class:`SimulationError` when the loss or its gradient is not finite (the run
-    folder keeps the iterations before it).
+    **Raises:** :class:`SimulationError` when the loss or its gradient is not finite,
+    :class:`RunFailed` when anything else fails once the folder exists (disk full, the final
+    evaluation, the artifacts), both after ``summary.json`` records ``failed`` and why (the run
+    folder keeps the iterations before it, and :func:`resume` finishes the run once the cause is
+    gone); :class:`cablegrad.run.folder.RunFolderError` when the folder cannot be created.
     """
     from cablegrad._version import __version__
 
@@ -165,15 +180,11 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
         duration = pipe.scene.simulation.duration
         snapshot_times = [0.0, duration / 2, duration]
 
-    if _resume_state is None:
-        out = Path(out) if out is not None else default_out(pipe.scene.name)
-        if out.exists() and any(out.iterdir()):
-            raise InputError(f"run folder {out} already holds files; pass --resume {out} to "
-                             f"continue that run, or choose another --out")
-        out.mkdir(parents=True, exist_ok=True)
+    if _resume is not None:
+        out, lock, info, state, history = _resume
+    else:
         scene = pipe.scene
-        if scene.source_text is not None:
-            (out / "scene.toml").write_text(scene.source_text)
+        _check_names(scene, out is None, artifacts)
         shape = (n_cables,) if keyframes == 1 else (keyframes, n_cables)
         p0 = np.zeros(shape)
         info = {
@@ -196,92 +207,138 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
                         "trajectory_frames": trajectory_frames},
             "cables": [c.name for c in scene.cables],
             "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
+            "settings_history": [],
         }
         if _run_info:
             info.update(_run_info)
-        _write_json(out / "run.json", info)
         state = {"iteration": 0, "p": p0.tolist(), "p0": p0.tolist(), "prev_loss": None,
                  "adam": {"t": 0, "m": np.zeros(shape).tolist(), "v": np.zeros(shape).tolist()},
                  "stopped": None}
-        _write_json(out / "state.json", state)
-        (out / "log.jsonl").write_text("")
-    else:
-        out = Path(out)
-        state = _resume_state
-    info = json.loads((out / "run.json").read_text())
 
-    log_path = out / "log.jsonl"
-    history = _read_log(log_path)[: state["iteration"]]
-    # Drop a line written after the last state (a kill between the two writes).
-    log_path.write_text("".join(json.dumps(r) + "\n" for r in history))
+        def first_state(folder: Path) -> None:
+            # Every file the folder starts with, written before it appears under its name.
+            if scene.source_text is not None:
+                inside(folder, "scene.toml").write_text(scene.source_text)
+            write_json(inside(folder, "run.json"), info)
+            write_json(inside(folder, "state.json"), state)
+            inside(folder, "log.jsonl").write_text("")
 
+        for attempt in range(100):
+            target = Path(out) if out is not None else default_out(scene.name)
+            try:
+                lock = create_folder(target, first_state)
+                break
+            except FolderExists:
+                if out is not None or attempt == 99:
+                    raise  # a default folder taken by a run started in the same second: next
+        out = target
+        history = []
+    try:
+        return _run(pipe, out, info, state, history, iterations=iterations, lr=lr,
+                    method=method, upper=upper, tolerance=tolerance, result=result,
+                    progress=progress, artifacts=artifacts)
+    finally:
+        lock.release()
+
+
+def _one_line(text) -> str:
+    return " ".join(str(text).split())
+
+
+def _run(pipe, out: Path, info: dict, state: dict, history: list[dict], *, iterations, lr,
+         method, upper, tolerance, result, progress, artifacts) -> OptimizeResult:
+    """The loop and the end of a run whose folder is created and locked."""
+    log_path = inside(out, "log.jsonl")
     p = np.asarray(state["p"], dtype=np.float64)
     adam = state["adam"]
+    phase = f"iteration {state['iteration']}"
+    k = int(state["iteration"])
     bar = _progress(iterations, state["iteration"], progress, pipe.scene.name)
     try:
         for k in range(state["iteration"], iterations):
             if state["stopped"]:
                 break
+            phase = f"iteration {k}"
             t_start = time.perf_counter()
             try:
                 ev = pipe.evaluate(p)
             except CablegradError as exc:
                 hint = (f" The learning rate {lr:g} is probably too large for this scene; "
-                        f"lower it (e.g. --lr {lr / 10:g})." if isinstance(exc, SimulationError)
-                        and k > 0 else "")
-                msg = (f"{exc} (at iteration {k}, p = {np.round(p, 6).tolist()}).{hint} The "
-                       f"run folder {out} keeps the {k} iterations before it")
-                _fail(out, info, history, msg, k)
-                raise type(exc)(msg) from exc
+                        f"resume with a lower one: {resume_command(out, lr=f'{lr / 10:g}')}."
+                        if isinstance(exc, SimulationError) and k > 0 else "")
+                msg = (f"{_one_line(exc)} (at iteration {k}, p = {np.round(p, 6).tolist()})."
+                       f"{hint} The run folder {out} keeps the {k} iterations before it")
+                raise _fail(out, info, history, msg, type(exc), exc) from exc
             if not (np.isfinite(ev.loss) and np.all(np.isfinite(ev.grad))):
                 msg = (f"the loss became non-finite at iteration {k} (loss {ev.loss}, gradient "
                        f"{np.asarray(ev.grad).tolist()}, p = {np.round(p, 6).tolist()}): the "
-                       f"learning rate {lr:g} is probably too large for this scene; lower it "
-                       f"(e.g. --lr {lr / 10:g}) or bound p with [optimizer] upper. The run "
-                       f"folder {out} keeps the {k} iterations before it")
-                _fail(out, info, history, msg, k)
-                raise SimulationError(msg)
+                       f"learning rate {lr:g} is probably too large for this scene; resume "
+                       f"with a lower one ({resume_command(out, lr=f'{lr / 10:g}')}) or bound "
+                       f"p with [optimizer] upper. The run folder {out} keeps the {k} "
+                       f"iterations before it")
+                raise _fail(out, info, history, msg, SimulationError)
             row = {"iteration": k, "loss": ev.loss, "p": p.tolist(), "grad": ev.grad.tolist(),
                    "timings": {key: float(v) for key, v in ev.timings.items()},
                    "path": ev.path, "seconds": time.perf_counter() - t_start}
+            append_line(log_path, row)
             history.append(row)
-            with open(log_path, "a") as fh:
-                fh.write(json.dumps(row) + "\n")
-                fh.flush()
-                os.fsync(fh.fileno())
-            stopped = None
+            stopped, adam_before = None, adam
             if tolerance > 0 and state["prev_loss"] is not None and \
                     abs(ev.loss - state["prev_loss"]) < tolerance:
                 stopped = "tolerance"
             else:
                 p, adam = _step(method, p, ev.grad, lr, adam, upper)
+            # adam_before: the moments before this step, so a resume with another learning rate
+            # can redo the step (see resume).
             state = {**state, "iteration": k + 1, "p": p.tolist(), "prev_loss": ev.loss,
-                     "adam": adam, "stopped": stopped}
-            _write_json(out / "state.json", state)
-            _write_json(out / "summary.json", _summary(info, history, status="running"))
+                     "adam": adam, "adam_before": adam_before, "stopped": stopped}
+            write_json(inside(out, "state.json"), state)
+            write_json(inside(out, "summary.json"), _summary(info, history, status="running"))
             bar.update(1)
             bar.set_postfix(loss=f"{ev.loss:.4g}", p=np.array2string(p, precision=3))
+
+        stopped = state["stopped"] or "iterations"
+        summary = _summary(info, history, status="complete", stopped=stopped)
+        if result == "best" and history:
+            p = np.asarray(summary["best"]["p"], dtype=np.float64)
+        phase = "the final evaluation"
+        final = pipe.evaluate(p, grad=False)
+        final_loss = final.loss
+        summary["final"] = {"p": p.tolist(), "loss": final_loss, "result": result}
+        if artifacts:
+            from cablegrad.run.artifacts import write_artifacts
+
+            phase = "writing the artifacts (plots, maps, snapshots, GIF, ParaView series)"
+            summary["metrics"], summary["files"] = write_artifacts(
+                pipe, out, history, np.asarray(state["p0"]), final, info["outputs"])
+        else:
+            summary["metrics"], summary["files"] = {}, []
+        summary["files"] = sorted(set(summary["files"]) | {"run.json", "log.jsonl", "state.json",
+                                                            "summary.json"} |
+                                  ({"scene.toml"} if info.get("scene_file") else set()))
+        phase = "writing summary.json"
+        write_json(inside(out, "summary.json"), summary)
+    except KeyboardInterrupt:
+        _record(out, info, history, "interrupted",
+                f"interrupted during {phase}; resume with {resume_command(out)}")
+        raise
+    except Exception as exc:
+        if getattr(exc, "run_folder", None) is not None:
+            raise  # already recorded
+        if isinstance(exc, OSError):
+            what = f"{exc.strerror or exc} ({exc.filename})" if exc.filename else \
+                f"{exc.strerror or exc}"
+            msg = (f"could not write the run folder during {phase}: {what}. The run folder "
+                   f"{out} keeps the {len(history)} iterations done; free space or fix the "
+                   f"folder, then finish the run with {resume_command(out)}")
+        else:
+            msg = (f"{phase} failed: {type(exc).__name__}: {_one_line(exc)}. The run folder "
+                   f"{out} keeps the {len(history)} iterations done; fix the cause, then "
+                   f"finish the run with {resume_command(out)}")
+        cls = type(exc) if isinstance(exc, CablegradError) else RunFailed
+        raise _fail(out, info, history, msg, cls, exc) from exc
     finally:
         bar.close()
-
-    stopped = state["stopped"] or "iterations"
-    summary = _summary(info, history, status="complete", stopped=stopped)
-    if result == "best" and history:
-        p = np.asarray(summary["best"]["p"], dtype=np.float64)
-    final = pipe.evaluate(p, grad=False)
-    final_loss = final.loss
-    summary["final"] = {"p": p.tolist(), "loss": final_loss, "result": result}
-    if artifacts:
-        from cablegrad.run.artifacts import write_artifacts
-
-        summary["metrics"], summary["files"] = write_artifacts(
-            pipe, out, history, np.asarray(state["p0"]), final, info["outputs"])
-    else:
-        summary["metrics"], summary["files"] = {}, []
-    summary["files"] = sorted(set(summary["files"]) | {"run.json", "log.jsonl", "state.json",
-                                                        "summary.json"} |
-                              ({"scene.toml"} if info.get("scene_file") else set()))
-    _write_json(out / "summary.json", summary)
     return OptimizeResult(p, final_loss, history, out, stopped, summary)
 
 
@@ -327,12 +384,38 @@ def _summary(info, history, *, status, stopped=None, error=None) -> dict:
     }
 
 
-def _fail(out: Path, info, history, message: str, k: int) -> None:
-    summary = _summary(info, history, status="failed", stopped="error", error=message)
-    _write_json(out / "summary.json", summary)
+def _record(out: Path, info, history, status: str, message: str,
+            cause: BaseException | None = None) -> str | None:
+    """Write ``summary.json`` with `status` and `message`; returns why it could not, or None."""
+    summary = _summary(info, history, status=status, stopped="error" if status == "failed"
+                       else None, error=message)
+    if cause is not None and not isinstance(cause, (CablegradError, OSError)):
+        # An unexpected error (a plugin's bug): its traceback is kept for a bug report.
+        summary["traceback"] = "".join(traceback.format_exception(cause))
+    try:
+        write_json(inside(out, "summary.json"), summary)
+    except (OSError, CablegradError) as exc:
+        return _one_line(getattr(exc, "strerror", None) or exc)
+    return None
+
+
+def _fail(out: Path, info, history, message: str, cls=RunFailed,
+          cause: BaseException | None = None) -> CablegradError:
+    """Record a failed run in ``summary.json``; returns the exception to raise (of class `cls`,
+    its message one line, its ``run_folder`` the folder)."""
+    problem = _record(out, info, history, "failed", message, cause)
+    if problem:
+        message += f" (summary.json could not record the failure: {problem})"
+    try:
+        exc = cls(message)
+    except TypeError:
+        exc = RunFailed(message)
+    exc.run_folder = out
+    return exc
 
 
 def resume(out: str | Path, *, progress: bool = True, iterations: int | None = None,
+           lr: float | None = None, artifacts: bool | None = None,
            pipeline_options: dict | None = None) -> OptimizeResult:
     """Continue the run in folder `out` where it stopped, with the settings it started with.
 
@@ -341,52 +424,101 @@ def resume(out: str | Path, *, progress: bool = True, iterations: int | None = N
     - `out`: a run folder written by :func:`optimize`.
     - `progress`: show a progress bar.
     - `iterations`: a new total number of iterations (to extend a finished run).
+    - `lr`: a new learning rate from the next iteration on (e.g. lower, after a run failed
+      with a non-finite loss); recorded in ``run.json``'s ``settings_history``.
+    - `artifacts`: False to finish without the end-of-run pictures (e.g. after they failed);
+      recorded like `lr`.
     - `pipeline_options`: extra keyword arguments for :class:`cablegrad.Pipeline` (e.g. the
       options of plugins that are not recorded in ``run.json``).
 
     **Returns:** the :class:`OptimizeResult` of the whole run.
+
+    **Raises:** :class:`cablegrad.run.folder.RunFolderError` when `out` is not a run folder, is
+    in use (naming the holder), or its log and state do not match (naming the line); nothing
+    in the folder is changed then.
     """
     from cablegrad.chain.pipeline import Pipeline
     from cablegrad.scene.file import load_scene, parse_scene, tomllib
 
     out = Path(out)
-    if not (out / "run.json").is_file() or not (out / "state.json").is_file():
-        raise InputError(f"{out} is not a run folder (no run.json and state.json); give the "
-                         f"folder a `cablegrad run` wrote")
-    info = json.loads((out / "run.json").read_text())
-    state = json.loads((out / "state.json").read_text())
-    if info.get("scene_file"):
-        text = (out / info["scene_file"]).read_text()
-        # Parse the scene as run, with relative paths taken from where it was run.
-        source = Path(info["scene_source"]) if info.get("scene_source") else out / "scene.toml"
-        scene = parse_scene(tomllib.loads(text), source=source, text=text,
-                            variant=info.get("variant"))
-    elif info.get("scene_source"):
-        scene = load_scene(info["scene_source"], variant=info.get("variant"))
-    else:
-        raise InputError(f"{out}: the run's scene was built in Python and not stored as a file; "
-                         f"resume it with cablegrad.run.optimize on the same pipeline")
-    opt = info["optimizer"]
-    if iterations is not None:
-        if iterations < state["iteration"]:
-            raise InputError(f"{out} has already run {state['iteration']} iterations; "
-                             f"--iterations must be at least that")
-        opt["iterations"] = int(iterations)
-        info["optimizer"] = opt
-        _write_json(out / "run.json", info)
-        if state["stopped"] == "iterations":
-            state["stopped"] = None
-    options = dict(pipeline_options or {})
-    options.setdefault("simulator_options", info.get("simulator_options") or None)
-    options.setdefault("renderer_options", info.get("renderer_options") or None)
-    pipe = Pipeline(scene, simulator=info["simulator"], renderer=info["renderer"],
-                    objective=info["objective"], device=info["device"],
-                    objective_options=info.get("objective_options"), **options)
-    o = info["outputs"]
-    return optimize(pipe, iterations=opt["iterations"], lr=opt["lr"], method=opt["method"],
-                    upper=opt["upper"], tolerance=opt["tolerance"], keyframes=opt["keyframes"],
-                    result=opt.get("result", "last"), out=out,
-                    snapshot_times=o["snapshot_times"], progress=progress,
-                    artifacts=o.get("artifacts", True),
-                    render_resolution=o["render_resolution"],
-                    trajectory_frames=o["trajectory_frames"], _resume_state=state)
+    if not out.is_dir():
+        raise RunFolderError(f"{out} is not a run folder: no such folder (a run killed before "
+                             f"its first state leaves none; start it again with --out {out})")
+    for name in ("run.json", "state.json"):
+        if not (out / name).is_file():
+            raise RunFolderError(f"{out} is not a run folder (no {name}); give the folder a "
+                                 f"`cablegrad run` wrote")
+    lock = acquire_lock(out)
+    try:
+        info = read_json(inside(out, "run.json"), "the run's settings")
+        state = read_json(inside(out, "state.json"), "where to resume")
+        try:
+            opt, o = info["optimizer"], info["outputs"]
+            int(state["iteration"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise RunFolderError(f"{out}: run.json or state.json lacks {exc}; it was not "
+                                 f"written by this version of cablegrad") from None
+        history = reconcile(out, state)
+        changes = {}
+        if iterations is not None:
+            if iterations < state["iteration"]:
+                raise InputError(f"{out} has already run {state['iteration']} iterations; "
+                                 f"--iterations must be at least that")
+            if iterations != opt["iterations"]:
+                changes["iterations"] = int(iterations)
+            if state["stopped"] == "iterations":
+                state["stopped"] = None
+        if lr is not None and lr != opt["lr"]:
+            changes["lr"] = lr
+            if history and not state["stopped"] and "adam_before" in state:
+                # The state's p came from the last logged iteration's step with the old rate
+                # (after a blow-up, it is the p that failed): redo that step with the new one.
+                last = history[-1]
+                p, adam = _step(opt["method"], np.asarray(last["p"], dtype=np.float64),
+                                np.asarray(last["grad"], dtype=np.float64), lr,
+                                state["adam_before"], opt["upper"])
+                state = {**state, "p": p.tolist(), "adam": adam}
+        if artifacts is not None and bool(artifacts) != o.get("artifacts", True):
+            changes["artifacts"] = bool(artifacts)
+        _check_settings(opt["method"], changes.get("lr", opt["lr"]),
+                        changes.get("iterations", opt["iterations"]), opt["tolerance"],
+                        opt["upper"], opt["keyframes"], len(info.get("cables", [])) or 1,
+                        opt.get("result", "last"))
+        if info.get("scene_file"):
+            text = inside(out, info["scene_file"]).read_text()
+            # Parse the scene as run, with relative paths taken from where it was run.
+            source = Path(info["scene_source"]) if info.get("scene_source") else \
+                out / "scene.toml"
+            scene = parse_scene(tomllib.loads(text), source=source, text=text,
+                                variant=info.get("variant"))
+        elif info.get("scene_source"):
+            scene = load_scene(info["scene_source"], variant=info.get("variant"))
+        else:
+            raise InputError(f"{out}: the run's scene was built in Python and not stored as a "
+                             f"file; resume it with cablegrad.run.optimize on the same pipeline")
+        options = dict(pipeline_options or {})
+        options.setdefault("simulator_options", info.get("simulator_options") or None)
+        options.setdefault("renderer_options", info.get("renderer_options") or None)
+        pipe = Pipeline(scene, simulator=info["simulator"], renderer=info["renderer"],
+                        objective=info["objective"], device=info["device"],
+                        objective_options=info.get("objective_options"), **options)
+        if changes:
+            info.setdefault("settings_history", []).append(
+                {"iteration": int(state["iteration"]), "at": time.strftime("%Y-%m-%dT%H:%M:%S"),
+                 "changed": {k: {"from": o.get("artifacts", True) if k == "artifacts"
+                                 else opt[k], "to": v} for k, v in changes.items()}})
+            for key in ("iterations", "lr"):
+                opt[key] = changes.get(key, opt[key])
+            o["artifacts"] = changes.get("artifacts", o.get("artifacts", True))
+            write_json(inside(out, "run.json"), info)
+            write_json(inside(out, "state.json"), state)
+        return optimize(pipe, iterations=opt["iterations"], lr=opt["lr"], method=opt["method"],
+                        upper=opt["upper"], tolerance=opt["tolerance"],
+                        keyframes=opt["keyframes"], result=opt.get("result", "last"), out=out,
+                        snapshot_times=o["snapshot_times"], progress=progress,
+                        artifacts=o.get("artifacts", True),
+                        render_resolution=o["render_resolution"],
+                        trajectory_frames=o["trajectory_frames"],
+                        _resume=(out, lock, info, state, history))
+    finally:
+        lock.release()  # optimize released it already unless it failed before its loop

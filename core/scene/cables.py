@@ -30,12 +30,17 @@ class Cable:
     - `via_points`: ``(H, 3)`` positions (metres, world frame, rest shape), base to tip, H >= 2.
     - `stiffness`: k (N/m), the spring stiffness of each interval at pull ratio 1.
     - `damping`: b (kg/s), the damping of every via point's velocity.
+    - `frame`: the frame the via points were written in, for messages: ``"world"``, or
+      ``"mesh"`` (the mesh file's own, before the robot's scale, rotation and translation).
+    - `written`: ``(H, 3)`` the via points as written in that frame (None: as `via_points`).
     """
 
     name: str
     via_points: np.ndarray
     stiffness: float = 100.0
     damping: float = 0.01
+    frame: str = "world"
+    written: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self):
         pts = np.asarray(self.via_points, dtype=np.float64)
@@ -52,6 +57,9 @@ class Cable:
                              f"{self.stiffness}")
         if not (np.isfinite(self.damping) and self.damping >= 0):
             raise SceneError(f"cable {self.name!r}: damping must be >= 0 kg/s, got {self.damping}")
+        if self.frame not in ("world", "mesh"):
+            raise SceneError(f"cable {self.name!r}: frame must be 'world' or 'mesh', got "
+                             f"{self.frame!r}")
         object.__setattr__(self, "via_points", pts)
 
 
@@ -163,10 +171,19 @@ def build_cable_model(mesh: TetMesh, cables, mapping: str = "pinv", *,
             g = offsets[c] + i
             if tets[g] < 0:
                 dist = float(mesh.distance_to_surface(all_pts[g:g + 1])[0])
+                if cable.frame == "mesh" and cable.written is not None:
+                    read = (f"{np.asarray(cable.written[i]).round(6).tolist()} in the mesh "
+                            f"file's own frame (read with frame = \"mesh\"; "
+                            f"{all_pts[g].round(6).tolist()} m in world coordinates after the "
+                            f"robot's scale, rotation and translation)")
+                else:
+                    read = (f"{all_pts[g].round(6).tolist()} m in world coordinates (read with "
+                            f"frame = \"world\", the default; frame = \"mesh\" reads via "
+                            f"points in the mesh file's own frame)")
                 raise SceneError(
-                    f"cable {cable.name!r}: via point {i} at {all_pts[g].round(6).tolist()} lies "
-                    f"outside every tetrahedron of the robot ({dist * 1e3:.3g} mm from its "
-                    f"surface); move it inside the mesh"
+                    f"cable {cable.name!r}: via point {i} at {read} lies outside every "
+                    f"tetrahedron of the robot ({dist * 1e3:.3g} mm from its surface); move it "
+                    f"inside the mesh"
                 )
     via_nodes = mesh.tets[tets] if len(tets) else np.zeros((0, 4), np.int64)
     bary = np.clip(bary, 0.0, None)

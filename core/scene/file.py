@@ -13,6 +13,8 @@ these declarations (``python -m cablegrad.cli.doctables``; a test fails when the
 
 from __future__ import annotations
 
+import inspect
+import math
 import sys
 from collections.abc import Mapping
 from importlib import resources
@@ -39,6 +41,7 @@ from cablegrad.scene.model import (
     Scene,
     SimulationSettings,
 )
+from cablegrad.scene.names import check_distinct, check_name
 from cablegrad.scene.objects import (
     ROLES,
     SHAPES,
@@ -49,7 +52,22 @@ from cablegrad.scene.objects import (
     axis_rotation,
     euler_rotation,
 )
-from cablegrad.settings import REQUIRED, Key, check_table, resolve_table, schema_of
+from cablegrad.scene.sizes import check_budget, estimate, generator_size
+from cablegrad.settings import KINDS, REQUIRED, Key, check_table, resolve_table, schema_of
+
+#: Frames a cable's via points may be written in.
+CABLE_FRAMES = ("world", "mesh")
+
+
+def _bound(v) -> bool:
+    # A fixed box's corner may be open: TOML's -inf and inf (never nan).
+    return isinstance(v, int | float) and not isinstance(v, bool) and not math.isnan(v)
+
+
+# A setting kind of the scene file only: three numbers where -inf and inf are allowed.
+KINDS.setdefault("bounds3", (
+    lambda v: isinstance(v, list) and len(v) == 3 and all(_bound(x) for x in v),
+    "a list of three numbers [x, y, z] (-inf and inf allowed)"))
 
 #: Where the scene keys are documented (named in the message of an unknown key).
 DOC = "docs/scene-format.md"
@@ -82,7 +100,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "generator": Key("str", None, "name of a registered robot generator (instead of mesh)"),
         "params": Key("table", {}, "keyword parameters of the generator"),
         "scale": Key("positive", 1.0, "factor from the mesh's units to metres (0.001 for mm)"),
-        "rotation": Key("vec3", [0.0, 0.0, 0.0], "X, Y, Z Euler angles in degrees, after scale"),
+        "rotation": Key("vec3", [0.0, 0.0, 0.0], "X, Y, Z Euler angles in degrees about the "
+                        "fixed world axes, X first (R = Rz Ry Rx), after scale"),
         "translation": Key("vec3", [0.0, 0.0, 0.0], "metres, applied last"),
     },
     "material": {
@@ -94,14 +113,20 @@ SCHEMA: dict[str, dict[str, Key]] = {
                             "-alpha m v per free node; 0 = none, as the paper"),
     },
     "fixed": {
-        "box_min": Key("vec3", None, "lower corner (m, world) of the box of fixed nodes"),
-        "box_max": Key("vec3", None, "upper corner (m, world) of the box of fixed nodes"),
+        "box_min": Key("bounds3", None, "lower corner (m, world) of the box of fixed nodes; "
+                       "-inf leaves a side open (a half-space or slab)"),
+        "box_max": Key("bounds3", None, "upper corner (m, world) of the box of fixed nodes; "
+                       "inf leaves a side open"),
         "nodes": Key("nodes", None, "explicit fixed node indices (with or instead of a box)"),
     },
     "cables": {
         "name": Key("str", None, "label (default cable0, cable1, ...)"),
-        "via_points": Key("points", REQUIRED, "via points (m, world, rest shape), base to tip, "
-                          "at least two"),
+        "via_points": Key("points", REQUIRED, "via points (rest shape), base to tip, at least "
+                          "two; in metres and world coordinates, or in the mesh file's own "
+                          "frame with frame = \"mesh\""),
+        "frame": Key("str", "world", "frame of via_points: world (metres), or mesh (the robot "
+                     "mesh's or generator's own units and axes, transformed with [robot] scale, "
+                     "rotation and translation)", choices=CABLE_FRAMES),
         "stiffness": Key("positive", 100.0, "spring stiffness k per interval at p = 1 (N/m)"),
         "damping": Key("nonneg", 0.01, "via-point damping b (kg/s)"),
     },
@@ -111,7 +136,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "role": Key("str", "target", "target (to reach or grip) or obstacle (to avoid)",
                     choices=tuple(ROLES)),
         "center": Key("vec3", [0.0, 0.0, 0.0], "translation (m); the centre of a primitive"),
-        "rotation": Key("vec3", [0.0, 0.0, 0.0], "X, Y, Z Euler angles in degrees"),
+        "rotation": Key("vec3", [0.0, 0.0, 0.0], "X, Y, Z Euler angles in degrees about the "
+                        "fixed world axes, X first (R = Rz Ry Rx)"),
         "axis": Key("vec3", None, "cylinder or capsule axis (overrides rotation)"),
         "radius": Key("positive", None, "sphere, cylinder, capsule radius; egg: half its "
                       "breadth (m)"),
@@ -151,6 +177,11 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "gravity": Key("vec3", [0.0, -9.8, 0.0], "gravitational acceleration (m/s^2)"),
         "cable_mapping": Key("str", "pinv", "how via-point forces map to node forces "
                              "(docs/physics.md)", choices=tuple(MAPPINGS)),
+        "enforce_stable_dt": Key("bool", True, "refuse a dt above the stable estimate (false: "
+                                 "run anyway; the blow-up guard still stops a diverging "
+                                 "rollout)"),
+        "memory_budget_gb": Key("positive", None, "most memory (GB) the run's estimate may "
+                                "need (default: CABLEGRAD_MEMORY_BUDGET_GB, else 16)"),
     },
     # These tables are settings dataclasses of cablegrad.scene.model, declared there once.
     "render": schema_of(RenderSettings),
@@ -181,7 +212,7 @@ def _check_plugin_options(kind: str, name: str, options: Mapping[str, Any], wher
     """
     from cablegrad.plugin.registry import registered
 
-    cls = registered(kind).get(name)
+    cls = registered(kind, qualified=True).get(name)
     options_type = getattr(cls, "Options", None)
     if options_type is None:
         return
@@ -204,12 +235,13 @@ def _build_robot(r: dict, base: Path, where: str):
         if r["params"]:
             raise SceneError(f"{where}: [robot] params belong to a generator, not to a mesh file")
         return TetMesh.load(_resolve(r["mesh"], base), **transform), [], None, {}
-    gens = registered("generators")
+    gens = registered("generators", qualified=True)
     if r["generator"] not in gens:
         raise SceneError(f"{where}: unknown robot generator {r['generator']!r}; registered: "
-                         f"{', '.join(gens) or '(none)'}")
+                         f"{', '.join(registered('generators')) or '(none)'}")
+    params = _integer_params(gens[r["generator"]], r["generator"], r["params"], where)
     try:
-        gen = gens[r["generator"]](**r["params"])
+        gen = gens[r["generator"]](**params)
     except TypeError as exc:
         raise SceneError(f"{where}: [robot] params do not fit generator {r['generator']!r}: "
                          f"{exc}") from exc
@@ -230,8 +262,81 @@ def _build_robot(r: dict, base: Path, where: str):
     return mesh, cables, fixed, dict(getattr(gen, "parts", {}) or {})
 
 
+def _is_int_default(value) -> bool:
+    if isinstance(value, list | tuple):
+        return len(value) > 0 and all(_is_int_default(v) for v in value)
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _integer_params(generator, gname: str, params: dict, where: str) -> dict:
+    """`params` with every value of an integer parameter (one whose default is an integer, or
+    a list of integers) checked: a whole float (4.0) becomes an int, a fractional one (4.5)
+    is refused instead of being truncated by the generator."""
+    try:
+        defaults = {n: p.default for n, p in inspect.signature(generator).parameters.items()
+                    if p.default is not inspect.Parameter.empty}
+    except (TypeError, ValueError):  # a callable without a signature: nothing to go by
+        return dict(params)
+
+    def whole(value, name):
+        if isinstance(value, list):
+            return [whole(v, name) for v in value]
+        if isinstance(value, float):
+            if not (math.isfinite(value) and value == int(value)):
+                raise SceneError(f"{where}: [robot] params {name} = {params[name]!r}: generator "
+                                 f"{gname!r} takes whole numbers here (its default is "
+                                 f"{defaults[name]!r}); {value!r} would be truncated")
+            return int(value)
+        return value
+
+    return {n: whole(v, n) if n in defaults and _is_int_default(defaults[n]) else v
+            for n, v in params.items()}
+
+
+def _robot_transform(r: dict):
+    """``(scale, R, t)`` of the [robot] table: x_world = scale x_mesh @ R.T + t."""
+    return (r["scale"], euler_rotation(r["rotation"]),
+            np.asarray(r["translation"], dtype=np.float64))
+
+
+def _early_sizes(top: dict, robot: dict, where: str) -> None:
+    """Refuse a scene whose numbers need more memory than the budget, before the robot, the
+    cables or any image is built (a generator's size is estimated from its parameters; a mesh
+    file's is checked once it is read)."""
+    size = None
+    if robot["generator"] is not None and isinstance(robot["params"], dict):
+        size = generator_size(robot["generator"], robot["params"])
+    _check_sizes(top, size, where, cables=None)
+
+
+def _check_sizes(top: dict, size, where: str, cables) -> None:
+    s = _section(top["simulation"], "simulation", where)
+    render = _section(top["render"], "render", where)
+    opt = _section(top["optimizer"], "optimizer", where)
+    rigs = []
+    for i, o in enumerate(top["objects"]):
+        cam = _section(_section(o, "objects", f"{where}: object {i}")["camera"],
+                       "objects.camera", f"{where}: object {i}")
+        if cam["enabled"]:
+            rigs.append((6, cam["resolution"] or render["resolution"]))
+    frames = len(s["frame_times"]) if s["frame_times"] is not None else s["frames"]
+    steps = max(1, int(round(s["duration"] / s["dt"])))
+    nodes, elements = size if size is not None else (0, 0)
+    vias = None
+    if cables is not None:
+        vias = [len(c.via_points) for c in cables]
+    elif top["cables"]:
+        vias = [len(c.get("via_points", [])) if isinstance(c, dict) else 0
+                for c in top["cables"]]
+    est = estimate(nodes=nodes, elements=elements, steps=steps, frames=frames, rigs=rigs,
+                   keyframes=opt["keyframes"], cables=max(1, len(vias or [1])),
+                   via_points=vias, iterations=opt["iterations"])
+    check_budget(est, s["memory_budget_gb"], where)
+
+
 def _build_object(o: dict, i: int, render: RenderSettings, base: Path, where: str) -> SceneObject:
-    name = o["name"] or f"object{i}"
+    name = check_name(f"object{i}" if o["name"] is None else o["name"], "object name",
+                      f"{where}: object {i}")
     w = f"{where}: object {name!r}"
     kind = o["shape"]
     need = {"sphere": ["radius"], "cylinder": ["radius", "length"], "capsule": ["radius", "length"],
@@ -317,6 +422,7 @@ def parse_scene(data: dict, *, source: Path | None = None, text: str | None = No
         if not isinstance(override, dict):
             raise SceneError(f"{where}: [variants.{name}] must be a table of overrides")
     robot = _section(top["robot"], "robot", where)
+    _early_sizes(top, robot, where)
     mesh, gen_cables, gen_fixed, parts = _build_robot(robot, base, where)
 
     material = Material(**_section(top["material"], "material", where))
@@ -342,12 +448,21 @@ def parse_scene(data: dict, *, source: Path | None = None, text: str | None = No
         cables = []
         for i, c in enumerate(top["cables"]):
             c = _section(c, "cables", f"{where}: cable {i}")
-            cables.append(Cable(c["name"] or f"cable{i}", np.asarray(c["via_points"], float),
-                                c["stiffness"], c["damping"]))
+            cname = check_name(f"cable{i}" if c["name"] is None else c["name"], "cable name",
+                               f"{where}: cable {i}")
+            written = np.asarray(c["via_points"], float)
+            points = written
+            if c["frame"] == "mesh" and written.ndim == 2 and written.shape[-1] == 3:
+                scale, R, t = _robot_transform(robot)
+                points = (written * scale) @ R.T + t
+            cables.append(Cable(cname, points, c["stiffness"], c["damping"], c["frame"],
+                                written))
     else:
         cables = gen_cables
     if not cables:
         raise SceneError(f"{where}: the robot has no cables; add [[cables]] with via_points")
+    # The robot and its cables exist now: their true sizes, before the cables are embedded.
+    _check_sizes(top, (mesh.num_nodes, mesh.num_tets), where, cables)
 
     s = _section(top["simulation"], "simulation", where)
     if s["frame_times"] is not None and "frames" in top["simulation"]:
@@ -359,7 +474,7 @@ def parse_scene(data: dict, *, source: Path | None = None, text: str | None = No
         steps = int(round(duration / dt))
         frame_times = np.round(np.linspace(0, steps, s["frames"] + 1)[1:]) * dt
     sim = SimulationSettings(dt, duration, frame_times, np.asarray(s["gravity"], float),
-                             s["cable_mapping"])
+                             s["cable_mapping"], s["enforce_stable_dt"], s["memory_budget_gb"])
 
     render = RenderSettings(**_section(top["render"], "render", where))
     objects = [_build_object(_section(o, "objects", f"{where}: object {i}"), i, render, base,
@@ -377,7 +492,11 @@ def parse_scene(data: dict, *, source: Path | None = None, text: str | None = No
                                 ("renderers", backends.renderer, backends.renderer_options)):
         _check_plugin_options(kind, name, options,
                               f"{where} [backends] {kind[:-1]}_options of {kind[:-1]} {name!r}")
-    name = top["name"] or (source.stem if source else "scene")
+    check_distinct([o.name for o in objects], "object name", where)
+    # A name from the file's stem is checked too: the file can be renamed, or name = set.
+    given = top["name"] is not None
+    name = check_name(top["name"] if given else (source.stem if source else "scene"),
+                      "scene name", where if given else f"{where} (its name is the file's stem)")
     return Scene(robot=mesh, material=material, fixed=fixed, cables=cables, objects=objects,
                  simulation=sim, render=render, objective=objective, optimizer=optimizer,
                  backends=backends, name=name, source=source, source_text=text, variant=variant,

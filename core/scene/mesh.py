@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import itertools
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -238,26 +239,62 @@ class TetMesh:
                 best = min(best, float(np.degrees(np.arccos(np.clip(cos, -1, 1))).min()))
         return best
 
+    def unused_nodes(self) -> np.ndarray:
+        """Sorted indices of the nodes that belong to no tetrahedron (no mass, no force)."""
+        if "unused" not in self._cache:
+            used = np.zeros(self.num_nodes, dtype=bool)
+            used[self.tets.ravel()] = True
+            self._cache["unused"] = np.flatnonzero(~used)
+        return self._cache["unused"]
+
+    def _locator(self):
+        """A k-d tree of element centroids, the largest centroid-to-vertex distance, and every
+        element's inverse edge matrix (built once per mesh)."""
+        if "locator" not in self._cache:
+            from scipy.spatial import cKDTree
+
+            x = self.nodes[self.tets]                           # (M, 4, 3)
+            T = np.transpose(x[:, 1:] - x[:, :1], (0, 2, 1))    # columns b-a, c-a, d-a
+            centroids = x.mean(axis=1)
+            reach = float(np.linalg.norm(x - centroids[:, None], axis=2).max())
+            self._cache["locator"] = (cKDTree(centroids), reach, np.linalg.inv(T), x[:, 0])
+        return self._cache["locator"]
+
     def locate(self, points: np.ndarray, tol: float = 1e-9):
         """Find the rest tetrahedron containing each point, and its barycentric coordinates.
+
+        A point inside an element lies within the largest centroid-to-vertex distance of its
+        centroid, so a k-d tree of centroids gives every candidate element at once (thousands
+        of points take milliseconds, not a search of every element per point). Among the
+        candidates the element whose smallest barycentric coordinate is largest wins (the first
+        such on a shared face), as a search of every element would choose.
 
         **Returns:** ``(tet_index (P,), barycentric (P, 4))``; a point outside every element gets
         index -1.
         """
         pts = np.atleast_2d(np.asarray(points, dtype=np.float64))
-        x = self.nodes[self.tets]                       # (M, 4, 3)
-        T = np.transpose(x[:, 1:] - x[:, :1], (0, 2, 1))  # (M, 3, 3) columns b-a, c-a, d-a
-        Tinv = np.linalg.inv(T)
         index = np.full(len(pts), -1, dtype=np.int64)
         bary = np.zeros((len(pts), 4))
-        for k, p in enumerate(pts):
-            lam = np.einsum("mij,mj->mi", Tinv, p - x[:, 0])
-            full = np.concatenate([1 - lam.sum(1, keepdims=True), lam], axis=1)
-            worst = full.min(axis=1)
-            m = int(np.argmax(worst))
-            if worst[m] >= -tol:
-                index[k] = m
-                bary[k] = full[m]
+        if len(pts) == 0:
+            return index, bary
+        tree, reach, Tinv, origin = self._locator()
+        # Slack so that points within `tol` outside an element (accepted below) are candidates.
+        candidates = tree.query_ball_point(pts, reach * (1 + 1e-6) + 1e-12)
+        counts = np.fromiter((len(c) for c in candidates), dtype=np.int64, count=len(pts))
+        if counts.sum() == 0:
+            return index, bary
+        which = np.repeat(np.arange(len(pts)), counts)
+        tets = np.fromiter(itertools.chain.from_iterable(candidates), dtype=np.int64,
+                           count=int(counts.sum()))
+        lam = np.einsum("mij,mj->mi", Tinv[tets], pts[which] - origin[tets])
+        full = np.concatenate([1 - lam.sum(1, keepdims=True), lam], axis=1)
+        worst = full.min(axis=1)
+        # Per point: the candidate of largest `worst`, the lowest element index among ties.
+        order = np.lexsort((tets, -worst, which))
+        first = order[np.r_[0, np.flatnonzero(np.diff(which[order])) + 1]]
+        hit = worst[first] >= -tol
+        index[which[first[hit]]] = tets[first[hit]]
+        bary[which[first[hit]]] = full[first[hit]]
         return index, bary
 
     def distance_to_surface(self, points: np.ndarray) -> np.ndarray:

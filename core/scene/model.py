@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import scipy.sparse as sp
 
 from cablegrad.errors import SceneError, SceneWarning
 from cablegrad.scene.cables import Cable, CableModel, build_cable_model
@@ -273,7 +274,6 @@ class Scene:
     cable_model: CableModel = field(init=False, repr=False)
 
     def __post_init__(self):
-        self._cache = {}
         self.fixed_mask = self.fixed.mask(self.robot)
         if not self.fixed_mask.any():
             raise SceneError(
@@ -357,6 +357,60 @@ class Scene:
         if dt > est["dt"] and self.simulation.enforce_stable_dt:
             raise SceneError(time_step_message(self.name, dt, est))
 
+    def model_warnings(self) -> list[str]:
+        """What in this scene runs but is probably not what was meant.
+
+        **Returns:** one message per finding: every node fixed (nothing can move); a body (a
+        connected component of the tetrahedra) holding no fixed node (it falls freely); a cable
+        lying wholly in the fixed region (pulling it moves nothing); a time step above the
+        stable estimate with ``enforce_stable_dt = false``; nodes of no tetrahedron.
+        """
+        from scipy.sparse.csgraph import connected_components
+
+        out = []
+        mesh, fixed = self.robot, self.fixed_mask
+        orphans = mesh.unused_nodes()
+        used = np.ones(mesh.num_nodes, dtype=bool)
+        used[orphans] = False
+        if orphans.size:
+            out.append(_orphan_message(mesh, orphans))
+        if fixed[used].all():
+            out.append(f"every node of the robot ({int(used.sum())}) is fixed, so nothing can "
+                       f"move; shrink [fixed] box_min/box_max or the fixed node list")
+        else:
+            t = mesh.tets
+            rows = np.concatenate([t[:, 0], t[:, 0], t[:, 0], t[:, 1], t[:, 1], t[:, 2]])
+            cols = np.concatenate([t[:, 1], t[:, 2], t[:, 3], t[:, 2], t[:, 3], t[:, 3]])
+            graph = sp.coo_matrix((np.ones(len(rows)), (rows, cols)),
+                                  shape=(mesh.num_nodes, mesh.num_nodes))
+            count, label = connected_components(graph, directed=False)
+            held = np.zeros(count, dtype=bool)
+            held[label[fixed & used]] = True
+            for c in np.flatnonzero(~held):
+                members = np.flatnonzero((label == c) & used)
+                if members.size == 0:
+                    continue
+                lo = mesh.nodes[members].min(0).round(4).tolist()
+                hi = mesh.nodes[members].max(0).round(4).tolist()
+                out.append(f"a body of {members.size} node(s) (spanning {lo} to {hi} m; first "
+                           f"node {int(members[0])}) shares no element with the fixed region, "
+                           f"so it falls freely; connect it to the rest of the mesh or fix "
+                           f"some of its nodes")
+        cm = self.cable_model
+        for c, cable in enumerate(self.cables):
+            lo, hi = cm.via_offsets[c], cm.via_offsets[c + 1]
+            nodes = np.unique(cm.via_nodes[lo:hi])
+            if nodes.size and fixed[nodes].all():
+                out.append(f"cable {cable.name!r} lies wholly in the fixed region (every node "
+                           f"around its via points is fixed), so pulling it moves nothing; "
+                           f"move its via points out of the fixed region")
+        est = self.stable_dt_estimates()
+        if self.simulation.dt > est["dt"] and not self.simulation.enforce_stable_dt:
+            out.append(time_step_message(self.name, self.simulation.dt, est).split("; use")[0]
+                       + "; enforce_stable_dt = false lets it run, and the blow-up guard "
+                         "stops it if it diverges")
+        return out
+
     def targets(self) -> list[SceneObject]:
         return [o for o in self.objects if o.role == "target"]
 
@@ -400,7 +454,7 @@ class Scene:
             "simulation": {"dt": sim.dt, "duration": sim.duration, "steps": sim.num_steps,
                            "frames": len(sim.frame_times),
                            "frame_times": sim.frame_times.round(9).tolist(),
-                           "stable_dt_estimate": self.stable_dt(),
+                           "stable_dt_estimate": _json_ready({"dt": self.stable_dt()})["dt"],
                            "stable_dt": _json_ready(self.stable_dt_estimates()),
                            "enforce_stable_dt": sim.enforce_stable_dt},
             "objective": {"name": self.objective.name, "alpha": self.objective.alpha},

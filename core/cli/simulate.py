@@ -1,0 +1,291 @@
+"""``cablegrad simulate``: a forward-only run at given pull ratios, with its trajectory artifacts.
+
+``cablegrad simulate SCENE --p 0.5,0.2`` (or ``--keyframes FILE.json|.csv``, or
+``--from-run RUNDIR`` for a run's result) simulates once, without optimising, and writes to
+``--out`` (default ``runs/<scene>-simulate-<date>-<time>``): ``snapshots/``,
+``trajectory.gif``, the ParaView series ``trajectory/``, and ``summary.json`` with the pull
+ratios, the loss and the task metrics. The pictures and the series are made by the functions of
+:mod:`cablegrad.run.artifacts` that a run's end uses, so they look the same.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from cablegrad.errors import InputError
+
+
+def parse_pull_ratios(text: str) -> np.ndarray:
+    """``"0.5,0.2"`` as ``[0.5, 0.2]``; ``"0,1;1,0"`` (keyframes separated by ``;``) as
+    ``[[0, 1], [1, 0]]``.
+
+    **Raises:** :class:`InputError` naming the entry that is not a number.
+    """
+    rows = []
+    for row in text.split(";"):
+        values = []
+        for item in row.split(","):
+            item = item.strip()
+            try:
+                v = float(item)
+            except ValueError:
+                raise InputError(f"--p {text!r}: {item!r} is not a number; give pull ratios "
+                                 f"as P1,P2,... (one per cable; keyframes separated by ';')"
+                                 ) from None
+            values.append(v)
+        rows.append(values)
+    if len({len(r) for r in rows}) != 1:
+        raise InputError(f"--p {text!r}: every keyframe needs the same number of pull ratios")
+    return np.asarray(rows[0] if len(rows) == 1 else rows, dtype=np.float64)
+
+
+def read_keyframes(path: Path) -> np.ndarray:
+    """Pull ratios from a ``.json`` file (a list per cable or a list of keyframe lists, or an
+    object with ``"p"``) or a ``.csv`` file (one keyframe per row, one column per cable; a
+    header row of names is skipped).
+
+    **Raises:** :class:`InputError` for a missing or unreadable file, naming it.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"--keyframes {path}: no such file")
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"--keyframes {path}: cannot be read ({exc})") from None
+    if path.suffix.lower() == ".json":
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise InputError(f"--keyframes {path}: not valid JSON ({exc})") from None
+        if isinstance(data, dict):
+            data = data.get("p")
+        values = data
+    elif path.suffix.lower() == ".csv":
+        rows = [r for r in csv.reader(text.splitlines()) if r and any(c.strip() for c in r)]
+        values = []
+        for i, row in enumerate(rows):
+            try:
+                values.append([float(c) for c in row])
+            except ValueError:
+                if i == 0:
+                    continue  # a header of cable names
+                raise InputError(f"--keyframes {path}: row {i + 1} ({','.join(row)}) is not "
+                                 f"numbers") from None
+        if len(values) == 1:
+            values = values[0]
+    else:
+        raise InputError(f"--keyframes {path}: expected a .json or .csv file")
+    try:
+        arr = np.asarray(values, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"--keyframes {path}: expected numbers, a list per cable or a list of "
+                         f"keyframes") from None
+    if arr.ndim not in (1, 2) or arr.size == 0:
+        raise InputError(f"--keyframes {path}: expected a list of pull ratios or a list of "
+                         f"keyframe lists, got shape {arr.shape}")
+    return arr
+
+
+def _from_run(folder: Path) -> tuple[np.ndarray, dict]:
+    """The pull ratios of a run folder (its final result, else its latest state) and its
+    ``run.json``."""
+    folder = Path(folder)
+    info_path = folder / "run.json"
+    if not info_path.is_file():
+        raise InputError(f"--from-run {folder}: not a run folder (no run.json)")
+    try:
+        info = json.loads(info_path.read_text())
+        summary = json.loads((folder / "summary.json").read_text()) \
+            if (folder / "summary.json").is_file() else {}
+        state = json.loads((folder / "state.json").read_text()) \
+            if (folder / "state.json").is_file() else {}
+    except (OSError, json.JSONDecodeError) as exc:
+        raise InputError(f"--from-run {folder}: unreadable ({exc})") from None
+    final = summary.get("final") if isinstance(summary, dict) else None
+    if isinstance(final, dict) and "p" in final:
+        return np.asarray(final["p"], dtype=np.float64), info
+    if isinstance(state, dict) and "p" in state:
+        return np.asarray(state["p"], dtype=np.float64), info
+    raise InputError(f"--from-run {folder}: neither summary.json nor state.json holds pull "
+                     f"ratios")
+
+
+def _scene_of_run(folder: Path, info: dict):
+    from cablegrad.scene.file import load_scene, parse_scene, tomllib
+
+    text_path = folder / (info.get("scene_file") or "scene.toml")
+    if text_path.is_file():
+        text = text_path.read_text()
+        source = Path(info["scene_source"]) if info.get("scene_source") else text_path
+        return parse_scene(tomllib.loads(text), source=source, text=text,
+                           variant=info.get("variant"))
+    if info.get("scene_source"):
+        return load_scene(info["scene_source"], variant=info.get("variant"))
+    raise InputError(f"--from-run {folder}: the run kept no scene file; give SCENE")
+
+
+def _default_out(name: str) -> Path:
+    base = Path("runs") / f"{name}-simulate-{time.strftime('%Y%m%d-%H%M%S')}"
+    out, i = base, 1
+    while out.exists():
+        i += 1
+        out = base.with_name(f"{base.name}-{i}")
+    return out
+
+
+def simulate_to_folder(pipe, p: np.ndarray, out: Path, *, frames: int = 24,
+                       resolution: int = 256, snapshot_times=None) -> dict:
+    """Simulate `pipe`'s scene at `p` and write the trajectory artifacts to `out`.
+
+    **Arguments:**
+
+    - `pipe`: a :class:`cablegrad.Pipeline`.
+    - `p`: pull ratios ``(C,)`` or ``(K, C)``.
+    - `out`: a folder that does not exist or is empty.
+    - `frames`: frames of the GIF and the ParaView series.
+    - `resolution`: the snapshots' and GIF's image side.
+    - `snapshot_times`: times (s) of the snapshots (default: start, middle, end).
+
+    **Returns:** the summary written to ``summary.json``.
+    """
+    import imageio
+    import imageio.v3 as iio
+
+    from cablegrad.run.artifacts import (
+        dense_rollout,
+        exterior_camera,
+        shaded_frames,
+        write_paraview_series,
+    )
+    from cablegrad.run.folder import inside, subfolder, write_json
+    from cablegrad.run.metrics import task_metrics
+
+    scene = pipe.scene
+    p = pipe.simulator.check_pull_ratios(p)
+    out = Path(out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise InputError(f"--out {out} exists and is not an empty folder; give a new folder")
+    out.mkdir(parents=True, exist_ok=True)
+    started = time.time()
+    ev = pipe.evaluate(p, grad=False)
+    rest = pipe.evaluate(np.zeros_like(p), grad=False)
+    times, traj = dense_rollout(pipe, p, frames)
+    metrics = task_metrics(scene, ev.positions()[-1], np.concatenate([traj, ev.positions()]),
+                           rest.images_as("numpy"), ev.images_as("numpy"))
+    camera = exterior_camera(scene, traj, resolution)
+    rgb = shaded_frames(pipe, traj, camera)
+    files = []
+    subfolder(out, "snapshots")
+    duration = scene.simulation.duration
+    for t in snapshot_times if snapshot_times is not None else (0.0, duration / 2, duration):
+        i = int(np.argmin(np.abs(times - t)))
+        name = f"snapshots/t{times[i]:.4f}s.png"
+        iio.imwrite(inside(out, name), rgb[i])
+        files.append(name)
+    imageio.mimsave(inside(out, "trajectory.gif"), list(rgb), duration=0.1, loop=0)
+    files.append("trajectory.gif")
+    files += write_paraview_series(out, scene, times, traj)
+    summary = {"status": "simulated", "scene": scene.name, "variant": scene.variant,
+               **pipe.names, "device": pipe.device, "p": p.tolist(), "loss": ev.loss,
+               "loss_at_rest": rest.loss, "frame_times": scene.simulation.frame_times.tolist(),
+               "metrics": metrics, "seconds": time.time() - started,
+               "files": sorted(files + ["summary.json"])}
+    write_json(inside(out, "summary.json"), summary)
+    return summary
+
+
+def _cmd_simulate(args) -> int:
+    from cablegrad.chain.pipeline import Pipeline
+    from cablegrad.scene.file import load_scene
+
+    given = [n for n, v in (("--p", args.p), ("--keyframes", args.keyframes),
+                            ("--from-run", args.from_run)) if v is not None]
+    if len(given) != 1:
+        raise InputError(f"cablegrad simulate needs exactly one of --p, --keyframes or "
+                         f"--from-run, got {', '.join(given) or 'none'}")
+    if args.quick and args.variant:
+        raise InputError("--quick and --variant exclude each other")
+    info = {}
+    if args.from_run is not None:
+        p, info = _from_run(args.from_run)
+    elif args.keyframes is not None:
+        p = read_keyframes(args.keyframes)
+    else:
+        p = parse_pull_ratios(args.p)
+    variant = "quick" if args.quick else args.variant
+    if args.scene:
+        scene = load_scene(args.scene, variant=variant)
+    elif args.from_run is not None:
+        if variant is not None:
+            raise InputError("--from-run without SCENE simulates the run's own scene; give "
+                             "SCENE to use a variant")
+        scene = _scene_of_run(Path(args.from_run), info)
+    else:
+        raise InputError("cablegrad simulate needs a SCENE (a scene file or a shipped scene's "
+                         "name) unless --from-run gives the run's")
+    pipe = Pipeline(scene, simulator=args.simulator or info.get("simulator"),
+                    renderer=args.renderer or info.get("renderer"),
+                    objective=args.objective or info.get("objective"), device=args.device)
+    out = args.out or _default_out(scene.name)
+    summary = simulate_to_folder(pipe, p, out, frames=args.frames,
+                                 resolution=args.resolution)
+    if args.json:
+        print(json.dumps({**summary, "out": str(out)}, indent=1))
+        return 0
+    print(f"simulated {scene.name} at p = {summary['p']}: loss {summary['loss']:.6g} "
+          f"(at rest {summary['loss_at_rest']:.6g})")
+    for name, m in summary["metrics"].items():
+        print(f"  {name}: " + ", ".join(f"{k} {v}" for k, v in m.items()))
+    print(f"  pictures: {out / 'snapshots'}/, {out / 'trajectory.gif'}")
+    print(f"  ParaView: {out / 'trajectory' / 'trajectory.pvd'}")
+    print(f"  summary: {out / 'summary.json'}")
+    return 0
+
+
+def _positive_int(text: str) -> int:
+    import argparse
+
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be an integer > 0, got {text!r}")
+    return value
+
+
+def add_simulate_parser(sub) -> None:
+    """Add ``simulate`` to the ``cablegrad`` subparsers `sub`."""
+    p = sub.add_parser(
+        "simulate", help="simulate given pull ratios and write the trajectory's pictures",
+        description="Simulate SCENE once at the given pull ratios, without optimising, and "
+                    "write snapshots, a GIF, a ParaView series and summary.json (pull ratios, "
+                    "loss, task metrics) to --out.")
+    p.add_argument("scene", nargs="?", help="scene file or shipped scene name (default with "
+                                            "--from-run: the run's scene)")
+    p.add_argument("--quick", action="store_true", help="use the scene's quick variant")
+    p.add_argument("--variant", help="use the scene's [variants.NAME] overrides")
+    p.add_argument("--p", help="pull ratios P1,P2,... (one per cable); keyframes separated by "
+                               "';', e.g. '0,0;0.5,1'")
+    p.add_argument("--keyframes", type=Path, metavar="FILE",
+                   help="pull ratios from a .json or .csv file (one keyframe per row)")
+    p.add_argument("--from-run", type=Path, metavar="RUNDIR",
+                   help="the result of a run folder (its scene too, unless SCENE is given)")
+    p.add_argument("--simulator", help="simulator plugin (default: the scene's)")
+    p.add_argument("--renderer", help="renderer plugin (default: the scene's)")
+    p.add_argument("--objective", help="objective plugin (default: the scene's)")
+    p.add_argument("--device", help="cpu or cuda:N")
+    p.add_argument("--frames", type=_positive_int, default=24,
+                   help="frames of the GIF and ParaView series (default 24)")
+    p.add_argument("--resolution", type=_positive_int, default=256,
+                   help="snapshot image side in pixels (default 256)")
+    p.add_argument("--out", type=Path, help="output folder (default "
+                                            "runs/<scene>-simulate-<date>-<time>)")
+    p.add_argument("--json", action="store_true", help="print summary.json's contents as JSON")
+    p.set_defaults(func=_cmd_simulate)

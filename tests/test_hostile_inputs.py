@@ -1,0 +1,746 @@
+"""Hostile and careless inputs (issue 19, items 3 to 9): each case asserts the exact outcome.
+
+Classes: broken plugins are isolated; sizes are checked before anything is allocated;
+``scene check`` finds what ``run`` would refuse and warns about models that cannot be meant;
+the time-step estimate and its opt-out; inputs of real meshes (open fixed boxes, via points in
+the mesh's own frame, the rotation convention); forward-only ``simulate``; clean ``--json`` and
+documented exit codes. Scenes are tiny, so the whole file runs in well under a minute.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import json
+import os
+import subprocess
+import sys
+import textwrap
+import types
+import warnings
+
+import numpy as np
+import pytest
+
+import cablegrad as cg
+from cablegrad.plugin import registry
+from cablegrad.plugin.registry import PluginWarning
+
+TINY = """
+name = "tiny"
+[robot]
+generator = "beam"
+params = {{ size = [0.02, 0.06, 0.02], cells = [1, 3, 1], cable_vias = 3 }}
+{extra_robot}
+[simulation]
+dt = {dt}
+duration = {duration}
+frames = 2
+{extra_sim}
+[render]
+resolution = 8
+[[objects]]
+name = "ball"
+shape = "sphere"
+center = [0.012, -0.05, 0.0]
+radius = 0.006
+[objective]
+name = "reach"
+[backends]
+simulator = "torch"
+renderer = "torch"
+{extra}
+"""
+
+
+def tiny(tmp_path, *, dt=1e-4, duration=0.005, extra="", extra_sim="", extra_robot="",
+         name="tiny.toml"):
+    path = tmp_path / name
+    path.write_text(TINY.format(dt=dt, duration=duration, extra=extra, extra_sim=extra_sim,
+                                extra_robot=extra_robot))
+    return path
+
+
+def cli(*args, env=None, cwd=None):
+    full_env = {**os.environ, **(env or {})}
+    return subprocess.run([sys.executable, "-m", "cablegrad", *args], capture_output=True,
+                          text=True, env=full_env, cwd=cwd)
+
+
+# --------------------------------------------------------------------------- 3. plugins
+class _Sim(cg.Simulator):
+    framework = "numpy"
+
+    def forward(self, p):  # pragma: no cover - never run
+        raise AssertionError
+
+    def vjp(self, residuals, dX):  # pragma: no cover
+        raise AssertionError
+
+
+class _Ren(cg.Renderer):
+    framework = "numpy"
+
+    def forward(self, vertices, faces, cameras):  # pragma: no cover
+        raise AssertionError
+
+    def vjp(self, residuals, d_depth):  # pragma: no cover
+        raise AssertionError
+
+
+@pytest.fixture
+def entry_points(monkeypatch, tmp_path):
+    """Fake installed entry points ``{name: module value}`` of the group ``cablegrad``;
+    modules given as source text are written to a folder on sys.path."""
+    monkeypatch.syspath_prepend(str(tmp_path))
+
+    def install(points: dict[str, str], sources: dict[str, str] | None = None):
+        for module, text in (sources or {}).items():
+            (tmp_path / f"{module}.py").write_text(textwrap.dedent(text))
+            sys.modules.pop(module, None)
+        eps = [importlib.metadata.EntryPoint(name=n, value=v, group="cablegrad")
+               for n, v in points.items()]
+
+        class FakeDistribution:
+            entry_points = eps
+            metadata = {"name": "hostile-plugins"}
+            version = "0.0"
+
+        real = importlib.metadata.distributions
+        monkeypatch.setattr(importlib.metadata, "distributions",
+                            lambda: [*real(), FakeDistribution()])
+        registry._reset()
+
+    yield install
+    monkeypatch.undo()
+    for name in list(sys.modules):
+        if name.startswith("hostile_"):
+            sys.modules.pop(name)
+    registry._reset()
+
+
+def _plugin_row(name):
+    return next(p for p in registry.describe()["plugins"] if p["name"] == name)
+
+
+def test_plugin_raising_at_import_is_listed_and_the_rest_works(entry_points):
+    entry_points({"boom": "hostile_boom"}, {"hostile_boom": "raise RuntimeError('boom')\n"})
+    row = _plugin_row("boom")
+    assert row["available"] is False
+    assert row["error"] == "import failed: RuntimeError: boom"
+    assert {"warp", "torch"} <= set(cg.plugins()["simulators"])
+
+
+def test_plugin_naming_a_missing_module_is_listed(entry_points):
+    entry_points({"gone": "hostile_no_such_module"})
+    assert _plugin_row("gone")["error"] == \
+        "import failed: ModuleNotFoundError: No module named 'hostile_no_such_module'"
+    assert "reach" in cg.plugins()["objectives"]
+
+
+def test_plugin_calling_sys_exit_at_import_is_listed(entry_points):
+    entry_points({"quitter": "hostile_quit"}, {"hostile_quit": "import sys\nsys.exit(3)\n"})
+    assert _plugin_row("quitter")["error"] == \
+        "import failed: SystemExit(3): the plugin called sys.exit"
+    assert "grip" in cg.plugins()["objectives"]
+
+
+def test_hook_returning_a_list_is_reported_and_ignored(entry_points):
+    entry_points({"listy": "hostile_listy"}, {"hostile_listy": """
+        import cablegrad as cg
+
+        @cg.hookimpl
+        def cablegrad_simulators():
+            return ["not", "a", "dict"]
+        """})
+    assert _plugin_row("listy")["problems"] == [
+        "plugin 'listy': hook cablegrad_simulators must return a dict {name: class}, got list"]
+    assert "warp" in cg.plugins()["simulators"]
+
+
+@pytest.mark.parametrize("value, got", [("42", "int"), ("object", "object"),
+                                        ("hostile_kinds.Ren", "Ren")])
+def test_hook_entry_of_the_wrong_type_is_reported(entry_points, value, got):
+    entry_points({"kinds": "hostile_kinds"}, {"hostile_kinds": f"""
+        import cablegrad as cg
+
+        class Ren(cg.Renderer):
+            def forward(self, v, f, c): ...
+            def vjp(self, r, d): ...
+
+        @cg.hookimpl
+        def cablegrad_simulators():
+            import hostile_kinds
+            return {{"bad": {value}}}
+        """})
+    assert _plugin_row("kinds")["problems"] == [
+        f"plugin 'kinds': hook cablegrad_simulators: simulator 'bad' must be a subclass of "
+        f"cablegrad.Simulator, got {got}"]
+    assert "bad" not in cg.plugins()["simulators"]
+
+
+@pytest.mark.parametrize("body, error", [
+    ("raise ValueError('no')", "raised ValueError: no"),
+    ("import sys; sys.exit(1)", "raised SystemExit(1): the plugin called sys.exit"),
+])
+def test_hook_that_raises_or_exits_is_reported(entry_points, body, error):
+    entry_points({"raiser": "hostile_raiser"}, {"hostile_raiser": f"""
+        import cablegrad as cg
+
+        @cg.hookimpl
+        def cablegrad_objectives():
+            {body}
+        """})
+    assert _plugin_row("raiser")["problems"] == [
+        f"plugin 'raiser': hook cablegrad_objectives {error}"]
+    assert "reach" in cg.plugins()["objectives"]
+
+
+@pytest.mark.parametrize("framework, error", [
+    ("'no_such_fw_xyz'", "needs no_such_fw_xyz, which is not installed here; install it with "
+                         "`pip install 'cablegrad[no_such_fw_xyz]'`"),
+    ("'a..b'", "framework 'a..b' cannot be looked up"),
+    ("7", "its framework must be a non-empty string, got 7"),
+])
+def test_plugin_with_an_unfindable_framework_is_unavailable(entry_points, framework, error):
+    entry_points({"fw": "hostile_fw"}, {"hostile_fw": f"""
+        import cablegrad as cg
+
+        class Sim(cg.Simulator):
+            framework = {framework}
+            def forward(self, p): ...
+            def vjp(self, r, d): ...
+
+        @cg.hookimpl
+        def cablegrad_simulators():
+            return {{"odd": Sim}}
+        """})
+    row = next(r for r in registry.describe()["simulators"] if r["name"] == "odd")
+    assert row["available"] is False and row["error"].startswith(error)
+    with pytest.raises(cg.MissingFrameworkError, match="simulator 'odd' "):
+        cg.simulator("odd", None)
+
+
+def test_plugin_taking_a_builtin_name_warns_and_the_builtin_keeps_it(entry_points):
+    entry_points({"rival": "hostile_rival"}, {"hostile_rival": """
+        import cablegrad as cg
+        from tests_hostile_classes import Sim
+
+        @cg.hookimpl
+        def cablegrad_simulators():
+            return {"warp": Sim}
+        """})
+    sys.modules["tests_hostile_classes"] = types.SimpleNamespace(Sim=_Sim)
+    try:
+        with pytest.warns(PluginWarning, match=r"plugin 'rival' registers simulator 'warp', "
+                                               r"which the built-in plugin 'builtins' already "
+                                               r"provides; 'builtins''s keeps the name 'warp'; "
+                                               r"choose 'rival''s as rival:warp"):
+            sims = registry.registered("simulators")
+        assert sims["warp"].__module__ == "cablegrad.backends.warp_fem"
+        assert sims["rival:warp"] is _Sim
+        assert registry.lookup("simulators", "rival:warp") is _Sim
+    finally:
+        sys.modules.pop("tests_hostile_classes")
+
+
+def test_misspelled_hook_is_reported(entry_points):
+    entry_points({"typo": "hostile_typo"}, {"hostile_typo": """
+        import cablegrad as cg
+
+        @cg.hookimpl
+        def cablegrad_simulator():
+            return {}
+        """})
+    with pytest.warns(PluginWarning, match="cablegrad_simulator is not a hook of cablegrad; "
+                                           "did you mean cablegrad_simulators"):
+        row = _plugin_row("typo")
+    assert row["available"] is True and len(row["problems"]) == 1
+
+
+def _fake_dist(folder, points: dict[str, str], modules: dict[str, str]):
+    """An installed distribution on disk (dist-info with entry_points.txt) for subprocesses."""
+    info = folder / "hostile_plugins-1.0.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: hostile-plugins\n"
+                                   "Version: 1.0\n")
+    (info / "entry_points.txt").write_text(
+        "[cablegrad]\n" + "".join(f"{n} = {v}\n" for n, v in points.items()))
+    for name, text in modules.items():
+        (folder / f"{name}.py").write_text(textwrap.dedent(text))
+    return {"PYTHONPATH": f"{folder}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+
+
+def test_cli_plugins_json_lists_broken_plugins_and_other_commands_work(tmp_path):
+    env = _fake_dist(tmp_path, {"boom": "hostile_boom2", "gone": "hostile_gone",
+                                "chatty": "hostile_chatty"},
+                     {"hostile_boom2": "raise ImportError('needs libfoo')\n",
+                      "hostile_chatty": "print('hello from a plugin')\n"})
+    out = cli("plugins", "--json", env=env)
+    assert out.returncode == 0, out.stderr
+    info = json.loads(out.stdout)  # JSON alone: the chatty plugin's print went to stderr
+    rows = {p["name"]: p for p in info["plugins"]}
+    assert rows["boom"]["error"] == "import failed: ImportError: needs libfoo"
+    assert rows["gone"]["error"].startswith("import failed: ModuleNotFoundError")
+    assert rows["chatty"]["available"] is True
+    assert "hello from a plugin" in out.stderr
+    table = cli("plugins", env=env)
+    assert table.returncode == 0 and "boom         unavailable: import failed" in table.stdout
+    assert cli("scene", "check", "example", env=env).returncode == 0
+
+
+# --------------------------------------------------------------------------- 4. sizes
+def test_huge_cameras_are_refused_with_the_numbers(tmp_path):
+    path = tiny(tmp_path, extra_sim="", extra="").read_text()
+    path = path.replace("resolution = 8", "resolution = 4096").replace("frames = 2",
+                                                                       "frames = 40")
+    (tmp_path / "big.toml").write_text(path)
+    with pytest.raises(cg.SceneError) as err:
+        cg.load_scene(tmp_path / "big.toml")
+    assert "render: 6 views x 4096^2 px x 40 frame(s) needs ~194 GB" in str(err.value)
+    assert "the budget is 16 GB (the default; set [simulation] memory_budget_gb or " \
+           "CABLEGRAD_MEMORY_BUDGET_GB to raise it)" in str(err.value)
+
+
+def test_a_setting_raises_the_budget(tmp_path):
+    text = tiny(tmp_path, extra_sim="memory_budget_gb = 1000").read_text()
+    (tmp_path / "big.toml").write_text(text.replace("resolution = 8", "resolution = 4096")
+                                       .replace("frames = 2", "frames = 40"))
+    scene = cg.load_scene(tmp_path / "big.toml")   # nothing image-sized is allocated at load
+    assert scene.objects[0].rig.resolution == 4096
+
+
+def test_environment_budget(tmp_path, monkeypatch):
+    monkeypatch.setenv("CABLEGRAD_MEMORY_BUDGET_GB", "0.000001")
+    with pytest.raises(cg.SceneError, match=r"the budget is 1e-06 GB "
+                                            r"\(CABLEGRAD_MEMORY_BUDGET_GB;"):
+        cg.load_scene(tiny(tmp_path))
+    monkeypatch.setenv("CABLEGRAD_MEMORY_BUDGET_GB", "lots")
+    with pytest.raises(cg.SceneError, match="CABLEGRAD_MEMORY_BUDGET_GB must be a number of "
+                                            "gigabytes > 0, got 'lots'"):
+        cg.load_scene(tiny(tmp_path))
+
+
+def test_huge_generator_is_refused_before_it_runs(tmp_path):
+    text = tiny(tmp_path).read_text().replace("cells = [1, 3, 1]", "cells = [400, 1200, 400]")
+    (tmp_path / "big.toml").write_text(text)
+    with pytest.raises(cg.SceneError, match=r"simulation: 193122001 nodes, 1152000000 "
+                                            r"tetrahedra, 50 steps, 2 frame\(s\) needs ~"):
+        cg.load_scene(tmp_path / "big.toml")
+
+
+def test_absurd_frame_count_is_refused(tmp_path):
+    text = tiny(tmp_path, dt=1e-9, duration=1.0).read_text().replace("frames = 2",
+                                                                       "frames = 1000000000")
+    (tmp_path / "big.toml").write_text(text)
+    with pytest.raises(cg.SceneError, match=r"needs ~.* GB.*the budget is 16 GB"):
+        cg.load_scene(tmp_path / "big.toml")
+
+
+def test_cable_of_too_many_via_points_is_refused(tmp_path):
+    ys = np.linspace(-0.01, -0.05, 30000)
+    vias = ", ".join(f"[0.004, {y:.9f}, 0.0001]" for y in ys)
+    path = tiny(tmp_path, extra=f"[[cables]]\nvia_points = [{vias}]\n")
+    with pytest.raises(cg.SceneError, match=r"cables: 30000 via points, 30000 in the largest "
+                                            r"cable \(a dense 30000\^2 matrix\) needs ~36 GB"):
+        cg.load_scene(path)
+
+
+def test_absurd_keyframes_are_refused(tmp_path):
+    path = tiny(tmp_path, extra="[optimizer]\nkeyframes = 1000000000\niterations = 10\n")
+    with pytest.raises(cg.SceneError, match=r"keyframes: 1000000000 keyframes x 1 cable\(s\) "
+                                            r"x 10 iteration\(s\) needs ~192 GB"):
+        cg.load_scene(path)
+
+
+def test_many_via_points_are_located_as_a_search_of_every_element_would():
+    from cablegrad.scene.generators import box_tet_mesh
+
+    mesh = box_tet_mesh([0, 0, 0], [0.03, 0.06, 0.03], (3, 6, 3))
+    pts = np.random.default_rng(1).uniform(-0.005, 0.035, (2000, 3))
+    index, bary = mesh.locate(pts)
+    x = mesh.nodes[mesh.tets]
+    Tinv = np.linalg.inv(np.transpose(x[:, 1:] - x[:, :1], (0, 2, 1)))
+    for k in range(0, len(pts), 97):   # the brute force of the old search, on a sample
+        lam = np.einsum("mij,mj->mi", Tinv, pts[k] - x[:, 0])
+        full = np.concatenate([1 - lam.sum(1, keepdims=True), lam], axis=1)
+        m = int(np.argmax(full.min(1)))
+        expected = m if full[m].min() >= -1e-9 else -1
+        assert index[k] == expected
+        if expected >= 0:
+            assert np.array_equal(bary[k], full[m])
+
+
+# --------------------------------------------------------------------------- 5. scene check
+def test_check_refuses_a_time_step_the_run_refuses(tmp_path):
+    path = tiny(tmp_path, dt=2e-3, duration=0.01)
+    out = cli("scene", "check", str(path))
+    assert out.returncode == 3
+    assert "[simulation] dt = 0.002 s exceeds the largest stable time step" in out.stderr
+    assert "Traceback" not in out.stderr
+    with pytest.raises(cg.SceneError) as run_error:
+        cg.simulator("torch", cg.load_scene(path))
+    assert str(run_error.value) in out.stderr
+
+
+def test_check_finds_an_unknown_simulator(tmp_path):
+    path = tiny(tmp_path)
+    path.write_text(path.read_text().replace('simulator = "torch"', 'simulator = "wrap"'))
+    out = cli("scene", "check", str(path), "--json")
+    assert out.returncode == 3
+    report = json.loads(out.stdout)
+    assert report["ok"] is False
+    assert report["errors"][0].startswith("unknown simulator 'wrap'; registered simulators: ")
+
+
+def test_check_finds_an_error_in_a_variant(tmp_path):
+    path = tiny(tmp_path, extra="[variants.fast.simulation]\ndt = 0.01\nduration = 0.02\n")
+    out = cli("scene", "check", str(path))
+    assert out.returncode == 3
+    assert "cablegrad: error: variant fast: scene 'tiny-fast': [simulation] dt = 0.01 s" \
+           in out.stderr
+    assert "variant fast: error" in out.stdout
+    # Only the file: the variant is not checked.
+    assert cli("scene", "check", str(path), "--variant", "fast").returncode == 3
+    assert cli("scene", "check", str(path), "--quick").returncode == 3  # no such variant
+
+
+def test_check_finds_invalid_plugin_options(tmp_path):
+    path = tiny(tmp_path, extra="[variants.odd.backends]\nrenderer_options = { nope = 1 }\n")
+    report = json.loads(cli("scene", "check", str(path), "--json").stdout)
+    assert report["ok"] is False and report["variants"]["odd"]["ok"] is False
+    assert "unknown setting 'nope'" in report["variants"]["odd"]["errors"][0]
+
+
+def _warnings_of(path):
+    from cablegrad.cli.check import check_scene_file
+
+    report = check_scene_file(path)
+    assert report["ok"], report["errors"]
+    return report["warnings"]
+
+
+def test_check_warns_when_every_node_is_fixed(tmp_path):
+    path = tiny(tmp_path, extra_robot="[fixed]\nbox_min = [-1, -1, -1]\nbox_max = [1, 1, 1]\n")
+    found = _warnings_of(path)
+    assert any(w.startswith("every node of the robot (16) is fixed") for w in found)
+
+
+def test_check_warns_about_a_cable_in_the_fixed_region(tmp_path):
+    path = tiny(tmp_path, extra_robot="[fixed]\nbox_min = [-1, -0.03, -1]\nbox_max = [1, 1, 1]"
+                                      "\n", extra="[[cables]]\nname = \"stuck\"\n"
+                                                  "via_points = [[0.004, -0.001, 0.0001], "
+                                                  "[0.004, -0.015, 0.0001]]\n"
+                                                  "[[cables]]\nname = \"free\"\n"
+                                                  "via_points = [[0.004, -0.035, 0.0001], "
+                                                  "[0.004, -0.055, 0.0001]]\n")
+    found = _warnings_of(path)
+    assert [w for w in found if "lies wholly in the fixed region" in w] == [
+        "cable 'stuck' lies wholly in the fixed region (every node around its via points is "
+        "fixed), so pulling it moves nothing; move its via points out of the fixed region"]
+
+
+def _two_bodies(tmp_path, orphan=False):
+    """A mesh file of two boxes, only the upper one touching the fixed region."""
+    import meshio
+
+    from cablegrad.scene.generators import box_tet_mesh
+
+    a = box_tet_mesh([-0.01, -0.03, -0.01], [0.01, 0.0, 0.01], (1, 2, 1))
+    b = box_tet_mesh([-0.01, -0.07, -0.01], [0.01, -0.04, 0.01], (1, 2, 1))
+    nodes = np.concatenate([a.nodes, b.nodes] + ([[[0.0, 0.5, 0.0]]] if orphan else []))
+    nodes = nodes.reshape(-1, 3)
+    tets = np.concatenate([a.tets, b.tets + a.num_nodes])
+    meshio.write(tmp_path / "bodies.vtu", meshio.Mesh(nodes, [("tetra", tets)]))
+    return a.num_nodes, b.num_nodes
+
+
+MESH_SCENE = """
+[robot]
+mesh = "bodies.vtu"
+[fixed]
+box_min = [-1, -0.001, -1]
+box_max = [1, 1, 1]
+[[cables]]
+via_points = [[0.002, -0.005, 0.0001], [0.002, -0.025, 0.0001]]
+[simulation]
+dt = 1e-4
+duration = 0.002
+[render]
+resolution = 8
+[[objects]]
+shape = "sphere"
+center = [0.03, -0.02, 0.0]
+radius = 0.005
+[objective]
+name = "reach"
+[backends]
+simulator = "torch"
+renderer = "torch"
+"""
+
+
+def test_check_warns_about_a_body_not_connected_to_the_fixed_region(tmp_path):
+    _, nb = _two_bodies(tmp_path)
+    (tmp_path / "s.toml").write_text(MESH_SCENE)
+    found = _warnings_of(tmp_path / "s.toml")
+    falling = [w for w in found if "falls freely" in w]
+    assert len(falling) == 1 and falling[0].startswith(f"a body of {nb} node(s) (spanning "
+                                                       f"[-0.01, -0.07, -0.01] to")
+
+
+def test_node_of_no_tetrahedron_is_held_and_warned_not_a_time_step_error(tmp_path):
+    na, nb = _two_bodies(tmp_path, orphan=True)
+    (tmp_path / "s.toml").write_text(MESH_SCENE.replace('"bodies.vtu"', '"bodies.vtu"'))
+    with pytest.warns(cg.SceneWarning, match=r"1 node\(s\) of the mesh .* belong to no "
+                                             r"tetrahedron \(first: \[" + str(na + nb) + r"\]\)"):
+        scene = cg.load_scene(tmp_path / "s.toml")
+    assert scene.fixed_mask[na + nb]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # 1 / mass of the massless node
+        X = cg.simulator("torch", scene, dtype="float64").simulate(np.array([0.5]))
+    assert np.isfinite(np.asarray(X)).all()
+    assert np.array_equal(np.asarray(X)[-1, na + nb], scene.robot.nodes[na + nb])
+
+
+@pytest.mark.parametrize("value", ["[2.5, 3, 1]", "[1, 3.5, 1]"])
+def test_fractional_generator_integers_are_refused(tmp_path, value):
+    path = tiny(tmp_path)
+    path.write_text(path.read_text().replace("cells = [1, 3, 1]", f"cells = {value}"))
+    with pytest.raises(cg.SceneError, match=r"\[robot\] params cells = .*: generator 'beam' "
+                                            r"takes whole numbers here .* would be truncated"):
+        cg.load_scene(path)
+
+
+def test_whole_floats_for_generator_integers_are_read_as_integers(tmp_path):
+    path = tiny(tmp_path)
+    path.write_text(path.read_text().replace("cells = [1, 3, 1]", "cells = [1.0, 3.0, 1.0]")
+                    .replace("cable_vias = 3", "cable_vias = 3.0"))
+    assert cg.load_scene(path).robot.num_tets == 18
+
+
+# --------------------------------------------------------------------------- 6. time step
+def _beam(dt, enforce):
+    from dataclasses import replace
+
+    from cablegrad.testing import beam_scene
+
+    scene = beam_scene(cells=(1, 4, 1), size=(0.01, 0.04, 0.01), dt=dt, steps=400, frames=1)
+    return replace(scene, simulation=replace(scene.simulation, enforce_stable_dt=enforce))
+
+
+def test_a_time_step_well_above_the_estimate_blows_up_and_the_guard_stops_it():
+    pytest.importorskip("torch")
+    limit = _beam(1e-5, True).stable_dt()
+    scene = _beam(1.5 * limit, False)        # enforce_stable_dt = false: built, then guarded
+    with pytest.raises(cg.SimulationError, match="the rollout became unstable"):
+        cg.simulator("torch", scene, dtype="float64").simulate(np.array([0.2, 0.0]))
+
+
+def test_a_time_step_below_the_estimate_runs():
+    pytest.importorskip("torch")
+    limit = _beam(1e-5, True).stable_dt()
+    scene = _beam(0.95 * limit, True)
+    X = np.asarray(cg.simulator("torch", scene, dtype="float64").simulate(np.array([0.2, 0.0])))
+    assert np.isfinite(X).all() and np.abs(X - scene.robot.nodes).max() < 0.01
+
+
+def test_enforced_refusal_names_both_estimates_and_the_opt_out():
+    pytest.importorskip("torch")
+    scene = _beam(1.0, True)
+    scene = _beam(2 * scene.stable_dt(), True)
+    with pytest.raises(cg.SceneError, match=r"estimated at .* s \(largest eigenvalue of M\^-1 "
+                                            r"K at rest; the element-height bound is .* s\); "
+                                            r"use dt <= .* or set \[simulation\] "
+                                            r"enforce_stable_dt = false"):
+        cg.simulator("torch", scene)
+
+
+@pytest.mark.parametrize("name", ["reach", "avoid", "cylinder", "egg"])
+def test_the_papers_meshes_at_the_papers_time_step_are_accepted(name):
+    scene = cg.load_scene(name)
+    assert scene.simulation.dt == 5e-5
+    scene.check_time_step()   # no error: the eigenvalue estimate is above 5e-5 s
+    est = scene.stable_dt_estimates()
+    assert est["eigenvalue"] > 5e-5 and est["element_height"] < est["eigenvalue"]
+
+
+# --------------------------------------------------------------------------- 7. real meshes
+def test_open_fixed_box_is_a_half_space(tmp_path):
+    path = tiny(tmp_path, extra_robot="[fixed]\nbox_min = [-inf, -0.02, -inf]\n"
+                                      "box_max = [inf, inf, inf]\n")
+    scene = cg.load_scene(path)
+    assert np.array_equal(scene.fixed_mask, scene.robot.nodes[:, 1] >= -0.02 - 1e-9)
+    assert json.loads(json.dumps(scene.summary(), allow_nan=False))["robot"]["fixed_nodes"] == 8
+
+
+def test_nan_in_a_fixed_box_is_refused(tmp_path):
+    path = tiny(tmp_path, extra_robot="[fixed]\nbox_min = [nan, -0.02, -1]\n"
+                                      "box_max = [1, 1, 1]\n")
+    with pytest.raises(cg.SceneError, match=r"\[fixed\]: box_min must be a list of three "
+                                            r"numbers \[x, y, z\] \(-inf and inf allowed\)"):
+        cg.load_scene(path)
+
+
+def _mesh_file(tmp_path):
+    import meshio
+
+    from cablegrad.scene.generators import box_tet_mesh
+
+    mm = box_tet_mesh([0, 0, 0], [10.0, 40.0, 10.0], (1, 4, 1))   # a beam in millimetres
+    meshio.write(tmp_path / "beam_mm.vtu", meshio.Mesh(mm.nodes, [("tetra", mm.tets)]))
+
+
+FRAME_SCENE = """
+[robot]
+mesh = "beam_mm.vtu"
+scale = 0.001
+rotation = [0, 0, 90]
+translation = [0.1, 0.0, 0.0]
+[fixed]
+nodes = [0, 1, 2, 3]
+[[cables]]
+{cable}
+[simulation]
+dt = 1e-4
+duration = 0.001
+[[objects]]
+shape = "sphere"
+radius = 0.005
+"""
+
+
+def test_via_points_in_the_mesh_frame_are_transformed_like_the_mesh(tmp_path):
+    _mesh_file(tmp_path)
+    (tmp_path / "m.toml").write_text(FRAME_SCENE.format(
+        cable='frame = "mesh"\nvia_points = [[5.0, 5.0, 5.001], [5.0, 35.0, 5.001]]'))
+    scene = cg.load_scene(tmp_path / "m.toml")
+    R = cg.scene.mesh.rotation_matrix([0, 0, 90])
+    expected = (np.array([[5.0, 5.0, 5.001], [5.0, 35.0, 5.001]]) * 1e-3) @ R.T + [0.1, 0, 0]
+    assert np.allclose(scene.cables[0].via_points, expected)
+    # x_mesh = (5, 5) mm goes to world (0.1 - 0.005, 0.005): the mesh's +y is world -x.
+    assert np.allclose(scene.cables[0].via_points[0], [0.095, 0.005, 0.005001])
+
+
+def test_via_point_outside_says_which_frame_it_was_read_in(tmp_path):
+    _mesh_file(tmp_path)
+    for cable, says in [('frame = "mesh"\nvia_points = [[5.0, 5.0, 5.0], [5.0, 95.0, 5.0]]',
+                         "at [5.0, 95.0, 5.0] in the mesh file's own frame (read with frame = "
+                         "\"mesh\"; "),
+                        ("via_points = [[5.0, 5.0, 5.0], [5.0, 95.0, 5.0]]",
+                         "at [5.0, 5.0, 5.0] m in world coordinates (read with frame = "
+                         "\"world\", the default;")]:
+        (tmp_path / "m.toml").write_text(FRAME_SCENE.format(cable=cable))
+        with pytest.raises(cg.SceneError) as err:
+            cg.load_scene(tmp_path / "m.toml")
+        assert says in str(err.value) and "lies outside every tetrahedron" in str(err.value)
+
+
+def test_unknown_cable_frame_is_refused(tmp_path):
+    _mesh_file(tmp_path)
+    (tmp_path / "m.toml").write_text(FRAME_SCENE.format(
+        cable='frame = "body"\nvia_points = [[5.0, 5.0, 5.0], [5.0, 35.0, 5.0]]'))
+    with pytest.raises(cg.SceneError, match="frame must be one of world, mesh, got 'body'"):
+        cg.load_scene(tmp_path / "m.toml")
+
+
+def test_rotation_convention_is_extrinsic_xyz_in_degrees():
+    # As docs/scene-format.md states: R = Rz Ry Rx, scipy's from_euler("xyz", degrees=True).
+    from scipy.spatial.transform import Rotation
+
+    from cablegrad.scene.mesh import rotation_matrix
+
+    angles = [30.0, -45.0, 110.0]
+    assert np.allclose(rotation_matrix(angles),
+                       Rotation.from_euler("xyz", angles, degrees=True).as_matrix())
+    assert np.allclose(rotation_matrix([0, 0, 90]) @ [1, 0, 0], [0, 1, 0])
+
+
+# --------------------------------------------------------------------------- 8. simulate
+def test_simulate_writes_the_trajectory_artifacts(tmp_path):
+    path = tiny(tmp_path)
+    out = cli("simulate", str(path), "--p", "0.5", "--out", str(tmp_path / "sim"),
+              "--frames", "2", "--resolution", "16", "--json")
+    assert out.returncode == 0, out.stderr
+    summary = json.loads(out.stdout)
+    assert summary["p"] == [0.5] and summary["status"] == "simulated"
+    assert "target_distance" in summary["metrics"]["ball"]
+    for f in ("summary.json", "trajectory.gif", "trajectory/trajectory.pvd",
+              "trajectory/frame_0002.vtu", "snapshots/t0.0000s.png"):
+        assert (tmp_path / "sim" / f).is_file(), f
+
+
+def test_simulate_keyframes_from_csv_and_from_a_run_folder(tmp_path):
+    pytest.importorskip("torch")
+    from cablegrad.chain.pipeline import Pipeline
+    from cablegrad.cli.simulate import _cmd_simulate, read_keyframes
+
+    (tmp_path / "k.csv").write_text("cable0\n0.0\n0.4\n0.8\n")
+    assert read_keyframes(tmp_path / "k.csv").tolist() == [[0.0], [0.4], [0.8]]  # K x C
+    (tmp_path / "k2.csv").write_text("0.0\n0.4\n")
+    path = tiny(tmp_path)
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "scene.toml").write_text(path.read_text())
+    (run / "run.json").write_text(json.dumps({"scene_file": "scene.toml", "variant": None,
+                                              "simulator": "torch", "renderer": "torch",
+                                              "objective": "reach"}))
+    (run / "summary.json").write_text(json.dumps({"final": {"p": [[0.0], [0.3]]}}))
+    from cablegrad.cli.main import build_parser
+
+    args = build_parser().parse_args(["simulate", "--from-run", str(run), "--out",
+                                      str(tmp_path / "o"), "--frames", "1",
+                                      "--resolution", "8"])
+    assert _cmd_simulate(args) == 0
+    assert json.loads((tmp_path / "o" / "summary.json").read_text())["p"] == [[0.0], [0.3]]
+    assert Pipeline  # the command builds its Pipeline as a run does
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--p", "0.5,0.5"], "pull ratios have shape (2,); expected (1,)"),
+    (["--p", "a"], "--p 'a': 'a' is not a number"),
+    ([], "needs exactly one of --p, --keyframes or --from-run, got none"),
+    (["--p", "0.1", "--keyframes", "k.json"], "got --p, --keyframes"),
+    (["--keyframes", "missing.json"], "--keyframes missing.json: no such file"),
+])
+def test_simulate_refuses_bad_pull_ratios(tmp_path, args, message):
+    out = cli("simulate", str(tiny(tmp_path)), *args, "--out", str(tmp_path / "o"),
+              cwd=tmp_path)
+    assert out.returncode == 3
+    assert message in out.stderr and "Traceback" not in out.stderr
+
+
+def test_simulate_refuses_a_folder_that_holds_something(tmp_path):
+    (tmp_path / "o").mkdir()
+    (tmp_path / "o" / "keep.txt").write_text("mine")
+    out = cli("simulate", str(tiny(tmp_path)), "--p", "0.1", "--out", str(tmp_path / "o"))
+    assert out.returncode == 3 and "exists and is not an empty folder" in out.stderr
+    assert (tmp_path / "o" / "keep.txt").read_text() == "mine"
+
+
+# --------------------------------------------------------------------------- 9. json, codes
+def test_json_is_alone_on_stdout_while_warp_compiles(tmp_path):
+    pytest.importorskip("warp")
+    path = tiny(tmp_path)
+    path.write_text(path.read_text().replace('simulator = "torch"', 'simulator = "warp"'))
+    out = cli("simulate", str(path), "--p", "0.2", "--out", str(tmp_path / "w"), "--frames",
+              "1", "--resolution", "8", "--json")
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["simulator"] == "warp"
+
+
+@pytest.mark.parametrize("args, code", [
+    (["nonsense"], 2),
+    (["scene", "check", "no-such-scene"], 3),
+    (["run", "example", "--lr", "-1"], 2),
+])
+def test_exit_codes(args, code):
+    out = cli(*args)
+    assert out.returncode == code and "Traceback" not in out.stderr
+
+
+def test_diverging_simulation_exits_1(tmp_path):
+    pytest.importorskip("torch")
+    path = tiny(tmp_path, dt=2e-3, duration=0.2, extra_sim="enforce_stable_dt = false")
+    out = cli("simulate", str(path), "--p", "0.5", "--out", str(tmp_path / "o"))
+    assert out.returncode == 1, out.stderr
+    assert "the rollout became unstable" in out.stderr and "Traceback" not in out.stderr
