@@ -144,11 +144,7 @@ class NewtonRollout:
                 f"sets material.mass_damping = {scene.material.mass_damping:g} 1/s; set it to 0 or "
                 f"use the 'warp' or 'torch' simulator")
         sim = scene.simulation
-        stable = scene.stable_dt()
-        if sim.dt > stable:
-            raise SceneError(f"time step {sim.dt:.3g} s exceeds the stable time step estimate "
-                             f"{stable:.3g} s of scene {scene.name!r}; set simulation.dt at "
-                             f"most {stable:.3g}")
+        scene.check_time_step()  # the same refusal (and opt-out) as every simulator
         self.scene, self.device = scene, device
         self.dt = float(sim.dt)
         self.max_speed = float(max_speed)

@@ -32,3 +32,7 @@ class InputError(CablegradError, ValueError):
 
 class SceneWarning(UserWarning):
     """Something in a scene that works but probably is not what was meant."""
+
+
+class PluginWarning(UserWarning):
+    """A plugin that loaded but not as its author meant: a name clash, a misspelled hook."""

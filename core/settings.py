@@ -71,6 +71,11 @@ def _is_int(v):
     return isinstance(v, numbers.Integral) and not isinstance(v, bool)
 
 
+def _bound(v):
+    # A box corner may be open: -inf and inf (TOML has them), never nan.
+    return isinstance(v, int | float) and not isinstance(v, bool) and not math.isnan(v)
+
+
 def _vec3(v):
     return isinstance(v, list) and len(v) == 3 and all(_is_num(x) for x in v)
 
@@ -85,6 +90,8 @@ KINDS: dict[str, tuple[Callable[[Any], bool], str]] = {
     "bool": (lambda v: isinstance(v, bool), "true or false"),
     "str": (lambda v: isinstance(v, str) and v != "", "a non-empty string"),
     "vec3": (_vec3, "a list of three numbers [x, y, z]"),
+    "bounds3": (lambda v: isinstance(v, list) and len(v) == 3 and all(_bound(x) for x in v),
+                "a list of three numbers [x, y, z] (-inf and inf allowed)"),
     "points": (lambda v: isinstance(v, list) and all(_vec3(p) for p in v),
                "a list of [x, y, z] points"),
     "times": (lambda v: isinstance(v, list) and len(v) > 0 and all(_is_num(x) for x in v),

@@ -40,6 +40,7 @@ import numpy as np
 
 from cablegrad.errors import InputError
 from cablegrad.frameworks import framework_of, to_framework, to_numpy
+from cablegrad.renderers._coverage import SOFT_WIDTH
 
 # Relative width of the band accepted around a triangle's edges (barycentric units of the edge
 # functions' magnitude): far above float32 rounding of the edge functions, far below a pixel.
@@ -334,6 +335,66 @@ def _depth_vjp(vertices, faces, rotations, centers, face_index, depth, inv_den, 
     return pull(d_planes.reshape(B, V, F, 4))[0]
 
 
+@jax.jit
+def _view_vertices(vertices, rotations, centers):
+    """``(B, V, Nv, 3)`` view-space vertices ``R (x - c)``."""
+    return _rotate(rotations[None, :, None], vertices[:, None] - centers[None, :, None, :])
+
+
+def _smooth_terms(vertices, rotations, centers, hard, rec, tan_half, width, resolution):
+    """Smooth mode's additions, differentiable in the vertices: ``(extra depth, coverage)``,
+    each ``(B, V, H, W)``, from the soft-coverage records `rec` (padded arrays; see
+    :func:`cablegrad.renderers._coverage.find_records`) and the hard mask `hard`.
+
+    The same arithmetic as ``smooth_coverage`` of the PyTorch rasterizer: each recorded
+    uncovered pixel gets coverage ``1 - d / width`` for its distance ``d`` (pixels) to its
+    nearest silhouette edge, and the perspective-correct depth of that edge's nearest point.
+    """
+    pixel, image, start, end, valid = rec
+    B, V, H, W = hard.shape
+    n = resolution
+    view = _rotate(rotations[None, :, None], vertices[:, None] - centers[None, :, None, :])
+    flat = view.reshape(B * V, -1, 3)
+    pa3, pb3 = flat[image, start], flat[image, end]
+    one = jnp.ones((), pa3.dtype)
+
+    def to_pixels(p):
+        z = jnp.where(valid, p[:, 2], one)
+        return jnp.stack([(p[:, 0] / z / tan_half + 1) * (n / 2) - 0.5,
+                          (1 - p[:, 1] / z / tan_half) * (n / 2) - 0.5], axis=-1)
+
+    pa, pb = to_pixels(pa3), to_pixels(pb3)
+    local = pixel % (H * W)
+    centre = jnp.stack([local % W, local // W], axis=-1).astype(pa.dtype)
+    ab = pb - pa
+    den = jnp.sum(ab * ab, -1)
+    u = jnp.clip(jnp.sum((centre - pa) * ab, -1) / jnp.where(den > 0, den, 1.0), 0.0, 1.0)
+    gap = centre - (pa + u[:, None] * ab)
+    dist = jnp.sqrt(jnp.maximum(jnp.sum(gap * gap, -1), 1e-30))
+    cov = jnp.where(valid, jnp.clip(1 - dist / width, 0.0, 1.0), 0.0)
+    za, zb = jnp.where(valid, pa3[:, 2], one), jnp.where(valid, pb3[:, 2], one)
+    z = jnp.where(valid, 1 / ((1 - u) / za + u / zb), 0.0)
+    n_pix = B * V * H * W
+    target = jnp.where(valid, pixel, n_pix)  # padding is dropped
+    extra_cov = jnp.zeros(n_pix, cov.dtype).at[target].set(cov, mode="drop")
+    extra_depth = jnp.zeros(n_pix, cov.dtype).at[target].set(z, mode="drop")
+    shape = (B, V, H, W)
+    return extra_depth.reshape(shape), hard.astype(cov.dtype) + extra_cov.reshape(shape)
+
+
+@partial(jax.jit, static_argnames=("width", "resolution"))
+def _smooth_forward(vertices, rotations, centers, hard, rec, tan_half, *, width, resolution):
+    return _smooth_terms(vertices, rotations, centers, hard, rec, tan_half, width, resolution)
+
+
+@partial(jax.jit, static_argnames=("width", "resolution"))
+def _smooth_vjp(vertices, rotations, centers, hard, rec, tan_half, d_depth, d_coverage, *,
+                width, resolution):
+    _, pull = jax.vjp(lambda v: _smooth_terms(v, rotations, centers, hard, rec, tan_half, width,
+                                              resolution), vertices)
+    return pull((d_depth, d_coverage))[0]
+
+
 class Residuals(NamedTuple):
     """What :meth:`Rasterizer.vjp` needs of one forward (``face_index is None``: no faces, so
     the depth is constant and the gradient zero)."""
@@ -347,6 +408,7 @@ class Residuals(NamedTuple):
     inv_den: Any
     rx: Any
     ry: Any
+    smooth: Any = None  # smooth mode: (records, tan of half the field of view); None if hard
 
 
 class Rasterizer:
@@ -357,7 +419,8 @@ class Rasterizer:
     result); nothing of an evaluation.
     """
 
-    def __init__(self, device: str, dtype: str, max_pairs: int | None):
+    def __init__(self, device: str, dtype: str, max_pairs: int | None,
+                 coverage: str = "hard"):
         if max_pairs is None:  # GPUs want wide steps; CPUs want cache-sized ones
             max_pairs = 1 << 18 if device == "cpu" else 1 << 22
         kind = "cpu" if device == "cpu" else "gpu"
@@ -377,6 +440,11 @@ class Rasterizer:
         self.max_pairs = max_pairs
         self.tile = TILE
         self._caps: dict[tuple, tuple[int, int]] = {}
+        self.smooth = coverage == "smooth"
+        if self.smooth:
+            from cablegrad.renderers._coverage import NeighbourCache
+
+            self._neighbours = NeighbourCache()
 
     # ---------------------------------------------------------------- input checks
     def _check_dtype(self):
@@ -480,7 +548,34 @@ class Rasterizer:
             return ((depth, jnp.zeros(shape, bool)),
                     Residuals(v, None, rot, cen, None, depth, None, rx, ry))
         depth, mask, inv_den = _depth(data, face_index, rx, ry)
-        return (depth, mask), Residuals(v, faces_j, rot, cen, face_index, depth, inv_den, rx, ry)
+        if not self.smooth:
+            return (depth, mask), Residuals(v, faces_j, rot, cen, face_index, depth, inv_den,
+                                            rx, ry)
+        rec = self._records(v, rot, cen, face_index, np.asarray(faces_j), cameras)
+        tan_half = self.dtype.type(cameras.tan_half_fov)
+        extra, coverage = _smooth_forward(v, rot, cen, mask, rec, tan_half, width=SOFT_WIDTH,
+                                          resolution=cameras.resolution)
+        return ((depth + extra, coverage),
+                Residuals(v, faces_j, rot, cen, face_index, depth, inv_den, rx, ry,
+                          (rec, tan_half, cameras.resolution)))
+
+    def _records(self, v, rot, cen, face_index, faces, cameras):
+        """Smooth mode's records (:func:`cablegrad.renderers._coverage.find_records`) as device
+        arrays padded to a rounded capacity (the padding marked invalid), so that nearby counts
+        share one compiled program."""
+        from cablegrad.renderers._coverage import find_records
+
+        view = np.asarray(_view_vertices(v, rot, cen), np.float64)
+        rec = find_records(np.asarray(face_index), view, faces, self._neighbours(faces),
+                           cameras)
+        n = len(rec)
+        pad = pair_capacity(n) - n
+
+        def put(a, dtype):
+            return self._put(np.concatenate([np.asarray(a, dtype), np.zeros(pad, dtype)]))
+
+        return (put(rec.pixel, np.int32), put(rec.image, np.int32), put(rec.start, np.int32),
+                put(rec.end, np.int32), put(np.ones(n, bool), bool))
 
     def face_ids(self, vertices, faces, cameras):
         v, _, _, _, _, _, _, face_index = self._stage_one(vertices, faces, cameras)
@@ -506,7 +601,7 @@ class Rasterizer:
         self._caps[key] = (steps * chunk, chunk)
         return self._caps[key]
 
-    def vjp(self, residuals, d_depth):
+    def vjp(self, residuals, d_depth, d_coverage=None):
         if not isinstance(residuals, Residuals):
             raise InputError(f"vjp takes the residuals that forward returned (call "
                              f"(depth, mask), residuals = renderer.forward(vertices, faces, "
@@ -520,7 +615,22 @@ class Rasterizer:
                              f"got {tuple(d_depth.shape)}")
         if residuals.face_index is None:
             return jnp.zeros_like(residuals.vertices)
+        if d_coverage is not None and residuals.smooth is None:
+            raise InputError("d_coverage is given but this renderer's coverage is hard "
+                             "(boolean, no gradient); pass coverage='smooth' or leave "
+                             "d_coverage out")
+        if d_coverage is not None and tuple(d_coverage.shape) != tuple(shape):
+            raise InputError(f"d_coverage must have the depth's shape {tuple(shape)} "
+                             f"(B, V, H, W), got {tuple(d_coverage.shape)}")
         g = to_framework(d_depth, "jax", self.device).astype(self.dtype)
         r = residuals
-        return _depth_vjp(r.vertices, r.faces, r.rotations, r.centers, r.face_index, r.depth,
+        grad = _depth_vjp(r.vertices, r.faces, r.rotations, r.centers, r.face_index, r.depth,
                           r.inv_den, r.rx, r.ry, g)
+        if r.smooth is None:
+            return grad
+        rec, tan_half, resolution = r.smooth
+        gc = (jnp.zeros_like(g) if d_coverage is None else
+              to_framework(np.asarray(d_coverage) if framework_of(d_coverage) == "numpy"
+                           else d_coverage, "jax", self.device).astype(self.dtype))
+        return grad + _smooth_vjp(r.vertices, r.rotations, r.centers, r.face_index >= 0, rec,
+                                  tan_half, g, gc, width=SOFT_WIDTH, resolution=resolution)

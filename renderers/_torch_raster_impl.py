@@ -376,3 +376,56 @@ def depth_from_faces(view_vertices: torch.Tensor, faces: torch.Tensor, face_ids:
                      cameras) -> torch.Tensor:
     """:func:`depth_from_triangles` of the faces of view-space vertices ``(B, V, Nv, 3)``."""
     return depth_from_triangles(gather_triangles(view_vertices, faces), face_ids, cameras)
+
+
+def smooth_coverage(view_vertices: torch.Tensor, depth: torch.Tensor, face_ids: torch.Tensor,
+                    records, cameras, width: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Smooth mode: depth and coverage with the soft outline of `records`
+    (:func:`cablegrad.renderers._coverage.find_records`), differentiable in the vertices.
+
+    **Arguments:**
+
+    - `view_vertices`: ``(B, V, Nv, 3)`` view-space vertices (the gradient flows to these).
+    - `depth`: ``(B, V, H, W)`` hard depth (:func:`depth_from_triangles`).
+    - `face_ids`: ``(B, V, H, W)`` winning faces; `records`: the soft-coverage records.
+    - `cameras`: the cameras; `width`: the soft width in pixels.
+
+    **Returns:** ``(depth, coverage)``: unchanged (depth, coverage 1) on covered pixels; on each
+    recorded uncovered pixel, coverage ``1 - d / width`` for its distance ``d`` (pixels) to its
+    nearest silhouette edge, and the depth of that edge's nearest point (perspective correct).
+    """
+    B, V, H, W = face_ids.shape
+    dtype, device = view_vertices.dtype, view_vertices.device
+    hard = (face_ids >= 0).to(dtype)
+    if len(records) == 0:
+        return depth, hard
+
+    def ix(a):
+        return torch.as_tensor(a, dtype=torch.int64, device=device)
+
+    flat = view_vertices.reshape(B * V, -1, 3)
+    image = ix(records.image)
+    pa3, pb3 = flat[image, ix(records.start)], flat[image, ix(records.end)]
+    n, tan = cameras.resolution, cameras.tan_half_fov
+
+    def to_pixels(p):
+        return torch.stack([(p[:, 0] / p[:, 2] / tan + 1) * (n / 2) - 0.5,
+                            (1 - p[:, 1] / p[:, 2] / tan) * (n / 2) - 0.5], dim=-1)
+
+    pa, pb = to_pixels(pa3), to_pixels(pb3)
+    pix = ix(records.pixel)
+    local = pix % (H * W)
+    centre = torch.stack([local % W, torch.div(local, W, rounding_mode="floor")], -1).to(dtype)
+    ab = pb - pa
+    den = (ab * ab).sum(-1)
+    u = (((centre - pa) * ab).sum(-1) / torch.where(den > 0, den, torch.ones_like(den))
+         ).clamp(0.0, 1.0)
+    gap = centre - (pa + u[:, None] * ab)
+    dist = torch.sqrt((gap * gap).sum(-1).clamp(min=1e-30))
+    cov = (1 - dist / width).clamp(0.0, 1.0)
+    # 1 / z is linear along the projected edge.
+    z = 1 / ((1 - u) / pa3[:, 2] + u / pb3[:, 2])
+    extra_cov = torch.zeros(B * V * H * W, dtype=dtype, device=device).index_put((pix,), cov)
+    extra_depth = torch.zeros(B * V * H * W, dtype=dtype, device=device).index_put((pix,), z)
+    shape = (B, V, H, W)
+    return depth + extra_depth.reshape(shape), hard + extra_cov.reshape(shape)

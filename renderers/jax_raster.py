@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from cablegrad.plugin.interfaces import Renderer
+from cablegrad.renderers._coverage import COVERAGE_DOC
 from cablegrad.settings import option
 
 
@@ -24,6 +25,7 @@ class JaxRasterOptions:
         None, kind="posint", optional=True,
         doc="how many triangle-pixel pairs stage one tests in one step; it bounds the memory, "
             "about 60 bytes a pair, never the result; none: 2^18 on CPU, 2^22 on GPU")
+    coverage: str = option("hard", kind="str", choices=("hard", "smooth"), doc=COVERAGE_DOC)
 
 
 class JaxRasterizer(Renderer):
@@ -37,6 +39,9 @@ class JaxRasterizer(Renderer):
     - `max_pairs`: the most (triangle, pixel) pairs tested in one step of stage one; it bounds
       the working memory (about 60 bytes a pair), never the result. Default ``2**18`` on CPU,
       ``2**22`` on GPU.
+    - `coverage`: ``"hard"`` (default, the paper's: a boolean mask) or ``"smooth"`` (a float
+      coverage in [0, 1] blended across silhouette edges, with its cotangent taken by
+      :meth:`vjp`; docs/rendering.md).
 
     Stage one (no gradient) buckets the triangles by the size of their pixel bounding boxes and
     tests each against the pixels of its box only; stage two recomputes each covered pixel's depth
@@ -56,7 +61,7 @@ class JaxRasterizer(Renderer):
         from cablegrad.renderers import _jax_raster_impl
 
         self._impl = _jax_raster_impl.Rasterizer(self.device, self.options.dtype,
-                                                 self.options.max_pairs)
+                                                 self.options.max_pairs, self.options.coverage)
 
     def forward(self, vertices, faces, cameras):
         """Render depth and coverage ``(B, V, H, W)`` (see :meth:`cablegrad.Renderer.forward`).
@@ -72,13 +77,14 @@ class JaxRasterizer(Renderer):
         """
         return self._impl.forward(vertices, faces, cameras)
 
-    def vjp(self, residuals, d_depth):
+    def vjp(self, residuals, d_depth, d_coverage=None):
         """``(B, Nv, 3)`` gradient with respect to the vertices of the forward that returned
-        `residuals`, for the upstream gradient `d_depth` ``(B, V, H, W)``.
+        `residuals`, for the upstream gradients `d_depth` and (smooth mode; None: zero)
+        `d_coverage`, each ``(B, V, H, W)``.
 
         The residuals may be used for any number of VJPs, in any order with other forwards'.
         """
-        return self._impl.vjp(residuals, d_depth)
+        return self._impl.vjp(residuals, d_depth, d_coverage)
 
     def face_ids(self, vertices, faces, cameras):
         """Stage one only: ``(B, V, H, W)`` int32 index of the visible face, ``-1`` for none

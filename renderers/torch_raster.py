@@ -13,6 +13,7 @@ import numpy as np
 
 from cablegrad.errors import InputError
 from cablegrad.plugin.interfaces import Renderer
+from cablegrad.renderers._coverage import COVERAGE_DOC
 from cablegrad.scene.cameras import Cameras
 from cablegrad.settings import option
 
@@ -27,14 +28,18 @@ class TorchRasterOptions:
         None, kind="posint", optional=True,
         doc="how many triangle-pixel pairs stage one tests at once; it bounds the memory, about "
             "100 bytes a pair, never the result; none: 2^21")
+    coverage: str = option("hard", kind="str", choices=("hard", "smooth"),
+                           doc=COVERAGE_DOC)
 
 
 class _Residuals(NamedTuple):
     """What :meth:`TorchRasterizer.vjp` needs of one forward: the vertices the depth was
-    computed from (a tensor requiring grad) and that depth, with its autograd graph."""
+    computed from (a tensor requiring grad), that depth and (smooth mode) the coverage, with
+    their autograd graph (coverage None in hard mode)."""
 
     vertices: Any
     depth: Any
+    coverage: Any = None
 
 
 class TorchRasterizer(Renderer):
@@ -46,10 +51,12 @@ class TorchRasterizer(Renderer):
     - `dtype`: ``"float32"`` (default) or ``"float64"``; inputs are converted to it.
     - `max_pairs`: how many (triangle, pixel) candidate pairs stage one tests at once; bounds
       its memory (about 100 bytes a pair) at any resolution. Default ``2**21``.
+    - `coverage`: ``"hard"`` (default, the paper's) or ``"smooth"`` (docs/rendering.md).
 
-    Depth is exact for the winning triangle of each pixel, and so is its gradient; the winner
-    itself is piecewise constant, so gradients ignore silhouette motion (a documented
-    limitation of hard rasterization). The renderer keeps nothing of an evaluation: each
+    Depth is exact for the winning triangle of each pixel, and so is its gradient. In hard mode
+    the mask is boolean and the winner piecewise constant, so gradients ignore silhouette motion;
+    in smooth mode the mask is a float coverage in [0, 1], blended across silhouette edges
+    (:mod:`cablegrad.renderers._coverage`), and :meth:`vjp` takes its cotangent too. The renderer keeps nothing of an evaluation: each
     :meth:`forward` returns the residuals its :meth:`vjp` needs (the depth's autograd graph),
     so one instance serves any number of rigs and evaluations in flight.
     """
@@ -79,6 +86,11 @@ class TorchRasterizer(Renderer):
         self._dtype = getattr(torch, self.options.dtype)
         self._max_pairs = (impl.DEFAULT_MAX_PAIRS if self.options.max_pairs is None
                            else self.options.max_pairs)
+        self._smooth = self.options.coverage == "smooth"
+        if self._smooth:
+            from cablegrad.renderers._coverage import NeighbourCache
+
+            self._neighbours = NeighbourCache()
 
     # -- inputs -----------------------------------------------------------------------------
 
@@ -106,7 +118,8 @@ class TorchRasterizer(Renderer):
         - `cameras`: :class:`cablegrad.Cameras`.
 
         **Returns:** ``((depth, mask), residuals)``: depth (float, 0 where uncovered) and mask
-        (bool), and what :meth:`vjp` needs of this evaluation.
+        (bool in hard mode, float coverage in smooth mode), and what :meth:`vjp` needs of this
+        evaluation.
         """
         torch = self._torch
         v, f = self._inputs(vertices, faces, cameras)
@@ -114,15 +127,28 @@ class TorchRasterizer(Renderer):
         with torch.enable_grad():
             if not user_graph:
                 v = v.detach().requires_grad_(True)
-            tri = self._impl.gather_triangles(self._impl.to_view(v, cameras), f)
+            view = self._impl.to_view(v, cameras)
+            tri = self._impl.gather_triangles(view, f)
             ids = self._impl.winning_faces(tri.detach(), cameras, self._max_pairs)
             depth = self._impl.depth_from_triangles(tri, ids, cameras)
+            if self._smooth:
+                from cablegrad.renderers._coverage import SOFT_WIDTH, find_records
+
+                records = find_records(ids.cpu().numpy(), view.detach().cpu().numpy(),
+                                       f.cpu().numpy(), self._neighbours(f.cpu().numpy()),
+                                       cameras)
+                depth, coverage = self._impl.smooth_coverage(view, depth, ids, records, cameras,
+                                                             SOFT_WIDTH)
+                out = ((depth, coverage) if user_graph else
+                       (depth.detach(), coverage.detach()))
+                return out, _Residuals(v, depth, coverage)
         mask = ids >= 0
         return (depth if user_graph else depth.detach(), mask), _Residuals(v, depth)
 
-    def vjp(self, residuals, d_depth):
+    def vjp(self, residuals, d_depth, d_coverage=None):
         """``(B, Nv, 3)`` gradient with respect to the vertices of the forward that returned
-        `residuals`, for the upstream gradient `d_depth` ``(B, V, H, W)``.
+        `residuals`, for the upstream gradients `d_depth` and (smooth mode; None: zero)
+        `d_coverage`, each ``(B, V, H, W)``.
 
         The residuals may be used for any number of VJPs, in any order with other forwards'.
         """
@@ -132,15 +158,28 @@ class TorchRasterizer(Renderer):
                              f"(depth, mask), residuals = renderer.forward(vertices, faces, "
                              f"cameras), then vjp(residuals, d_depth)), got "
                              f"{type(residuals).__name__}")
-        v, depth = residuals
-        g = self._impl.as_tensor(d_depth, dtype=self._dtype, device=self.device, name="d_depth")
-        if tuple(g.shape) != tuple(depth.shape):
-            raise InputError(f"d_depth must have the depth's shape {tuple(depth.shape)}, got "
-                             f"{tuple(g.shape)}")
-        if not depth.requires_grad:  # nothing covered: the depth is constant
+        v, depth, coverage = residuals
+        outputs, grads = [], []
+        for name, out, cot in (("d_depth", depth, d_depth),
+                               ("d_coverage", coverage, d_coverage)):
+            if cot is None:
+                continue
+            if name == "d_coverage" and coverage is None:
+                raise InputError("d_coverage is given but this renderer's coverage is hard "
+                                 "(boolean, no gradient); pass coverage='smooth' or leave "
+                                 "d_coverage out")
+            g = self._impl.as_tensor(cot, dtype=self._dtype, device=self.device, name=name)
+            if tuple(g.shape) != tuple(depth.shape):
+                raise InputError(f"{name} must have the depth's shape {tuple(depth.shape)}, "
+                                 f"got {tuple(g.shape)}")
+            outputs.append(out)
+            grads.append(g)
+        if not any(o.requires_grad for o in outputs):  # nothing covered: constant images
             return torch.zeros_like(v, requires_grad=False)
+        keep = [i for i, o in enumerate(outputs) if o.requires_grad]
         # retain_graph: the residuals serve any number of VJPs.
-        (grad,) = torch.autograd.grad(depth, v, g, retain_graph=True, allow_unused=True)
+        (grad,) = torch.autograd.grad([outputs[i] for i in keep], v, [grads[i] for i in keep],
+                                      retain_graph=True, allow_unused=True)
         return torch.zeros_like(v).detach() if grad is None else grad.detach()
 
     # -- extras: visibility and snapshots ---------------------------------------------------

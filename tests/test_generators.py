@@ -38,8 +38,10 @@ def test_quality_volumes_and_stable_dt(robots, name):
     assert g.mesh.min_dihedral_angle() > 10.0
     assert g.mesh.surface().is_watertight
     scene = cablegrad.Scene(robot=g.mesh, fixed=g.fixed, cables=g.cables)
-    assert scene.stable_dt() >= 5e-5
-    assert np.isclose(scene.stable_dt(), g.info["stable_dt_paper_material"])
+    assert scene.stable_dt_bound() >= 5e-5
+    assert np.isclose(scene.stable_dt_bound(), g.info["stable_dt_paper_material"])
+    # The eigenvalue estimate is the tighter one: never below the element-height bound.
+    assert scene.stable_dt() >= scene.stable_dt_bound()
     # Every via point inside an element and W of every cable full rank (pinv builds).
     assert np.all(scene.cable_model.via_tets >= 0)
     for c in range(scene.num_cables):

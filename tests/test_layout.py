@@ -131,3 +131,22 @@ def test_every_folder_is_a_listed_package():
             parts = init.parent.relative_to(ROOT / folder).parts
             name = ".".join([package, *parts])
             assert f'"{name}"' in text, f"{name} is not in pyproject.toml's packages"
+
+
+def test_architecture_doc_lists_every_module():
+    """docs/architecture.md has one line per module; a new or removed module updates it."""
+    block = (ROOT / "docs" / "architecture.md").read_text().split("```")[1]
+    listed: dict[str, set[str]] = {}
+    folder = None
+    for line in block.splitlines():
+        if line.endswith("/") and not line.startswith(" "):
+            folder = line[:-1]
+            listed[folder] = set()
+        elif line.startswith("  ") and folder:
+            listed[folder].add(line.split()[0])
+    for folder in FOLDERS:
+        present = {str(p.relative_to(ROOT / folder)) for p in (ROOT / folder).rglob("*.py")}
+        shown = listed.get(folder, set())
+        assert shown == present, (f"docs/architecture.md's {folder}/ block differs from the "
+                                  f"files: missing {sorted(present - shown)}, stale "
+                                  f"{sorted(shown - present)}")

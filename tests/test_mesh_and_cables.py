@@ -152,8 +152,6 @@ def test_scene_masses_and_stable_dt():
     fine = beam_scene(cells=(4, 16, 4), size=(0.02, 0.08, 0.02))
     assert fine.stable_dt_bound() == pytest.approx(scene.stable_dt_bound() / 2)
     assert fine.stable_dt() == pytest.approx(scene.stable_dt() / 2, rel=0.1)
-    # The eigenvalue estimate is the tighter one: it is larger than the bound.
-    assert scene.stable_dt() > scene.stable_dt_bound()
 
 
 def test_eigenvalue_estimate_matches_a_dense_eigensolve():

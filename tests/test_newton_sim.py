@@ -1,7 +1,8 @@
 """The ``newton`` simulator plugin: registration, cable forces against the numpy reference,
 elasticity against a numpy implementation of docs/physics.md (with and without Newton's extra
 volumetric damping), gradients against central finite differences, checkpointing, errors, and
-agreement with the ``warp`` backend. The conformance suite covers it too (it is registered)."""
+agreement with the ``warp`` backend. The conformance kit checks it too
+(tests/conformance/test_simulators.py)."""
 
 from __future__ import annotations
 

@@ -2,18 +2,13 @@
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 import cablegrad as cg
 from cablegrad.frameworks import to_numpy
 from cablegrad.settings import options_dict
-
-sys.path.insert(0, str(Path(__file__).parent))
-from objective_images import make_images  # noqa: E402
+from cablegrad.testing import synthetic_images as make_images  # noqa: E402
 
 
 def flat(name, role, robot, obj, T=2, V=6, H=4, robot_mask=True):

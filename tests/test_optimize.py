@@ -22,7 +22,6 @@ from cablegrad.plugin.registry import framework_available, registered
 from cablegrad.run.optimize import _step
 
 HERE = Path(__file__).parent
-sys.path.insert(0, str(HERE))
 import pipeline_doubles as doubles  # noqa: E402
 
 

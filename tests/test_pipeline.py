@@ -9,18 +9,14 @@ from __future__ import annotations
 import dataclasses
 import importlib.util
 import itertools
-import sys
-from pathlib import Path
 
 import numpy as np
+import pipeline_doubles as doubles  # noqa: E402
 import pytest
 
 import cablegrad as cg
 from cablegrad.chain.gradcheck import gradcheck, relative_difference
 from cablegrad.plugin.registry import framework_available, registered
-
-sys.path.insert(0, str(Path(__file__).parent))
-import pipeline_doubles as doubles  # noqa: E402
 
 
 @pytest.fixture(autouse=True, scope="module")

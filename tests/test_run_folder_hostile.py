@@ -30,7 +30,6 @@ from cablegrad.cli.main import EXIT_FAILED, EXIT_INPUT, EXIT_INTERRUPTED, main
 from cablegrad.run.folder import RunFailed, RunFolderError, acquire_lock, inside
 
 HERE = Path(__file__).parent
-sys.path.insert(0, str(HERE))
 import pipeline_doubles as doubles  # noqa: E402
 
 SIM, REN = "test-linear", "test-raycast"

@@ -113,7 +113,7 @@ def test_simcheck_cli(torch64, tmp_path, capsys):
     assert report["max_position_difference"] <= 1e-5
     assert main(["simcheck", str(short), "--simulators", f"torch,{torch64}"]) == 0
     assert "max node distance" in capsys.readouterr().out
-    assert main(["simcheck", str(short), "--simulators", "torch,nonexistent"]) == 2
+    assert main(["simcheck", str(short), "--simulators", "torch,nonexistent"]) == 3
     assert "unknown simulator" in capsys.readouterr().err
 
 

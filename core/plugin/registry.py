@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Any
 
 import pluggy
 
-from cablegrad.errors import MissingFrameworkError, PluginError
+from cablegrad.errors import MissingFrameworkError, PluginError, PluginWarning
 from cablegrad.frameworks import framework_available
 from cablegrad.plugin import hookspecs
 
@@ -41,10 +41,6 @@ _SINGULAR = {"simulators": "simulator", "renderers": "renderer", "objectives": "
 HOOK_NAMES = tuple(f"cablegrad_{kind}" for kind in KINDS)
 #: Entry-point values of the plugins shipped inside cablegrad (their names win clashes).
 _BUILTIN_PREFIX = "cablegrad."
-
-
-class PluginWarning(UserWarning):
-    """A plugin that loaded but not as its author meant: a name clash, a misspelled hook."""
 
 
 @dataclass

@@ -133,7 +133,7 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
              out: str | Path | None = None, keyframes: int | None = None,
              result: str | None = None, snapshot_times=None, progress: bool = True,
              artifacts: bool = True,
-             render_resolution: int = 256, trajectory_frames: int = 24,
+             render_resolution: int = 256, trajectory_frames: int = 24, callback=None,
              _resume: tuple | None = None, _run_info: dict | None = None) -> OptimizeResult:
     """Optimise the pull ratios of `pipe`'s scene, writing a run folder.
 
@@ -152,6 +152,10 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
     - `artifacts`: write the plots, maps, snapshots, GIF and ParaView series at the end.
     - `render_resolution`, `trajectory_frames`: size of the snapshots and GIF, and the number of
       frames of the final trajectory (GIF and ParaView series).
+    - `callback`: called after each iteration, once its log line and state are written, with
+      the iteration's row of ``log.jsonl`` (a dict: ``iteration``, ``loss``, ``p``, ``grad``,
+      ``timings``, ``path``, ``seconds``); e.g. to report progress to a sweep's scheduler.
+      An exception it raises ends the run as any other failure does.
 
     Starts from p = 0; every step is clipped at 0 (and at `upper`). The folder is locked while
     the run goes on (docs/running.md says what a run folder guarantees).
@@ -236,7 +240,7 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
     try:
         return _run(pipe, out, info, state, history, iterations=iterations, lr=lr,
                     method=method, upper=upper, tolerance=tolerance, result=result,
-                    progress=progress, artifacts=artifacts)
+                    progress=progress, artifacts=artifacts, callback=callback)
     finally:
         lock.release()
 
@@ -246,7 +250,7 @@ def _one_line(text) -> str:
 
 
 def _run(pipe, out: Path, info: dict, state: dict, history: list[dict], *, iterations, lr,
-         method, upper, tolerance, result, progress, artifacts) -> OptimizeResult:
+         method, upper, tolerance, result, progress, artifacts, callback=None) -> OptimizeResult:
     """The loop and the end of a run whose folder is created and locked."""
     log_path = inside(out, "log.jsonl")
     p = np.asarray(state["p"], dtype=np.float64)
@@ -296,6 +300,8 @@ def _run(pipe, out: Path, info: dict, state: dict, history: list[dict], *, itera
             write_json(inside(out, "summary.json"), _summary(info, history, status="running"))
             bar.update(1)
             bar.set_postfix(loss=f"{ev.loss:.4g}", p=np.array2string(p, precision=3))
+            if callback is not None:
+                callback(row)
 
         stopped = state["stopped"] or "iterations"
         summary = _summary(info, history, status="complete", stopped=stopped)
@@ -416,7 +422,7 @@ def _fail(out: Path, info, history, message: str, cls=RunFailed,
 
 def resume(out: str | Path, *, progress: bool = True, iterations: int | None = None,
            lr: float | None = None, artifacts: bool | None = None,
-           pipeline_options: dict | None = None) -> OptimizeResult:
+           pipeline_options: dict | None = None, callback=None) -> OptimizeResult:
     """Continue the run in folder `out` where it stopped, with the settings it started with.
 
     **Arguments:**
@@ -430,6 +436,7 @@ def resume(out: str | Path, *, progress: bool = True, iterations: int | None = N
       recorded like `lr`.
     - `pipeline_options`: extra keyword arguments for :class:`cablegrad.Pipeline` (e.g. the
       options of plugins that are not recorded in ``run.json``).
+    - `callback`: as :func:`optimize`'s, for the iterations run from here on.
 
     **Returns:** the :class:`OptimizeResult` of the whole run.
 
@@ -518,7 +525,7 @@ def resume(out: str | Path, *, progress: bool = True, iterations: int | None = N
                         snapshot_times=o["snapshot_times"], progress=progress,
                         artifacts=o.get("artifacts", True),
                         render_resolution=o["render_resolution"],
-                        trajectory_frames=o["trajectory_frames"],
+                        trajectory_frames=o["trajectory_frames"], callback=callback,
                         _resume=(out, lock, info, state, history))
     finally:
         lock.release()  # optimize released it already unless it failed before its loop

@@ -53,21 +53,11 @@ from cablegrad.scene.objects import (
     euler_rotation,
 )
 from cablegrad.scene.sizes import check_budget, estimate, generator_size
-from cablegrad.settings import KINDS, REQUIRED, Key, check_table, resolve_table, schema_of
+from cablegrad.settings import REQUIRED, Key, check_table, resolve_table, schema_of
 
 #: Frames a cable's via points may be written in.
 CABLE_FRAMES = ("world", "mesh")
 
-
-def _bound(v) -> bool:
-    # A fixed box's corner may be open: TOML's -inf and inf (never nan).
-    return isinstance(v, int | float) and not isinstance(v, bool) and not math.isnan(v)
-
-
-# A setting kind of the scene file only: three numbers where -inf and inf are allowed.
-KINDS.setdefault("bounds3", (
-    lambda v: isinstance(v, list) and len(v) == 3 and all(_bound(x) for x in v),
-    "a list of three numbers [x, y, z] (-inf and inf allowed)"))
 
 #: Where the scene keys are documented (named in the message of an unknown key).
 DOC = "docs/scene-format.md"

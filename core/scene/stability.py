@@ -17,8 +17,10 @@ the assembled sparse matrices. Cables and contact add stiffness that this leaves
 own limits are in docs/physics.md.
 
 The quick fallback, :meth:`cablegrad.scene.mesh.TetMesh.min_height` over the dilatational wave
-speed, is what a mesh too large to assemble gets; it is smaller (more cautious) by a factor of
-about two on the shipped meshes.
+speed, is what a mesh too large to assemble gets; on the shipped meshes it is 1.01 to 1.9 times
+smaller (1.7 on the paper's trunks), but it is no guarantee: on a coarse beam of one element
+across it lies above the eigenvalue estimate, which the rollout confirms (stable at 0.98 times
+the estimate, diverging at 1.02 times).
 """
 
 from __future__ import annotations
