@@ -183,6 +183,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_simulate_parser(sub)
 
+    from cablegrad.cli.sweep import add_sweep_parser
+
+    add_sweep_parser(sub)
+
     p = sub.add_parser("simcheck", help="compare simulators on a scene (positions and dl/dp)",
                        description="Run the same rollout and gradient on several simulators and "
                                    "report how far their node positions and dl/dp differ.")

@@ -1,0 +1,1 @@
+"""Example sweep files shipped with cablegrad (docs/sweeps.md)."""
