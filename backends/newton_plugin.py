@@ -16,19 +16,20 @@ from typing import Any
 from cablegrad.errors import MissingFrameworkError
 from cablegrad.plugin.hookspecs import hookimpl
 from cablegrad.plugin.interfaces import Simulator
-from cablegrad.settings import option
+from cablegrad.plugin.options import (
+    checkpoint_every_option,
+    graphs_option,
+    max_speed_option,
+)
 
 
 @dataclass(frozen=True)
 class NewtonOptions:
     """The options of the ``newton`` simulator (float32 only: Newton's kernels are)."""
 
-    checkpoint_every: int = option(200, kind="posint",
-                                   doc="steps per checkpointed segment")
-    max_speed: float = option(50.0, kind="positive",
-                              doc="the stability guard's speed limit (m/s)")
-    graphs: bool = option(True, kind="bool",
-                          doc="on CUDA, capture each forward segment as a CUDA graph")
+    checkpoint_every: int = checkpoint_every_option(200, doc="steps per checkpointed segment")
+    max_speed: float = max_speed_option()
+    graphs: bool = graphs_option("on CUDA, capture each forward segment as a CUDA graph")
 
 
 class NewtonSimulator(Simulator):

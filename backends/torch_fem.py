@@ -11,6 +11,11 @@ from typing import Any, NamedTuple
 
 from cablegrad.errors import InputError, MissingFrameworkError
 from cablegrad.plugin.interfaces import Simulator
+from cablegrad.plugin.options import (
+    checkpoint_every_option,
+    dtype_option,
+    max_speed_option,
+)
 from cablegrad.settings import option
 
 
@@ -18,13 +23,10 @@ from cablegrad.settings import option
 class TorchOptions:
     """The options of the ``torch`` simulator."""
 
-    dtype: str = option("float32", kind="str", choices=("float32", "float64"),
-                        doc="floating-point type of the rollout")
-    checkpoint_every: int | None = option(
-        None, kind="posint", optional=True,
+    dtype: str = dtype_option("floating-point type of the rollout")
+    checkpoint_every: int | None = checkpoint_every_option(
         doc="steps per checkpoint segment (none: the length that minimises memory)")
-    max_speed: float = option(50.0, kind="positive",
-                              doc="the stability guard's speed limit (m/s)")
+    max_speed: float = max_speed_option()
     compile: bool = option(False, kind="bool",
                            doc="compile the element computation with torch.compile")
 

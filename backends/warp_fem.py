@@ -13,22 +13,23 @@ import numpy as np
 
 from cablegrad.errors import InputError, MissingFrameworkError
 from cablegrad.plugin.interfaces import Simulator
-from cablegrad.settings import option
+from cablegrad.plugin.options import (
+    checkpoint_every_option,
+    dtype_option,
+    graphs_option,
+    max_speed_option,
+)
 
 
 @dataclass(frozen=True)
 class WarpOptions:
     """The options of the ``warp`` simulator."""
 
-    dtype: str = option("float32", kind="str", choices=("float32", "float64"),
-                        doc="floating-point type of the rollout")
-    checkpoint_every: int | None = option(
-        None, kind="posint", optional=True,
+    dtype: str = dtype_option("floating-point type of the rollout")
+    checkpoint_every: int | None = checkpoint_every_option(
         doc="steps per checkpoint segment (none: about the square root of the number of steps)")
-    max_speed: float = option(50.0, kind="positive",
-                              doc="the stability guard's speed limit (m/s)")
-    graphs: bool = option(True, kind="bool",
-                          doc="capture every segment as a graph (a CUDA graph on CUDA)")
+    max_speed: float = max_speed_option()
+    graphs: bool = graphs_option("capture every segment as a graph (a CUDA graph on CUDA)")
 
 
 class WarpSimulator(Simulator):
