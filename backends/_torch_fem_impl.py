@@ -29,7 +29,7 @@ _DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
 
 def element_accelerations(u, v, idx, B, BV, invm, mu: float, lam: float, alpha: float,
-                          kd: float):
+                          kd: float, kv: float = 0.0):
     """Elastic and damping accelerations ``(3, N)`` of every node.
 
     **Arguments:**
@@ -39,6 +39,8 @@ def element_accelerations(u, v, idx, B, BV, invm, mu: float, lam: float, alpha: 
     - `B`: ``(4, 3, M)`` shape-function gradients; `BV`: ``-V_e B`` (force weights).
     - `invm`: ``(N,)`` inverse lumped masses, zero on fixed nodes.
     - `mu`, `lam`, `alpha`, `kd`: material constants (docs/physics.md).
+    - `kv`: factor of warp.sim's volumetric damping (`kd` under damping_model "warp.sim"); 0
+      leaves the term out.
     """
     M = B.shape[2]
     # One gather for u and v; unbind (not indexing) so that autograd's backward of each piece is
@@ -62,6 +64,13 @@ def element_accelerations(u, v, idx, B, BV, invm, mu: float, lam: float, alpha: 
           + f20 * f20 + f21 * f21 + f22 * f22)
     a = mu * (1.0 - 1.0 / (Ic + 1.0))
     b = lam * (J - alpha)
+    if kv:
+        # warp.sim's D = sum_{a=1..3} dJ/dx_a . v_a from absolute velocities (node 0 left out):
+        # D = sum_kl cof_kl U_kl with U = sum_{a=1..3} v_a B_a^T = dF - v_0 B_0^T.
+        U = dF - e0[3:, None] * b0
+        u00, u01, u02, u10, u11, u12, u20, u21, u22 = U.reshape(9, M).unbind(0)
+        b = b + kv * (c00 * u00 + c01 * u01 + c02 * u02 + c10 * u10 + c11 * u11 + c12 * u12
+                      + c20 * u20 + c21 * u21 + c22 * u22)
     P = torch.stack([a * f00 + b * c00, a * f01 + b * c01, a * f02 + b * c02,
                      a * f10 + b * c10, a * f11 + b * c11, a * f12 + b * c12,
                      a * f20 + b * c20, a * f21 + b * c21, a * f22 + b * c22]).view(3, 3, M)
@@ -281,8 +290,10 @@ class TorchFEM:
         self.invm = t(invm)
         self.free_mask = t(free, torch.bool)
         mu, lam = float(mat.mu), float(mat.lam)
+        # The last constant is warp.sim's volumetric damping factor (0 under "relative").
         self.material_constants = (mu, lam, 1.0 + mu / lam - mu / (4.0 * lam),
-                                   float(mat.damping))
+                                   float(mat.damping),
+                                   float(mat.damping) if mat.damping_model == "warp.sim" else 0.0)
         self.X0 = t(X0)                                                      # (N, 3)
         self.X0T = t(X0.T)                                                   # (3, N)
         g = np.asarray(scene.simulation.gravity, dtype=np.float64)

@@ -114,7 +114,11 @@ class WarpEngine:
         Dm = np.stack([X0[tets[:, i]] - X0[tets[:, 0]] for i in (1, 2, 3)], axis=2)
         mat = scene.material
         mu, lam = mat.mu, mat.lam
-        self.material = (sc(mu), sc(lam), sc(1.0 + mu / lam - mu / (4.0 * lam)), sc(mat.damping))
+        # The last constant is k_v, the factor of warp.sim's volumetric damping (docs/physics.md,
+        # "Damping models"): k_d under damping_model "warp.sim", 0 (the term skipped) otherwise.
+        k_v = mat.damping if mat.damping_model == "warp.sim" else 0.0
+        self.material = (sc(mu), sc(lam), sc(1.0 + mu / lam - mu / (4.0 * lam)), sc(mat.damping),
+                         sc(k_v))
         masses = scene.node_masses()
         inv_mass = np.where(scene.fixed_mask, 0.0, 1.0 / masses)
         self.X0 = X0
@@ -311,7 +315,7 @@ class WarpEngine:
                                      self.decay, self.inv_mass, self.frame_at, self.d_frames,
                                      self.adj_x, self.adj_v, self.adj_f]),
                    wp.launch(k["elastic_adjoint"], dim=self.M, device=dev, record_cmd=record,
-                             inputs=[self.xs, j, self.tets, self.dm_inv, self.volume,
+                             inputs=[self.xs, self.vs, j, self.tets, self.dm_inv, self.volume,
                                      *self.material, self.adj_f, self.adj_x, self.adj_v])]
             if aux_dim:
                 # Warp's generated adjoint of the cable and contact threads of `forces`.

@@ -37,8 +37,9 @@ def _build(scalar):  # noqa: C901 - one closure per scalar type keeps the kernel
     def elastic_tet(e: int, x: wp.array2d(dtype=vec3), v: wp.array2d(dtype=vec3), j: int,
                     tets: wp.array(dtype=wp.vec4i), dm_inv: wp.array(dtype=mat33),
                     volume: wp.array(dtype=scalar), mu: scalar, lam: scalar, alpha: scalar,
-                    k_d: scalar, f: wp.array2d(dtype=vec3)):
-        # Rest-stable Neo-Hookean with damping on one tetrahedron (docs/physics.md).
+                    k_d: scalar, k_v: scalar, f: wp.array2d(dtype=vec3)):
+        # Rest-stable Neo-Hookean with damping on one tetrahedron (docs/physics.md). k_v is the
+        # factor of warp.sim's volumetric damping (k_d under damping_model "warp.sim", else 0).
         t = tets[e]
         x0 = x[j, t[0]]
         v0 = v[j, t[0]]
@@ -63,6 +64,16 @@ def _build(scalar):  # noqa: C901 - one closure per scalar type keeps the kernel
         J = wp.dot(F0, c0)
         a = mu * (scalar(1.0) - scalar(1.0) / (ic + scalar(1.0)))
         b = lam * (J - alpha)
+        if k_v != scalar(0.0):
+            # warp.sim's D = sum_{i=1..3} dJ/dx_i . v_i from absolute velocities (node 0's term
+            # left out, as warp.sim and Newton do): D = sum_k c_k . U_k, U = [v1 v2 v3] Dm^-1.
+            v1 = v[j, t[1]]
+            v2 = v[j, t[2]]
+            v3 = v[j, t[3]]
+            U0 = v1 * B[0, 0] + v2 * B[1, 0] + v3 * B[2, 0]
+            U1 = v1 * B[0, 1] + v2 * B[1, 1] + v3 * B[2, 1]
+            U2 = v1 * B[0, 2] + v2 * B[1, 2] + v3 * B[2, 2]
+            b = b + k_v * (wp.dot(c0, U0) + wp.dot(c1, U1) + wp.dot(c2, U2))
         P0 = a * F0 + b * c0 + k_d * G0
         P1 = a * F1 + b * c1 + k_d * G1
         P2 = a * F2 + b * c2 + k_d * G2
@@ -272,7 +283,7 @@ def _build(scalar):  # noqa: C901 - one closure per scalar type keeps the kernel
                segment: wp.array(dtype=int), segment_steps: int, dt: scalar,
                num_tets: int, tets: wp.array(dtype=wp.vec4i), dm_inv: wp.array(dtype=mat33),
                volume: wp.array(dtype=scalar), mu: scalar, lam: scalar, alpha: scalar,
-               k_d: scalar,
+               k_d: scalar, k_v: scalar,
                num_map: int, map_node: wp.array(dtype=int), map_via: wp.array(dtype=int),
                map_w: wp.array(dtype=scalar), via_nodes: wp.array(dtype=wp.vec4i),
                via_w: wp.array(dtype=vec4), via_cable: wp.array(dtype=int),
@@ -291,7 +302,7 @@ def _build(scalar):  # noqa: C901 - one closure per scalar type keeps the kernel
         # exact.
         tid = wp.tid()
         if tid < num_tets:
-            elastic_tet(tid, x, v, row, tets, dm_inv, volume, mu, lam, alpha, k_d, f)
+            elastic_tet(tid, x, v, row, tets, dm_inv, volume, mu, lam, alpha, k_d, k_v, f)
         elif tid < num_tets + num_map:
             e = tid - num_tets
             t = scalar(segment[0] * segment_steps + j) * dt
@@ -351,11 +362,11 @@ def _build(scalar):  # noqa: C901 - one closure per scalar type keeps the kernel
         adj_f[i] = af
 
     @wp.kernel(module=name)
-    def elastic_adjoint(x: wp.array2d(dtype=vec3), j: int,
+    def elastic_adjoint(x: wp.array2d(dtype=vec3), v: wp.array2d(dtype=vec3), j: int,
                         tets: wp.array(dtype=wp.vec4i), dm_inv: wp.array(dtype=mat33),
                         volume: wp.array(dtype=scalar), mu: scalar, lam: scalar, alpha: scalar,
-                        k_d: scalar, adj_f: wp.array(dtype=vec3), adj_x: wp.array(dtype=vec3),
-                        adj_v: wp.array(dtype=vec3)):
+                        k_d: scalar, k_v: scalar, adj_f: wp.array(dtype=vec3),
+                        adj_x: wp.array(dtype=vec3), adj_v: wp.array(dtype=vec3)):
         # Hand-written reverse of `elastic_tet` (about the cost of the forward, where Warp's
         # generated adjoint costs several times it): adj_x, adj_v += (df/dx)^T adj_f, ...
         e = wp.tid()
@@ -376,6 +387,15 @@ def _build(scalar):  # noqa: C901 - one closure per scalar type keeps the kernel
         s = scalar(1.0) / (ic + scalar(1.0))
         a = mu * (scalar(1.0) - s)
         b = lam * (J - alpha)
+        zero = vec3(scalar(0.0), scalar(0.0), scalar(0.0))
+        U0 = zero
+        U1 = zero
+        U2 = zero
+        if k_v != scalar(0.0):
+            U0 = v[j, t[1]] * B[0, 0] + v[j, t[2]] * B[1, 0] + v[j, t[3]] * B[2, 0]
+            U1 = v[j, t[1]] * B[0, 1] + v[j, t[2]] * B[1, 1] + v[j, t[3]] * B[2, 1]
+            U2 = v[j, t[1]] * B[0, 2] + v[j, t[2]] * B[1, 2] + v[j, t[3]] * B[2, 2]
+            b = b + k_v * (wp.dot(c0, U0) + wp.dot(c1, U1) + wp.dot(c2, U2))
         g0 = adj_f[t[0]]
         a0 = adj_f[t[1]] - g0
         a1 = adj_f[t[2]] - g0
@@ -386,10 +406,17 @@ def _build(scalar):  # noqa: C901 - one closure per scalar type keeps the kernel
         Q1 = nv * (a0 * B[0, 1] + a1 * B[1, 1] + a2 * B[2, 1])
         Q2 = nv * (a0 * B[0, 2] + a1 * B[1, 2] + a2 * B[2, 2])
         adj_ic = (wp.dot(Q0, F0) + wp.dot(Q1, F1) + wp.dot(Q2, F2)) * mu * s * s
-        adj_J = lam * (wp.dot(Q0, c0) + wp.dot(Q1, c1) + wp.dot(Q2, c2))
+        qc = wp.dot(Q0, c0) + wp.dot(Q1, c1) + wp.dot(Q2, c2)
+        adj_J = lam * qc
+        # dl/dc_k = b Q_k (+ dl/dD U_k with the volumetric damping D = sum_k c_k . U_k)
+        adj_D = k_v * qc
         y0 = b * Q0
         y1 = b * Q1
         y2 = b * Q2
+        if k_v != scalar(0.0):
+            y0 = y0 + adj_D * U0
+            y1 = y1 + adj_D * U1
+            y2 = y2 + adj_D * U2
         two = scalar(2.0) * adj_ic
         A0 = a * Q0 + two * F0 + adj_J * c0 + wp.cross(y1, F2) + wp.cross(F1, y2)
         A1 = a * Q1 + two * F1 + adj_J * c1 + wp.cross(F2, y0) + wp.cross(y2, F0)
@@ -410,6 +437,11 @@ def _build(scalar):  # noqa: C901 - one closure per scalar type keeps the kernel
         wp.atomic_add(adj_v, t[1], h1)
         wp.atomic_add(adj_v, t[2], h2)
         wp.atomic_add(adj_v, t[3], h3)
+        if k_v != scalar(0.0):
+            # dD/dv_i = dJ/dx_i = sum_k c_k B[i-1, k] for i = 1..3; node 0 is not in D.
+            wp.atomic_add(adj_v, t[1], adj_D * (c0 * B[0, 0] + c1 * B[0, 1] + c2 * B[0, 2]))
+            wp.atomic_add(adj_v, t[2], adj_D * (c0 * B[1, 0] + c1 * B[1, 1] + c2 * B[1, 2]))
+            wp.atomic_add(adj_v, t[3], adj_D * (c0 * B[2, 0] + c1 * B[2, 1] + c2 * B[2, 2]))
 
     @wp.kernel(module=name)
     def load_state(bx: wp.array2d(dtype=vec3), bv: wp.array2d(dtype=vec3),

@@ -296,3 +296,37 @@ def test_agrees_with_the_warp_backend():
         b = to_numpy(cg.simulator("warp", scene).simulate(p))
         disp = np.abs(b - scene.robot.nodes).max()
         assert np.abs(a - b).max() < tol * disp, damping
+
+
+def _warp_sim_damping(scene):
+    import dataclasses
+
+    return dataclasses.replace(scene, material=dataclasses.replace(scene.material,
+                                                                   damping_model="warp.sim"))
+
+
+@pytest.mark.parametrize("robot", ["beam", "trunk"])
+def test_agrees_with_both_simulators_under_warp_sim_damping(robot):
+    """With material.damping_model = "warp.sim" the warp and torch backends compute Newton's
+    volumetric damping too, so all three agree to float32 rounding (1e-5 of the displacement;
+    measured 8e-7 on the beam) on the beam and on the Reach scene's short trunk (quick mesh,
+    a 400-step rollout)."""
+    names = cg.plugins()["simulators"]
+    if "warp" not in names or "torch" not in names:
+        pytest.skip("needs the 'warp' and 'torch' simulators")
+    if robot == "beam":
+        scene, p = beam_scene(steps=200, frames=2), np.array([3.0, 0.5])
+    else:
+        import dataclasses
+
+        scene = cg.load_scene("reach", variant="quick")
+        dt = scene.simulation.dt
+        scene = dataclasses.replace(scene, simulation=dataclasses.replace(
+            scene.simulation, duration=400 * dt, frame_times=np.array([200 * dt, 400 * dt])))
+        p = np.array([1.0, 0.3, 0.0])
+    scene = _warp_sim_damping(scene)
+    a = to_numpy(cg.simulator("newton", scene).simulate(p))
+    disp = np.abs(a - scene.robot.nodes).max()
+    for other in ("warp", "torch"):
+        b = to_numpy(cg.simulator(other, scene).simulate(p))
+        assert np.abs(a - b).max() < 1e-5 * disp, (other, np.abs(a - b).max() / disp)

@@ -123,3 +123,27 @@ def test_frames_of_torch_match_a_longer_rollout():
     a = to_numpy(cg.simulator("torch", beam_scene(steps=100, frames=4)).simulate(np.ones(2)))
     b = to_numpy(cg.simulator("torch", beam_scene(steps=100, frames=2)).simulate(np.ones(2)))
     np.testing.assert_array_equal(a[[1, 3]], b)
+
+
+def _warp_sim_damping(scene):
+    import dataclasses
+
+    return dataclasses.replace(scene, material=dataclasses.replace(scene.material,
+                                                                   damping_model="warp.sim"))
+
+
+@needs_both
+@pytest.mark.parametrize("contact", [False, True], ids=["free", "contact"])
+def test_warp_and_torch_agree_under_warp_sim_damping(contact):
+    """damping_model = "warp.sim" (the volumetric damping of warp.sim and Newton) in both
+    backends: positions within 1e-5 m, dl/dp within 1e-3 relative, and the term changes the
+    rollout (so the comparison is not of two unchanged simulators)."""
+    base = beam_scene(steps=2000, frames=10, contact=contact)
+    scene = _warp_sim_damping(base)
+    p = np.array([2.0, 0.5])
+    report = compare_simulators(scene, ["warp", "torch"], p)
+    assert max(report["max_position_difference_per_frame"]) <= 1e-5
+    assert report["max_relative_gradient_difference"] <= 1e-3, report["gradients"]
+    a = to_numpy(cg.simulator("warp", scene).simulate(p))
+    b = to_numpy(cg.simulator("warp", base).simulate(p))
+    assert np.abs(a - b).max() > 1e-6

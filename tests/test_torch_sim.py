@@ -38,8 +38,13 @@ def elastic_forces_ref(scene, x, v):
     J = np.linalg.det(F)
     c = [F[:, :, i] for i in range(3)]
     cof = np.stack([np.cross(c[1], c[2]), np.cross(c[2], c[0]), np.cross(c[0], c[1])], axis=2)
-    P = (mu * (1 - 1 / (Ic + 1)))[:, None, None] * F + (lam * (J - alpha))[:, None, None] * cof \
-        + kd * dF
+    b = lam * (J - alpha)
+    if mat.damping_model == "warp.sim":
+        # warp.sim / Newton: D = sum_{i=1..3} dJ/dx_i . v_i, absolute velocities, node 0 left out
+        dJdx = cof @ np.transpose(Dminv, (0, 2, 1))
+        D = np.einsum("eki,eki->e", dJdx, np.stack([v[T[:, i]] for i in (1, 2, 3)], axis=2))
+        b = b + kd * D
+    P = (mu * (1 - 1 / (Ic + 1)))[:, None, None] * F + b[:, None, None] * cof + kd * dF
     H = -scene.robot.rest_volumes[:, None, None] * P @ np.transpose(Dminv, (0, 2, 1))
     f = np.zeros_like(x)
     for i in range(3):
@@ -457,3 +462,34 @@ def test_runaway_rollout_raises_simulation_error_naming_step_and_stable_dt():
     with pytest.raises(cg.SimulationError, match=r"step 25 \(t = 0.00125 s\).*"
                                                  f"{scene.stable_dt():.3g} s"):
         sim.forward(np.array([5.0, 0.0]))
+
+
+def warp_sim_damping(scene):
+    import dataclasses
+
+    return dataclasses.replace(scene, material=dataclasses.replace(scene.material,
+                                                                   damping_model="warp.sim"))
+
+
+def test_warp_sim_damping_accelerations_match_numpy_reference():
+    """damping_model = "warp.sim": the elastic accelerations include Newton's volumetric damping
+    exactly (float64), and differ from the default "relative"."""
+    scene = warp_sim_damping(beam_scene())
+    sim = make(scene, dtype="float64")
+    rng = np.random.default_rng(4)
+    X0 = scene.robot.nodes
+    x = X0 + 2e-4 * rng.standard_normal(X0.shape)
+    v = 0.05 * rng.standard_normal(X0.shape)
+    p = np.zeros(2)
+    free = ~scene.fixed_mask
+    f = elastic_forces_ref(scene, x, v) + scene.cable_model.node_forces(x, v, p)  # via damping
+    ref = f / scene.node_masses()[:, None] + scene.simulation.gravity
+    got = model_accelerations(sim, x, v, p)
+    np.testing.assert_allclose(got[free], ref[free], rtol=1e-6, atol=1e-8 * np.abs(ref).max())
+    relative = model_accelerations(make(beam_scene(), dtype="float64"), x, v, p)
+    assert np.abs(got - relative).max() > 1e-6 * np.abs(ref[free]).max()
+
+
+def test_warp_sim_damping_gradient_matches_central_differences():
+    scene = warp_sim_damping(beam_scene(steps=150, frames=2, damping=5.0))
+    fd_check(scene, np.array([6.0, 0.5]), checkpoint_every=30)

@@ -47,7 +47,8 @@ def test_fixed_nodes_never_move_even_in_contact():
 
 # --------------------------------------------------------------------------- forces vs references
 def neo_hookean_forces(scene, x, v):
-    """numpy reference of the elastic force (docs/physics.md, "Elasticity")."""
+    """numpy reference of the elastic force (docs/physics.md, "Elasticity"; with the volumetric
+    damping of "Damping models" under material.damping_model = "warp.sim")."""
     mesh, mat = scene.robot, scene.material
     X, t = mesh.nodes, mesh.tets
     Dm = np.stack([X[t[:, i]] - X[t[:, 0]] for i in (1, 2, 3)], axis=2)
@@ -61,7 +62,13 @@ def neo_hookean_forces(scene, x, v):
                     np.cross(F[:, :, 0], F[:, :, 1])], axis=2)
     mu, lam = mat.mu, mat.lam
     alpha = 1 + mu / lam - mu / (4 * lam)
-    P = (mu * (1 - 1 / (ic + 1)))[:, None, None] * F + (lam * (J - alpha))[:, None, None] * cof \
+    b = lam * (J - alpha)
+    if mat.damping_model == "warp.sim":
+        # warp.sim / Newton: D = sum_{i=1..3} dJ/dx_i . v_i, absolute velocities, node 0 left out
+        dJdx = cof @ np.transpose(B, (0, 2, 1))
+        D = np.einsum("eki,eki->e", dJdx, np.stack([v[t[:, i]] for i in (1, 2, 3)], axis=2))
+        b = b + mat.damping * D
+    P = (mu * (1 - 1 / (ic + 1)))[:, None, None] * F + b[:, None, None] * cof \
         + mat.damping * dF
     H = -mesh.rest_volumes[:, None, None] * P @ np.transpose(B, (0, 2, 1))
     f = np.zeros_like(x)
@@ -409,3 +416,47 @@ def test_mesh_object_contact_uses_the_trilinear_sdf_grid(tmp_path):
     ref[scene.fixed_mask] = 0.0
     assert np.any(ref != 0, axis=1).sum() >= 10
     assert np.abs(got - ref).max() <= 1e-5 * np.abs(ref).max()
+
+
+def warp_sim_damping(scene):
+    import dataclasses
+
+    return dataclasses.replace(scene, material=dataclasses.replace(scene.material,
+                                                                   damping_model="warp.sim"))
+
+
+def test_warp_sim_damping_forces_match_numpy_reference():
+    """damping_model = "warp.sim" adds Newton's volumetric damping to the elastic force, exactly
+    (float64); the default "relative" leaves it out (the existing reference)."""
+    scene = warp_sim_damping(beam_scene())
+    x, v = random_state(scene)
+    got = sim_of(scene, dtype="float64").node_forces(x, v, np.zeros(2), terms=("elastic",))
+    ref = neo_hookean_forces(scene, x, v)
+    assert np.abs(got - ref).max() <= 1e-10 * np.abs(ref).max()
+    relative = sim_of(beam_scene(), dtype="float64").node_forces(x, v, np.zeros(2),
+                                                                 terms=("elastic",))
+    assert np.abs(got - relative).max() > 1e-6 * np.abs(ref).max()
+
+
+@pytest.mark.parametrize("keyframed", [False, True], ids=["constant", "keyframed"])
+def test_warp_sim_damping_gradient_matches_central_finite_differences(keyframed):
+    # k_d raised so that the volumetric term's share of the gradient is not lost in the others
+    scene = warp_sim_damping(beam_scene(steps=300, frames=3, damping=5.0))
+    p = np.array([[0.5, 0.2], [2.5, 0.6], [4.0, 0.3]]) if keyframed else np.array([3.0, 0.4])
+    g, fd, err, _ = fd_check(scene, p, checkpoint_every=40)
+    assert err <= 1e-2, (g, fd)
+
+
+def test_damping_model_is_declared_and_checked(tmp_path):
+    from cablegrad.errors import SceneError
+
+    assert Material().damping_model == "relative"
+    with pytest.raises(SceneError, match="damping_model"):
+        Material(damping_model="absolute")
+    path = tmp_path / "s.toml"
+    path.write_text('[robot]\ngenerator = "trunk"\nparams = { variant = "short", resolution = '
+                    '0.5 }\n[material]\ndamping_model = "warp.sim"\n')
+    assert cg.load_scene(path).material.damping_model == "warp.sim"
+    path.write_text(path.read_text().replace("warp.sim", "newton"))
+    with pytest.raises(SceneError, match="damping_model"):
+        cg.load_scene(path)
