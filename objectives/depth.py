@@ -31,7 +31,16 @@ with no obstacle is ``alpha grip`` (the paper's sum over an empty Q is taken as 
 The code uses ``array_api_compat.array_namespace`` on the images, so one implementation serves
 numpy, PyTorch and JAX arrays on any device; the loss comes back as a 0-d array of the images'
 framework and the VJP as arrays of that framework. Where ``I_r == I_s`` exactly, the VJP takes
-the subgradient 0. The masks carry no gradient.
+the subgradient 0.
+
+**Fractional coverage.** With a renderer in smooth coverage mode the masks are coverages
+``c_r, c_s`` in [0, 1] (docs/rendering.md), and equation 4 becomes, per pixel,
+``c_r c_s Delta`` with ``Delta`` computed as above on the pixels both cover a little
+(``c_r c_s > 0``): the pixel counts in proportion to how much of it both cover, and with
+coverages 0 or 1 it is the paper's term exactly. The hinge, the signed gap and
+``target_frames`` apply to ``Delta`` as before. The depth derivative is then ``c_r c_s`` times
+the hard one, and :meth:`coverage_vjp` gives the derivative in the robot's coverage,
+``c_s Delta`` times the object's weight over its pixel count. Boolean masks carry no gradient.
 """
 
 from __future__ import annotations
@@ -80,9 +89,12 @@ class CombinedOptions:
 class _GapResiduals:
     """What :meth:`_DepthGapObjective.vjp` needs of one forward: per contributing object, the
     pixels where its term's derivative in the robot's depth is nonzero, that derivative (the
-    object's weight over its pixel count) and the depth's dtype."""
+    object's weight over its pixel count) and the depth's dtype; with fractional coverage, also
+    the per-pixel weight ``c_r c_s`` (the depth derivative's factor) and ``c_s Delta`` (the
+    derivative in the robot's coverage), else None."""
 
     terms: dict[str, tuple[Any, float, Any]]
+    coverage: dict[str, tuple[Any, Any]] | None = None
 
 
 def _namespace(*arrays):
@@ -142,13 +154,31 @@ class _DepthGapObjective(Objective):
                     f"and object {tuple(od.shape)}, {tuple(om.shape)}")
 
     @staticmethod
-    def signed_gap(im: ObjectImages):
+    def fractional(im: ObjectImages) -> bool:
+        """Whether the images carry fractional (smooth) coverage rather than boolean masks."""
+        return any(not _is_bool(m) for m in (im.robot_mask, im.object_mask))
+
+    @staticmethod
+    def coverage_weight(im: ObjectImages):
+        """``c_r c_s`` per pixel ``(T, V, H, W)``: the robot's coverage times the object's, each
+        a fraction in [0, 1] (a boolean mask counts as 0 or 1)."""
+        rd = im.robot_depth
+        xp = _namespace(rd)
+        return (xp.astype(im.robot_mask, rd.dtype)
+                * xp.astype(im.object_mask, rd.dtype)[None, ...])
+
+    @classmethod
+    def signed_gap(cls, im: ObjectImages):
         """``(I_r - I_s, covered)`` where both cover the pixel (0 elsewhere), negative where the
-        robot is seen inside the object, and the boolean set of such pixels."""
+        robot is seen inside the object, and the boolean set of such pixels (with fractional
+        coverage: where both coverages are > 0)."""
         rd = im.robot_depth
         xp = _namespace(rd)
         diff = rd - xp.astype(im.object_depth, rd.dtype)[None, ...]
-        covered = xp.logical_and(im.robot_mask, im.object_mask[None, ...])
+        if cls.fractional(im):
+            covered = cls.coverage_weight(im) > 0
+        else:
+            covered = xp.logical_and(im.robot_mask, im.object_mask[None, ...])
         return xp.where(covered, diff, xp.zeros_like(diff)), covered
 
     @classmethod
@@ -163,6 +193,8 @@ class _DepthGapObjective(Objective):
         view and frame, as a 0-d array."""
         delta, _ = cls.gap(im)
         xp = _namespace(delta)
+        if cls.fractional(im):
+            delta = delta * cls.coverage_weight(im)
         return xp.sum(delta) / _count(delta)
 
     def forward(self, images: Mapping[str, ObjectImages]) -> tuple[Any, _GapResiduals]:
@@ -178,10 +210,11 @@ class _DepthGapObjective(Objective):
         self._check(images)
         weights = self.weights(images)
         loss = None
-        terms = {}
+        terms, coverage = {}, {}
         for name, w in weights.items():
             signed, covered = self.signed_gap(images[name])
             xp = _namespace(signed)
+            fractional = self.fractional(images[name])
             delta, positive = ((signed, covered) if self.signed(images[name]) else
                                _clipped_at_zero(signed, covered))
             margin = self.clip(images[name])
@@ -199,10 +232,17 @@ class _DepthGapObjective(Objective):
                 delta = xp.where(keep, delta, xp.zeros_like(delta))
                 positive = xp.logical_and(positive, keep)
                 count = count // T * n_last
-            term = xp.sum(delta) * (w / count)
+            if fractional:
+                # Equation 4 with coverage fractions: each pixel's gap weighs c_r c_s.
+                im = images[name]
+                weight = self.coverage_weight(im)
+                term = xp.sum(delta * weight) * (w / count)
+                coverage[name] = (weight, delta * xp.astype(im.object_mask, delta.dtype)[None])
+            else:
+                term = xp.sum(delta) * (w / count)
             loss = term if loss is None else loss + term
             terms[name] = (positive, w / count, delta.dtype)
-        return loss, _GapResiduals(terms)
+        return loss, _GapResiduals(terms, coverage or None)
 
     def vjp(self, residuals: _GapResiduals, g: Any = 1.0) -> dict[str, Any]:
         """The gradient of ``g * loss`` with respect to each contributing object's robot depth,
@@ -222,10 +262,27 @@ class _DepthGapObjective(Objective):
                              f"vjp(residuals, g)), got {type(residuals).__name__}")
         g = float(g)
         out = {}
+        fractional = residuals.coverage or {}
         for name, (positive, scale, dtype) in residuals.terms.items():
             xp = _namespace(positive)
             out[name] = xp.astype(positive, dtype) * (g * scale)
+            if name in fractional:
+                out[name] = out[name] * fractional[name][0]
         return out
+
+    def coverage_vjp(self, residuals: _GapResiduals, g: Any = 1.0) -> dict[str, Any]:
+        """The gradient of ``g * loss`` with respect to each contributing object's robot
+        coverage, for the forward that returned `residuals`: ``{object name: (T, V, H, W)}``,
+        empty when the masks were boolean (hard coverage, which has no gradient).
+
+        Per pixel the loss holds ``scale c_r c_s Delta``, so this is ``g scale c_s Delta``.
+        """
+        if not isinstance(residuals, _GapResiduals):
+            raise InputError(f"objective {self.name!r}: coverage_vjp takes the residuals that "
+                             f"forward returned, got {type(residuals).__name__}")
+        g = float(g)
+        return {name: gap_times_object * (g * residuals.terms[name][1])
+                for name, (_, gap_times_object) in (residuals.coverage or {}).items()}
 
 
 def _clipped_at_zero(signed, covered):
@@ -233,6 +290,11 @@ def _clipped_at_zero(signed, covered):
     xp = _namespace(signed)
     positive = xp.logical_and(covered, signed > 0)
     return xp.where(positive, signed, xp.zeros_like(signed)), positive
+
+
+def _is_bool(a) -> bool:
+    dtype = getattr(a, "dtype", None)
+    return dtype is not None and str(dtype).split(".")[-1] == "bool"
 
 
 def _count(a) -> int:

@@ -1,18 +1,16 @@
-"""Smooth coverage shared by both rasterizers: which uncovered pixels lie within the soft
-width of the robot's outline, and which silhouette edge is nearest (no framework; numpy only).
+"""Smooth coverage shared by both rasterizers: which pixels lie within the soft width of the
+robot's silhouette edges, and which edges (no framework; numpy only).
 
-docs/rendering.md argues the method. In short, a one-sided soft rasterizer: a pixel whose centre
-the mesh covers keeps coverage 1 and its exact depth; an uncovered pixel whose centre lies at
-screen distance ``d < w`` pixels from the projected mesh gets coverage ``1 - d / w`` and the
-depth of the mesh at the nearest point. The projected mesh's outline lies on *silhouette
-edges* (edges with one face, or whose two faces face the camera on opposite sides), so the
-distance from an uncovered pixel to the mesh is its distance to the nearest silhouette edge,
-a continuous function of the vertices (a minimum of point-to-segment distances), zero where the
-pixel becomes covered; the nearest point's depth there is the depth the pixel then gets. So
-coverage, depth times coverage, and the loss are continuous and piecewise smooth.
+docs/rendering.md describes and argues the method: a soft rasterizer of width ``w`` pixels
+over the silhouette edges (edges with one face, or whose two faces face the camera on opposite
+sides). Each edge near a pixel, on its outer side, has an opacity ``profile(d)`` of its screen
+distance ``d`` (:func:`profile`, a C1 fall from 1 to 0) and the depth of its nearest point; an
+uncovered pixel composites all of them, a covered pixel those in front of its hard depth
+(occluding contours of the robot over itself), front to back. The loss is then continuous and
+piecewise smooth in the vertices.
 
-This module decides (which edge is nearest to which pixel, without gradient); each rasterizer
-recomputes the distance and depth from those records in its own framework, differentiably. Both
+This module decides (which edges, in which order, without gradient); each rasterizer recomputes
+distances, opacities and depths from those records in its own framework, differentiably. Both
 use the same records, so they agree.
 """
 
@@ -26,31 +24,58 @@ import numpy as np
 COVERAGE_DOC = ("hard: a pixel is covered or not, at its centre (the paper's); smooth: a "
                 "fractional coverage across silhouette edges, so the loss is continuous in the "
                 "vertices (docs/rendering.md)")
-#: The soft width ``w`` of smooth coverage, in pixels: coverage falls linearly from 1 at the
-#: outline to 0 at this distance outside it.
-SOFT_WIDTH = 1.0
+#: The soft width ``w`` of smooth coverage, in pixels: coverage falls from 1 at the outline to
+#: 0 at this distance outside it (:func:`profile`).
+SOFT_WIDTH = 2.0
+
+
+def profile(distance, width: float = SOFT_WIDTH):
+    """Coverage of an uncovered pixel at `distance` (pixels) from the outline: with
+    ``x = 2 d / w``, ``1 - x^2 / 2`` for ``x < 1``, ``(2 - x)^2 / 2`` for ``1 <= x < 2``, else 0.
+
+    Its slope is minus the unit hat function (the linear B-spline on knots 0, 1, 2 for
+    ``w = 2``), so coverage is C1 in the distance (meeting the covered pixels' 1 with slope 0),
+    and the slopes of pixels one apart sum to 1: the covered area grows at a constant rate as an
+    edge moves across the pixel grid, as the exact area would, with no ripple at pixel pitch.
+    The price is a bias: the area is the exact one plus about ``w / 2`` pixels along the outline
+    (it vanishes as the resolution grows).
+    """
+    x = np.clip(np.asarray(distance, np.float64) * (2 / width), 0.0, 2.0)
+    return np.where(x < 1, 1 - 0.5 * x * x, 0.5 * (2 - x) ** 2)
+
+
+#: The most silhouette edges one pixel composites (the nearest in the image are kept).
+MAX_EDGES = 16
 
 
 class Records(NamedTuple):
-    """The softly covered pixels of one rasterization: ``R`` records (numpy arrays of length R).
+    """The soft pixels of one rasterization: ``P`` pixels, each with up to ``K`` silhouette
+    edges sorted front to back (numpy arrays).
 
     **Fields:**
 
-    - `pixel`: flat index ``image * H * W + row * W + col`` of an uncovered pixel within the soft
-      width of the outline.
-    - `image`: its image ``b * V + v``.
-    - `start`, `end`: vertex indices of its nearest silhouette edge.
+    - `pixel`: ``(P,)`` flat index ``image * H * W + row * W + col``.
+    - `image`: ``(P,)`` its image ``b * V + v``.
+    - `covered`: ``(P,)`` whether the hard rasterization covers it.
+    - `start`, `end`: ``(P, K)`` vertex indices of its edges, nearest to the camera first.
+    - `valid`: ``(P, K)`` which of the ``K`` slots hold an edge.
+    - `outer_sign`: ``(P, K)`` +1 or -1: the sign that makes the signed distance from the
+      edge's line positive on its outer side (away from its faces).
     """
 
     pixel: np.ndarray
     image: np.ndarray
+    covered: np.ndarray
     start: np.ndarray
     end: np.ndarray
+    valid: np.ndarray
+    outer_sign: np.ndarray
 
     @staticmethod
     def empty() -> Records:
         z = np.zeros(0, np.int64)
-        return Records(z, z, z, z)
+        e = np.zeros((0, 1), np.int64)
+        return Records(z, z, np.zeros(0, bool), e, e, np.zeros((0, 1), bool), np.ones((0, 1)))
 
     def __len__(self) -> int:  # type: ignore[override]
         return int(self.pixel.shape[0])
@@ -91,21 +116,26 @@ def to_pixels(view_points: np.ndarray, resolution: int, tan_half_fov: float) -> 
                      (1 - y / z / tan_half_fov) * half - 0.5], axis=-1)
 
 
-def find_records(face_ids: np.ndarray, view_vertices: np.ndarray, faces: np.ndarray,
-                 neighbours: np.ndarray, cameras, width: float = SOFT_WIDTH) -> Records:
+def find_records(face_ids: np.ndarray, depth: np.ndarray, vertices: np.ndarray,
+                 faces: np.ndarray, neighbours: np.ndarray, cameras,
+                 width: float = SOFT_WIDTH) -> Records:
     """The soft-coverage records of one hard rasterization.
+
+    A pixel gets the silhouette edges within `width` of its centre on whose outer side it lies
+    (away from the edge's faces) and, where the pixel is covered, that are in front of its hard
+    depth (an occluding contour of the robot over itself).
 
     **Arguments:**
 
     - `face_ids`: ``(B, V, H, W)`` winning face per pixel, ``-1`` where none.
-    - `view_vertices`: ``(B, V, Nv, 3)`` view-space vertices.
+    - `depth`: ``(B, V, H, W)`` hard depth.
+    - `vertices`: ``(B, Nv, 3)`` world positions.
     - `faces`: ``(F, 3)`` vertex indices; `neighbours`: their :func:`edge_neighbours`.
     - `cameras`: the :class:`cablegrad.Cameras` (resolution, field of view, near plane).
     - `width`: the soft width in pixels.
 
-    **Returns:** the :class:`Records`: each uncovered pixel within `width` of a silhouette edge,
-    with the nearest one. Edges with an end in front of the near plane are left out (their
-    projection is unbounded; the interior rigs keep the robot beyond it).
+    **Returns:** the :class:`Records`. Edges with an end in front of the near plane are left
+    out (their projection is unbounded; the interior rigs keep the robot beyond it).
     """
     B, V, H, W = face_ids.shape
     faces = np.asarray(faces, np.int64)
@@ -113,7 +143,12 @@ def find_records(face_ids: np.ndarray, view_vertices: np.ndarray, faces: np.ndar
     if F == 0 or B * V == 0:
         return Records.empty()
     n_img = B * V
-    vv = view_vertices.reshape(n_img, -1, 3).astype(np.float64)
+    # The view transform in float64 here, from the world positions, so that both rasterizers
+    # make the same choices from the same vertices.
+    world = np.asarray(vertices, np.float64)
+    vv = np.einsum("vij,bvnj->bvni", cameras.rotations.astype(np.float64),
+                   world[:, None] - cameras.centers.astype(np.float64)[None, :, None])
+    vv = vv.reshape(n_img, -1, 3)
     tri = vv[:, faces]  # (I, F, 3, 3)
     facing = np.sign(np.einsum("ifk,ifk->if", tri[:, :, 0],
                                _cross(tri[:, :, 1], tri[:, :, 2])))
@@ -125,51 +160,81 @@ def find_records(face_ids: np.ndarray, view_vertices: np.ndarray, faces: np.ndar
     f_idx, k_idx, nb = f_idx[once], k_idx[once], nb[once]
     va = faces[f_idx, (k_idx + 1) % 3]
     vb = faces[f_idx, (k_idx + 2) % 3]
+    vc = faces[f_idx, k_idx]  # the face's third corner: its side of the edge
     sil = (nb[None] < 0) | (facing[:, f_idx] != facing[:, np.maximum(nb, 0)])  # (I, E)
     img, e = np.nonzero(sil)
-    a, b = va[e], vb[e]
-    pa3, pb3 = vv[img, a], vv[img, b]
-    front = (pa3[:, 2] >= cameras.near) & (pb3[:, 2] >= cameras.near)
-    img, a, b, pa3, pb3 = img[front], a[front], b[front], pa3[front], pb3[front]
+    a, b, c3 = va[e], vb[e], vc[e]
+    pa3, pb3, pc3 = vv[img, a], vv[img, b], vv[img, c3]
+    near = cameras.near
+    front = (pa3[:, 2] >= near) & (pb3[:, 2] >= near) & (pc3[:, 2] >= near)
+    img, a, b, pa3, pb3, pc3 = (x[front] for x in (img, a, b, pa3, pb3, pc3))
     if img.size == 0:
         return Records.empty()
     n, t = cameras.resolution, cameras.tan_half_fov
-    pa, pb = to_pixels(pa3, n, t), to_pixels(pb3, n, t)
+    pa, pb, pc = to_pixels(pa3, n, t), to_pixels(pb3, n, t), to_pixels(pc3, n, t)
     lo = np.floor(np.minimum(pa, pb) - width).clip(0, n - 1).astype(np.int64)
     hi = np.ceil(np.maximum(pa, pb) + width).clip(0, n - 1).astype(np.int64)
-    lo = np.where(np.isfinite(pa).all(1, keepdims=True), lo, 0)
-    hi = np.where(np.isfinite(pa).all(1, keepdims=True), hi, -1)
     cols, rows = hi[:, 0] - lo[:, 0] + 1, hi[:, 1] - lo[:, 1] + 1
     area = np.maximum(cols, 0) * np.maximum(rows, 0)
     owner = np.repeat(np.arange(img.size), area)
     if owner.size == 0:
         return Records.empty()
     local = np.arange(owner.size) - np.repeat(np.cumsum(area) - area, area)
-    pc = lo[owner, 0] + local % cols[owner]
-    pr = lo[owner, 1] + local // cols[owner]
+    px = np.stack([lo[owner, 0] + local % cols[owner], lo[owner, 1] + local // cols[owner]], -1)
+    d, u = point_segment_distance(px.astype(np.float64), pa[owner], pb[owner], parameter=True)
+    keep = d < width
+    owner, px, d, u = owner[keep], px[keep], d[keep], u[keep]
+    # The outer side: the pixel and the edge's face on opposite sides of the edge's line.
+    ab = pb[owner] - pa[owner]
+    side_p = ab[:, 0] * (px[:, 1] - pa[owner, 1]) - ab[:, 1] * (px[:, 0] - pa[owner, 0])
+    side_c = ab[:, 0] * (pc[owner, 1] - pa[owner, 1]) - ab[:, 1] * (pc[owner, 0] - pa[owner, 0])
     ids = face_ids.reshape(n_img, H, W)
-    keep = ids[img[owner], pr, pc] < 0
-    owner, pc, pr = owner[keep], pc[keep], pr[keep]
-    d = point_segment_distance(np.stack([pc, pr], -1).astype(np.float64), pa[owner], pb[owner])
-    near = d < width
-    owner, pc, pr, d = owner[near], pc[near], pr[near], d[near]
-    pixel = (img[owner] * H + pr) * W + pc
-    # The nearest edge per pixel: sort by (pixel, distance) and keep each pixel's first.
-    order = np.lexsort((d, pixel))
-    pixel, owner = pixel[order], owner[order]
-    first = np.ones(pixel.size, bool)
-    first[1:] = pixel[1:] != pixel[:-1]
-    pixel, owner = pixel[first], owner[first]
-    return Records(pixel.astype(np.int64), img[owner].astype(np.int64), a[owner], b[owner])
+    covered = ids[img[owner], px[:, 1], px[:, 0]] >= 0
+    z_edge = 1 / ((1 - u) / pa3[owner, 2] + u / pb3[owner, 2])
+    z_hard = depth.reshape(n_img, H, W)[img[owner], px[:, 1], px[:, 0]]
+    outer = side_p * side_c < 0
+    keep = outer & (~covered | (z_edge < z_hard * (1 - 1e-6)))
+    sign = np.where(side_c > 0, -1.0, 1.0)  # makes the outer side's line distance positive
+    owner, px, z_edge, covered, d, sign = (x[keep] for x in (owner, px, z_edge, covered, d,
+                                                             sign))
+    if owner.size == 0:
+        return Records.empty()
+    pixel = (img[owner] * H + px[:, 1]) * W + px[:, 0]
+
+    def grouped(*keys):
+        order = np.lexsort(keys)
+        first = np.ones(order.size, bool)
+        first[1:] = pixel[order][1:] != pixel[order][:-1]
+        group = np.cumsum(first) - 1
+        return order, group, np.arange(order.size) - np.flatnonzero(first)[group]
+
+    # Each pixel's MAX_EDGES nearest edges (in the image), then sorted front to back.
+    order, _, slot = grouped(d, pixel)
+    order = order[slot < MAX_EDGES]
+    pixel, owner, covered, z_edge, sign = (x[order] for x in (pixel, owner, covered, z_edge,
+                                                             sign))
+    order, group, slot = grouped(z_edge, pixel)
+    pixel, owner, covered, sign = pixel[order], owner[order], covered[order], sign[order]
+    P, K = int(group[-1]) + 1, int(slot.max()) + 1
+    start, end = np.zeros((P, K), np.int64), np.zeros((P, K), np.int64)
+    valid, outer_sign = np.zeros((P, K), bool), np.ones((P, K))
+    start[group, slot], end[group, slot], valid[group, slot] = a[owner], b[owner], True
+    outer_sign[group, slot] = sign
+    heads = slot == 0
+    return Records(pixel[heads].astype(np.int64), img[owner[heads]].astype(np.int64),
+                   covered[heads], start, end, valid, outer_sign)
 
 
-def point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Distance from points ``p`` to segments ``a b`` (all ``(R, 2)``)."""
+def point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray, *,
+                           parameter: bool = False):
+    """Distance from points ``p`` to segments ``a b`` (all ``(R, 2)``), and with `parameter`
+    the nearest point's parameter ``u`` in [0, 1] along each segment."""
     ab = b - a
     den = (ab * ab).sum(-1)
     u = np.clip(((p - a) * ab).sum(-1) / np.where(den > 0, den, 1.0), 0.0, 1.0)
     q = a + u[:, None] * ab
-    return np.sqrt(((p - q) ** 2).sum(-1))
+    d = np.sqrt(((p - q) ** 2).sum(-1))
+    return (d, u) if parameter else d
 
 
 class NeighbourCache:

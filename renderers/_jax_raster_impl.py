@@ -335,64 +335,76 @@ def _depth_vjp(vertices, faces, rotations, centers, face_index, depth, inv_den, 
     return pull(d_planes.reshape(B, V, F, 4))[0]
 
 
-@jax.jit
-def _view_vertices(vertices, rotations, centers):
-    """``(B, V, Nv, 3)`` view-space vertices ``R (x - c)``."""
-    return _rotate(rotations[None, :, None], vertices[:, None] - centers[None, :, None, :])
-
-
-def _smooth_terms(vertices, rotations, centers, hard, rec, tan_half, width, resolution):
-    """Smooth mode's additions, differentiable in the vertices: ``(extra depth, coverage)``,
-    each ``(B, V, H, W)``, from the soft-coverage records `rec` (padded arrays; see
+def _smooth_terms(vertices, rotations, centers, depth, hard, rec, tan_half, width, resolution):
+    """Smooth mode's depth and coverage ``(B, V, H, W)``, differentiable in the vertices (and
+    in the hard `depth`), from the soft-coverage records `rec` (padded arrays; see
     :func:`cablegrad.renderers._coverage.find_records`) and the hard mask `hard`.
 
-    The same arithmetic as ``smooth_coverage`` of the PyTorch rasterizer: each recorded
-    uncovered pixel gets coverage ``1 - d / width`` for its distance ``d`` (pixels) to its
-    nearest silhouette edge, and the perspective-correct depth of that edge's nearest point.
+    The same arithmetic as ``smooth_coverage`` of the PyTorch rasterizer (see there): each
+    pixel's edges are composited front to back with opacities ``profile(d_e)``.
     """
-    pixel, image, start, end, valid = rec
+    pixel, image, covered, start, end, valid, outer_sign = rec
     B, V, H, W = hard.shape
     n = resolution
     view = _rotate(rotations[None, :, None], vertices[:, None] - centers[None, :, None, :])
     flat = view.reshape(B * V, -1, 3)
-    pa3, pb3 = flat[image, start], flat[image, end]
+    pa3, pb3 = flat[image[:, None], start], flat[image[:, None], end]  # (P, K, 3)
     one = jnp.ones((), pa3.dtype)
 
     def to_pixels(p):
-        z = jnp.where(valid, p[:, 2], one)
-        return jnp.stack([(p[:, 0] / z / tan_half + 1) * (n / 2) - 0.5,
-                          (1 - p[:, 1] / z / tan_half) * (n / 2) - 0.5], axis=-1)
+        z = jnp.where(valid, p[..., 2], one)
+        return jnp.stack([(p[..., 0] / z / tan_half + 1) * (n / 2) - 0.5,
+                          (1 - p[..., 1] / z / tan_half) * (n / 2) - 0.5], axis=-1), z
 
-    pa, pb = to_pixels(pa3), to_pixels(pb3)
+    (pa, za), (pb, zb) = to_pixels(pa3), to_pixels(pb3)
     local = pixel % (H * W)
-    centre = jnp.stack([local % W, local // W], axis=-1).astype(pa.dtype)
+    centre = jnp.stack([local % W, local // W], axis=-1).astype(pa.dtype)[:, None, :]
     ab = pb - pa
     den = jnp.sum(ab * ab, -1)
     u = jnp.clip(jnp.sum((centre - pa) * ab, -1) / jnp.where(den > 0, den, 1.0), 0.0, 1.0)
-    gap = centre - (pa + u[:, None] * ab)
+    gap = centre - (pa + u[..., None] * ab)
     dist = jnp.sqrt(jnp.maximum(jnp.sum(gap * gap, -1), 1e-30))
-    cov = jnp.where(valid, jnp.clip(1 - dist / width, 0.0, 1.0), 0.0)
-    za, zb = jnp.where(valid, pa3[:, 2], one), jnp.where(valid, pb3[:, 2], one)
-    z = jnp.where(valid, 1 / ((1 - u) / za + u / zb), 0.0)
+    x = jnp.clip(dist * (2 / width), 0.0, 2.0)  # the profile of _coverage.profile
+    side = outer_sign * (ab[..., 0] * (centre[..., 1] - pa[..., 1])
+                         - ab[..., 1] * (centre[..., 0] - pa[..., 0])) / jnp.sqrt(
+        jnp.where(den > 0, den, 1.0))
+    fade = jnp.clip(side / dist, 0.0, 1.0)  # 1 wherever the nearest point is inside the edge
+    alpha = jnp.where(valid, jnp.where(x < 1, 1 - 0.5 * x * x, 0.5 * (2 - x) * (2 - x)) * fade,
+                      0.0)
+    z = 1 / ((1 - u) / za + u / zb)  # 1 / z is linear along the projected edge
+    through = jnp.cumprod(1 - alpha, axis=1)
+    before = jnp.concatenate([jnp.ones_like(through[:, :1]), through[:, :-1]], axis=1)
+    weight = alpha * before
+    front = jnp.sum(weight * jnp.where(valid, z, 0.0), axis=1)
+    rest = through[:, -1]
+    opacity = jnp.sum(weight, axis=1)  # = 1 - rest, without its cancellation for faint edges
+    flat_depth = depth.reshape(-1)
     n_pix = B * V * H * W
-    target = jnp.where(valid, pixel, n_pix)  # padding is dropped
-    extra_cov = jnp.zeros(n_pix, cov.dtype).at[target].set(cov, mode="drop")
-    extra_depth = jnp.zeros(n_pix, cov.dtype).at[target].set(z, mode="drop")
+    row_ok = valid[:, 0]  # padding rows have no edge
+    target = jnp.where(row_ok, pixel, n_pix)  # padding is dropped
+    new_depth = jnp.where(covered, rest * flat_depth[jnp.where(row_ok, pixel, 0)] + front,
+                          front / jnp.where(opacity > 0, opacity, 1.0))
+    new_cov = jnp.where(covered, 1.0, jnp.max(alpha, axis=1))  # the nearest edge's
     shape = (B, V, H, W)
-    return extra_depth.reshape(shape), hard.astype(cov.dtype) + extra_cov.reshape(shape)
+    out_depth = flat_depth.at[target].set(new_depth, mode="drop").reshape(shape)
+    out_cov = hard.reshape(-1).astype(alpha.dtype).at[target].set(new_cov, mode="drop")
+    return out_depth, out_cov.reshape(shape)
 
 
 @partial(jax.jit, static_argnames=("width", "resolution"))
-def _smooth_forward(vertices, rotations, centers, hard, rec, tan_half, *, width, resolution):
-    return _smooth_terms(vertices, rotations, centers, hard, rec, tan_half, width, resolution)
+def _smooth_forward(vertices, rotations, centers, depth, hard, rec, tan_half, *, width,
+                    resolution):
+    return _smooth_terms(vertices, rotations, centers, depth, hard, rec, tan_half, width,
+                         resolution)
 
 
 @partial(jax.jit, static_argnames=("width", "resolution"))
-def _smooth_vjp(vertices, rotations, centers, hard, rec, tan_half, d_depth, d_coverage, *,
-                width, resolution):
-    _, pull = jax.vjp(lambda v: _smooth_terms(v, rotations, centers, hard, rec, tan_half, width,
-                                              resolution), vertices)
-    return pull((d_depth, d_coverage))[0]
+def _smooth_vjp(vertices, rotations, centers, depth, hard, rec, tan_half, d_depth, d_coverage,
+                *, width, resolution):
+    """The VJP of :func:`_smooth_terms` in the vertices and in the hard depth."""
+    _, pull = jax.vjp(lambda v, d: _smooth_terms(v, rotations, centers, d, hard, rec, tan_half,
+                                                 width, resolution), vertices, depth)
+    return pull((d_depth, d_coverage))
 
 
 class Residuals(NamedTuple):
@@ -551,31 +563,34 @@ class Rasterizer:
         if not self.smooth:
             return (depth, mask), Residuals(v, faces_j, rot, cen, face_index, depth, inv_den,
                                             rx, ry)
-        rec = self._records(v, rot, cen, face_index, np.asarray(faces_j), cameras)
+        rec = self._records(v, rot, cen, face_index, depth, np.asarray(faces_j), cameras)
         tan_half = self.dtype.type(cameras.tan_half_fov)
-        extra, coverage = _smooth_forward(v, rot, cen, mask, rec, tan_half, width=SOFT_WIDTH,
-                                          resolution=cameras.resolution)
-        return ((depth + extra, coverage),
+        smooth_depth, coverage = _smooth_forward(v, rot, cen, depth, mask, rec, tan_half,
+                                                 width=SOFT_WIDTH, resolution=cameras.resolution)
+        return ((smooth_depth, coverage),
                 Residuals(v, faces_j, rot, cen, face_index, depth, inv_den, rx, ry,
                           (rec, tan_half, cameras.resolution)))
 
-    def _records(self, v, rot, cen, face_index, faces, cameras):
+    def _records(self, v, rot, cen, face_index, depth, faces, cameras):
         """Smooth mode's records (:func:`cablegrad.renderers._coverage.find_records`) as device
-        arrays padded to a rounded capacity (the padding marked invalid), so that nearby counts
-        share one compiled program."""
+        arrays padded to a rounded number of pixels and edges per pixel (the padding marked
+        invalid), so that nearby counts share one compiled program."""
         from cablegrad.renderers._coverage import find_records
 
-        view = np.asarray(_view_vertices(v, rot, cen), np.float64)
-        rec = find_records(np.asarray(face_index), view, faces, self._neighbours(faces),
-                           cameras)
-        n = len(rec)
-        pad = pair_capacity(n) - n
+        rec = find_records(np.asarray(face_index), np.asarray(depth), np.asarray(v), faces,
+                           self._neighbours(faces), cameras)
+        n, k = len(rec), rec.start.shape[1]
+        pad, k_cap = pair_capacity(n) - n, 1 << max(0, (k - 1).bit_length())
 
         def put(a, dtype):
-            return self._put(np.concatenate([np.asarray(a, dtype), np.zeros(pad, dtype)]))
+            a = np.asarray(a, dtype)
+            if a.ndim == 2:
+                a = np.pad(a, ((0, 0), (0, k_cap - a.shape[1])))
+            return self._put(np.concatenate([a, np.zeros((pad,) + a.shape[1:], dtype)]))
 
-        return (put(rec.pixel, np.int32), put(rec.image, np.int32), put(rec.start, np.int32),
-                put(rec.end, np.int32), put(np.ones(n, bool), bool))
+        return (put(rec.pixel, np.int32), put(rec.image, np.int32), put(rec.covered, bool),
+                put(rec.start, np.int32), put(rec.end, np.int32), put(rec.valid, bool),
+                put(rec.outer_sign, self.dtype))
 
     def face_ids(self, vertices, faces, cameras):
         v, _, _, _, _, _, _, face_index = self._stage_one(vertices, faces, cameras)
@@ -624,13 +639,15 @@ class Rasterizer:
                              f"(B, V, H, W), got {tuple(d_coverage.shape)}")
         g = to_framework(d_depth, "jax", self.device).astype(self.dtype)
         r = residuals
+        if r.smooth is not None:
+            # The smooth images depend on the hard depth and directly on the vertices.
+            rec, tan_half, resolution = r.smooth
+            gc = (jnp.zeros_like(g) if d_coverage is None else
+                  to_framework(np.asarray(d_coverage) if framework_of(d_coverage) == "numpy"
+                               else d_coverage, "jax", self.device).astype(self.dtype))
+            direct, g = _smooth_vjp(r.vertices, r.rotations, r.centers, r.depth,
+                                    r.face_index >= 0, rec, tan_half, g, gc, width=SOFT_WIDTH,
+                                    resolution=resolution)
         grad = _depth_vjp(r.vertices, r.faces, r.rotations, r.centers, r.face_index, r.depth,
                           r.inv_den, r.rx, r.ry, g)
-        if r.smooth is None:
-            return grad
-        rec, tan_half, resolution = r.smooth
-        gc = (jnp.zeros_like(g) if d_coverage is None else
-              to_framework(np.asarray(d_coverage) if framework_of(d_coverage) == "numpy"
-                           else d_coverage, "jax", self.device).astype(self.dtype))
-        return grad + _smooth_vjp(r.vertices, r.rotations, r.centers, r.face_index >= 0, rec,
-                                  tan_half, g, gc, width=SOFT_WIDTH, resolution=resolution)
+        return grad if r.smooth is None else grad + direct

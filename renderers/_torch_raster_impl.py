@@ -390,9 +390,13 @@ def smooth_coverage(view_vertices: torch.Tensor, depth: torch.Tensor, face_ids: 
     - `face_ids`: ``(B, V, H, W)`` winning faces; `records`: the soft-coverage records.
     - `cameras`: the cameras; `width`: the soft width in pixels.
 
-    **Returns:** ``(depth, coverage)``: unchanged (depth, coverage 1) on covered pixels; on each
-    recorded uncovered pixel, coverage ``1 - d / width`` for its distance ``d`` (pixels) to its
-    nearest silhouette edge, and the depth of that edge's nearest point (perspective correct).
+    **Returns:** ``(depth, coverage)``. Each recorded edge ``e`` of a pixel has opacity
+    ``a_e = profile(d_e)`` (:func:`cablegrad.renderers._coverage.profile`) for its distance
+    ``d_e`` (pixels) and depth ``z_e`` (perspective correct, at its nearest point); they are
+    composited front to back with weights ``w_e = a_e prod_{front} (1 - a)``. A covered pixel
+    keeps coverage 1 and gets ``T z_hard + sum w_e z_e`` (``T = prod (1 - a)``; with no edge in
+    front, its hard depth exactly); an uncovered one gets coverage ``max_e a_e`` (the profile
+    of its distance to the mesh's projection) and depth ``sum w_e z_e / (1 - T)``.
     """
     B, V, H, W = face_ids.shape
     dtype, device = view_vertices.dtype, view_vertices.device
@@ -404,28 +408,51 @@ def smooth_coverage(view_vertices: torch.Tensor, depth: torch.Tensor, face_ids: 
         return torch.as_tensor(a, dtype=torch.int64, device=device)
 
     flat = view_vertices.reshape(B * V, -1, 3)
-    image = ix(records.image)
-    pa3, pb3 = flat[image, ix(records.start)], flat[image, ix(records.end)]
+    image = ix(records.image)[:, None]
+    valid = torch.as_tensor(records.valid, device=device)
+    pa3, pb3 = flat[image, ix(records.start)], flat[image, ix(records.end)]  # (P, K, 3)
     n, tan = cameras.resolution, cameras.tan_half_fov
 
     def to_pixels(p):
-        return torch.stack([(p[:, 0] / p[:, 2] / tan + 1) * (n / 2) - 0.5,
-                            (1 - p[:, 1] / p[:, 2] / tan) * (n / 2) - 0.5], dim=-1)
+        z = torch.where(valid, p[..., 2], torch.ones_like(p[..., 2]))
+        return torch.stack([(p[..., 0] / z / tan + 1) * (n / 2) - 0.5,
+                            (1 - p[..., 1] / z / tan) * (n / 2) - 0.5], dim=-1), z
 
-    pa, pb = to_pixels(pa3), to_pixels(pb3)
+    (pa, za), (pb, zb) = to_pixels(pa3), to_pixels(pb3)
     pix = ix(records.pixel)
     local = pix % (H * W)
-    centre = torch.stack([local % W, torch.div(local, W, rounding_mode="floor")], -1).to(dtype)
+    centre = torch.stack([local % W, torch.div(local, W, rounding_mode="floor")], -1)
+    centre = centre.to(dtype)[:, None, :]
     ab = pb - pa
     den = (ab * ab).sum(-1)
     u = (((centre - pa) * ab).sum(-1) / torch.where(den > 0, den, torch.ones_like(den))
          ).clamp(0.0, 1.0)
-    gap = centre - (pa + u[:, None] * ab)
+    gap = centre - (pa + u[..., None] * ab)
     dist = torch.sqrt((gap * gap).sum(-1).clamp(min=1e-30))
-    cov = (1 - dist / width).clamp(0.0, 1.0)
-    # 1 / z is linear along the projected edge.
-    z = 1 / ((1 - u) / pa3[:, 2] + u / pb3[:, 2])
-    extra_cov = torch.zeros(B * V * H * W, dtype=dtype, device=device).index_put((pix,), cov)
-    extra_depth = torch.zeros(B * V * H * W, dtype=dtype, device=device).index_put((pix,), z)
+    # The quadratic B-spline profile (_coverage.profile): C1, and its slopes at pixel spacing
+    # sum to 1, so the covered area grows at a constant rate as an edge crosses the pixels.
+    x = (dist * (2 / width)).clamp(0.0, 2.0)
+    alpha = torch.where(x < 1, 1 - 0.5 * x * x, 0.5 * (2 - x) * (2 - x))
+    # Fade an edge out where the pixel nears its line's extension past an end (the outer side
+    # ends there): the factor is 1 wherever the nearest point is inside the edge.
+    side = torch.as_tensor(records.outer_sign, dtype=dtype, device=device) * (
+        ab[..., 0] * (centre[..., 1] - pa[..., 1]) - ab[..., 1] * (centre[..., 0] - pa[..., 0])
+    ) / torch.sqrt(torch.where(den > 0, den, torch.ones_like(den)))
+    alpha = alpha * (side / dist).clamp(0.0, 1.0)
+    alpha = torch.where(valid, alpha, torch.zeros_like(alpha))
+    z = 1 / ((1 - u) / za + u / zb)  # 1 / z is linear along the projected edge
+    through = torch.cumprod(1 - alpha, dim=1)
+    before = torch.cat([torch.ones_like(through[:, :1]), through[:, :-1]], dim=1)
+    weight = alpha * before
+    front = (weight * torch.where(valid, z, torch.zeros_like(z))).sum(1)
+    rest = through[:, -1]
+    covered = torch.as_tensor(records.covered, device=device)
+    opacity = weight.sum(1)  # = 1 - rest, without its cancellation for faint edges
+    new_depth = torch.where(covered, rest * depth.reshape(-1)[pix] + front,
+                            front / torch.where(opacity > 0, opacity, torch.ones_like(opacity)))
+    # Coverage is the nearest edge's opacity (the distance to the mesh's projection); the
+    # composite 1 - T would count a corner's two edges twice.
+    new_cov = torch.where(covered, torch.ones_like(opacity), alpha.amax(1))
     shape = (B, V, H, W)
-    return depth + extra_depth.reshape(shape), hard + extra_cov.reshape(shape)
+    out_depth = depth.reshape(-1).index_put((pix,), new_depth).reshape(shape)
+    return out_depth, hard.reshape(-1).index_put((pix,), new_cov).reshape(shape)

@@ -56,7 +56,8 @@ class TorchRasterizer(Renderer):
     Depth is exact for the winning triangle of each pixel, and so is its gradient. In hard mode
     the mask is boolean and the winner piecewise constant, so gradients ignore silhouette motion;
     in smooth mode the mask is a float coverage in [0, 1], blended across silhouette edges
-    (:mod:`cablegrad.renderers._coverage`), and :meth:`vjp` takes its cotangent too. The renderer keeps nothing of an evaluation: each
+    (:mod:`cablegrad.renderers._coverage`), and :meth:`vjp` takes its cotangent too. The
+    renderer keeps nothing of an evaluation: each
     :meth:`forward` returns the residuals its :meth:`vjp` needs (the depth's autograd graph),
     so one instance serves any number of rigs and evaluations in flight.
     """
@@ -134,9 +135,9 @@ class TorchRasterizer(Renderer):
             if self._smooth:
                 from cablegrad.renderers._coverage import SOFT_WIDTH, find_records
 
-                records = find_records(ids.cpu().numpy(), view.detach().cpu().numpy(),
-                                       f.cpu().numpy(), self._neighbours(f.cpu().numpy()),
-                                       cameras)
+                records = find_records(ids.cpu().numpy(), depth.detach().cpu().numpy(),
+                                       v.detach().cpu().numpy(), f.cpu().numpy(),
+                                       self._neighbours(f.cpu().numpy()), cameras)
                 depth, coverage = self._impl.smooth_coverage(view, depth, ids, records, cameras,
                                                              SOFT_WIDTH)
                 out = ((depth, coverage) if user_graph else

@@ -102,7 +102,7 @@ def test_the_optimizer_scene_file_and_cli_share_one_declaration():
     with pytest.raises(cg.SceneError) as from_file:
         cg.parse_scene(data)
     message = str(from_optimizer.value).split(": ", 1)[1]
-    assert message.startswith("method must be one of gd, adam, got 'sgd'")
+    assert message.startswith("method must be one of gd, adam, lbfgs, got 'sgd'")
     assert str(from_file.value).endswith("[optimizer]: " + message)
     parser = build_parser()
     run = parser._subparsers._group_actions[0].choices["run"]

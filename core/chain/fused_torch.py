@@ -34,13 +34,20 @@ class _Render(torch.autograd.Function):
         ctx.renderer = renderer
         with torch.enable_grad():
             (depth, mask), ctx.residuals = renderer.forward(vertices.detach(), faces, cameras)
-        ctx.mark_non_differentiable(mask)
-        return depth.detach(), mask
+        # A boolean mask has no gradient; a fractional (smooth) coverage has one.
+        ctx.smooth = mask.is_floating_point()
+        if not ctx.smooth:
+            ctx.mark_non_differentiable(mask)
+        return depth.detach(), mask.detach()
 
     @staticmethod
     def backward(ctx, d_depth, d_mask):
         with torch.enable_grad():
-            dv = ctx.renderer.vjp(ctx.residuals, d_depth.contiguous())
+            if ctx.smooth:
+                d_mask = torch.zeros_like(d_depth) if d_mask is None else d_mask
+                dv = ctx.renderer.vjp(ctx.residuals, d_depth.contiguous(), d_mask.contiguous())
+            else:
+                dv = ctx.renderer.vjp(ctx.residuals, d_depth.contiguous())
         return dv.detach(), None, None, None
 
 

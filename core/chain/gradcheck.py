@@ -4,7 +4,8 @@ Hard rasterization has no silhouette gradient (which triangle wins a pixel is pi
 constant in the vertices), so finite differences agree with the analytic gradient only where the
 robot's outline does not sweep over pixels where it matters: the shipped ``gradcheck`` scene
 places the target inside the robot, so every pixel of its rig sees the robot and the loss is
-smooth in p.
+smooth in p. With ``coverage="smooth"`` (docs/rendering.md) the loss is continuous and piecewise
+smooth in p on any scene, and the analytic gradient is its derivative.
 """
 
 from __future__ import annotations
@@ -21,9 +22,21 @@ def relative_difference(a, b) -> float:
     return float(np.max(np.abs(a - b)) / max(scale, 1e-30)) if a.size else 0.0
 
 
+def with_coverage(scene, coverage: str):
+    """`scene` with ``[render] coverage`` set to `coverage` (``"hard"`` or ``"smooth"``)."""
+    import dataclasses
+
+    from cablegrad.scene.model import RenderSettings
+    from cablegrad.settings import check_value, schema_of
+
+    check_value("coverage", schema_of(RenderSettings)["coverage"], coverage, error=InputError)
+    return dataclasses.replace(scene, render=dataclasses.replace(scene.render,
+                                                                 coverage=coverage))
+
+
 def gradcheck(scene, *, simulators=None, renderers=None, fd: bool = False, p=None,
               eps: float = 5e-3, objective: str | None = None, device: str | None = None,
-              pipeline_options: dict | None = None) -> dict:
+              pipeline_options: dict | None = None, coverage: str | None = None) -> dict:
     """The gradient with every requested pair, and with ``fd`` central finite differences.
 
     **Arguments:**
@@ -34,6 +47,8 @@ def gradcheck(scene, *, simulators=None, renderers=None, fd: bool = False, p=Non
     - `fd`: also compute central differences of the first pair's loss, step `eps`.
     - `p`: the pull ratios to check at (default 0.3 for every cable; ``(C,)`` or ``(K, C)``).
     - `objective`, `device`: as for :class:`cablegrad.Pipeline`.
+    - `coverage`: ``"hard"`` or ``"smooth"`` in place of the scene's ``[render] coverage``
+      (None: the scene's).
 
     **Returns:** ``{"p", "pairs": [{"simulator", "renderer", "loss", "grad"}...], "fd",
     "reference", "pair_rel_diff", "fd_rel_diff", "max_rel_diff"}``; the relative differences
@@ -54,6 +69,8 @@ def gradcheck(scene, *, simulators=None, renderers=None, fd: bool = False, p=Non
                              f"`cablegrad plugins` lists them")
         return found
 
+    if coverage is not None:
+        scene = with_coverage(scene, coverage)
     sims, rens = names("simulators", simulators), names("renderers", renderers)
     if not (np.isfinite(eps) and eps > 0):
         raise InputError(f"finite-difference step must be > 0, got {eps!r}")

@@ -23,10 +23,19 @@ path builds one PyTorch autograd graph instead: the stages become ``torch.autogr
 nodes calling their own VJPs, while gather, scatter and the objective are differentiated by
 autograd (not by the explicit objective VJP). A test checks that both paths give the same
 numbers.
+
+When a cable sets ``max_tension`` or ``max_stroke``, the loss is the objective's plus the limit
+penalty of :func:`cablegrad.scene.cable_readout.limit_penalty`, computed from the positions at the
+limit times: the rest state, the frame times and every `limit_interval` seconds (the simulator this
+pipeline builds returns frames at all of them, and only the scene's frames are rendered; a
+simulator passed in constructed checks the limits at the frame times alone). The penalty's
+``dX`` joins the renderer's in the simulator's cotangent and its direct ``dp`` is added to the
+gradient. Such a pipeline always takes the generic path (the fused path falls back to it).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -45,6 +54,7 @@ from cablegrad.frameworks import (
     to_numpy,
 )
 from cablegrad.plugin.interfaces import ObjectImages, Objective, Renderer, Simulator
+from cablegrad.scene.cable_readout import has_limits, limit_penalty, limit_times
 from cablegrad.scene.cameras import Cameras
 from cablegrad.settings import options_dict, schema_of
 
@@ -66,6 +76,7 @@ class Evaluation:
     - `path`: ``"generic"`` or ``"fused"``.
     - `X`: node positions ``(T, N, 3)`` in the simulator's framework.
     - `images`: ``{object name: ObjectImages}`` in the renderer's framework.
+    - `penalty`: the cable-limit penalty included in `loss` (0 without limits).
     """
 
     loss: float
@@ -75,6 +86,7 @@ class Evaluation:
     path: str = "generic"
     X: Any = field(default=None, repr=False)
     images: dict[str, ObjectImages] | None = field(default=None, repr=False)
+    penalty: float = 0.0
 
     def positions(self) -> np.ndarray:
         """Node positions ``(T, N, 3)`` as numpy."""
@@ -90,7 +102,8 @@ class Evaluation:
 @dataclass
 class PipelineResiduals:
     """What :meth:`Pipeline.vjp` needs from one :meth:`Pipeline.forward`: every stage's
-    residuals, the images and positions, and the forward's timings."""
+    residuals, the images and positions, and the forward's timings; `penalty` the cable-limit
+    penalty in the loss and `penalty_grads` its ``(dX numpy, dp)`` (None without limits)."""
 
     p: np.ndarray
     X: Any
@@ -99,6 +112,8 @@ class PipelineResiduals:
     objective: Any
     images: dict[str, ObjectImages]
     timings: dict[str, float]
+    penalty: float = 0.0
+    penalty_grads: tuple | None = None
 
 
 @dataclass(frozen=True)
@@ -144,6 +159,8 @@ class Pipeline:
       when the plugin is the scene's own, and ``[objective] options``).
     - `fused`: ``"auto"`` (take the fused single-framework path where one exists), ``True``
       (require it) or ``False`` (always the generic path).
+    - `limit_interval`: seconds between the times at which cable limits (``[[cables]]
+      max_tension``, ``max_stroke``) are checked by the penalty, besides the frame times.
 
     Object depth images are rendered once, here, since objects do not move. The pipeline keeps
     no state of any evaluation: :meth:`forward` and :meth:`vjp` pass residuals, and
@@ -154,7 +171,7 @@ class Pipeline:
                  renderer: str | Renderer | None = None, objective: str | Objective | None = None,
                  device: str | None = None, simulator_options: dict | None = None,
                  renderer_options: dict | None = None, objective_options: dict | None = None,
-                 fused: bool | str = "auto"):
+                 fused: bool | str = "auto", limit_interval: float = 0.01):
         from cablegrad.plugin.registry import lookup, resolve_name
         from cablegrad.plugin.registry import objective as make_objective
         from cablegrad.plugin.registry import renderer as make_renderer
@@ -164,6 +181,18 @@ class Pipeline:
             raise InputError(f"fused must be True, False or 'auto', got {fused!r}")
         self.scene = scene
         backends = scene.backends
+        self.limits = has_limits(scene)
+        frame_times = np.asarray(scene.simulation.frame_times, dtype=np.float64)
+        self.limit_times, self._frame_index = frame_times, None
+        sim_scene = scene
+        if self.limits and not isinstance(simulator, Simulator):
+            self.limit_times = limit_times(scene, limit_interval)
+            dt = scene.simulation.dt
+            self._frame_index = np.searchsorted(np.round(self.limit_times / dt),
+                                                np.round(frame_times / dt))
+            self.limit_times[self._frame_index] = frame_times  # the frames exactly as given
+            sim_scene = dataclasses.replace(scene, simulation=dataclasses.replace(
+                scene.simulation, frame_times=self.limit_times))
         self.device = device or backends.device
         # Simulator.
         if isinstance(simulator, Simulator):
@@ -177,8 +206,8 @@ class Pipeline:
                 # chosen in its place.
                 own = resolve_name("simulators", backends.simulator) == self.simulator_name
                 options = dict(backends.simulator_options) if own else {}
-            self.simulator = make_simulator(self.simulator_name, scene, device=self.device,
-                                            **options)
+            self.simulator = make_simulator(self.simulator_name, sim_scene,
+                                            device=self.device, **options)
         # Objective.
         if isinstance(objective, Objective):
             self.objective = objective
@@ -201,6 +230,11 @@ class Pipeline:
             if options is None:
                 own = resolve_name("renderers", backends.renderer) == self.renderer_name
                 options = dict(backends.renderer_options) if own else {}
+            options = dict(options)
+            # The scene's [render] coverage reaches every renderer that declares the option.
+            if ("coverage" in schema_of(lookup("renderers", self.renderer_name).Options)
+                    and "coverage" not in options):
+                options["coverage"] = scene.render.coverage
             self.renderer = make_renderer(self.renderer_name, device=self.device, **options)
         self.rigs = [(obj, obj.cameras()) for obj in scene.objects if obj.rig.enabled]
         if not self.rigs:
@@ -231,7 +265,11 @@ class Pipeline:
                 f"renderer {self.renderer_name!r} ({self.render_framework}) and objective "
                 f"{self.objective_name!r} ({obj_fw}): it needs all stages in PyTorch; pass "
                 f"fused='auto' or False")
-        self.fused = fusable and fused is not False
+        if fused is True and self.limits:
+            raise InputError("no fused path for a scene whose cables set max_tension or "
+                             "max_stroke (the limit penalty is on the generic path); pass "
+                             "fused='auto' or False")
+        self.fused = fusable and fused is not False and not self.limits
 
     # ----------------------------------------------------------------------------------------
     def _render_objects(self) -> dict[str, tuple[Any, Any]]:
@@ -300,13 +338,28 @@ class Pipeline:
         t1 = time.perf_counter()
         timings["simulate"] = t1 - t0
         self._check_finite(X, p)
+        X_limits = X
+        if self._frame_index is not None:
+            # The simulator returned the limit times too: the scene's frames are rendered.
+            X = to_numpy(X)[self._frame_index]
         images, ren_res = self._render(to_framework(X, self.render_framework, self.device))
         t2 = time.perf_counter()
         timings["render"] = t2 - t1
         loss, obj_res = self.objective.forward(self._objective_images(images))
         loss_value = float(to_numpy(loss))
+        penalty, penalty_grads = 0.0, None
+        if self.limits:
+            # The rest state (t = 0) counts too: a cable with p(0) > 0 is already under
+            # tension p k l there; its positions are constant, so only dp sees it.
+            rest = np.asarray(self.scene.robot.nodes, dtype=np.float64)[None]
+            penalty, dX_pen, dp_pen = limit_penalty(
+                self.scene, np.concatenate([rest, to_numpy(X_limits).astype(np.float64)]),
+                np.concatenate([[0.0], self.limit_times]), p)
+            penalty_grads = (dX_pen[1:], dp_pen, X_limits)
+            loss_value += penalty
         timings["objective"] = time.perf_counter() - t2
-        return loss_value, PipelineResiduals(p, X, sim_res, ren_res, obj_res, images, timings)
+        return loss_value, PipelineResiduals(p, X, sim_res, ren_res, obj_res, images, timings,
+                                             penalty, penalty_grads)
 
     def loss(self, p) -> float:
         """The loss alone at pull ratios `p` (a forward pass)."""
@@ -356,18 +409,35 @@ class Pipeline:
                              f"{type(residuals).__name__}")
         t0 = time.perf_counter()
         d_images = self.objective.vjp(residuals.objective, g)
+        # Fractional (smooth) coverage has a gradient too; objectives without it give none.
+        d_coverages = self.objective.coverage_vjp(residuals.objective, g)
         t1 = time.perf_counter()
         dV = None
         for group, res in zip(self.camera_groups, residuals.renderer, strict=True):
             d_depth = self._group_cotangent(group, residuals.images, d_images)
-            d = self.renderer.vjp(res, d_depth)
+            if d_coverages:
+                d_cov = self._group_cotangent(group, residuals.images, d_coverages)
+                d = self.renderer.vjp(res, d_depth, d_cov)
+            else:
+                d = self.renderer.vjp(res, d_depth)
             dV = d if dV is None else dV + d
         n_nodes = self.scene.robot.num_nodes
         dX = scatter_rows(dV, self._gather_index, n_nodes, axis=1)
         synchronize(dX)
         t2 = time.perf_counter()
-        dX = astype_like(to_framework(dX, self.sim_framework, self.device), residuals.X)
+        dp_penalty, like = 0.0, residuals.X
+        if residuals.penalty_grads is not None:
+            # The penalty's cotangent joins the renderer's (float64 sum, then the sim's dtype);
+            # the renderer's goes to the rows of the scene's frames among the limit times.
+            dX_pen, dp_penalty, like = residuals.penalty_grads
+            full = g * dX_pen
+            rows = slice(None) if self._frame_index is None else self._frame_index
+            full[rows] += to_numpy(dX).astype(np.float64)
+            dX = full
+            dp_penalty = g * np.asarray(dp_penalty, np.float64).ravel()
+        dX = astype_like(to_framework(dX, self.sim_framework, self.device), like)
         dp = to_numpy(self.simulator.vjp(residuals.simulator, dX)).astype(np.float64)
+        dp = dp.ravel() + dp_penalty
         t3 = time.perf_counter()
         tm = residuals.timings
         tm.update(backward_objective=t1 - t0, backward_render=t2 - t1, backward_simulate=t3 - t2,
@@ -419,7 +489,8 @@ class Pipeline:
         dp = self.vjp(res) if grad else None
         if not grad:
             res.timings["total"] = sum(res.timings.get(s, 0.0) for s in STAGES)
-        return Evaluation(loss, dp, res.p, res.timings, "generic", res.X, res.images)
+        return Evaluation(loss, dp, res.p, res.timings, "generic", res.X, res.images,
+                          res.penalty)
 
     # ----------------------------------------------------------------------------------------
     def _fused_evaluate(self, p) -> Evaluation:

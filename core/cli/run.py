@@ -16,12 +16,14 @@ EXIT_INTERRUPTED = 130
 
 #: What ``--resume`` may change, and what it refuses (the run's own settings).
 RESUME_MAY_CHANGE = ("--iterations", "--lr", "--no-artifacts", "--no-progress")
-RESUME_REFUSES = ("simulator", "renderer", "objective", "device", "method", "result", "variant")
+RESUME_REFUSES = ("simulator", "renderer", "objective", "device", "method", "result", "variant",
+                  "coverage")
 
 
 def _refused_on_resume(args) -> list[str]:
     given = [f"--{f}" for f in RESUME_REFUSES if getattr(args, f) is not None]
     given += ["--quick"] if args.quick else []
+    given += ["--estimate"] if getattr(args, "estimate", False) else []
     if args.out is not None and Path(args.out).absolute() != Path(args.resume).absolute():
         given.append("--out")
     if args.scene:
@@ -88,6 +90,17 @@ def _run_or_resume(args, out):
                              "name, e.g. 'example') or --resume DIR")
         variant = "quick" if args.quick else args.variant
         scene = load_scene(args.scene, variant=variant)
+        if args.coverage is not None:
+            from cablegrad.chain.gradcheck import with_coverage
+
+            scene = with_coverage(scene, args.coverage)
+        if args.estimate:
+            from cablegrad.run.estimate import estimate, format_estimate
+
+            print(format_estimate(estimate(scene, simulator=args.simulator,
+                                           renderer=args.renderer, objective=args.objective,
+                                           device=args.device)))
+            return 0
         if out is None:
             # Chosen here so that Ctrl-C can name it.
             out = args._default_out = default_out(scene.name)
@@ -104,6 +117,20 @@ def _run_or_resume(args, out):
           f"{[round(v, 6) for v in result.p.ravel().tolist()]}")
     for name, m in s.get("metrics", {}).items():
         print(f"  {name}: " + ", ".join(f"{k} {v}" for k, v in m.items()))
+    cables = s.get("cable_readout") or {}
+    for name, pk in cables.get("peaks", {}).items():
+        line = (f"  cable {name}: peak tension {pk['tension']:.4g} N (t = "
+                f"{pk['time_tension']:.3g} s), peak stroke {pk['stroke'] * 1e3:.4g} mm")
+        limit = cables.get("limits", {}).get(name)
+        if limit:
+            bounds = [f"{k} {limit[k]:g}" for k in ("max_tension", "max_stroke")
+                      if limit[k] is not None]
+            line += (f"; limits {', '.join(bounds)} "
+                     f"{'respected' if limit['respected'] else 'EXCEEDED'} (tolerance "
+                     f"{limit['tolerance']:.0%})")
+        print(line)
+    if cables.get("penalty"):
+        print(f"  cable-limit penalty in the final loss: {cables['penalty']:.4g}")
     files = s.get("files", [])
     plots = [f for f in files if f.startswith("plots/")]
     if plots:
@@ -133,11 +160,12 @@ def _cmd_gradcheck(args) -> int:
         p = np.array([float(v) for v in args.p.split(",")])
     result = gradcheck(scene, simulators=_parse_list(args.simulators),
                        renderers=_parse_list(args.renderers), fd=args.fd, p=p, eps=args.eps,
-                       device=args.device)
+                       device=args.device, coverage=args.coverage)
     if args.json:
         print(json.dumps(result, indent=1))
         return 0
-    print(f"dl/dp on {scene.name} at p = {result['p']}")
+    coverage = args.coverage or scene.render.coverage
+    print(f"dl/dp on {scene.name} at p = {result['p']} ({coverage} coverage)")
     for q in result["pairs"]:
         print(f"  {q['simulator']:>12} + {q['renderer']:<12} loss {q['loss']:.8g}  grad "
               f"{np.array2string(np.asarray(q['grad']), precision=6)}")
@@ -183,6 +211,18 @@ def _optimizer_argument(name: str, text: str) -> dict:
             "help": f"{text}{shown} (default: the scene's [optimizer] {name})"}
 
 
+def _coverage_argument() -> dict:
+    """The ``add_argument`` keywords of ``--coverage`` (its choices from
+    :class:`cablegrad.scene.model.RenderSettings`)."""
+    from cablegrad.scene.model import RenderSettings
+    from cablegrad.settings import schema_of
+
+    return {"choices": schema_of(RenderSettings)["coverage"].choices,
+            "help": "the rasterizers' coverage: hard (the paper's) or smooth (fractional across "
+                    "the robot's outline, so the loss is continuous; docs/rendering.md) "
+                    "(default: the scene's [render] coverage)"}
+
+
 def add_run_parsers(sub) -> None:
     """Add ``run`` and ``gradcheck`` to the ``cablegrad`` subparsers `sub`."""
     p = sub.add_parser(
@@ -203,7 +243,9 @@ def add_run_parsers(sub) -> None:
     p.add_argument("--iterations", **_optimizer_argument("iterations", "number of iterations"))
     p.add_argument("--lr", **_optimizer_argument("lr", "learning rate"))
     p.add_argument("--method", **_optimizer_argument(
-        "method", "gd (the paper's gradient descent) or adam"))
+        "method", "gd (the paper's gradient descent), adam, or lbfgs (bounded L-BFGS; wants "
+                  "--coverage smooth)"))
+    p.add_argument("--coverage", **_coverage_argument())
     p.add_argument("--result", **_optimizer_argument(
         "result", "the run's result: the pull ratios after the last step (last) or the "
                   "iterate of lowest loss (best)"))
@@ -213,6 +255,9 @@ def add_run_parsers(sub) -> None:
                    help="continue the interrupted or failed run in DIR with its own settings "
                         "(only --iterations, --lr and --no-artifacts may change them)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--estimate", action="store_true",
+                   help="do not optimise: print the expected time per iteration (forward + "
+                        "backward) from a few timed steps, and the warm-up time separately")
     p.add_argument("--no-artifacts", action="store_true",
                    help="skip plots, maps, snapshots, GIF and ParaView output")
     p.set_defaults(func=_cmd_run)
@@ -231,6 +276,7 @@ def add_run_parsers(sub) -> None:
     g.add_argument("--eps", type=float, default=5e-3, help="finite-difference step in p")
     g.add_argument("--p", help="comma-separated pull ratios to check at (default 0.3 each)")
     g.add_argument("--device", help="cpu or cuda:N")
+    g.add_argument("--coverage", **_coverage_argument())
     g.add_argument("--json", action="store_true",
                    help='print {"pairs": [...], "fd": [...], "max_rel_diff": x} as JSON')
     g.set_defaults(func=_cmd_gradcheck)

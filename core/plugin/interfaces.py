@@ -195,18 +195,22 @@ class Renderer(abc.ABC):
         - `cameras`: a :class:`cablegrad.Cameras` with ``V`` views of one resolution.
 
         **Returns:** ``((depth, mask), residuals)``: ``(B, V, H, W)`` float depth and
-        ``(B, V, H, W)`` boolean coverage, arrays of this backend's framework; and the residuals
-        :meth:`vjp` needs.
+        ``(B, V, H, W)`` coverage (boolean; or a float fraction in [0, 1] in a smooth-coverage
+        mode), arrays of this backend's framework; and the residuals :meth:`vjp` needs.
         """
 
     @abc.abstractmethod
-    def vjp(self, residuals: Any, d_depth: Any) -> Any:
+    def vjp(self, residuals: Any, d_depth: Any, d_coverage: Any = None) -> Any:
         """The vector-Jacobian product of the forward that returned `residuals`.
 
         **Arguments:**
 
         - `residuals`: what :meth:`forward` returned beside the images.
         - `d_depth`: ``(B, V, H, W)`` gradient of a scalar with respect to the depth.
+        - `d_coverage`: ``(B, V, H, W)`` gradient with respect to the coverage, for a renderer
+          whose coverage is fractional (smooth coverage, docs/rendering.md); None where the
+          coverage is boolean or the scalar does not depend on it. A renderer with boolean
+          coverage only may leave this argument out of its signature.
 
         **Returns:** ``(B, Nv, 3)`` gradient with respect to the vertices.
         """
@@ -276,6 +280,16 @@ class Objective(abc.ABC):
         **Returns:** ``{object name: (T, V, H, W) array}`` (objects left out have zero
         gradient).
         """
+
+    def coverage_vjp(self, residuals: Any, g: Any = 1.0) -> dict[str, Any]:
+        """The gradient of ``g * loss`` with respect to each object's robot coverage (the
+        ``robot_mask`` when it is a float fraction), for the forward that returned
+        `residuals`.
+
+        **Returns:** ``{object name: (T, V, H, W) array}``; empty (the default) where the loss
+        does not depend on the coverage, as with boolean coverage.
+        """
+        return {}
 
     def loss(self, images: Mapping[str, ObjectImages]) -> Any:
         """The loss alone, for a forward pass whose gradient is not wanted."""

@@ -209,6 +209,78 @@ def penetration_rollout(pipe, p: np.ndarray) -> np.ndarray:
     return dense_rollout(pipe, p, frames)[1]
 
 
+#: Default spacing (s) of the dense rollout behind ``cables.csv`` and ``plots/cables.png``.
+CABLE_INTERVAL = 1e-3
+
+
+def cable_rollout(pipe, p: np.ndarray, interval: float = CABLE_INTERVAL):
+    """Cable tension and stroke of pull ratios `p` at the rest state and every `interval`
+    seconds (at most every step), from a dense rollout of the pipeline's simulator.
+
+    **Returns:** a :class:`cablegrad.scene.cable_readout.CableReadout`.
+    """
+    from cablegrad.scene.cable_readout import cable_readout
+
+    sim = pipe.scene.simulation
+    frames = min(sim.num_steps, max(1, int(np.ceil(sim.duration / interval))))
+    times, X = dense_rollout(pipe, p, frames)
+    return cable_readout(pipe.scene, X, times, p)
+
+
+def cable_report(scene, final, dense=None) -> dict:
+    """What ``summary.json`` records of the result's cables: ``peaks`` (per cable, of the
+    dense readout when given, else of the frames), ``frame_peaks``, ``limits`` (whether each
+    limit holds, at the frames and on the dense readout, within
+    :data:`cablegrad.scene.cable_readout.LIMIT_TOLERANCE`) and the ``penalty`` in the loss."""
+    from cablegrad.scene.cable_readout import LIMIT_TOLERANCE, cable_readout, check_limits
+
+    frames = cable_readout(scene, final.positions(), scene.simulation.frame_times, final.p)
+    report = {"peaks": (dense or frames).peaks(), "frame_peaks": frames.peaks(),
+              "penalty": float(getattr(final, "penalty", 0.0)), "tolerance": LIMIT_TOLERANCE,
+              "limits": {}}
+    at_frames = check_limits(scene, frames)
+    along = check_limits(scene, dense) if dense is not None else {}
+    for name, entry in at_frames.items():
+        entry = dict(entry, respected_at_frames=entry["respected"])
+        if name in along:
+            entry.update(peak_tension=along[name]["peak_tension"],
+                         peak_stroke=along[name]["peak_stroke"],
+                         respected=along[name]["respected"])
+        report["limits"][name] = entry
+    report["respected"] = all(e["respected"] for e in report["limits"].values())
+    return report
+
+
+def write_cable_outputs(out: Path, scene, readout) -> list[str]:
+    """``cables.csv`` (time, then each cable's tension in N and stroke in m) and
+    ``plots/cables.png`` (tension and stroke against time, the limits dashed)."""
+    names = readout.names
+    header = ["time_s"] + [f"{n}_tension_N" for n in names] + [f"{n}_stroke_m" for n in names]
+    table = np.column_stack([readout.times, readout.tension, readout.stroke])
+    lines = [",".join(header)] + [",".join(f"{v:.9g}" for v in row) for row in table]
+    inside(out, "cables.csv").write_text("\n".join(lines) + "\n")
+    subfolder(out, "plots")
+    fig, ax = _figure(2, 1, size=(6, 6))
+    for c, cable in enumerate(scene.cables):
+        line, = ax[0, 0].plot(readout.times, readout.tension[:, c], label=cable.name)
+        ax[1, 0].plot(readout.times, readout.stroke[:, c] * 1e3, label=cable.name,
+                      color=line.get_color())
+        if cable.max_tension is not None:
+            ax[0, 0].axhline(cable.max_tension, ls="--", lw=0.8, color=line.get_color())
+        if cable.max_stroke is not None:
+            for sign in (1, -1):
+                ax[1, 0].axhline(sign * cable.max_stroke * 1e3, ls="--", lw=0.8,
+                                 color=line.get_color())
+    ax[0, 0].set(ylabel="tension (N)", title="cable tension at the base interval")
+    ax[1, 0].set(xlabel="time (s)", ylabel="stroke (mm)", title="cable pulled in (stroke)")
+    for a in ax[:, 0]:
+        a.grid(alpha=0.3)
+        a.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(inside(out, "plots/cables.png"))
+    return ["cables.csv", "plots/cables.png"]
+
+
 def write_artifacts(pipe, out: Path, history: list[dict], p0: np.ndarray, final,
                     outputs: dict) -> tuple[dict, list[str]]:
     """Every end-of-run output.
@@ -251,4 +323,7 @@ def write_artifacts(pipe, out: Path, history: list[dict], p0: np.ndarray, final,
     imageio.mimsave(inside(out, "trajectory.gif"), list(rgb), duration=0.1, loop=0)
     files.append("trajectory.gif")
     files += write_paraview_series(out, scene, times, traj)
+    readout = cable_rollout(pipe, p, outputs.get("cable_interval", CABLE_INTERVAL))
+    files += write_cable_outputs(out, scene, readout)
+    metrics["cables"] = cable_report(scene, final, readout)
     return metrics, files

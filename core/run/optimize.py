@@ -2,7 +2,8 @@
 iteration (see docs/running.md for its layout).
 
 The paper's method is plain gradient descent from p = 0 with p clipped at 0 after every step;
-Adam is an option. Each iteration appends one line to ``log.jsonl`` and then atomically replaces
+Adam and bounded L-BFGS (``lbfgs``, for smooth coverage, :func:`_lbfgs_step`) are options.
+Each iteration appends one line to ``log.jsonl`` and then atomically replaces
 ``state.json``, so a run killed at any moment resumes (:func:`resume`, ``cablegrad run --resume
 DIR``) from its last whole iteration and ends with the same result as an uninterrupted run.
 """
@@ -38,6 +39,9 @@ from cablegrad.settings import check_table, options_dict, schema_of
 METHODS = OPTIMIZER_METHODS
 ADAM_BETAS = (0.9, 0.999)
 ADAM_EPS = 1e-8
+#: L-BFGS: curvature pairs kept, and the Armijo constant of its step acceptance.
+LBFGS_MEMORY = 10
+LBFGS_ARMIJO = 1e-4
 
 
 @dataclass
@@ -79,8 +83,11 @@ def _check_settings(method, lr, iterations, tolerance, upper, keyframes, n_cable
                              f"cable ({n_cables}), got {upper!r}")
 
 
-def _step(method, p, grad, lr, adam, upper):
-    """One clipped step; returns the new p and the updated Adam moments."""
+def _step(method, p, grad, lr, adam, upper, loss=None):
+    """One clipped step; returns the new p and the method's updated memory (the Adam moments,
+    or the L-BFGS state of :func:`_lbfgs_step`, which also needs the `loss` at `p`)."""
+    if method == "lbfgs":
+        return _lbfgs_step(p, grad, loss, lr, adam, upper)
     if method == "gd":
         p = p - lr * grad
     else:
@@ -96,6 +103,62 @@ def _step(method, p, grad, lr, adam, upper):
     if upper is not None:
         p = np.minimum(p, np.asarray(upper, dtype=np.float64))
     return p, adam
+
+
+def _lbfgs_step(p, grad, loss, lr, memory, upper):
+    """One iteration of bounded L-BFGS with one loss evaluation per iteration.
+
+    scipy's ``minimize(method="L-BFGS-B")`` runs its own loop, with several evaluations per
+    iteration inside a line search, and cannot be stopped and resumed mid-run; a run folder
+    must be complete after every evaluation. So the loop is ours and every number it needs is
+    in `memory` (JSON, saved in ``state.json``): the last accepted point, its loss and
+    gradient, the search direction and step, and the last ``LBFGS_MEMORY`` curvature pairs
+    ``(s, y)``, whose inverse-Hessian product is scipy's :class:`scipy.optimize.
+    LbfgsInvHessProduct` (the two-loop recursion). Each iteration evaluates one point: if it
+    satisfies the Armijo condition it is accepted (a pair is added where ``s . y > 0``) and a
+    new direction ``-H g`` is taken, projected on the bounds (components at 0 or at `upper`
+    that would leave them are held; without pairs yet, ``-lr g``); otherwise the step along the
+    same direction is halved from the accepted point. p stays in ``[0, upper]``.
+
+    **Returns:** the next p to evaluate and the updated memory.
+    """
+    from scipy.optimize import LbfgsInvHessProduct
+
+    p, grad = np.asarray(p, np.float64), np.asarray(grad, np.float64)
+    shape = p.shape
+    m = dict(memory or {})
+    lower = np.zeros(shape)
+    high = np.full(shape, np.inf) if upper is None else \
+        np.broadcast_to(np.asarray(upper, np.float64), shape)
+    accept = m.get("p") is None
+    if not accept:
+        slope = float(np.dot(np.ravel(m["grad"]), np.ravel(m["direction"])))
+        accept = loss <= m["loss"] + LBFGS_ARMIJO * m["step"] * slope
+    if accept:
+        s_pairs, y_pairs = list(m.get("s", [])), list(m.get("y", []))
+        if m.get("p") is not None:
+            sv = (p - np.asarray(m["p"])).ravel()
+            yv = (grad - np.asarray(m["grad"])).ravel()
+            if float(sv @ yv) > 1e-12 * float(np.linalg.norm(sv) * np.linalg.norm(yv)):
+                s_pairs, y_pairs = (s_pairs + [sv.tolist()])[-LBFGS_MEMORY:], \
+                    (y_pairs + [yv.tolist()])[-LBFGS_MEMORY:]
+        g = grad.ravel()
+        if s_pairs:
+            d = -LbfgsInvHessProduct(np.asarray(s_pairs), np.asarray(y_pairs)).matvec(g)
+        else:
+            d = -lr * g
+        d = d.reshape(shape)
+        held = ((p <= lower) & (d < 0)) | ((p >= high) & (d > 0))
+        d = np.where(held, 0.0, d)
+        if float(np.dot(d.ravel(), g)) >= 0:  # not a descent direction: projected gradient
+            d = np.where(held, 0.0, -lr * grad)
+        m = {"p": p.tolist(), "loss": float(loss), "grad": grad.tolist(),
+             "direction": d.tolist(), "step": 1.0, "s": s_pairs, "y": y_pairs,
+             "accepted": int(m.get("accepted", 0)) + 1}
+    else:
+        m = {**m, "step": m["step"] / 2}
+    new = np.asarray(m["p"]) + m["step"] * np.asarray(m["direction"])
+    return np.clip(new, lower, high), m
 
 
 def default_out(scene_name: str) -> Path:
@@ -133,15 +196,17 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
              out: str | Path | None = None, keyframes: int | None = None,
              result: str | None = None, snapshot_times=None, progress: bool = True,
              artifacts: bool = True,
-             render_resolution: int = 256, trajectory_frames: int = 24, callback=None,
+             render_resolution: int = 256, trajectory_frames: int = 24,
+             cable_interval: float = 1e-3, callback=None,
              _resume: tuple | None = None, _run_info: dict | None = None) -> OptimizeResult:
     """Optimise the pull ratios of `pipe`'s scene, writing a run folder.
 
     **Arguments:**
 
     - `pipe`: a :class:`cablegrad.Pipeline`.
-    - `iterations`, `lr`, `method` (``"gd"`` or ``"adam"``), `upper` (one bound or one per
-      cable), `tolerance` (stop when the loss changes by less between iterations; 0: never),
+    - `iterations`, `lr`, `method` (``"gd"``, ``"adam"`` or ``"lbfgs"``), `upper` (one bound
+      or one per cable), `tolerance` (stop when the loss changes by less between iterations;
+      0: never),
       `keyframes` (1: constant p; K >= 2: K keyframes in time), `result` (``"last"``: the
       pull ratios after the last step; ``"best"``: the evaluated iterate of lowest loss):
       default to the scene's ``[optimizer]`` table.
@@ -152,6 +217,8 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
     - `artifacts`: write the plots, maps, snapshots, GIF and ParaView series at the end.
     - `render_resolution`, `trajectory_frames`: size of the snapshots and GIF, and the number of
       frames of the final trajectory (GIF and ParaView series).
+    - `cable_interval`: spacing (s) of the dense rollout behind ``cables.csv`` and
+      ``plots/cables.png`` (the result's cable tension and stroke).
     - `callback`: called after each iteration, once its log line and state are written, with
       the iteration's row of ``log.jsonl`` (a dict: ``iteration``, ``loss``, ``p``, ``grad``,
       ``timings``, ``path``, ``seconds``); e.g. to report progress to a sweep's scheduler.
@@ -208,7 +275,8 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
             "outputs": {"artifacts": bool(artifacts),
                         "snapshot_times": [float(t) for t in snapshot_times],
                         "render_resolution": render_resolution,
-                        "trajectory_frames": trajectory_frames},
+                        "trajectory_frames": trajectory_frames,
+                        "cable_interval": float(cable_interval)},
             "cables": [c.name for c in scene.cables],
             "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
             "settings_history": [],
@@ -291,7 +359,7 @@ def _run(pipe, out: Path, info: dict, state: dict, history: list[dict], *, itera
                     abs(ev.loss - state["prev_loss"]) < tolerance:
                 stopped = "tolerance"
             else:
-                p, adam = _step(method, p, ev.grad, lr, adam, upper)
+                p, adam = _step(method, p, ev.grad, lr, adam, upper, ev.loss)
             # adam_before: the moments before this step, so a resume with another learning rate
             # can redo the step (see resume).
             state = {**state, "iteration": k + 1, "p": p.tolist(), "prev_loss": ev.loss,
@@ -310,15 +378,22 @@ def _run(pipe, out: Path, info: dict, state: dict, history: list[dict], *, itera
         phase = "the final evaluation"
         final = pipe.evaluate(p, grad=False)
         final_loss = final.loss
-        summary["final"] = {"p": p.tolist(), "loss": final_loss, "result": result}
+        # The loss includes the cable-limit penalty (0 without limits): recorded apart.
+        summary["final"] = {"p": p.tolist(), "loss": final_loss, "result": result,
+                            "penalty": float(final.penalty)}
+        from cablegrad.run.artifacts import cable_report
+
         if artifacts:
             from cablegrad.run.artifacts import write_artifacts
 
             phase = "writing the artifacts (plots, maps, snapshots, GIF, ParaView series)"
             summary["metrics"], summary["files"] = write_artifacts(
                 pipe, out, history, np.asarray(state["p0"]), final, info["outputs"])
+            # Peaks of the dense readout (cables.csv), limits checked along it and at frames.
+            summary["cable_readout"] = summary["metrics"].pop("cables")
         else:
             summary["metrics"], summary["files"] = {}, []
+            summary["cable_readout"] = cable_report(pipe.scene, final)
         summary["files"] = sorted(set(summary["files"]) | {"run.json", "log.jsonl", "state.json",
                                                             "summary.json"} |
                                   ({"scene.toml"} if info.get("scene_file") else set()))
@@ -483,7 +558,7 @@ def resume(out: str | Path, *, progress: bool = True, iterations: int | None = N
                 last = history[-1]
                 p, adam = _step(opt["method"], np.asarray(last["p"], dtype=np.float64),
                                 np.asarray(last["grad"], dtype=np.float64), lr,
-                                state["adam_before"], opt["upper"])
+                                state["adam_before"], opt["upper"], last["loss"])
                 state = {**state, "p": p.tolist(), "adam": adam}
         if artifacts is not None and bool(artifacts) != o.get("artifacts", True):
             changes["artifacts"] = bool(artifacts)
@@ -525,7 +600,8 @@ def resume(out: str | Path, *, progress: bool = True, iterations: int | None = N
                         snapshot_times=o["snapshot_times"], progress=progress,
                         artifacts=o.get("artifacts", True),
                         render_resolution=o["render_resolution"],
-                        trajectory_frames=o["trajectory_frames"], callback=callback,
+                        trajectory_frames=o["trajectory_frames"],
+                        cable_interval=o.get("cable_interval", 1e-3), callback=callback,
                         _resume=(out, lock, info, state, history))
     finally:
         lock.release()  # optimize released it already unless it failed before its loop

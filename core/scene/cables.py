@@ -33,6 +33,9 @@ class Cable:
     - `frame`: the frame the via points were written in, for messages: ``"world"``, or
       ``"mesh"`` (the mesh file's own, before the robot's scale, rotation and translation).
     - `written`: ``(H, 3)`` the via points as written in that frame (None: as `via_points`).
+    - `max_tension`, `max_stroke`: optional hardware limits (N at the base interval; m of cable
+      pulled in), enforced as a penalty in the loss (:mod:`cablegrad.scene.cable_readout`).
+    - `limit_weight`: the penalty's weight.
     """
 
     name: str
@@ -41,6 +44,9 @@ class Cable:
     damping: float = 0.01
     frame: str = "world"
     written: np.ndarray | None = field(default=None, repr=False, compare=False)
+    max_tension: float | None = None
+    max_stroke: float | None = None
+    limit_weight: float = 10.0
 
     def __post_init__(self):
         pts = np.asarray(self.via_points, dtype=np.float64)
@@ -60,6 +66,14 @@ class Cable:
         if self.frame not in ("world", "mesh"):
             raise SceneError(f"cable {self.name!r}: frame must be 'world' or 'mesh', got "
                              f"{self.frame!r}")
+        for key in ("max_tension", "max_stroke"):
+            value = getattr(self, key)
+            if value is not None and not (np.isfinite(value) and value > 0):
+                raise SceneError(f"cable {self.name!r}: {key} must be > 0 (or left out), got "
+                                 f"{value}")
+        if not (np.isfinite(self.limit_weight) and self.limit_weight >= 0):
+            raise SceneError(f"cable {self.name!r}: limit_weight must be >= 0, got "
+                             f"{self.limit_weight}")
         object.__setattr__(self, "via_points", pts)
 
 

@@ -13,6 +13,7 @@ these declarations (``python -m cablegrad.cli.doctables``; a test fails when the
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 import math
 import sys
@@ -101,6 +102,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "damping": Key("nonneg", 0.40, "damping factor k_d of the stress k_d dF/dt"),
         "mass_damping": Key("nonneg", 0.0, "mass-proportional damping alpha (1/s): force "
                             "-alpha m v per free node; 0 = none, as the paper"),
+        # the Material fields declared with cablegrad.settings.option (damping_model)
+        **{f.name: f.metadata["key"] for f in dataclasses.fields(Material) if "key" in f.metadata},
     },
     "fixed": {
         "box_min": Key("bounds3", None, "lower corner (m, world) of the box of fixed nodes; "
@@ -119,6 +122,12 @@ SCHEMA: dict[str, dict[str, Key]] = {
                      "rotation and translation)", choices=CABLE_FRAMES),
         "stiffness": Key("positive", 100.0, "spring stiffness k per interval at p = 1 (N/m)"),
         "damping": Key("nonneg", 0.01, "via-point damping b (kg/s)"),
+        "max_tension": Key("positive", None, "optional limit on the base interval's tension "
+                           "(N), a penalty in the loss (docs/physics.md)"),
+        "max_stroke": Key("positive", None, "optional limit on the cable pulled in since the "
+                          "rest shape (m), a penalty in the loss"),
+        "limit_weight": Key("nonneg", 10.0, "weight w of the limit penalty: w times the mean over "
+                            "the limit times of the squared relative excess"),
     },
     "objects": {
         "name": Key("str", None, "unique label (default object0, ...)"),
@@ -446,7 +455,8 @@ def parse_scene(data: dict, *, source: Path | None = None, text: str | None = No
                 scale, R, t = _robot_transform(robot)
                 points = (written * scale) @ R.T + t
             cables.append(Cable(cname, points, c["stiffness"], c["damping"], c["frame"],
-                                written))
+                                written, c["max_tension"], c["max_stroke"],
+                                c["limit_weight"]))
     else:
         cables = gen_cables
     if not cables:

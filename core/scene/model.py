@@ -15,6 +15,9 @@ from cablegrad.scene.mesh import TetMesh
 from cablegrad.scene.objects import SceneObject
 from cablegrad.settings import option
 
+#: Values of ``Material.damping_model`` (docs/physics.md, "Damping models").
+DAMPING_MODELS = ("relative", "warp.sim")
+
 
 @dataclass(frozen=True)
 class Material:
@@ -29,6 +32,9 @@ class Material:
     - `mass_damping`: alpha, mass-proportional (Rayleigh) damping: a force -alpha m v on every
       free node (1/s). 0 (the default, as the paper) leaves only k_d, which damps the robot's
       slow bending modes hardly at all (docs/physics.md, "Damping").
+    - `damping_model`: "relative" (docs/physics.md: only the deviatoric k_d dF/dt, from relative
+      velocities) or "warp.sim" (adds the volumetric damping term of warp.sim and Newton, fed by
+      absolute velocities; docs/physics.md, "Damping models").
     """
 
     youngs_modulus: float = 149e3
@@ -36,6 +42,10 @@ class Material:
     density: float = 1080.0
     damping: float = 0.40
     mass_damping: float = 0.0
+    damping_model: str = option("relative", kind="str", choices=DAMPING_MODELS,
+                                doc="relative: k_d dF/dt only (docs/physics.md); warp.sim: plus "
+                                    "the volumetric damping of warp.sim and Newton, fed by "
+                                    "absolute velocities (the paper's simulator)")
 
     def __post_init__(self):
         if not (np.isfinite(self.youngs_modulus) and self.youngs_modulus > 0):
@@ -50,6 +60,9 @@ class Material:
         if not (np.isfinite(self.mass_damping) and self.mass_damping >= 0):
             raise SceneError(f"material mass_damping must be >= 0 (1/s), got "
                              f"{self.mass_damping}")
+        if self.damping_model not in DAMPING_MODELS:
+            raise SceneError(f"material damping_model must be one of "
+                             f"{', '.join(DAMPING_MODELS)}, got {self.damping_model!r}")
 
     @property
     def mu(self) -> float:
@@ -145,7 +158,7 @@ class SimulationSettings:
 
 
 #: The optimizer's methods: plain gradient descent (the paper's) and Adam.
-OPTIMIZER_METHODS = ("gd", "adam")
+OPTIMIZER_METHODS = ("gd", "adam", "lbfgs")
 #: What an optimisation run returns: the pull ratios after the last step, or the best iterate.
 OPTIMIZER_RESULTS = ("last", "best")
 
@@ -160,6 +173,10 @@ class RenderSettings:
     fov: float = option(90.0, kind="positive", doc="default field of view (degrees)")
     near: float = option(1e-3, kind="positive", doc="default near clip (m)")
     far: float = option(10.0, kind="positive", doc="default far clip (m)")
+    coverage: str = option("hard", kind="str", choices=("hard", "smooth"),
+                           doc="hard: a pixel is covered or not at its centre (the paper's); "
+                               "smooth: fractional coverage across the robot's outline, so the "
+                               "loss is continuous in p (docs/rendering.md)")
 
 
 @dataclass(frozen=True)
@@ -193,7 +210,7 @@ class OptimizerSettings:
 
     **Fields:**
 
-    - `method`: ``"gd"`` or ``"adam"``.
+    - `method`: ``"gd"``, ``"adam"`` or ``"lbfgs"`` (bounded L-BFGS; wants smooth coverage).
     - `lr`: learning rate.
     - `iterations`: maximum number of iterations.
     - `tolerance`: stop when the loss changes by less than this between iterations (0: never).
@@ -205,7 +222,9 @@ class OptimizerSettings:
     """
 
     method: str = option("gd", kind="str", choices=OPTIMIZER_METHODS,
-                         doc="gd (plain gradient descent, as the paper) or adam")
+                         doc="gd (plain gradient descent, as the paper), adam, or lbfgs "
+                             "(bounded L-BFGS, one evaluation per iteration; wants [render] "
+                             "coverage = \"smooth\")")
     lr: float = option(0.1, kind="positive", doc="learning rate")
     iterations: int = option(50, kind="posint", doc="maximum iterations")
     tolerance: float = option(0.0, kind="nonneg",

@@ -1,0 +1,126 @@
+"""``cablegrad export``: a run's result as the schedule a motor controller takes.
+
+The result's pull ratios are simulated again with the run's scene and simulator, with a frame
+every ``1 / rate`` seconds (rounded to whole steps), and each cable's stroke (m of cable pulled
+in since the rest shape) and tension (N at its base interval) are written at those times
+(docs/physics.md, "Cable tension and stroke").
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+
+from cablegrad.errors import InputError
+
+FORMATS = ("csv", "json")
+
+
+def control_schedule(folder: Path, rate: float = 100.0, *, device: str | None = None) -> dict:
+    """The result of run folder `folder` as a stroke and tension schedule at `rate` Hz.
+
+    **Arguments:**
+
+    - `folder`: a run folder (its ``summary.json`` final result, else its latest state).
+    - `rate`: samples per second (> 0); the samples lie at ``k / rate`` s rounded to steps,
+      from 0 to the rollout's end.
+    - `device`: where to simulate (default: the run's).
+
+    **Returns:** ``{"scene", "simulator", "rate_hz", "p", "times", "cables": {name:
+    {"stroke_m", "tension_N", "pull_ratio"}}}`` with plain lists.
+    """
+    from cablegrad.cli.simulate import _from_run, _scene_of_run
+    from cablegrad.frameworks import to_numpy
+    from cablegrad.plugin.registry import resolve_name
+    from cablegrad.plugin.registry import simulator as make_simulator
+    from cablegrad.scene.cable_readout import cable_readout, pull_ratios_at
+
+    if not (np.isfinite(rate) and rate > 0):
+        raise InputError(f"--rate must be a number of samples per second > 0, got {rate}")
+    folder = Path(folder)
+    p, info = _from_run(folder)
+    scene = _scene_of_run(folder, info)
+    sim = scene.simulation
+    steps = np.unique(np.round(np.arange(1, int(np.floor(sim.duration * rate + 1e-9)) + 1)
+                               / rate / sim.dt).astype(np.int64))
+    steps = steps[(steps >= 1) & (steps <= sim.num_steps)]
+    if len(steps) == 0:
+        raise InputError(f"--rate {rate:g} Hz gives no sample within the {sim.duration:g} s "
+                         f"rollout; use a higher rate")
+    times = steps * sim.dt
+    dense = dataclasses.replace(scene, simulation=dataclasses.replace(sim, frame_times=times))
+    name = resolve_name("simulators", info.get("simulator") or scene.backends.simulator)
+    simulator = make_simulator(name, dense, device=device or info.get("device") or "cpu",
+                               **(info.get("simulator_options") or {}))
+    X = to_numpy(simulator.simulate(p)).astype(np.float64)
+    times = np.concatenate([[0.0], times])
+    X = np.concatenate([scene.robot.nodes[None], X])
+    readout = cable_readout(scene, X, times, p)
+    pulls = pull_ratios_at(p, times, sim.duration)
+    cables = {n: {"stroke_m": readout.stroke[:, c].tolist(),
+                  "tension_N": readout.tension[:, c].tolist(),
+                  "pull_ratio": pulls[:, c].tolist()} for c, n in enumerate(readout.names)}
+    return {"scene": scene.name, "simulator": name, "rate_hz": float(rate),
+            "p": np.asarray(p).tolist(), "times": times.tolist(), "cables": cables}
+
+
+def write_schedule(schedule: dict, path: Path, fmt: str) -> None:
+    """Write `schedule` (from :func:`control_schedule`) as ``csv`` (a header ``time_s``, then
+    ``<cable>_stroke_m``, ``<cable>_tension_N`` per cable) or ``json``."""
+    if fmt not in FORMATS:
+        raise InputError(f"--format must be one of {', '.join(FORMATS)}, got {fmt!r}")
+    path = Path(path)
+    if fmt == "json":
+        path.write_text(json.dumps(schedule, indent=1) + "\n")
+        return
+    names = list(schedule["cables"])
+    header = ["time_s"] + [f"{n}_{q}" for n in names for q in ("stroke_m", "tension_N")]
+    columns = [schedule["times"]] + [schedule["cables"][n][q] for n in names
+                                     for q in ("stroke_m", "tension_N")]
+    rows = [",".join(f"{v:.9g}" for v in row) for row in zip(*columns, strict=True)]
+    path.write_text(",".join(header) + "\n" + "\n".join(rows) + "\n")
+
+
+def _cmd_export(args) -> int:
+    schedule = control_schedule(args.run_folder, args.rate, device=args.device)
+    rate = f"{args.rate:g}".replace(".", "p")
+    out = args.out or Path(args.run_folder) / f"control_{rate}hz.{args.format}"
+    write_schedule(schedule, out, args.format)
+    print(f"wrote {out}: {len(schedule['times'])} samples at {args.rate:g} Hz of "
+          f"{', '.join(schedule['cables'])} (stroke m, tension N)")
+    for name, c in schedule["cables"].items():
+        print(f"  {name}: peak tension {max(c['tension_N']):.4g} N, peak stroke "
+              f"{max(abs(v) for v in c['stroke_m']) * 1e3:.4g} mm")
+    return 0
+
+
+def _positive_float(text: str) -> float:
+    import argparse
+
+    try:
+        value = float(text)
+    except ValueError:
+        value = 0.0
+    if not (np.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be a number > 0, got {text!r}")
+    return value
+
+
+def add_export_parser(sub) -> None:
+    """Add ``export`` to the ``cablegrad`` subparsers `sub`."""
+    p = sub.add_parser(
+        "export", help="write a run's per-cable stroke and tension schedule (csv or json)",
+        description="Simulate a run folder's result again with a sample every 1/RATE seconds "
+                    "and write each cable's stroke (m pulled in since rest) and tension (N at "
+                    "its base interval), the schedule a motor controller takes.")
+    p.add_argument("run_folder", type=Path, help="a run folder written by `cablegrad run`")
+    p.add_argument("--format", choices=FORMATS, default="csv", help="csv (default) or json")
+    p.add_argument("--rate", type=_positive_float, default=100.0,
+                   help="samples per second (default 100)")
+    p.add_argument("--device", help="cpu or cuda:N (default: the run's)")
+    p.add_argument("--out", type=Path, help="output file (default "
+                                            "RUN_FOLDER/control_<rate>hz.<format>)")
+    p.set_defaults(func=_cmd_export)
