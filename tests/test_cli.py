@@ -117,7 +117,7 @@ def test_run_help_lists_the_declared_choices(capsys):
     with pytest.raises(SystemExit):
         main(["run", "--help"])
     out = capsys.readouterr().out
-    assert "--method {gd,adam}" in out and "--result {last,best}" in out
+    assert "--method {gd,adam,lbfgs}" in out and "--result {last,best}" in out
 
 
 def _commands(parser, prefix=()):

@@ -258,7 +258,7 @@ def test_optimizer_section_is_the_optimizer_settings_declaration():
     from cablegrad.settings import schema_of
 
     assert SCHEMA["optimizer"] == schema_of(OptimizerSettings)
-    assert SCHEMA["optimizer"]["method"].choices == ("gd", "adam")
+    assert SCHEMA["optimizer"]["method"].choices == ("gd", "adam", "lbfgs")
     assert SCHEMA["optimizer"]["result"].choices == ("last", "best")
 
 

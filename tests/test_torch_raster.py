@@ -18,6 +18,7 @@ import cablegrad as cg
 from cablegrad.frameworks import to_numpy
 from cablegrad.plugin import registry
 from cablegrad.testing import sphere_mesh
+from cablegrad.testing.reference import ray_cast_depth
 
 # --------------------------------------------------------------------------------------------
 # helpers (renderer-agnostic)
@@ -56,38 +57,9 @@ def render(renderer_name, vertices, faces, cameras, device="cpu", **options):
 
 
 def reference_depth(vertices, faces, cameras):
-    """Brute-force ray casting in numpy: view-space depth ``(V, H, W)`` of the nearest hit with
-    ``near <= z <= far``, the mask, and each hit's distance (in barycentric units) to the edge
-    of its triangle (pixels whose margin is ~0 may legitimately go either way)."""
-    view = cameras.world_to_view(vertices)  # (V, Nv, 3)
-    rays = cameras.pixel_rays().reshape(-1, 3)
-    f = np.asarray(faces)
-    depth = np.full((cameras.num_views, len(rays)), np.inf)
-    margin = np.zeros_like(depth)
-    for k in range(cameras.num_views):
-        tri = view[k][f]
-        v0, e1, e2 = tri[:, 0], tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
-        for lo in range(0, len(rays), 256):
-            r = rays[lo:lo + 256, None, :]
-            p = np.cross(r, e2[None])
-            det = np.einsum("fk,rfk->rf", e1, p)
-            ok = np.abs(det) > 1e-30
-            inv = np.where(ok, 1 / np.where(ok, det, 1), 0)
-            s = -v0[None]
-            u = np.einsum("rfk,rfk->rf", s, p) * inv
-            q = np.cross(s, e1[None])
-            w = np.einsum("rfk,rfk->rf", r, q) * inv
-            t = np.einsum("fk,rfk->rf", e2, q) * inv
-            m = np.minimum(np.minimum(u, w), 1 - u - w)
-            hit = ok & (m >= 0) & (t >= cameras.near) & (t <= cameras.far)
-            t = np.where(hit, t, np.inf)
-            best = t.argmin(1)
-            depth[k, lo:lo + 256] = t[np.arange(len(r)), best]
-            margin[k, lo:lo + 256] = np.abs(m[np.arange(len(r)), best])
-    n = cameras.resolution
-    mask = np.isfinite(depth)
-    return (np.where(mask, depth, 0).reshape(-1, n, n), mask.reshape(-1, n, n),
-            margin.reshape(-1, n, n))
+    """The conformance kit's brute-force ray caster (numpy, float64): depth, mask and each
+    hit's distance to its triangle's edge (pixels whose margin is ~0 may go either way)."""
+    return ray_cast_depth(vertices, faces, cameras)
 
 
 def assert_matches_reference(depth, mask, vertices, faces, cameras, rtol=2e-5):
