@@ -478,8 +478,9 @@ def test_two_forwards_in_flight_give_their_own_vjps(renderer_name, device):
         assert to_numpy(mask).any() and np.abs(ref_d_v).max() > 0
         np.testing.assert_array_equal(to_numpy(depth), ref_depth)
         np.testing.assert_array_equal(to_numpy(mask), ref_mask)
-        np.testing.assert_array_equal(d_v, ref_d_v)
-    np.testing.assert_array_equal(d_v1_again, d_v1)
+        assert_same_vjp(d_v, ref_d_v, device)
+    assert_same_vjp(d_v1_again, d_v1, device)
+
     # Visibility of one rig with the instance that rendered the other.
     ids = to_numpy(ren.face_ids(v1, f, cams1))
     assert ids.shape == (1, 6, 12, 12) and np.array_equal(ids >= 0, to_numpy(mask1))
@@ -575,3 +576,12 @@ def test_shade_lights_faces_by_their_angle():
     dim = ren.shade(tilted, f, cams, face_colors=(1.0, 1.0, 1.0))
     assert bright.shape == (1, 16, 16, 3)
     assert bright[0, 8, 8, 0] > dim[0, 8, 8, 0] > 0.25 * 255
+
+
+def assert_same_vjp(actual, desired, device):
+    """Bitwise on CPU; on CUDA the scatter-add of per-pixel gradients into vertices runs in no
+    fixed order (atomics), so two equal VJPs differ in float32 rounding."""
+    if device == "cpu":
+        np.testing.assert_array_equal(actual, desired)
+    else:
+        np.testing.assert_allclose(actual, desired, rtol=1e-5, atol=1e-6 * np.abs(desired).max())
