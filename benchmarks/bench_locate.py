@@ -35,7 +35,7 @@ def test_locate_5000_points(benchmark, mesh):
                           .mean(1)])
     index, _ = benchmark(mesh.locate, pts)
     benchmark.extra_info["located"] = int((index >= 0).sum())
-    assert benchmark.stats.stats.mean < 2.0
+    assert_under_two_seconds(benchmark)
 
 
 def test_embed_5000_via_points(benchmark, mesh):
@@ -46,4 +46,11 @@ def test_embed_5000_via_points(benchmark, mesh):
     cables = [Cable(f"c{i}", centres[50 * i:50 * (i + 1)]) for i in range(POINTS // 50)]
     model = benchmark(build_cable_model, mesh, cables, "transpose")
     assert model.num_vias == POINTS and (model.via_tets >= 0).all()
-    assert benchmark.stats.stats.mean < 2.0
+    assert_under_two_seconds(benchmark)
+
+
+def assert_under_two_seconds(benchmark):
+    """The target (5,000 via points in under 2 s), where timings exist: with
+    --benchmark-disable the call runs once untimed and there are no stats."""
+    if benchmark.stats is not None:
+        assert benchmark.stats.stats.mean < 2.0
