@@ -191,3 +191,16 @@ def test_one_renderer_call_per_camera_group(scene, monkeypatch):
     # Two identical rigs: the loss is the same, the gradient too (each rig weighs 1/2).
     assert ev.loss == pytest.approx(ev1.loss, rel=1e-6)
     np.testing.assert_allclose(ev.grad, ev1.grad, rtol=1e-5)
+
+
+def test_pull_ratios_as_lists_and_bad_values(scene):
+    """p may be a list (of lists, for keyframes) as in the docs; what is not numbers is an
+    InputError naming the value, never a TypeError from deep inside."""
+    pipe = cg.Pipeline(scene, simulator="test-linear", renderer="test-raycast")
+    assert pipe.loss([0.4, 0.1]) == pipe.loss(np.array([0.4, 0.1]))
+    assert pipe.loss([[0.0, 0.1], [0.4, 0.1]]) == pipe.loss(np.array([[0.0, 0.1], [0.4, 0.1]]))
+    for bad in ([[0.1], [0.2, 0.3]], ["a", "b"], {"a": 1}):
+        with pytest.raises(cg.InputError, match="pull ratios must be numbers"):
+            pipe.forward(bad)
+    with pytest.raises(cg.InputError, match=r"pull ratios have shape \(\)"):
+        pipe.forward(0.3)

@@ -112,7 +112,15 @@ class Simulator(abc.ABC):
         """Validate pull ratios and return them as a float64 numpy array ``(C,)`` or ``(K, C)``."""
         from cablegrad.frameworks import to_numpy
 
-        arr = np.asarray(to_numpy(p), dtype=np.float64)
+        try:
+            arr = to_numpy(p)
+        except TypeError:  # a list, tuple or number
+            arr = p
+        try:
+            arr = np.asarray(arr, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise InputError(f"pull ratios must be numbers: an array, or a list of numbers (one "
+                             f"per cable) or of such lists (one per keyframe); got {p!r}") from exc
         n_cables = len(self.scene.cables)
         if arr.ndim not in (1, 2) or arr.shape[-1] != n_cables or (arr.ndim == 2 and
                                                                    arr.shape[0] < 2):
