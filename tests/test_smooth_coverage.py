@@ -222,3 +222,23 @@ def test_scene_coverage_reaches_the_renderer_and_with_coverage_checks():
     assert Pipeline(hard, renderer="jax", simulator="torch").renderer.options.coverage == "hard"
     with pytest.raises(InputError):
         with_coverage(scene, "soft")
+
+
+def test_a_smooth_run_writes_its_artifacts_and_metrics(tmp_path):
+    """A whole run in smooth mode ends `complete` with task metrics, distance maps and
+    snapshots (fractional masks count as covered from half coverage on)."""
+    import json
+
+    import cablegrad as cg
+    from cablegrad.testing import beam_scene
+
+    scene = with_coverage(beam_scene(steps=60, frames=2, resolution=12, cables=1), "smooth")
+    pipe = cg.Pipeline(scene, simulator="torch", renderer="torch", objective="grip")
+    assert pipe.renderer.options.coverage == "smooth"
+    result = cg.optimize(pipe, iterations=2, lr=0.5, method="adam", out=tmp_path / "run",
+                         progress=False, render_resolution=48, trajectory_frames=3)
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["status"] == "complete", summary.get("error")
+    assert "ball" in summary["metrics"] and "contact_fraction" in summary["metrics"]["ball"]
+    assert any(f.startswith("distance_maps/") for f in result.summary["files"])
+    assert any(f.startswith("snapshots/") for f in result.summary["files"])

@@ -16,6 +16,7 @@ import numpy as np
 
 from cablegrad.frameworks import to_framework, to_numpy
 from cablegrad.run.folder import inside, subfolder
+from cablegrad.run.metrics import covered
 from cablegrad.scene.cameras import look_at
 
 ROBOT_COLOR = np.array([0.95, 0.55, 0.2])
@@ -72,8 +73,8 @@ def write_distance_maps(out: Path, before: dict, after: dict) -> list[str]:
     for name, im_after in after.items():
         rows = []
         for im in (before[name], im_after):
-            rd, rm = np.asarray(im.robot_depth[-1]), np.asarray(im.robot_mask[-1])
-            both = rm & np.asarray(im.object_mask)
+            rd, rm = np.asarray(im.robot_depth[-1]), covered(im.robot_mask[-1])
+            both = rm & covered(im.object_mask)
             rows.append(np.where(both, np.maximum(rd - np.asarray(im.object_depth), 0), np.nan))
         stack = np.stack(rows) * 1e3
         vmax = float(np.nanmax(stack)) if np.isfinite(stack).any() else 1.0
@@ -125,11 +126,11 @@ def shaded_frames(pipe, positions: np.ndarray, camera) -> np.ndarray:
         m = obj.mesh()
         d, k = ren.render(to_framework(np.asarray(m.vertices, np.float32)[None], fw, dev),
                           to_framework(np.asarray(m.faces, np.int64), fw, dev), camera)
-        layers.append((to_numpy(d)[0, 0], to_numpy(k)[0, 0], ROLE_COLORS[obj.role]))
+        layers.append((to_numpy(d)[0, 0], covered(to_numpy(k)[0, 0]), ROLE_COLORS[obj.role]))
     surf = np.asarray(positions, np.float32)[:, pipe.surface_nodes]
     d, k = ren.render(to_framework(surf, fw, dev),
                       to_framework(pipe.surface_triangles, fw, dev), camera)
-    d, k = to_numpy(d)[:, 0], to_numpy(k)[:, 0]
+    d, k = to_numpy(d)[:, 0], covered(to_numpy(k)[:, 0])
     rays = camera.pixel_rays()
     frames = []
     for f in range(len(surf)):
@@ -139,15 +140,15 @@ def shaded_frames(pipe, positions: np.ndarray, camera) -> np.ndarray:
             closer = mask & (depth < zbuf)
             zbuf[closer] = depth[closer]
             color[closer] = c
-        covered = np.isfinite(zbuf)
-        pts = np.where(covered, zbuf, 0)[..., None] * rays
+        seen = np.isfinite(zbuf)
+        pts = np.where(seen, zbuf, 0)[..., None] * rays
         gy, gx = np.gradient(pts, axis=(0, 1))
         n = np.cross(gx, gy)
         n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-30)
         light = np.array([0.4, 0.6, -1.0])
         light /= np.linalg.norm(light)
         shade = 0.3 + 0.7 * np.abs(n @ light)
-        img = np.where(covered[..., None], color * shade[..., None], 1.0)
+        img = np.where(seen[..., None], color * shade[..., None], 1.0)
         frames.append((np.clip(img, 0, 1) * 255).astype(np.uint8))
     return np.stack(frames)
 

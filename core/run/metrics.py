@@ -30,6 +30,14 @@ CONTACT_GAP = 2e-3
 WRAP_GAP = 3e-3
 
 
+def covered(mask) -> np.ndarray:
+    """Which pixels count as covered, as a boolean array: the mask itself under hard coverage;
+    under smooth coverage (a fraction in [0, 1], docs/rendering.md) a pixel at least half
+    covered, so task metrics mean the same in both modes."""
+    mask = np.asarray(mask)
+    return mask if mask.dtype == bool else mask >= 0.5
+
+
 def contact_fraction(images, gap: float = CONTACT_GAP) -> float:
     """Share of pixels of one rig's last frame with the robot within `gap` of the object.
 
@@ -38,8 +46,8 @@ def contact_fraction(images, gap: float = CONTACT_GAP) -> float:
     - `images`: a numpy :class:`cablegrad.ObjectImages`.
     - `gap`: the largest gap (m) that counts as contact.
     """
-    rd, rm = np.asarray(images.robot_depth[-1]), np.asarray(images.robot_mask[-1])
-    od, om = np.asarray(images.object_depth), np.asarray(images.object_mask)
+    rd, rm = np.asarray(images.robot_depth[-1]), covered(images.robot_mask[-1])
+    od, om = np.asarray(images.object_depth), covered(images.object_mask)
     contact = rm & om & (rd - od <= gap)
     return float(contact.mean())
 
