@@ -204,3 +204,21 @@ def test_pull_ratios_as_lists_and_bad_values(scene):
             pipe.forward(bad)
     with pytest.raises(cg.InputError, match=r"pull ratios have shape \(\)"):
         pipe.forward(0.3)
+
+
+@pytest.mark.skipif(not (HAVE["torch"] and framework_available("warp")),
+                    reason="needs PyTorch and Warp")
+def test_scene_backend_options_reach_only_the_scenes_own_plugin(scene):
+    """[backends] simulator_options belong to the scene's simulator: a simulator chosen in its
+    place gets its own defaults, not options it may not declare."""
+    backends = dataclasses.replace(scene.backends, simulator="torch", renderer="torch",
+                                   simulator_options={"dtype": "float64", "compile": False},
+                                   renderer_options={"max_pairs": 4096})
+    own = dataclasses.replace(scene, backends=backends)
+    pipe = cg.Pipeline(own)
+    assert (pipe.simulator.options.dtype, pipe.renderer.options.max_pairs) == ("float64", 4096)
+    other = cg.Pipeline(own, simulator="warp", renderer="jax")
+    assert other.simulator.options.dtype == "float32"  # warp's default; torch's compile not sent
+    assert other.renderer.options.max_pairs is None
+    given = cg.Pipeline(own, simulator_options={"dtype": "float32"})
+    assert given.simulator.options.dtype == "float32"

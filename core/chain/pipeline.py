@@ -124,6 +124,18 @@ class CameraGroup:
     slices: dict[str, slice]
 
 
+def _plugin_options(kind: str, chosen: str, scene_name: str, scene_options: dict,
+                    given: dict | None) -> dict:
+    """The options a pipeline passes to its plugin: those given, else the scene's ``[backends]``
+    options when the chosen plugin is the scene's own (they belong to that plugin, not to
+    another one chosen in its place)."""
+    from cablegrad.plugin.registry import resolve_name
+
+    if given is not None:
+        return dict(given)
+    return dict(scene_options) if resolve_name(kind, scene_name) == chosen else {}
+
+
 def group_rigs(rigs: list[tuple[Any, Cameras]]) -> list[CameraGroup]:
     """Group camera rigs that share a resolution, field of view and clip range, so each group is
     one batched renderer call (rigs keep the scene's order within a group)."""
@@ -200,12 +212,8 @@ class Pipeline:
             self.simulator_name = type(simulator).__name__
         else:
             self.simulator_name = resolve_name("simulators", simulator or backends.simulator)
-            options = simulator_options
-            if options is None:
-                # The scene's options belong to the scene's simulator, not to another one
-                # chosen in its place.
-                own = resolve_name("simulators", backends.simulator) == self.simulator_name
-                options = dict(backends.simulator_options) if own else {}
+            options = _plugin_options("simulators", self.simulator_name, backends.simulator,
+                                      backends.simulator_options, simulator_options)
             self.simulator = make_simulator(self.simulator_name, sim_scene,
                                             device=self.device, **options)
         # Objective.
@@ -226,11 +234,8 @@ class Pipeline:
             self.renderer_name = type(renderer).__name__
         else:
             self.renderer_name = resolve_name("renderers", renderer or backends.renderer)
-            options = renderer_options
-            if options is None:
-                own = resolve_name("renderers", backends.renderer) == self.renderer_name
-                options = dict(backends.renderer_options) if own else {}
-            options = dict(options)
+            options = _plugin_options("renderers", self.renderer_name, backends.renderer,
+                                      backends.renderer_options, renderer_options)
             # The scene's [render] coverage reaches every renderer that declares the option.
             if ("coverage" in schema_of(lookup("renderers", self.renderer_name).Options)
                     and "coverage" not in options):
