@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cablegrad.cli.arguments import positive_float
 from cablegrad.errors import InputError
 
 FORMATS = ("csv", "json")
@@ -97,18 +98,6 @@ def _cmd_export(args) -> int:
     return 0
 
 
-def _positive_float(text: str) -> float:
-    import argparse
-
-    try:
-        value = float(text)
-    except ValueError:
-        value = 0.0
-    if not (np.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"must be a number > 0, got {text!r}")
-    return value
-
-
 def add_export_parser(sub) -> None:
     """Add ``export`` to the ``cablegrad`` subparsers `sub`."""
     p = sub.add_parser(
@@ -118,7 +107,7 @@ def add_export_parser(sub) -> None:
                     "its base interval), the schedule a motor controller takes.")
     p.add_argument("run_folder", type=Path, help="a run folder written by `cablegrad run`")
     p.add_argument("--format", choices=FORMATS, default="csv", help="csv (default) or json")
-    p.add_argument("--rate", type=_positive_float, default=100.0,
+    p.add_argument("--rate", type=positive_float, default=100.0,
                    help="samples per second (default 100)")
     p.add_argument("--device", help="cpu or cuda:N (default: the run's)")
     p.add_argument("--out", type=Path, help="output file (default "

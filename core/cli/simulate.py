@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cablegrad.cli.arguments import positive_int
 from cablegrad.errors import InputError
 
 
@@ -248,18 +249,6 @@ def _cmd_simulate(args) -> int:
     return 0
 
 
-def _positive_int(text: str) -> int:
-    import argparse
-
-    try:
-        value = int(text)
-    except ValueError:
-        value = 0
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"must be an integer > 0, got {text!r}")
-    return value
-
-
 def add_simulate_parser(sub) -> None:
     """Add ``simulate`` to the ``cablegrad`` subparsers `sub`."""
     p = sub.add_parser(
@@ -281,9 +270,9 @@ def add_simulate_parser(sub) -> None:
     p.add_argument("--renderer", help="renderer plugin (default: the scene's)")
     p.add_argument("--objective", help="objective plugin (default: the scene's)")
     p.add_argument("--device", help="cpu or cuda:N")
-    p.add_argument("--frames", type=_positive_int, default=24,
+    p.add_argument("--frames", type=positive_int, default=24,
                    help="frames of the GIF and ParaView series (default 24)")
-    p.add_argument("--resolution", type=_positive_int, default=256,
+    p.add_argument("--resolution", type=positive_int, default=256,
                    help="snapshot image side in pixels (default 256)")
     p.add_argument("--out", type=Path, help="output folder (default "
                                             "runs/<scene>-simulate-<date>-<time>)")

@@ -7,6 +7,7 @@ import sys
 import warnings
 from pathlib import Path
 
+from cablegrad.cli.arguments import positive_int
 from cablegrad.errors import InputError
 
 #: Exit codes besides 0 and the input errors' (3, from main).
@@ -86,23 +87,11 @@ def add_sweep_parser(sub) -> None:
     p.add_argument("--address", metavar="ADDR",
                    help="join the Ray cluster at ADDR (`ray start --head` prints it) instead of "
                         "starting Ray on this machine")
-    p.add_argument("--max-concurrent", type=_positive_int, metavar="N",
+    p.add_argument("--max-concurrent", type=positive_int, metavar="N",
                    help="most trials at once (default: the sweep file's [tune] max_concurrent, "
                         "else as many as the CPUs allow)")
     p.add_argument("--device", help="the trials' device: cpu or cuda (each trial reserves "
                                     "[run] gpus_per_trial of a GPU)")
-    p.add_argument("--cpus", type=_positive_int, metavar="N",
+    p.add_argument("--cpus", type=positive_int, metavar="N",
                    help="CPUs of the local Ray (default: all of this machine's)")
     p.set_defaults(func=_cmd_sweep)
-
-
-def _positive_int(text: str) -> int:
-    import argparse
-
-    try:
-        value = int(text)
-    except ValueError:
-        value = 0
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be an integer > 0, got {text!r}")
-    return value
