@@ -122,6 +122,12 @@ def scatter_rows(values: Any, index: Any, size: int, axis: int = 1) -> Any:
     return adapter_of(values).scatter_rows(values, index, size, axis)
 
 
+def stack(arrays: list) -> Any:
+    """Arrays of one framework and shape stacked along a new leading axis (in their framework,
+    on their device)."""
+    return adapter_of(arrays[0]).stack(list(arrays))
+
+
 def synchronize(x: Any) -> None:
     """Wait until the computation producing `x` has finished (for honest per-stage timings on
     asynchronous devices). A no-op for numpy."""
@@ -147,4 +153,4 @@ def astype_like(x: Any, like: Any) -> Any:
 
 __all__ = ["ADAPTERS", "FRAMEWORKS", "FrameworkAdapter", "adapter", "adapter_of", "all_finite",
            "astype_like", "device_of", "framework_available", "framework_of", "scatter_rows",
-           "synchronize", "take_rows", "to_framework", "to_numpy"]
+           "stack", "synchronize", "take_rows", "to_framework", "to_numpy"]

@@ -79,6 +79,13 @@ class FrameworkAdapter:
         return array_api_compat.array_namespace(*arrays).concat(arrays, axis=axis)
 
 
+    def stack(self, arrays: list) -> Any:
+        """`arrays` (of this framework, one shape) stacked along a new leading axis."""
+        import array_api_compat
+
+        return array_api_compat.array_namespace(*arrays).stack(arrays, axis=0)
+
+
 #: name -> adapter, filled by the adapter modules (see cablegrad.frameworks).
 ADAPTERS: dict[str, FrameworkAdapter] = {}
 

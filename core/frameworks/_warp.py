@@ -41,6 +41,9 @@ class WarpAdapter(FrameworkAdapter):
         return self.from_numpy(np.concatenate([a.numpy() for a in arrays], axis=axis),
                                self.device_of(arrays[0]))
 
+    def stack(self, arrays):
+        return self.from_numpy(np.stack([a.numpy() for a in arrays]), self.device_of(arrays[0]))
+
     def synchronize(self, x):
         import warp as wp
 

@@ -96,6 +96,10 @@ class Simulator(abc.ABC):
     physics: ClassVar[str] = "cablegrad"
     #: The backend's options (a dataclass declared with :func:`cablegrad.settings.option`).
     Options: ClassVar[type] = NoOptions
+    #: Whether :meth:`forward_batch` is native (every batch member in one kernel launch or one
+    #: tensor operation per step). False: the base class runs the members one by one, and
+    #: ``cablegrad plugins`` says so.
+    batched: ClassVar[bool] = False
 
     def __init__(self, scene: Scene, *, device: str = "cpu", **options: Any):
         self.scene = scene
@@ -138,6 +142,33 @@ class Simulator(abc.ABC):
             )
         return arr
 
+    def check_pull_ratios_batch(self, P: Any) -> np.ndarray:
+        """Validate a batch of pull ratios and return them as float64 numpy ``(B, C)`` or
+        ``(B, K, C)``, B >= 1 (each member as :meth:`check_pull_ratios` demands)."""
+        from cablegrad.frameworks import to_numpy
+
+        try:
+            arr = to_numpy(P)
+        except TypeError:  # a list or tuple
+            arr = P
+        try:
+            arr = np.asarray(arr, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise InputError(f"batched pull ratios must be numbers: an array (B, C) or "
+                             f"(B, K, C); got {P!r}") from exc
+        n_cables = len(self.scene.cables)
+        if arr.ndim not in (2, 3) or arr.shape[0] < 1:
+            raise InputError(
+                f"batched pull ratios have shape {arr.shape}; expected (B, {n_cables}) or "
+                f"(B, K, {n_cables}) with B >= 1 members (for one member, pass p[None] or use "
+                f"forward)")
+        for b, member in enumerate(arr):
+            try:
+                self.check_pull_ratios(member)
+            except InputError as exc:
+                raise InputError(f"batch member {b}: {exc}") from None
+        return arr
+
     @abc.abstractmethod
     def forward(self, p: Any) -> tuple[Any, Any]:
         """Simulate with pull ratios `p`.
@@ -166,6 +197,56 @@ class Simulator(abc.ABC):
     def simulate(self, p: Any) -> Any:
         """``X`` alone, for a forward pass whose gradient is not wanted."""
         return self.forward(p)[0]
+
+    def forward_batch(self, P: Any) -> tuple[Any, Any]:
+        """Simulate B independent rollouts, one per batch member of `P`.
+
+        **Arguments:**
+
+        - `P`: pull ratios ``(B, C)`` or ``(B, K, C)`` (numpy or any DLPack-capable array).
+
+        **Returns:** ``(X, residuals)``: ``X`` ``(B, T, N, 3)``, member b equal to
+        ``forward(P[b])[0]`` (to rounding for a native batch), an array of this backend's
+        framework; and the residuals :meth:`vjp_batch` needs. This default runs the members
+        one by one; backends with ``batched = True`` override it.
+        """
+        from cablegrad.frameworks import stack
+
+        P = self.check_pull_ratios_batch(P)
+        members = [self.forward(p) for p in P]
+        return stack([X for X, _ in members]), LoopedResiduals([r for _, r in members],
+                                                                 tuple(P.shape))
+
+    def vjp_batch(self, residuals: Any, dX: Any) -> Any:
+        """The vector-Jacobian product of the :meth:`forward_batch` that returned `residuals`.
+
+        **Arguments:**
+
+        - `residuals`: what :meth:`forward_batch` returned beside ``X``.
+        - `dX`: ``(B, T, N, 3)``, the gradient of a sum of per-member losses with respect to
+          ``X``.
+
+        **Returns:** ``dl/dP`` with the shape of the `P` given to that forward, member b equal
+        to ``vjp`` of member b.
+        """
+        from cablegrad.frameworks import stack
+
+        if not isinstance(residuals, LoopedResiduals):
+            raise InputError(f"residuals must be what forward_batch(P) returned beside X, got "
+                             f"{type(residuals).__name__}")
+        if len(dX) != len(residuals.members):
+            raise InputError(f"dX has {len(dX)} batch members; the forward had "
+                             f"{len(residuals.members)}")
+        return stack([self.vjp(r, dX[b]) for b, r in enumerate(residuals.members)])
+
+
+@dataclass(frozen=True)
+class LoopedResiduals:
+    """The residuals of a batch run member by member (the default
+    :meth:`Simulator.forward_batch`): each member's own residuals and the batch's shape."""
+
+    members: list
+    p_shape: tuple
 
 
 class Renderer(abc.ABC):
