@@ -30,28 +30,37 @@ _DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
 def element_accelerations(u, v, idx, B, BV, invm, mu: float, lam: float, alpha: float,
                           kd: float, kv: float = 0.0):
-    """Elastic and damping accelerations ``(3, N)`` of every node.
+    """Elastic and damping accelerations of every node, shaped like `u`.
 
     **Arguments:**
 
-    - `u`, `v`: ``(3, N)`` displacements and velocities.
-    - `idx`: ``(4 M,)`` node of corner a of element m at ``a M + m``.
-    - `B`: ``(4, 3, M)`` shape-function gradients; `BV`: ``-V_e B`` (force weights).
+    - `u`, `v`: ``(3, N)`` displacements and velocities, or ``(3, nb, N)`` for a batch of nb
+      rollouts.
+    - `idx`: ``(4 M,)`` node of corner a of element m at ``a M + m``; for a batch ``(4 nb M,)``,
+      node of corner a of element m of member b at ``(a nb + b) M + m``, offset by ``b N`` (the
+      batch's nodes numbered member after member).
+    - `B`: ``(4, 3, M)`` shape-function gradients; `BV`: ``-V_e B`` (force weights); for a batch
+      ``(4, 3, 1, M)`` (the same for every member).
     - `invm`: ``(N,)`` inverse lumped masses, zero on fixed nodes.
     - `mu`, `lam`, `alpha`, `kd`: material constants (docs/physics.md).
     - `kv`: factor of warp.sim's volumetric damping (`kd` under damping_model "warp.sim"); 0
       leaves the term out.
+
+    A batch runs the same operations as one rollout, on tensors with the batch axis before the
+    element axis, so each member's numbers are those of a rollout of its own.
     """
-    M = B.shape[2]
+    shape = u.shape
+    M = B.shape[-1]
+    S = shape[1:-1]              # () for one rollout, (nb,) for a batch
     # One gather for u and v; unbind (not indexing) so that autograd's backward of each piece is
     # one stack rather than a zero-filled copy of the whole tensor per component.
-    uve = torch.cat([u, v]).index_select(1, idx).view(6, 4, M)
+    uve = torch.cat([u, v]).view(6, -1).index_select(1, idx).view(6, 4, *S, M)
     e0, e1, e2, e3 = uve.unbind(1)
     b0, b1, b2, b3 = B.unbind(0)
     # G[k, l] = sum_a u_a[k] B_a[l] = (Ds Dm^-1 - I)[k, l] in rows 0-2; dF from v in rows 3-5.
     GdF = e0[:, None] * b0 + e1[:, None] * b1 + e2[:, None] * b2 + e3[:, None] * b3
     G, dF = GdF[:3], GdF[3:]
-    g00, g01, g02, g10, g11, g12, g20, g21, g22 = G.reshape(9, M).unbind(0)
+    g00, g01, g02, g10, g11, g12, g20, g21, g22 = G.reshape(9, -1).unbind(0)
     f00, f01, f02 = g00 + 1.0, g01, g02
     f10, f11, f12 = g10, g11 + 1.0, g12
     f20, f21, f22 = g20, g21, g22 + 1.0
@@ -68,18 +77,18 @@ def element_accelerations(u, v, idx, B, BV, invm, mu: float, lam: float, alpha: 
         # warp.sim's D = sum_{a=1..3} dJ/dx_a . v_a from absolute velocities (node 0 left out):
         # D = sum_kl cof_kl U_kl with U = sum_{a=1..3} v_a B_a^T = dF - v_0 B_0^T.
         U = dF - e0[3:, None] * b0
-        u00, u01, u02, u10, u11, u12, u20, u21, u22 = U.reshape(9, M).unbind(0)
+        u00, u01, u02, u10, u11, u12, u20, u21, u22 = U.reshape(9, -1).unbind(0)
         b = b + kv * (c00 * u00 + c01 * u01 + c02 * u02 + c10 * u10 + c11 * u11 + c12 * u12
                       + c20 * u20 + c21 * u21 + c22 * u22)
     P = torch.stack([a * f00 + b * c00, a * f01 + b * c01, a * f02 + b * c02,
                      a * f10 + b * c10, a * f11 + b * c11, a * f12 + b * c12,
-                     a * f20 + b * c20, a * f21 + b * c21, a * f22 + b * c22]).view(3, 3, M)
+                     a * f20 + b * c20, a * f21 + b * c21, a * f22 + b * c22]).view(3, 3, *S, M)
     p0, p1, p2 = (P + kd * dF).unbind(1)
     w0, w1, w2 = BV.unbind(1)
     # Force on corner a: H = -V P Dm^-T gives f_a = -V P B_a.
     fe = p0[:, None] * w0 + p1[:, None] * w1 + p2[:, None] * w2
-    f = torch.zeros((3, invm.shape[0]), dtype=u.dtype, device=u.device)
-    return f.index_add(1, idx, fe.reshape(3, 4 * M)) * invm
+    f = torch.zeros((3, u.numel() // 3), dtype=u.dtype, device=u.device)
+    return f.index_add(1, idx, fe.reshape(3, -1)).view(shape) * invm
 
 
 # ----------------------------------------------------------------------------------------------
@@ -264,6 +273,7 @@ class TorchFEM:
         L = self.checkpoint_every
         self.segments = [(n0, min(n0 + L, self.num_steps)) for n0 in range(0, self.num_steps, L)]
         self._build(scene)
+        self._batch_idx: dict[int, torch.Tensor] = {}
         self._element_fn = element_accelerations
         if compile:
             self._element_fn = torch.compile(element_accelerations, dynamic=False)
@@ -318,6 +328,17 @@ class TorchFEM:
         self.contacts = [ContactObject(o, dtype, device) for o in scene.objects
                          if o.contact.enabled]
 
+    # --- batches ----------------------------------------------------------------------------
+    def batch_indices(self, nb: int):
+        """``(4 nb M,)`` element corner nodes of a batch of nb rollouts, numbered as
+        :func:`element_accelerations` states (cached per batch size)."""
+        idx = self._batch_idx.get(nb)
+        if idx is None:
+            offsets = self.N * torch.arange(nb, dtype=torch.int64, device=self.device)
+            idx = (self.idx.view(4, 1, self.M) + offsets[:, None]).reshape(-1)
+            self._batch_idx[nb] = idx
+        return idx
+
     # --- pull ratios in time ----------------------------------------------------------------
     def time_weights(self, K: int, n0: int, n1: int):
         """``(n1 - n0, K)`` weights of the K keyframes at steps n0..n1-1 (time t_n = n dt)."""
@@ -333,38 +354,57 @@ class TorchFEM:
         w[np.arange(n1 - n0), k + 1] += frac
         return torch.as_tensor(w, dtype=self.dtype, device=self.device)
 
-    def spring_coefficients(self, p, n0: int, n1: int):
-        """``(n1 - n0, I)`` spring stiffness p_c(t_n) k_c of every cable interval at each step."""
-        p2 = p.reshape(-1, self.num_cables)
-        pt = self.time_weights(p2.shape[0], n0, n1) @ p2
-        return pt[:, self.interval_cable] * self.interval_k
+    def spring_coefficients(self, p, n0: int, n1: int, batched: bool = False):
+        """``(n1 - n0, I)`` spring stiffness p_c(t_n) k_c of every cable interval at each step;
+        ``(n1 - n0, nb, I)`` for a batch `p` ``(nb, C)`` or ``(nb, K, C)`` (`batched` True)."""
+        if batched:
+            # One product per member, the same as a rollout of its own computes.
+            p3 = p.reshape(p.shape[0], -1, self.num_cables)
+            w = self.time_weights(p3.shape[1], n0, n1)
+            pt = torch.stack([w @ pb for pb in p3], 1)                      # (n, nb, C)
+        else:
+            p2 = p.reshape(-1, self.num_cables)
+            pt = self.time_weights(p2.shape[0], n0, n1) @ p2
+        return pt[..., self.interval_cable] * self.interval_k
 
     # --- forces -----------------------------------------------------------------------------
+    # States are (3, N) for one rollout and (3, nb, N) for a batch; per-node constants (3, N)
+    # take a batch axis ([:, None]) before they meet a batch's state.
     def cable_accelerations(self, u, v, kp):
-        """Cable accelerations ``(3, N)``: via-point damping and interval springs of stiffness
-        `kp` ``(I,)``, mapped to the nodes by the cable model's force map, over the masses."""
+        """Cable accelerations shaped like `u`: via-point damping and interval springs of
+        stiffness `kp` ``(I,)`` (``(nb, I)`` for a batch), mapped to the nodes by the cable
+        model's force map, over the masses."""
         H4 = self.via_nodes
-        hu = (u.index_select(1, H4).view(3, -1, 4) * self.via_weights).sum(2)    # (3, H)
-        hv = (v.index_select(1, H4).view(3, -1, 4) * self.via_weights).sum(2)
-        spring = kp * (self.rest_spans + hu[:, self.ib] - hu[:, self.ia])       # (3, I)
-        f = (-self.via_damping * hv).index_add(1, self.ia, spring).index_add(1, self.ib, -spring)
-        F = torch.zeros_like(u).index_add(1, self.map_nodes,
-                                          self.map_weights * f[:, self.map_vias])
+        S = u.shape[1:-1]
+        hu = (u.index_select(-1, H4).view(3, *S, -1, 4) * self.via_weights).sum(-1)  # (3, *S, H)
+        hv = (v.index_select(-1, H4).view(3, *S, -1, 4) * self.via_weights).sum(-1)
+        rest = self.rest_spans[:, None] if S else self.rest_spans
+        spring = kp * (rest + hu[..., self.ib] - hu[..., self.ia])           # (3, *S, I)
+        f = (-self.via_damping * hv).index_add(-1, self.ia, spring).index_add(-1, self.ib,
+                                                                              -spring)
+        F = torch.zeros_like(u).index_add(-1, self.map_nodes,
+                                          self.map_weights * f[..., self.map_vias])
         return F * self.invm
 
     def contact_accelerations(self, u, v):
-        """Contact accelerations ``(3, N)`` from every object with contact enabled."""
-        x, vt = (self.X0T + u).T, v.T
+        """Contact accelerations shaped like `u`, from every object with contact enabled."""
+        X0T = self.X0T[:, None] if u.dim() == 3 else self.X0T
+        x, vt = (X0T + u).reshape(3, -1).T, v.reshape(3, -1).T      # (nb N, 3) points
         fc = self.contacts[0].force(x, vt)
         for obj in self.contacts[1:]:
             fc = fc + obj.force(x, vt)
-        return fc.T * self.invm
+        return fc.T.reshape(u.shape) * self.invm
 
     def accelerations(self, u, v, kp):
-        """Node accelerations ``(3, N)`` at displacement `u`, velocity `v` (both ``(3, N)``) and
-        spring coefficients `kp` ``(I,)``: total force over mass, plus gravity on free nodes."""
-        a = self._element_fn(u, v, self.idx, self.B, self.BV, self.invm,
-                             *self.material_constants) + self.gravity
+        """Node accelerations at displacement `u`, velocity `v` (both ``(3, N)``, or
+        ``(3, nb, N)`` for a batch) and spring coefficients `kp` ``(I,)`` (``(nb, I)``): total
+        force over mass, plus gravity on free nodes."""
+        if u.dim() == 3:
+            idx, B, BV = self.batch_indices(u.shape[1]), self.B[:, :, None], self.BV[:, :, None]
+            gravity = self.gravity[:, None]
+        else:
+            idx, B, BV, gravity = self.idx, self.B, self.BV, self.gravity
+        a = self._element_fn(u, v, idx, B, BV, self.invm, *self.material_constants) + gravity
         if self.num_intervals:
             a = a + self.cable_accelerations(u, v, kp)
         if self.contacts:
@@ -379,9 +419,12 @@ class TorchFEM:
         return u + self.dt * v, v
 
     def run_segment(self, u, v, p, n0: int, n1: int):
-        """Steps n0..n1-1 from state (u, v). **Returns:** ``(u, v, frames)`` with the
-        displacements at every frame step in (n0, n1], in order."""
-        kp = self.spring_coefficients(p, n0, n1) if self.num_intervals else None
+        """Steps n0..n1-1 from state (u, v) (a batch's when `u` is ``(3, nb, N)``).
+
+        **Returns:** ``(u, v, frames)`` with the displacements at every frame step in
+        (n0, n1], in order."""
+        kp = (self.spring_coefficients(p, n0, n1, batched=u.dim() == 3) if self.num_intervals
+              else None)
         frames = []
         for i, n in enumerate(range(n0, n1)):
             u, v = self.step(u, v, kp[i] if kp is not None else None)
@@ -390,39 +433,61 @@ class TorchFEM:
         return u, v, frames
 
     def check_state(self, u, v, n: int):
-        """The stability guard at step `n`."""
-        speed = torch.sqrt((v * v).sum(1).max())
-        finite = bool(torch.isfinite(u).all() & torch.isfinite(v).all())
-        speed = float(speed)
-        if finite and speed <= self.max_speed:
+        """The stability guard at step `n`: every node's speed at most ``max_speed``, the state
+        finite; for a batch, each member's (the error names the members that failed)."""
+        # Per-node speed squared, its maximum over the nodes: () or (nb,).
+        speed = torch.sqrt((v * v).sum(0).amax(-1))
+        finite = (torch.isfinite(u).all(0) & torch.isfinite(v).all(0)).all(-1)
+        good = finite & (speed <= self.max_speed)
+        if bool(good.all()):
             return
+        good, finite, speed = good.cpu().numpy(), finite.cpu().numpy(), speed.cpu().numpy()
+        if u.dim() == 3:
+            bad = np.flatnonzero(~good)
+            first = int(bad[0])
+            finite, speed = bool(finite[first]), float(speed[first])
+            members = ", ".join(str(b) for b in bad)
+            who = (f"batch member {first}: " if len(bad) == 1 else
+                   f"batch members {members} (of {u.shape[1]}); member {first}: ")
+        else:
+            finite, speed, who = bool(finite), float(speed), ""
         what = ("positions or velocities became NaN or inf" if not finite else
                 f"a node moves at {speed:.3g} m/s, above max_speed = {self.max_speed:g} m/s")
         raise SimulationError(
-            f"the rollout became unstable by step {n} (t = {n * self.dt:.6g} s): {what}. The "
-            f"largest stable time step estimated at rest (Scene.stable_dt) is "
+            f"{who}the rollout became unstable by step {n} (t = {n * self.dt:.6g} s): {what}. "
+            f"The largest stable time step estimated at rest (Scene.stable_dt) is "
             f"{self.stable_dt:.3g} s (dt = {self.dt:g} s); reduce dt, lower the "
             f"pull ratios or the cable/contact stiffness, or raise max_speed if such speeds are "
             f"expected")
 
-    def zeros_state(self):
-        z = torch.zeros((3, self.N), dtype=self.dtype, device=self.device)
+    def zeros_state(self, nb: int | None = None):
+        """The rest state: zero displacement and velocity, ``(3, N)`` or ``(3, nb, N)``."""
+        shape = (3, self.N) if nb is None else (3, nb, self.N)
+        z = torch.zeros(shape, dtype=self.dtype, device=self.device)
         return z, z.clone()
 
     # --- rollouts ---------------------------------------------------------------------------
     def rollout(self, p):
-        """Node positions ``(T, N, 3)`` at the frame steps, differentiable in `p`."""
+        """Node positions ``(T, N, 3)`` at the frame steps, differentiable in `p` ``(C,)`` or
+        ``(K, C)``."""
         p = p.to(dtype=self.dtype, device=self.device)
-        return _CheckpointedRollout.apply(p, self)
+        return _CheckpointedRollout.apply(p, self, False)
+
+    def rollout_batch(self, P):
+        """Node positions ``(nb, T, N, 3)`` of nb rollouts advanced together, differentiable in
+        `P` ``(nb, C)`` or ``(nb, K, C)``."""
+        P = P.to(dtype=self.dtype, device=self.device)
+        return _CheckpointedRollout.apply(P, self, True)
 
 
 class _CheckpointedRollout(torch.autograd.Function):
     """Forward without a tape, keeping the states at segment boundaries; backward recomputes one
-    segment at a time under a fresh tape and chains the adjoint state backwards."""
+    segment at a time under a fresh tape and chains the adjoint state backwards. `batched`: `p`
+    holds one rollout's pull ratios per leading index, and all advance together."""
 
     @staticmethod
-    def forward(ctx, p, model: TorchFEM):
-        u, v = model.zeros_state()
+    def forward(ctx, p, model: TorchFEM, batched: bool):
+        u, v = model.zeros_state(p.shape[0] if batched else None)
         boundaries, frames = [], []
         with torch.no_grad():
             for n0, n1 in model.segments:
@@ -430,8 +495,10 @@ class _CheckpointedRollout(torch.autograd.Function):
                 u, v, fr = model.run_segment(u, v, p, n0, n1)
                 frames += fr
                 model.check_state(u, v, n1)
-        ctx.model, ctx.boundaries = model, boundaries
+        ctx.model, ctx.boundaries, ctx.batched = model, boundaries, batched
         ctx.save_for_backward(p)
+        if batched:    # (T, 3, nb, N) -> (nb, T, N, 3)
+            return model.X0 + torch.stack(frames).permute(2, 0, 3, 1)
         return model.X0 + torch.stack(frames).transpose(1, 2)
 
     @staticmethod
@@ -441,6 +508,10 @@ class _CheckpointedRollout(torch.autograd.Function):
         gu = gv = None
         dp = torch.zeros_like(p)
         frame_of = model._frame_index
+
+        def frame_grad(k):     # the cotangent of frame k in the state's layout
+            return dX[:, k].permute(2, 0, 1) if ctx.batched else dX[k].T
+
         for s in range(len(model.segments) - 1, -1, -1):
             n0, n1 = model.segments[s]
             u0, v0 = ctx.boundaries[s]
@@ -450,7 +521,7 @@ class _CheckpointedRollout(torch.autograd.Function):
                 pl = p.detach().requires_grad_(True)
                 u1, v1, fr = model.run_segment(u0, v0, pl, n0, n1)
                 steps = [n for n in range(n0 + 1, n1 + 1) if n in frame_of]
-                outs = [(u1, gu), (v1, gv)] + [(f, dX[frame_of[n]].T)
+                outs = [(u1, gu), (v1, gv)] + [(f, frame_grad(frame_of[n]))
                                                for f, n in zip(fr, steps, strict=True)]
                 outs = [(o, g) for o, g in outs if g is not None and o.requires_grad]
                 inputs = [pl] + ([u0, v0] if s > 0 else [])
@@ -463,4 +534,4 @@ class _CheckpointedRollout(torch.autograd.Function):
                 dp = dp + grads[0]
             if s > 0:
                 gu, gv = grads[1], grads[2]
-        return dp, None
+        return dp, None, None

@@ -1,19 +1,21 @@
 """The Warp FEM engine behind :class:`cablegrad.backends.warp_fem.WarpSimulator`.
 
-Imported only when a WarpSimulator is constructed. The rollout is split into checkpoint segments
-of ``S`` steps that all run on one set of device buffers: positions and velocities
-``(S + 1, N)``, forces ``(S, N)``. The forward pass keeps only the state at segment boundaries;
-the backward pass walks the segments in reverse, reloads each one's start state, recomputes it
-and runs its adjoint through a ``wp.Tape`` recorded once per segment length. Memory is therefore
-boundaries + one segment, whatever the number of steps. On CUDA every segment (forward, and
-recompute + adjoint) is one captured CUDA graph; on CPU the forward segment is a captured Warp
-CPU graph and the adjoint replays the tape.
+Imported only when a WarpSimulator is constructed. Every rollout is a batch of B independent
+members of one mesh (a single forward is the batch B = 1) that advance together: each kernel is
+one 2-d launch over (member, thread) per step. The rollout is split into checkpoint segments of
+``S`` steps that all run on one set of device buffers per batch size (a :class:`Workspace`):
+positions and velocities ``(S + 1, B, N)``, forces ``(S, B, N)``. The forward pass keeps only
+the state at segment boundaries; the backward pass walks the segments in reverse, reloads each
+one's start state, recomputes it and runs its adjoint through a ``wp.Tape`` recorded once per
+segment length. Memory is therefore boundaries + one segment, whatever the number of steps. On
+CUDA every segment (forward, and recompute + adjoint) is one captured CUDA graph; on CPU the
+forward segment is a captured Warp CPU graph and the adjoint replays the tape.
 
-The graphs and tapes name fixed buffers, so every evaluation runs on the same ones. What the
-backward pass needs of one forward and a later forward overwrites -- the boundary states and
-the pull ratios -- is copied into that forward's :class:`WarpResiduals`, and :meth:`WarpEngine.vjp`
-loads it back into the buffers first; so any number of forwards may be in flight, their VJPs
-called in any order.
+The graphs and tapes name fixed buffers, so every evaluation of one batch size runs on the same
+ones. What the backward pass needs of one forward and a later forward overwrites -- the
+boundary states and the pull ratios -- is copied into that forward's :class:`WarpResiduals`,
+and :meth:`WarpEngine.vjp` loads it back into the buffers first; so any number of forwards
+(single or batched) may be in flight, their VJPs called in any order.
 """
 
 from __future__ import annotations
@@ -42,24 +44,68 @@ def default_segment_steps(num_steps: int) -> int:
 
 @dataclass(frozen=True)
 class WarpResiduals:
-    """What :meth:`WarpEngine.vjp` needs of one forward pass.
+    """What :meth:`WarpEngine.vjp` needs of one forward pass (single or batched).
 
     **Fields:**
 
-    - `p_shape`: the shape of the pull ratios, ``(C,)`` or ``(K, C)``.
-    - `keys`: ``(K, C)`` pull ratios at the keyframes, in the engine's dtype.
-    - `bx`, `bv`: ``(segments + 1, N)`` positions and velocities at the segment boundaries
+    - `p_shape`: the shape of the pull ratios, ``(C,)`` or ``(K, C)`` (single), ``(B, C)`` or
+      ``(B, K, C)`` (batched).
+    - `batched`: whether they come from :meth:`WarpEngine.forward_batch`.
+    - `keys`: ``(B, K, C)`` pull ratios at the keyframes, in the engine's dtype (B = 1 for a
+      single forward).
+    - `bx`, `bv`: ``(segments + 1, B, N)`` positions and velocities at the segment boundaries
       (copies: the engine's buffers are reused by the next forward).
     """
 
     p_shape: tuple
+    batched: bool
     keys: np.ndarray
     bx: wp.array
     bv: wp.array
 
     @property
     def num_keys(self) -> int:
-        return len(self.keys)
+        return self.keys.shape[1]
+
+    @property
+    def batch_size(self) -> int:
+        return self.keys.shape[0]
+
+
+class Workspace:
+    """The device buffers, pull-ratio buffers, graphs and tapes of batches of `B` members.
+
+    **Arguments:**
+
+    - `engine`: the :class:`WarpEngine`.
+    - `B`: the number of batch members.
+    """
+
+    def __init__(self, engine, B: int):
+        vec3, S, N, dev = engine.k["vec3"], engine.S, engine.N, engine.device
+        segments, scalar = engine.num_segments, engine.scalar
+        self.B = B
+        self.xs = wp.zeros((S + 1, B, N), dtype=vec3, device=dev)
+        self.vs = wp.zeros((S + 1, B, N), dtype=vec3, device=dev)
+        self.fs = wp.zeros((S, B, N), dtype=vec3, device=dev)
+        self.bx = wp.zeros((segments + 1, B, N), dtype=vec3, device=dev)
+        self.bv = wp.zeros((segments + 1, B, N), dtype=vec3, device=dev)
+        self.speed2 = wp.zeros((segments + 1, B), dtype=scalar, device=dev)
+        self.bad = wp.zeros((segments + 1, B), dtype=int, device=dev)
+        self.segment = wp.zeros(1, dtype=int, device=dev)
+        self.frames = wp.zeros((B, engine.T, N), dtype=vec3, device=dev)
+        self.d_frames = wp.zeros((B, engine.T, N), dtype=vec3, device=dev)
+        # Adjoint state, carried backwards through every step and segment in place.
+        self.adj_x = wp.zeros((B, N), dtype=vec3, device=dev)
+        self.adj_v = wp.zeros((B, N), dtype=vec3, device=dev)
+        self.adj_f = wp.zeros((B, N), dtype=vec3, device=dev)
+        self.graphs: dict = {}
+        self.tapes: dict = {}
+        self.pulls: dict = {}
+
+    def arrays(self) -> list:
+        return [self.xs, self.vs, self.fs, self.bx, self.bv, self.frames, self.d_frames,
+                self.adj_x, self.adj_v, self.adj_f]
 
 
 class WarpEngine:
@@ -94,10 +140,9 @@ class WarpEngine:
         self.num_segments = -(-self.num_steps // self.S)
         self.tail = self.num_steps - (self.num_segments - 1) * self.S
         self._build_scene_arrays()
-        self._build_buffers()
-        self._graphs: dict = {}
-        self._tapes: dict = {}
-        self._p: dict = {}
+        # One workspace per batch size used, built on first use (B = 1 at once: forward's).
+        self._workspaces: dict[int, Workspace] = {}
+        self._workspace(1)
         with wp.ScopedDevice(self.device):
             wp.load_module(self.k["forces"].module, device=self.device)
 
@@ -211,35 +256,22 @@ class WarpEngine:
         self.grid_values = self._arr(np.concatenate(values).astype(sc) if values
                                      else np.zeros(1, sc), self.scalar)
 
-    def _build_buffers(self):
-        vec3, S, N, dev = self.k["vec3"], self.S, self.N, self.device
-        self.xs = wp.zeros((S + 1, N), dtype=vec3, device=dev)
-        self.vs = wp.zeros((S + 1, N), dtype=vec3, device=dev)
-        self.fs = wp.zeros((S, N), dtype=vec3, device=dev)
-        self.bx = wp.zeros((self.num_segments + 1, N), dtype=vec3, device=dev)
-        self.bv = wp.zeros((self.num_segments + 1, N), dtype=vec3, device=dev)
-        self.speed2 = wp.zeros(self.num_segments + 1, dtype=self.scalar, device=dev)
-        self.bad = wp.zeros(self.num_segments + 1, dtype=int, device=dev)
-        self.segment = wp.zeros(1, dtype=int, device=dev)
-        self.frames = wp.zeros((self.T, N), dtype=vec3, device=dev)
-        self.d_frames = wp.zeros((self.T, N), dtype=vec3, device=dev)
-        # Adjoint state, carried backwards through every step and segment in place.
-        self.adj_x = wp.zeros(N, dtype=vec3, device=dev)
-        self.adj_v = wp.zeros(N, dtype=vec3, device=dev)
-        self.adj_f = wp.zeros(N, dtype=vec3, device=dev)
+    def _workspace(self, B: int) -> Workspace:
+        if B not in self._workspaces:
+            self._workspaces[B] = Workspace(self, B)
+        return self._workspaces[B]
 
     def memory_bytes(self) -> int:
-        """Device bytes held by the rollout buffers (segment, boundaries, frames, adjoints)."""
-        arrays = [self.xs, self.vs, self.fs, self.bx, self.bv, self.frames, self.d_frames,
-                  self.adj_x, self.adj_v, self.adj_f]
-        return int(sum(a.capacity for a in arrays))
+        """Device bytes held by the rollout buffers (segment, boundaries, frames, adjoints) of
+        every batch size used so far."""
+        return int(sum(a.capacity for w in self._workspaces.values() for a in w.arrays()))
 
     # ----------------------------------------------------------------------------- kernels
-    def _pull_buffer(self, num_keys: int):
-        if num_keys not in self._p:
-            self._p[num_keys] = wp.zeros((num_keys, max(self.C, 1)), dtype=self.scalar,
+    def _pull_buffer(self, w: Workspace, num_keys: int):
+        if num_keys not in w.pulls:
+            w.pulls[num_keys] = wp.zeros((w.B, num_keys, max(self.C, 1)), dtype=self.scalar,
                                          device=self.device, requires_grad=True)
-        return self._p[num_keys]
+        return w.pulls[num_keys]
 
     def _force_inputs(self, x, v, row, j, segment, segment_steps, p, num_keys, *, elastic=True,
                       cables=True, contact=True, f):
@@ -254,73 +286,73 @@ class WarpEngine:
                 self.c_center, self.c_rot, self.c_size, self.c_par, self.c_grid,
                 self.grid_values, f]
 
-    def _launch_steps(self, steps: int, num_keys: int):
-        p = self._pull_buffer(num_keys)
-        dim = self.M + self.num_map + self.N * self.num_contacts
+    def _launch_steps(self, w: Workspace, steps: int, num_keys: int):
+        p = self._pull_buffer(w, num_keys)
+        dim = (w.B, self.M + self.num_map + self.N * self.num_contacts)
         for j in range(steps):
             wp.launch(self.k["forces"], dim=dim, device=self.device,
-                      inputs=self._force_inputs(self.xs, self.vs, j, j, self.segment, self.S, p,
-                                                num_keys, f=self.fs))
-            wp.launch(self.k["integrate"], dim=self.N, device=self.device,
-                      inputs=[self.xs, self.vs, self.fs, j, self.segment, self.S,
-                              self.scalar(self.dt), self.decay, self.inv_mass, self.gravity,
-                              self.frame_at,
-                              self.frames])
+                      inputs=self._force_inputs(w.xs, w.vs, j, j, w.segment, self.S, p,
+                                                num_keys, f=w.fs))
+            wp.launch(self.k["integrate"], dim=(w.B, self.N), device=self.device,
+                      inputs=[w.xs, w.vs, w.fs, j, w.segment, self.S, self.scalar(self.dt),
+                              self.decay, self.inv_mass, self.gravity, self.frame_at,
+                              w.frames])
 
-    def _start_segment(self):
-        self.fs.zero_()
-        wp.launch(self.k["load_state"], dim=self.N, device=self.device,
-                  inputs=[self.bx, self.bv, self.segment, self.xs, self.vs])
+    def _start_segment(self, w: Workspace):
+        w.fs.zero_()
+        wp.launch(self.k["load_state"], dim=(w.B, self.N), device=self.device,
+                  inputs=[w.bx, w.bv, w.segment, w.xs, w.vs])
 
-    def _forward_segment(self, steps: int, num_keys: int):
-        self._start_segment()
-        self._launch_steps(steps, num_keys)
-        wp.launch(self.k["store_state"], dim=self.N, device=self.device,
-                  inputs=[self.xs, self.vs, steps, self.segment, self.bx, self.bv, self.speed2,
-                          self.bad])
-        wp.launch(self.k["shift_segment"], dim=1, device=self.device, inputs=[self.segment, 1])
+    def _forward_segment(self, w: Workspace, steps: int, num_keys: int):
+        self._start_segment(w)
+        self._launch_steps(w, steps, num_keys)
+        wp.launch(self.k["store_state"], dim=(w.B, self.N), device=self.device,
+                  inputs=[w.xs, w.vs, steps, w.segment, w.bx, w.bv, w.speed2, w.bad])
+        wp.launch(self.k["shift_segment"], dim=1, device=self.device, inputs=[w.segment, 1])
 
-    def _tape(self, steps: int, num_keys: int):
+    def _tape(self, w: Workspace, steps: int, num_keys: int):
         """The tape of one segment of `steps` steps: one recorded reverse function per step,
-        built once; they name the fixed segment buffers, so the tape replays for every segment
-        of that length."""
+        built once per workspace; they name the workspace's fixed segment buffers, so the tape
+        replays for every segment of that length."""
         key = (steps, num_keys)
-        if key not in self._tapes:
+        if key not in w.tapes:
             tape = wp.Tape()
             for j in range(steps):
-                tape.record_func(backward=self._step_adjoint(j, num_keys), arrays=[])
-            self._tapes[key] = tape
-        return self._tapes[key]
+                tape.record_func(backward=self._step_adjoint(w, j, num_keys), arrays=[])
+            w.tapes[key] = tape
+        return w.tapes[key]
 
-    def _step_adjoint(self, j: int, num_keys: int):
+    def _step_adjoint(self, w: Workspace, j: int, num_keys: int):
         """The reverse of step j of a segment: a function replaying three launches (prepared
         launch objects on CPU, where Python's launch overhead would matter; plain launches on
         CUDA, where they are captured into the segment's graph)."""
-        k, N, dev = self.k, self.N, self.device
+        k, N, B, dev = self.k, self.N, w.B, self.device
         record = not self.device.is_cuda
         aux_dim = self.num_map + N * self.num_contacts
-        p = self._pull_buffer(num_keys)
+        p = self._pull_buffer(w, num_keys)
         row = slice(j, j + 1)
-        aux_inputs = self._force_inputs(self.xs[row], self.vs[row], 0, j, self.segment, self.S,
-                                        p, num_keys, elastic=False, f=self.fs[row])
-        adjoints = {0: self.adj_x.reshape((1, N)), 1: self.adj_v.reshape((1, N)),
-                    len(aux_inputs) - 1: self.adj_f.reshape((1, N))}
+        aux_inputs = self._force_inputs(w.xs[row], w.vs[row], 0, j, w.segment, self.S,
+                                        p, num_keys, elastic=False, f=w.fs[row])
+        adjoints = {0: w.adj_x.reshape((1, B, N)), 1: w.adj_v.reshape((1, B, N)),
+                    len(aux_inputs) - 1: w.adj_f.reshape((1, B, N))}
         adjoints[next(i for i, a in enumerate(aux_inputs) if a is p)] = p.grad
         aux_adj = [adjoints.get(i, type(a)(0) if isinstance(a, self.scalar) else None)
                    for i, a in enumerate(aux_inputs)]
 
         def launches(record):
-            out = [wp.launch(k["integrate_adjoint"], dim=N, device=dev, record_cmd=record,
-                             inputs=[j, self.segment, self.S, self.scalar(self.dt),
-                                     self.decay, self.inv_mass, self.frame_at, self.d_frames,
-                                     self.adj_x, self.adj_v, self.adj_f]),
-                   wp.launch(k["elastic_adjoint"], dim=self.M, device=dev, record_cmd=record,
-                             inputs=[self.xs, self.vs, j, self.tets, self.dm_inv, self.volume,
-                                     *self.material, self.adj_f, self.adj_x, self.adj_v])]
+            out = [wp.launch(k["integrate_adjoint"], dim=(B, N), device=dev, record_cmd=record,
+                             inputs=[j, w.segment, self.S, self.scalar(self.dt),
+                                     self.decay, self.inv_mass, self.frame_at, w.d_frames,
+                                     w.adj_x, w.adj_v, w.adj_f]),
+                   wp.launch(k["elastic_adjoint"], dim=(B, self.M), device=dev,
+                             record_cmd=record,
+                             inputs=[w.xs, w.vs, j, self.tets, self.dm_inv, self.volume,
+                                     *self.material, w.adj_f, w.adj_x, w.adj_v])]
             if aux_dim:
                 # Warp's generated adjoint of the cable and contact threads of `forces`.
-                out.append(wp.launch(k["forces"], dim=aux_dim, device=dev, inputs=aux_inputs,
-                                     adj_inputs=aux_adj, adjoint=True, record_cmd=record))
+                out.append(wp.launch(k["forces"], dim=(B, aux_dim), device=dev,
+                                     inputs=aux_inputs, adj_inputs=aux_adj, adjoint=True,
+                                     record_cmd=record))
             return out
 
         if record:
@@ -334,16 +366,17 @@ class WarpEngine:
             return replay
         return lambda: launches(False)
 
-    def _run(self, key, ops):
-        """Run `ops` through a graph captured on first use (or directly if graphs are off)."""
+    def _run(self, w: Workspace, key, ops):
+        """Run `ops` through a graph of `w` captured on first use (or directly if graphs are
+        off)."""
         if not self.graphs_enabled:
             ops()
             return
-        graph = self._graphs.get(key)
+        graph = w.graphs.get(key)
         if graph is None:
             with wp.ScopedCapture(device=self.device) as capture:
                 ops()
-            graph = self._graphs[key] = capture.graph
+            graph = w.graphs[key] = capture.graph
         wp.capture_launch(graph)
 
     # ----------------------------------------------------------------------------- rollout
@@ -354,79 +387,135 @@ class WarpEngine:
         :class:`WarpResiduals` of this rollout.
         """
         keys = np.array(p[None] if p.ndim == 1 else p, dtype=self.np_dtype)
-        num_keys = len(keys)
-        self._load_pull_ratios(keys)
-        self.bx[0:1].assign(self.x0.reshape((1, self.N)))
-        self.bv.zero_()
-        self.speed2.zero_()
-        self.bad.zero_()
-        self.segment.zero_()
-        self.frames.zero_()
+        w, residuals = self._rollout(keys[None], tuple(p.shape), batched=False)
+        return wp.clone(w.frames[0]).view(self.scalar), residuals
+
+    def forward_batch(self, P: np.ndarray):
+        """Roll out B members at once with pull ratios `P` (checked, float64, ``(B, C)`` or
+        ``(B, K, C)``).
+
+        **Returns:** ``(X, residuals)``: the frames as a ``(B, T, N, 3)`` warp array and the
+        :class:`WarpResiduals` of this rollout.
+        """
+        keys = np.array(P[:, None] if P.ndim == 2 else P, dtype=self.np_dtype)
+        w, residuals = self._rollout(keys, tuple(P.shape), batched=True)
+        return wp.clone(w.frames).view(self.scalar), residuals
+
+    def _rollout(self, keys: np.ndarray, p_shape: tuple, batched: bool):
+        """Run every segment of the batch with keyframe pull ratios `keys` ``(B, K, C)``.
+
+        **Returns:** ``(workspace, residuals)``; the frames are in ``workspace.frames``.
+        """
+        B, num_keys = keys.shape[:2]
+        w = self._workspace(B)
+        self._load_pull_ratios(w, keys)
+        w.bx[0:1].assign(np.broadcast_to(self.X0.astype(self.np_dtype), (1, B, self.N, 3)))
+        w.bv.zero_()
+        w.speed2.zero_()
+        w.bad.zero_()
+        w.segment.zero_()
+        w.frames.zero_()
         check_every = 1 if self.device.is_cpu else 32
         checked = 0
         for b in range(self.num_segments):
             steps = self.S if b < self.num_segments - 1 else self.tail
-            self._run(("fwd", steps, num_keys),
-                      lambda steps=steps: self._forward_segment(steps, num_keys))
+            self._run(w, ("fwd", steps, num_keys),
+                      lambda steps=steps: self._forward_segment(w, steps, num_keys))
             if (b + 1) % check_every == 0:
-                self._check_guard(checked + 1, b + 1)
+                self._check_guard(w, checked + 1, b + 1, batched)
                 checked = b + 1
-        self._check_guard(checked + 1, self.num_segments)
-        residuals = WarpResiduals(tuple(p.shape), keys, wp.clone(self.bx), wp.clone(self.bv))
-        return wp.clone(self.frames).view(self.scalar), residuals
+        self._check_guard(w, checked + 1, self.num_segments, batched)
+        return w, WarpResiduals(p_shape, batched, keys, wp.clone(w.bx), wp.clone(w.bv))
 
-    def _load_pull_ratios(self, keys: np.ndarray):
-        """Put the ``(K, C)`` keyframe pull ratios into the pull buffer the graphs read."""
+    def _load_pull_ratios(self, w: Workspace, keys: np.ndarray):
+        """Put the ``(B, K, C)`` keyframe pull ratios into the pull buffer the graphs read."""
         if self.C:
-            self._pull_buffer(len(keys)).assign(keys)
+            self._pull_buffer(w, keys.shape[1]).assign(keys)
 
-    def _check_guard(self, first: int, last: int):
+    def _check_guard(self, w: Workspace, first: int, last: int, batched: bool):
+        """Raise :class:`SimulationError` if a member's state at a boundary in ``[first,
+        last]`` is non-finite or faster than `max_speed`, naming the first such boundary (and,
+        in a batch, the members unstable there)."""
         if last < first:
             return
-        speed2 = self.speed2[first:last + 1].numpy()
-        bad = self.bad[first:last + 1].numpy()
-        hits = np.nonzero((bad != 0) | ~(speed2 <= self.max_speed ** 2))[0]
-        if not len(hits):
+        speed2 = w.speed2[first:last + 1].numpy()
+        bad = w.bad[first:last + 1].numpy()
+        hits = (bad != 0) | ~(speed2 <= self.max_speed ** 2)
+        rows = np.nonzero(hits.any(axis=1))[0]
+        if not len(rows):
             return
-        b = first + int(hits[0])
+        row = int(rows[0])
+        members = np.nonzero(hits[row])[0]
+        member = int(members[0])
+        b = first + row
         step = min(b * self.S, self.num_steps)
-        what = ("NaN or inf in the state" if bad[hits[0]] else
-                f"a node moving at {math.sqrt(float(speed2[hits[0]])):.3g} m/s "
+        what = ("NaN or inf in the state" if bad[row, member] else
+                f"a node moving at {math.sqrt(float(speed2[row, member])):.3g} m/s "
                 f"(max_speed = {self.max_speed:g} m/s)")
+        who = ""
+        if batched:
+            who = f"batch member {member}: "
+            if len(members) > 1:
+                what += (f"; batch members {', '.join(str(int(m)) for m in members)} are "
+                         f"unstable by then")
         raise SimulationError(
-            f"the rollout became unstable by step {step} (t = {step * self.dt:.6g} s): {what}. "
-            f"The time step is {self.dt:g} s; the largest stable time step is estimated at "
-            f"{self.scene.stable_dt():.3g} s (Scene.stable_dt, at rest). Reduce "
+            f"{who}the rollout became unstable by step {step} (t = {step * self.dt:.6g} s): "
+            f"{what}. The time step is {self.dt:g} s; the largest stable time step is estimated "
+            f"at {self.scene.stable_dt():.3g} s (Scene.stable_dt, at rest). Reduce "
             f"[simulation] dt, lower the pull ratios or stiffnesses, or raise max_speed if the "
             f"motion is genuinely that fast")
 
     def vjp(self, residuals: WarpResiduals, dX):
         """The gradient of ``sum(dX * X)`` with respect to the pull ratios of the forward that
-        returned `residuals`: its boundary states and pull ratios are loaded back into the
-        rollout buffers, then every segment is recomputed and its adjoint run, last first."""
+        returned `residuals` (``dX`` ``(T, N, 3)``)."""
+        self._check_residuals(residuals, batched=False)
+        return self._adjoint(residuals, self._frames_cotangent(dX, batch=None))
+
+    def vjp_batch(self, residuals: WarpResiduals, dX):
+        """The gradient of ``sum(dX * X)`` with respect to the pull ratios ``(B, ...)`` of the
+        forward_batch that returned `residuals` (``dX`` ``(B, T, N, 3)``)."""
+        self._check_residuals(residuals, batched=True)
+        return self._adjoint(residuals, self._frames_cotangent(dX, batch=residuals.batch_size))
+
+    def _check_residuals(self, residuals, batched: bool):
+        call = "forward_batch(P)" if batched else "forward(p)"
         if not isinstance(residuals, WarpResiduals):
-            raise InputError(f"residuals must be what forward(p) returned beside X, got "
+            raise InputError(f"residuals must be what {call} returned beside X, got "
                              f"{type(residuals).__name__}")
-        if residuals.bx.shape != self.bx.shape:
+        if residuals.batched != batched:
+            raise InputError(f"residuals must be what {call} returned beside X; these come from "
+                             f"{'forward_batch' if residuals.batched else 'forward'}: pass them "
+                             f"to {'vjp_batch' if residuals.batched else 'vjp'}")
+        bx = residuals.bx
+        if (bx.shape[0], bx.shape[2]) != (self.num_segments + 1, self.N) or \
+                bx.dtype != self.k["vec3"] or bx.device != self.device:
             raise InputError("these residuals come from a forward of another simulator (a "
-                             "different mesh or checkpoint segment length)")
-        p_shape, num_keys = residuals.p_shape, residuals.num_keys
-        self.d_frames.assign(self._frames_cotangent(dX))
-        self._load_pull_ratios(residuals.keys)
-        self.bx.assign(residuals.bx)
-        self.bv.assign(residuals.bv)
-        pbuf = self._pull_buffer(num_keys)
+                             "different mesh, checkpoint segment length, dtype or device)")
+
+    def _adjoint(self, residuals: WarpResiduals, d_frames):
+        """Load `residuals` and the ``(B, T, N)`` frame cotangent `d_frames` into the buffers,
+        then recompute every segment and run its adjoint, last first.
+
+        **Returns:** ``dl/dp`` as a warp array of shape ``residuals.p_shape``.
+        """
+        num_keys = residuals.num_keys
+        w = self._workspace(residuals.batch_size)
+        w.d_frames.assign(d_frames)
+        self._load_pull_ratios(w, residuals.keys)
+        w.bx.assign(residuals.bx)
+        w.bv.assign(residuals.bv)
+        pbuf = self._pull_buffer(w, num_keys)
         pbuf.grad.zero_()
-        self.adj_x.zero_()
-        self.adj_v.zero_()
+        w.adj_x.zero_()
+        w.adj_v.zero_()
         for b in reversed(range(self.num_segments)):
             steps = self.S if b < self.num_segments - 1 else self.tail
-            self.segment.fill_(b)
-            tape = self._tape(steps, num_keys)
+            w.segment.fill_(b)
+            tape = self._tape(w, steps, num_keys)
 
             def recompute(steps=steps):
-                self._start_segment()
-                self._launch_steps(steps, num_keys)
+                self._start_segment(w)
+                self._launch_steps(w, steps, num_keys)
 
             if self.device.is_cuda:
                 # Recompute and adjoint of the segment as one CUDA graph.
@@ -434,31 +523,40 @@ class WarpEngine:
                     recompute()
                     tape.backward()
 
-                self._run(("bwd", steps, num_keys), ops)
+                self._run(w, ("bwd", steps, num_keys), ops)
             else:
-                self._run(("rec", steps, num_keys), recompute)
+                self._run(w, ("rec", steps, num_keys), recompute)
                 tape.backward()
-        dp = pbuf.grad if self.C else wp.zeros((num_keys, 0), dtype=self.scalar,
+        dp = pbuf.grad if self.C else wp.zeros((w.B, num_keys, 0), dtype=self.scalar,
                                                device=self.device)
-        return wp.clone(dp).reshape(p_shape)
+        return wp.clone(dp).reshape(residuals.p_shape)
 
-    def _frames_cotangent(self, dX):
+    def _frames_cotangent(self, dX, batch: int | None):
+        """`dX` as a ``(B, T, N)`` vec3 warp array on this device (B = 1 where `batch` is None:
+        a single forward's ``(T, N, 3)`` cotangent), checked."""
         from cablegrad.frameworks import framework_of, to_numpy
 
-        shape = (self.T, self.N, 3)
+        B = 1 if batch is None else batch
+        shape = (self.T, self.N, 3) if batch is None else (batch, self.T, self.N, 3)
+        vec3 = self.k["vec3"]
         if framework_of(dX) == "warp" and dX.device == self.device and dX.is_contiguous:
-            if dX.dtype == self.k["vec3"] and dX.shape == shape[:2]:
-                return dX
+            if dX.dtype == vec3 and dX.shape == shape[:-1]:
+                return dX.reshape((B, self.T, self.N))
             if dX.dtype == self.scalar and dX.shape == shape:
-                return dX.view(self.k["vec3"])
+                return dX.view(vec3).reshape((B, self.T, self.N))
         arr = np.asarray(to_numpy(dX))
         if arr.shape != shape:
-            raise InputError(f"dX has shape {arr.shape}; expected {shape} (frames, nodes, 3), "
-                             f"the shape of forward's output")
-        if not np.all(np.isfinite(arr)):
-            raise InputError("dX contains NaN or inf; pass a finite gradient")
-        return wp.array(np.ascontiguousarray(arr, dtype=self.np_dtype), dtype=self.k["vec3"],
-                        device=self.device)
+            if batch is None:
+                raise InputError(f"dX has shape {arr.shape}; expected {shape} (frames, nodes, "
+                                 f"3), the shape of forward's output")
+            raise InputError(f"dX has shape {arr.shape}; expected {shape} (members, frames, "
+                             f"nodes, 3), the shape of forward_batch's output")
+        finite = np.isfinite(arr).reshape(B, -1).all(axis=1)
+        if not finite.all():
+            where = "" if batch is None else f" (batch member {int(np.argmin(finite))})"
+            raise InputError(f"dX contains NaN or inf{where}; pass a finite gradient")
+        return wp.array(np.ascontiguousarray(arr, dtype=self.np_dtype).reshape(
+            B, self.T, self.N, 3), dtype=vec3, device=self.device)
 
     # ----------------------------------------------------------------------------- diagnostics
     def node_forces(self, x, v, p: np.ndarray, step: int = 0,
@@ -468,18 +566,18 @@ class WarpEngine:
         the rollout uses."""
         vec3 = self.k["vec3"]
         keys = p[None] if p.ndim == 1 else p
-        pbuf = wp.array(np.asarray(keys if self.C else np.zeros((len(keys), 1)), self.np_dtype),
-                        dtype=self.scalar, device=self.device)
-        xa = wp.array(np.asarray(x, self.np_dtype)[None], dtype=vec3, device=self.device)
-        va = wp.array(np.asarray(v, self.np_dtype)[None], dtype=vec3, device=self.device)
-        f = wp.zeros((1, self.N), dtype=vec3, device=self.device)
+        pbuf = wp.array(np.asarray(keys if self.C else np.zeros((len(keys), 1)),
+                                   self.np_dtype)[None], dtype=self.scalar, device=self.device)
+        xa = wp.array(np.asarray(x, self.np_dtype)[None, None], dtype=vec3, device=self.device)
+        va = wp.array(np.asarray(v, self.np_dtype)[None, None], dtype=vec3, device=self.device)
+        f = wp.zeros((1, 1, self.N), dtype=vec3, device=self.device)
         seg = wp.array(np.array([step], np.int32), dtype=int, device=self.device)
-        dim = self.M + self.num_map + self.N * self.num_contacts
+        dim = (1, self.M + self.num_map + self.N * self.num_contacts)
         wp.launch(self.k["forces"], dim=dim, device=self.device,
                   inputs=self._force_inputs(xa, va, 0, 0, seg, 1, pbuf, len(keys),
                                             elastic="elastic" in terms, cables="cables" in terms,
                                             contact="contact" in terms, f=f))
-        return f.numpy()[0].astype(np.float64)
+        return f.numpy()[0, 0].astype(np.float64)
 
 
 def check_stable_dt(scene) -> None:

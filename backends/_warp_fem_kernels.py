@@ -1,11 +1,14 @@
 """Warp kernels of the FEM simulator (imported only when a :class:`WarpSimulator` is built).
 
-One kernel factory per scalar type (float32 or float64). A time step is two launches:
-``forces`` (one thread per tetrahedron, per entry of the cable force map and per contact pair,
-all scattering into the step's force array) and ``integrate`` (one thread per node: gravity,
-semi-implicit Euler, frame output). Its reverse is ``integrate_adjoint``, the hand-written
-``elastic_adjoint`` and, where the scene has cables or contact, Warp's generated adjoint of
-``forces`` restricted to those threads. Everything else runs once per checkpoint segment.
+One kernel factory per scalar type (float32 or float64). Every kernel advances a batch of B
+independent rollouts of one mesh at once: states are ``(rows, B, N)`` arrays, launches are 2-d
+``(B, threads)`` with ``member, tid = wp.tid()``, and a single rollout is the batch B = 1. A
+time step is two launches: ``forces`` (one thread per tetrahedron, per entry of the cable force
+map and per contact pair, all scattering into the step's force array) and ``integrate`` (one
+thread per node: gravity, semi-implicit Euler, frame output). Its reverse is
+``integrate_adjoint``, the hand-written ``elastic_adjoint`` and, where the scene has cables or
+contact, Warp's generated adjoint of ``forces`` restricted to those threads. Everything else
+runs once per checkpoint segment.
 
 Kernels never loop over a variable number of terms while accumulating into a local: Warp's
 generated adjoint of such loops is wrong (checked), so every sum is a scatter instead.
@@ -34,21 +37,21 @@ def _build(scalar):  # noqa: C901 - one closure per scalar type keeps the kernel
     mat33 = wp.types.matrix((3, 3), scalar)
 
     @wp.func
-    def elastic_tet(e: int, x: wp.array2d(dtype=vec3), v: wp.array2d(dtype=vec3), j: int,
-                    tets: wp.array(dtype=wp.vec4i), dm_inv: wp.array(dtype=mat33),
+    def elastic_tet(e: int, x: wp.array3d(dtype=vec3), v: wp.array3d(dtype=vec3), j: int,
+                    member: int, tets: wp.array(dtype=wp.vec4i), dm_inv: wp.array(dtype=mat33),
                     volume: wp.array(dtype=scalar), mu: scalar, lam: scalar, alpha: scalar,
-                    k_d: scalar, k_v: scalar, f: wp.array2d(dtype=vec3)):
+                    k_d: scalar, k_v: scalar, f: wp.array3d(dtype=vec3)):
         # Rest-stable Neo-Hookean with damping on one tetrahedron (docs/physics.md). k_v is the
         # factor of warp.sim's volumetric damping (k_d under damping_model "warp.sim", else 0).
         t = tets[e]
-        x0 = x[j, t[0]]
-        v0 = v[j, t[0]]
-        d1 = x[j, t[1]] - x0
-        d2 = x[j, t[2]] - x0
-        d3 = x[j, t[3]] - x0
-        w1 = v[j, t[1]] - v0
-        w2 = v[j, t[2]] - v0
-        w3 = v[j, t[3]] - v0
+        x0 = x[j, member, t[0]]
+        v0 = v[j, member, t[0]]
+        d1 = x[j, member, t[1]] - x0
+        d2 = x[j, member, t[2]] - x0
+        d3 = x[j, member, t[3]] - x0
+        w1 = v[j, member, t[1]] - v0
+        w2 = v[j, member, t[2]] - v0
+        w3 = v[j, member, t[3]] - v0
         B = dm_inv[e]
         # Columns of F = Ds Dm^-1 and dF = dDs Dm^-1.
         F0 = d1 * B[0, 0] + d2 * B[1, 0] + d3 * B[2, 0]
@@ -67,9 +70,9 @@ def _build(scalar):  # noqa: C901 - one closure per scalar type keeps the kernel
         if k_v != scalar(0.0):
             # warp.sim's D = sum_{i=1..3} dJ/dx_i . v_i from absolute velocities (node 0's term
             # left out, as warp.sim and Newton do): D = sum_k c_k . U_k, U = [v1 v2 v3] Dm^-1.
-            v1 = v[j, t[1]]
-            v2 = v[j, t[2]]
-            v3 = v[j, t[3]]
+            v1 = v[j, member, t[1]]
+            v2 = v[j, member, t[2]]
+            v3 = v[j, member, t[3]]
             U0 = v1 * B[0, 0] + v2 * B[1, 0] + v3 * B[2, 0]
             U1 = v1 * B[0, 1] + v2 * B[1, 1] + v3 * B[2, 1]
             U2 = v1 * B[0, 2] + v2 * B[1, 2] + v3 * B[2, 2]
@@ -82,44 +85,46 @@ def _build(scalar):  # noqa: C901 - one closure per scalar type keeps the kernel
         f1 = nv * (P0 * B[0, 0] + P1 * B[0, 1] + P2 * B[0, 2])
         f2 = nv * (P0 * B[1, 0] + P1 * B[1, 1] + P2 * B[1, 2])
         f3 = nv * (P0 * B[2, 0] + P1 * B[2, 1] + P2 * B[2, 2])
-        wp.atomic_add(f, j, t[0], -(f1 + f2 + f3))
-        wp.atomic_add(f, j, t[1], f1)
-        wp.atomic_add(f, j, t[2], f2)
-        wp.atomic_add(f, j, t[3], f3)
+        wp.atomic_add(f, j, member, t[0], -(f1 + f2 + f3))
+        wp.atomic_add(f, j, member, t[1], f1)
+        wp.atomic_add(f, j, member, t[2], f2)
+        wp.atomic_add(f, j, member, t[3], f3)
 
     @wp.func
-    def via_point(k: int, y: wp.array2d(dtype=vec3), j: int, via_nodes: wp.array(dtype=wp.vec4i),
-                  via_w: wp.array(dtype=vec4)):
+    def via_point(k: int, y: wp.array3d(dtype=vec3), j: int, member: int,
+                  via_nodes: wp.array(dtype=wp.vec4i), via_w: wp.array(dtype=vec4)):
         n = via_nodes[k]
         w = via_w[k]
-        return w[0] * y[j, n[0]] + w[1] * y[j, n[1]] + w[2] * y[j, n[2]] + w[3] * y[j, n[3]]
+        return w[0] * y[j, member, n[0]] + w[1] * y[j, member, n[1]] + \
+            w[2] * y[j, member, n[2]] + w[3] * y[j, member, n[3]]
 
     @wp.func
-    def pull_ratio(c: int, t: scalar, p: wp.array2d(dtype=scalar), num_keys: int,
+    def pull_ratio(c: int, t: scalar, p: wp.array3d(dtype=scalar), member: int, num_keys: int,
                    key_rate: scalar):
-        r = p[0, c]
+        r = p[member, 0, c]
         if num_keys > 1:
             s = t * key_rate
             k0 = wp.min(wp.max(int(wp.floor(s)), 0), num_keys - 2)
             u = s - scalar(k0)
-            r = (scalar(1.0) - u) * p[k0, c] + u * p[k0 + 1, c]
+            r = (scalar(1.0) - u) * p[member, k0, c] + u * p[member, k0 + 1, c]
         return r
 
     @wp.func
-    def via_force(k: int, x: wp.array2d(dtype=vec3), v: wp.array2d(dtype=vec3), j: int, t: scalar,
-                  via_nodes: wp.array(dtype=wp.vec4i), via_w: wp.array(dtype=vec4),
-                  via_cable: wp.array(dtype=int), via_end: wp.array(dtype=wp.vec2i),
-                  cable_k: wp.array(dtype=scalar), cable_b: wp.array(dtype=scalar),
-                  p: wp.array2d(dtype=scalar), num_keys: int, key_rate: scalar):
+    def via_force(k: int, x: wp.array3d(dtype=vec3), v: wp.array3d(dtype=vec3), j: int,
+                  member: int, t: scalar, via_nodes: wp.array(dtype=wp.vec4i),
+                  via_w: wp.array(dtype=vec4), via_cable: wp.array(dtype=int),
+                  via_end: wp.array(dtype=wp.vec2i), cable_k: wp.array(dtype=scalar),
+                  cable_b: wp.array(dtype=scalar), p: wp.array3d(dtype=scalar), num_keys: int,
+                  key_rate: scalar):
         c = via_cable[k]
-        h = via_point(k, x, j, via_nodes, via_w)
-        f = -cable_b[c] * via_point(k, v, j, via_nodes, via_w)
-        pk = pull_ratio(c, t, p, num_keys, key_rate) * cable_k[c]
+        h = via_point(k, x, j, member, via_nodes, via_w)
+        f = -cable_b[c] * via_point(k, v, j, member, via_nodes, via_w)
+        pk = pull_ratio(c, t, p, member, num_keys, key_rate) * cable_k[c]
         ends = via_end[k]
         if ends[0] == 0:  # interval (k - 1, k): this via point is its end b
-            f = f - pk * (h - via_point(k - 1, x, j, via_nodes, via_w))
+            f = f - pk * (h - via_point(k - 1, x, j, member, via_nodes, via_w))
         if ends[1] == 0:  # interval (k, k + 1): this via point is its end a
-            f = f + pk * (via_point(k + 1, x, j, via_nodes, via_w) - h)
+            f = f + pk * (via_point(k + 1, x, j, member, via_nodes, via_w) - h)
         return f
 
     @wp.func
@@ -279,7 +284,7 @@ def _build(scalar):  # noqa: C901 - one closure per scalar type keeps the kernel
         return f
 
     @wp.kernel(module=name)
-    def forces(x: wp.array2d(dtype=vec3), v: wp.array2d(dtype=vec3), row: int, j: int,
+    def forces(x: wp.array3d(dtype=vec3), v: wp.array3d(dtype=vec3), row: int, j: int,
                segment: wp.array(dtype=int), segment_steps: int, dt: scalar,
                num_tets: int, tets: wp.array(dtype=wp.vec4i), dm_inv: wp.array(dtype=mat33),
                volume: wp.array(dtype=scalar), mu: scalar, lam: scalar, alpha: scalar,
@@ -288,93 +293,94 @@ def _build(scalar):  # noqa: C901 - one closure per scalar type keeps the kernel
                map_w: wp.array(dtype=scalar), via_nodes: wp.array(dtype=wp.vec4i),
                via_w: wp.array(dtype=vec4), via_cable: wp.array(dtype=int),
                via_end: wp.array(dtype=wp.vec2i), cable_k: wp.array(dtype=scalar),
-               cable_b: wp.array(dtype=scalar), p: wp.array2d(dtype=scalar), num_keys: int,
+               cable_b: wp.array(dtype=scalar), p: wp.array3d(dtype=scalar), num_keys: int,
                key_rate: scalar,
                num_pairs: int, inv_mass: wp.array(dtype=scalar), c_kind: wp.array(dtype=int),
                c_center: wp.array(dtype=vec3), c_rot: wp.array(dtype=mat33),
                c_size: wp.array(dtype=vec3), c_par: wp.array2d(dtype=scalar),
                c_grid: wp.array(dtype=wp.vec4i), grid_values: wp.array(dtype=scalar),
-               f: wp.array2d(dtype=vec3)):
-        # One launch for every force of step j (state in row `row` of x, v, f): threads
-        # [0, num_tets) are tetrahedra, the next num_map threads are entries of the cable force
-        # map M, the last num_pairs threads are (contact object, node) pairs. Each scatters into
-        # f[row]; no thread loops, so Warp's generated adjoint (used for cables and contact) is
-        # exact.
-        tid = wp.tid()
+               f: wp.array3d(dtype=vec3)):
+        # One launch for every force of step j of every batch member (state in row `row` of x,
+        # v, f; launch dim (B, threads)): threads [0, num_tets) are tetrahedra, the next num_map
+        # threads are entries of the cable force map M, the last num_pairs threads are (contact
+        # object, node) pairs. Each scatters into f[row, member]; no thread loops, so Warp's
+        # generated adjoint (used for cables and contact) is exact.
+        member, tid = wp.tid()
         if tid < num_tets:
-            elastic_tet(tid, x, v, row, tets, dm_inv, volume, mu, lam, alpha, k_d, k_v, f)
+            elastic_tet(tid, x, v, row, member, tets, dm_inv, volume, mu, lam, alpha, k_d, k_v,
+                        f)
         elif tid < num_tets + num_map:
             e = tid - num_tets
             t = scalar(segment[0] * segment_steps + j) * dt
-            fk = via_force(map_via[e], x, v, row, t, via_nodes, via_w, via_cable, via_end,
-                           cable_k, cable_b, p, num_keys, key_rate)
-            wp.atomic_add(f, row, map_node[e], map_w[e] * fk)
+            fk = via_force(map_via[e], x, v, row, member, t, via_nodes, via_w, via_cable,
+                           via_end, cable_k, cable_b, p, num_keys, key_rate)
+            wp.atomic_add(f, row, member, map_node[e], map_w[e] * fk)
         elif tid < num_tets + num_map + num_pairs:
             q = tid - num_tets - num_map
-            n_nodes = x.shape[1]
+            n_nodes = x.shape[2]
             i = q % n_nodes
             if inv_mass[i] > scalar(0.0):
-                fc = contact_force(x[row, i], v[row, i], q // n_nodes, c_kind, c_center, c_rot,
-                                   c_size, c_par, c_grid, grid_values)
-                wp.atomic_add(f, row, i, fc)
+                fc = contact_force(x[row, member, i], v[row, member, i], q // n_nodes, c_kind,
+                                   c_center, c_rot, c_size, c_par, c_grid, grid_values)
+                wp.atomic_add(f, row, member, i, fc)
 
     @wp.kernel(module=name)
-    def integrate(x: wp.array2d(dtype=vec3), v: wp.array2d(dtype=vec3),
-                  f: wp.array2d(dtype=vec3), j: int, segment: wp.array(dtype=int),
+    def integrate(x: wp.array3d(dtype=vec3), v: wp.array3d(dtype=vec3),
+                  f: wp.array3d(dtype=vec3), j: int, segment: wp.array(dtype=int),
                   segment_steps: int, dt: scalar, decay: scalar, inv_mass: wp.array(dtype=scalar),
-                  gravity: vec3, frame_at: wp.array(dtype=int), frames: wp.array2d(dtype=vec3)):
+                  gravity: vec3, frame_at: wp.array(dtype=int), frames: wp.array3d(dtype=vec3)):
         # Semi-implicit Euler; fixed nodes (zero inverse mass) keep x and v = 0 exactly. `decay`
         # = 1 / (1 + alpha dt) applies the mass-proportional damping -alpha m v implicitly.
-        i = wp.tid()
+        member, i = wp.tid()
         w = inv_mass[i]
-        x_new = x[j, i]
+        x_new = x[j, member, i]
         v_new = vec3(scalar(0.0), scalar(0.0), scalar(0.0))
         if w > scalar(0.0):
-            v_new = decay * (v[j, i] + dt * (w * f[j, i] + gravity))
+            v_new = decay * (v[j, member, i] + dt * (w * f[j, member, i] + gravity))
             x_new = x_new + dt * v_new
-        x[j + 1, i] = x_new
-        v[j + 1, i] = v_new
+        x[j + 1, member, i] = x_new
+        v[j + 1, member, i] = v_new
         fr = frame_at[segment[0] * segment_steps + j + 1]
         if fr >= 0:
-            frames[fr, i] = x_new
+            frames[member, fr, i] = x_new
 
     @wp.kernel(module=name)
     def integrate_adjoint(j: int, segment: wp.array(dtype=int), segment_steps: int, dt: scalar,
                           decay: scalar, inv_mass: wp.array(dtype=scalar),
                           frame_at: wp.array(dtype=int),
-                          d_frames: wp.array2d(dtype=vec3), adj_x: wp.array(dtype=vec3),
-                          adj_v: wp.array(dtype=vec3), adj_f: wp.array(dtype=vec3)):
+                          d_frames: wp.array3d(dtype=vec3), adj_x: wp.array2d(dtype=vec3),
+                          adj_v: wp.array2d(dtype=vec3), adj_f: wp.array2d(dtype=vec3)):
         # Reverse of `integrate` at step j: on entry adj_x, adj_v hold dl/dx_{j+1}, dl/dv_{j+1};
         # on exit the part of dl/dx_j, dl/dv_j that bypasses the forces, and adj_f = dl/df_j.
-        i = wp.tid()
-        ax = adj_x[i]
+        member, i = wp.tid()
+        ax = adj_x[member, i]
         fr = frame_at[segment[0] * segment_steps + j + 1]
         if fr >= 0:
-            ax = ax + d_frames[fr, i]
+            ax = ax + d_frames[member, fr, i]
         w = inv_mass[i]
         av = vec3(scalar(0.0), scalar(0.0), scalar(0.0))
         af = vec3(scalar(0.0), scalar(0.0), scalar(0.0))
         if w > scalar(0.0):
-            av = decay * (adj_v[i] + dt * ax)
+            av = decay * (adj_v[member, i] + dt * ax)
             af = (dt * w) * av
-        adj_x[i] = ax
-        adj_v[i] = av
-        adj_f[i] = af
+        adj_x[member, i] = ax
+        adj_v[member, i] = av
+        adj_f[member, i] = af
 
     @wp.kernel(module=name)
-    def elastic_adjoint(x: wp.array2d(dtype=vec3), v: wp.array2d(dtype=vec3), j: int,
+    def elastic_adjoint(x: wp.array3d(dtype=vec3), v: wp.array3d(dtype=vec3), j: int,
                         tets: wp.array(dtype=wp.vec4i), dm_inv: wp.array(dtype=mat33),
                         volume: wp.array(dtype=scalar), mu: scalar, lam: scalar, alpha: scalar,
-                        k_d: scalar, k_v: scalar, adj_f: wp.array(dtype=vec3),
-                        adj_x: wp.array(dtype=vec3), adj_v: wp.array(dtype=vec3)):
+                        k_d: scalar, k_v: scalar, adj_f: wp.array2d(dtype=vec3),
+                        adj_x: wp.array2d(dtype=vec3), adj_v: wp.array2d(dtype=vec3)):
         # Hand-written reverse of `elastic_tet` (about the cost of the forward, where Warp's
         # generated adjoint costs several times it): adj_x, adj_v += (df/dx)^T adj_f, ...
-        e = wp.tid()
+        member, e = wp.tid()
         t = tets[e]
-        x0 = x[j, t[0]]
-        d1 = x[j, t[1]] - x0
-        d2 = x[j, t[2]] - x0
-        d3 = x[j, t[3]] - x0
+        x0 = x[j, member, t[0]]
+        d1 = x[j, member, t[1]] - x0
+        d2 = x[j, member, t[2]] - x0
+        d3 = x[j, member, t[3]] - x0
         B = dm_inv[e]
         F0 = d1 * B[0, 0] + d2 * B[1, 0] + d3 * B[2, 0]
         F1 = d1 * B[0, 1] + d2 * B[1, 1] + d3 * B[2, 1]
@@ -392,14 +398,17 @@ def _build(scalar):  # noqa: C901 - one closure per scalar type keeps the kernel
         U1 = zero
         U2 = zero
         if k_v != scalar(0.0):
-            U0 = v[j, t[1]] * B[0, 0] + v[j, t[2]] * B[1, 0] + v[j, t[3]] * B[2, 0]
-            U1 = v[j, t[1]] * B[0, 1] + v[j, t[2]] * B[1, 1] + v[j, t[3]] * B[2, 1]
-            U2 = v[j, t[1]] * B[0, 2] + v[j, t[2]] * B[1, 2] + v[j, t[3]] * B[2, 2]
+            v1 = v[j, member, t[1]]
+            v2 = v[j, member, t[2]]
+            v3 = v[j, member, t[3]]
+            U0 = v1 * B[0, 0] + v2 * B[1, 0] + v3 * B[2, 0]
+            U1 = v1 * B[0, 1] + v2 * B[1, 1] + v3 * B[2, 1]
+            U2 = v1 * B[0, 2] + v2 * B[1, 2] + v3 * B[2, 2]
             b = b + k_v * (wp.dot(c0, U0) + wp.dot(c1, U1) + wp.dot(c2, U2))
-        g0 = adj_f[t[0]]
-        a0 = adj_f[t[1]] - g0
-        a1 = adj_f[t[2]] - g0
-        a2 = adj_f[t[3]] - g0
+        g0 = adj_f[member, t[0]]
+        a0 = adj_f[member, t[1]] - g0
+        a1 = adj_f[member, t[2]] - g0
+        a2 = adj_f[member, t[3]] - g0
         nv = -volume[e]
         # dl/dP, column k: nv * sum_i a_i B[i, k]
         Q0 = nv * (a0 * B[0, 0] + a1 * B[1, 0] + a2 * B[2, 0])
@@ -425,50 +434,51 @@ def _build(scalar):  # noqa: C901 - one closure per scalar type keeps the kernel
         e1 = A0 * B[0, 0] + A1 * B[0, 1] + A2 * B[0, 2]
         e2 = A0 * B[1, 0] + A1 * B[1, 1] + A2 * B[1, 2]
         e3 = A0 * B[2, 0] + A1 * B[2, 1] + A2 * B[2, 2]
-        wp.atomic_add(adj_x, t[0], -(e1 + e2 + e3))
-        wp.atomic_add(adj_x, t[1], e1)
-        wp.atomic_add(adj_x, t[2], e2)
-        wp.atomic_add(adj_x, t[3], e3)
+        wp.atomic_add(adj_x, member, t[0], -(e1 + e2 + e3))
+        wp.atomic_add(adj_x, member, t[1], e1)
+        wp.atomic_add(adj_x, member, t[2], e2)
+        wp.atomic_add(adj_x, member, t[3], e3)
         # damping: dF = dDs B, P += k_d dF
         h1 = k_d * (Q0 * B[0, 0] + Q1 * B[0, 1] + Q2 * B[0, 2])
         h2 = k_d * (Q0 * B[1, 0] + Q1 * B[1, 1] + Q2 * B[1, 2])
         h3 = k_d * (Q0 * B[2, 0] + Q1 * B[2, 1] + Q2 * B[2, 2])
-        wp.atomic_add(adj_v, t[0], -(h1 + h2 + h3))
-        wp.atomic_add(adj_v, t[1], h1)
-        wp.atomic_add(adj_v, t[2], h2)
-        wp.atomic_add(adj_v, t[3], h3)
+        wp.atomic_add(adj_v, member, t[0], -(h1 + h2 + h3))
+        wp.atomic_add(adj_v, member, t[1], h1)
+        wp.atomic_add(adj_v, member, t[2], h2)
+        wp.atomic_add(adj_v, member, t[3], h3)
         if k_v != scalar(0.0):
             # dD/dv_i = dJ/dx_i = sum_k c_k B[i-1, k] for i = 1..3; node 0 is not in D.
-            wp.atomic_add(adj_v, t[1], adj_D * (c0 * B[0, 0] + c1 * B[0, 1] + c2 * B[0, 2]))
-            wp.atomic_add(adj_v, t[2], adj_D * (c0 * B[1, 0] + c1 * B[1, 1] + c2 * B[1, 2]))
-            wp.atomic_add(adj_v, t[3], adj_D * (c0 * B[2, 0] + c1 * B[2, 1] + c2 * B[2, 2]))
+            wp.atomic_add(adj_v, member, t[1], adj_D * (c0 * B[0, 0] + c1 * B[0, 1] + c2 * B[0, 2]))
+            wp.atomic_add(adj_v, member, t[2], adj_D * (c0 * B[1, 0] + c1 * B[1, 1] + c2 * B[1, 2]))
+            wp.atomic_add(adj_v, member, t[3], adj_D * (c0 * B[2, 0] + c1 * B[2, 1] + c2 * B[2, 2]))
 
     @wp.kernel(module=name)
-    def load_state(bx: wp.array2d(dtype=vec3), bv: wp.array2d(dtype=vec3),
-                   segment: wp.array(dtype=int), x: wp.array2d(dtype=vec3),
-                   v: wp.array2d(dtype=vec3)):
-        i = wp.tid()
+    def load_state(bx: wp.array3d(dtype=vec3), bv: wp.array3d(dtype=vec3),
+                   segment: wp.array(dtype=int), x: wp.array3d(dtype=vec3),
+                   v: wp.array3d(dtype=vec3)):
+        member, i = wp.tid()
         b = segment[0]
-        x[0, i] = bx[b, i]
-        v[0, i] = bv[b, i]
+        x[0, member, i] = bx[b, member, i]
+        v[0, member, i] = bv[b, member, i]
 
     @wp.kernel(module=name)
-    def store_state(x: wp.array2d(dtype=vec3), v: wp.array2d(dtype=vec3), last: int,
-                    segment: wp.array(dtype=int), bx: wp.array2d(dtype=vec3),
-                    bv: wp.array2d(dtype=vec3), speed2: wp.array(dtype=scalar),
-                    bad: wp.array(dtype=int)):
-        # Saves the segment's end state and the stability guard's numbers for this boundary.
-        i = wp.tid()
+    def store_state(x: wp.array3d(dtype=vec3), v: wp.array3d(dtype=vec3), last: int,
+                    segment: wp.array(dtype=int), bx: wp.array3d(dtype=vec3),
+                    bv: wp.array3d(dtype=vec3), speed2: wp.array2d(dtype=scalar),
+                    bad: wp.array2d(dtype=int)):
+        # Saves the segment's end state and the stability guard's numbers (per batch member)
+        # for this boundary.
+        member, i = wp.tid()
         b = segment[0] + 1
-        xi = x[last, i]
-        vi = v[last, i]
-        bx[b, i] = xi
-        bv[b, i] = vi
+        xi = x[last, member, i]
+        vi = v[last, member, i]
+        bx[b, member, i] = xi
+        bv[b, member, i] = vi
         s2 = wp.dot(vi, vi)
         if wp.isfinite(s2 + wp.dot(xi, xi)):
-            wp.atomic_max(speed2, b, s2)
+            wp.atomic_max(speed2, b, member, s2)
         else:
-            bad[b] = 1
+            bad[b, member] = 1
 
     @wp.kernel(module=name)
     def shift_segment(segment: wp.array(dtype=int), by: int):

@@ -47,6 +47,21 @@ class TorchResiduals(NamedTuple):
     p_shape: tuple
 
 
+class TorchBatchResiduals(NamedTuple):
+    """What :meth:`TorchSimulator.vjp_batch` needs of one batched forward pass.
+
+    **Fields:**
+
+    - `P`: the batch's pull-ratio tensor ``(B, C)`` or ``(B, K, C)``.
+    - `X`: ``(B, T, N, 3)`` the batch's rollout, attached to its autograd graph.
+    - `p_shape`: the shape of the pull ratios given to forward_batch.
+    """
+
+    P: Any
+    X: Any
+    p_shape: tuple
+
+
 class TorchSimulator(Simulator):
     """A differentiable tetrahedral FEM rollout in PyTorch, on CPU or CUDA.
 
@@ -75,12 +90,18 @@ class TorchSimulator(Simulator):
     autograd graph (so :meth:`vjp` may be called any number of times, in any order with other
     forwards). When `p` is a ``torch.Tensor`` that requires grad, the result stays on PyTorch's
     autograd tape, so the rollout composes with other PyTorch code directly.
+
+    :meth:`forward_batch` advances B rollouts together: the state holds every member (``(3, B,
+    N)``), and each step is the same tensor operations as one rollout's, on B times the
+    elements (member b's element indices offset by ``b N``), so member b equals ``forward(P[b])``
+    to rounding.
     """
 
     framework = "torch"
     extra = "torch"
     devices = ("cpu", "cuda")
     Options = TorchOptions
+    batched = True
 
     def __init__(self, scene, *, device: str = "cpu", **options: Any):
         super().__init__(scene, device=device, **options)
@@ -121,20 +142,60 @@ class TorchSimulator(Simulator):
         residuals = TorchResiduals(p_leaf, X, tuple(p_checked.shape))
         return (X if attached else X.detach()), residuals
 
+    def forward_batch(self, P: Any) -> tuple[Any, TorchBatchResiduals]:
+        """Simulate B rollouts together, pull ratios `P` ``(B, C)`` or ``(B, K, C)``.
+
+        **Returns:** ``(X, residuals)``: node positions ``(B, T, N, 3)`` (member b equal to
+        ``forward(P[b])[0]`` to rounding), a ``torch.Tensor`` on this simulator's device,
+        attached to the caller's graph when `P` is a tensor requiring grad; `residuals` for
+        :meth:`vjp_batch`.
+        """
+        import torch
+
+        P_checked = self.check_pull_ratios_batch(P)
+        if isinstance(P, torch.Tensor) and P.requires_grad:
+            P_leaf = P
+            attached = True
+        else:
+            P_leaf = torch.tensor(P_checked, dtype=self.model.dtype, device=self.model.device)
+            P_leaf.requires_grad_(True)
+            attached = False
+        X = self.model.rollout_batch(P_leaf)
+        residuals = TorchBatchResiduals(P_leaf, X, tuple(P_checked.shape))
+        return (X if attached else X.detach()), residuals
+
+    def vjp_batch(self, residuals: TorchBatchResiduals, dX: Any) -> Any:
+        """``dl/dP`` for ``dl/dX`` = `dX` ``(B, T, N, 3)`` (numpy, torch or any DLPack array) of
+        the forward_batch that returned `residuals`, the loss a sum of per-member losses.
+
+        **Returns:** a ``torch.Tensor`` shaped like that forward's `P` (member b equal to
+        :meth:`vjp` of member b to rounding).
+        """
+        if not isinstance(residuals, TorchBatchResiduals):
+            raise InputError(f"residuals must be what forward_batch(P) returned beside X, got "
+                             f"{type(residuals).__name__}")
+        return self._grad(residuals.P, residuals.X, residuals.p_shape, dX,
+                          "(members, frames, nodes, 3)")
+
     def vjp(self, residuals: TorchResiduals, dX: Any) -> Any:
         """``dl/dp`` for ``dl/dX`` = `dX` ``(T, N, 3)`` (numpy, torch or any DLPack array) of the
         forward that returned `residuals`.
 
         **Returns:** a ``torch.Tensor`` shaped like that forward's `p`.
         """
+        if not isinstance(residuals, TorchResiduals):
+            raise InputError(f"residuals must be what forward(p) returned beside X, got "
+                             f"{type(residuals).__name__}")
+        return self._grad(residuals.p, residuals.X, residuals.p_shape, dX,
+                          "(frames, nodes, 3)")
+
+    def _grad(self, p_leaf, X, p_shape: tuple, dX: Any, layout: str):
+        """``dX``-weighted gradient of the rollout `X` with respect to `p_leaf`, shaped
+        `p_shape`; `layout` names X's axes for the error message."""
         import torch
 
         from cablegrad.frameworks import to_framework
 
-        if not isinstance(residuals, TorchResiduals):
-            raise InputError(f"residuals must be what forward(p) returned beside X, got "
-                             f"{type(residuals).__name__}")
-        p_leaf, X, p_shape = residuals
         try:
             g = to_framework(dX, "torch", self.device)
         except TypeError as exc:
@@ -142,7 +203,7 @@ class TorchSimulator(Simulator):
                              f"{type(dX).__name__}") from exc
         if tuple(g.shape) != tuple(X.shape):
             raise InputError(f"dX has shape {tuple(g.shape)}; expected {tuple(X.shape)} "
-                             f"(frames, nodes, 3), the shape forward returned")
+                             f"{layout}, the shape the forward returned")
         g = g.to(dtype=X.dtype)
         # retain_graph: the residuals serve any number of VJPs.
         (dp,) = torch.autograd.grad(X, p_leaf, g, retain_graph=True)

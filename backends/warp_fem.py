@@ -58,12 +58,18 @@ class WarpSimulator(Simulator):
     residuals (a copy of the segment boundary states and the pull ratios: the rollout's scratch
     buffers, graphs and tapes are shared by every evaluation); :meth:`vjp` accepts numpy, warp
     or any DLPack array and returns a ``warp.array`` shaped like that forward's `p`.
+
+    Batches are native (``batched = True``): :meth:`forward_batch` advances all B members in
+    one launch per kernel and step, member b equal to ``forward(P[b])`` (bit for bit on CPU).
+    Each batch size gets its own buffers, graphs and tapes on first use (kept for later
+    batches of that size).
     """
 
     framework = "warp"
     extra = "warp"
     devices = ("cpu", "cuda")
     Options = WarpOptions
+    batched = True
 
     def __init__(self, scene, *, device: str = "cpu", **options: Any):
         super().__init__(scene, device=device, **options)
@@ -110,6 +116,27 @@ class WarpSimulator(Simulator):
         **Returns:** a ``warp.array`` with the shape of that forward's `p`.
         """
         return self._engine.vjp(residuals, dX)
+
+    def forward_batch(self, P: Any) -> tuple[Any, Any]:
+        """Simulate B members at once with pull ratios `P` ``(B, C)`` or ``(B, K, C)``.
+
+        **Returns:** ``(X, residuals)``: ``X`` ``(B, T, N, 3)`` node positions at the scene's
+        frame times (``warp.array`` of this simulator's dtype and device), member b that of
+        ``forward(P[b])``; `residuals` for :meth:`vjp_batch`.
+
+        **Raises:** :class:`cablegrad.InputError` naming the first bad member;
+        :class:`cablegrad.SimulationError` naming the member(s) whose rollout became unstable.
+        """
+        return self._engine.forward_batch(self.check_pull_ratios_batch(P))
+
+    def vjp_batch(self, residuals: Any, dX: Any) -> Any:
+        """``dl/dP`` for the cotangent ``dX = dl/dX`` ``(B, T, N, 3)`` of the
+        :meth:`forward_batch` that returned `residuals`.
+
+        **Returns:** a ``warp.array`` with the shape of that forward's `P`, member b equal to
+        ``vjp`` of member b.
+        """
+        return self._engine.vjp_batch(residuals, dX)
 
     def node_forces(self, x, v, p, *, step: int = 0,
                     terms=("elastic", "cables", "contact")) -> np.ndarray:

@@ -87,6 +87,7 @@ KINDS: dict[str, tuple[Callable[[Any], bool], str]] = {
     "nonneg": (lambda v: _is_num(v) and v >= 0, "a number >= 0"),
     "fraction": (lambda v: _is_num(v) and 0 <= v <= 1, "a number in [0, 1]"),
     "posint": (lambda v: _is_int(v) and v > 0, "an integer > 0"),
+    "count": (lambda v: _is_int(v) and v >= 0, "an integer >= 0"),
     "bool": (lambda v: isinstance(v, bool), "true or false"),
     "str": (lambda v: isinstance(v, str) and v != "", "a non-empty string"),
     "vec3": (_vec3, "a list of three numbers [x, y, z]"),

@@ -211,3 +211,126 @@ def test_result_best_keeps_the_lowest_loss_iterate(tmp_path):
     data["optimizer"] = {**data.get("optimizer", {}), "result": "first"}
     with pytest.raises(cg.SceneError, match="result must be one of last, best, got 'first'"):
         cg.parse_scene(data)
+
+
+# -- multi-start ---------------------------------------------------------------------------
+
+def test_draw_starts_is_seeded_and_inside_the_bounds():
+    from cablegrad.run.optimize import draw_starts
+
+    P = draw_starts((3, 2), 6, [0.5, 2.0], seed=3)
+    assert P.shape == (6, 3, 2)
+    np.testing.assert_array_equal(P[0], 0.0)  # the paper's start comes first
+    assert np.all(P[1:] >= 0) and np.all(P[1:, :, 0] <= 0.5) and np.all(P[1:, :, 1] <= 2.0)
+    np.testing.assert_array_equal(P, draw_starts((3, 2), 6, [0.5, 2.0], seed=3))
+    assert not np.array_equal(P, draw_starts((3, 2), 6, [0.5, 2.0], seed=4))
+    # Latin hypercube: each of the 5 strata of every pull ratio holds one start.
+    for j in range(6):
+        strata = np.floor(P[1:].reshape(5, 6)[:, j] / np.array([0.5, 2.0] * 3)[j] * 5)
+        assert sorted(strata) == list(range(5))
+
+
+@pytest.mark.parametrize("method", ["gd", "adam", "lbfgs"])
+def test_multi_start_runs_every_start_and_keeps_the_best(tmp_path, method):
+    """Four starts in lockstep: each start's log equals a single-start run from that start, and
+    the result is the start of lowest final loss."""
+    from cablegrad.run.optimize import draw_starts
+
+    scene = cg.load_scene("gradcheck")
+    pipe = cg.Pipeline(scene, simulator="test-linear", renderer="test-raycast")
+    kw = dict(iterations=3, lr=0.05, method=method, upper=0.8, progress=False,
+              artifacts=False)
+    r = cg.optimize(pipe, starts=4, seed=1, out=tmp_path / "multi", **kw)
+    s = r.summary
+    assert s["optimizer"]["starts"] == 4 and s["starts"]["count"] == 4
+    rows = r.history
+    assert all(len(row["starts"]["loss"]) == 4 for row in rows)
+    P0 = draw_starts((2,), 4, 0.8, 1)
+    np.testing.assert_allclose(rows[0]["starts"]["p"], P0)
+    # Start i alone, from its own starting point, follows the same path (same losses).
+    for i in range(4):
+        single = [pipe.evaluate(np.asarray(row["starts"]["p"][i])) for row in rows]
+        np.testing.assert_allclose([e.loss for e in single],
+                                   [row["starts"]["loss"][i] for row in rows], rtol=1e-6)
+        np.testing.assert_allclose(single[0].grad, rows[0]["starts"]["grad"][i], rtol=1e-6)
+    # Lockstep steps: the next p of each start is its own step from its own gradient.
+    if method == "gd":
+        nxt = np.clip(np.asarray(rows[0]["starts"]["p"]) - 0.05 *
+                      np.asarray(rows[0]["starts"]["grad"]), 0, 0.8)
+        np.testing.assert_allclose(rows[1]["starts"]["p"], nxt, rtol=1e-12)
+    chosen = s["starts"]["chosen"]
+    assert s["starts"]["final_loss"][chosen] == min(s["starts"]["final_loss"])
+    assert r.loss == pytest.approx(min(s["starts"]["final_loss"]), rel=1e-9)
+    # Top-level rows follow the lowest start at each iteration.
+    for row in rows:
+        assert row["loss"] == min(row["starts"]["loss"])
+        assert row["p"] == row["starts"]["p"][row["start"]]
+
+
+def test_multi_start_result_best_and_artifacts(tmp_path):
+    pipe = cg.Pipeline(example_scene(), simulator="test-linear", renderer="test-raycast")
+    r = cg.optimize(pipe, starts=3, iterations=2, lr=2.0, upper=0.6, result="best",
+                    out=tmp_path / "run", progress=False, render_resolution=16,
+                    trajectory_frames=2)
+    s = r.summary
+    out = tmp_path / "run"
+    assert (out / "plots" / "starts.png").is_file() and "plots/starts.png" in s["files"]
+    best_of_all = min(min(row["starts"]["loss"]) for row in r.history)
+    assert s["final"]["loss"] == pytest.approx(best_of_all, rel=1e-9)
+    assert s["starts"]["best_loss"][s["starts"]["chosen"]] == pytest.approx(best_of_all)
+
+
+def test_multi_start_needs_upper_and_checks_its_settings(tmp_path):
+    pipe = cg.Pipeline(cg.load_scene("gradcheck"), simulator="test-linear",
+                       renderer="test-raycast")
+    with pytest.raises(cg.InputError, match=r"starts = 3 draws starting points inside \[0, "
+                                            r"upper\].*set \[optimizer\] upper"):
+        cg.optimize(pipe, starts=3, out=tmp_path / "a", progress=False)
+    for bad, match in ((0, "starts must be an integer > 0"), (2.5, "starts must be an integer"),
+                       (True, "starts must be an integer")):
+        with pytest.raises(cg.InputError, match=match):
+            cg.optimize(pipe, starts=bad, upper=1.0, out=tmp_path / "b", progress=False)
+    with pytest.raises(cg.InputError, match="seed must be an integer >= 0"):
+        cg.optimize(pipe, starts=2, seed=-1, upper=1.0, out=tmp_path / "b", progress=False)
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def test_multi_start_killed_run_resumes_to_the_same_result(tmp_path):
+    args = ["run", "gradcheck", "--simulator", "test-linear", "--renderer", "test-raycast",
+            "--iterations", 5, "--lr", 0.05, "--method", "adam", "--starts", 3, "--seed", 2,
+            "--no-progress", "--no-artifacts"]
+    full, part = tmp_path / "full", tmp_path / "part"
+    # The starts are drawn inside [0, upper]: the shipped scene with an upper bound.
+    text = cg.load_scene("gradcheck").source_text
+    assert "[optimizer]\n" in text
+    scene_file = tmp_path / "scene.toml"
+    scene_file.write_text(text.replace("[optimizer]\n", "[optimizer]\nupper = 0.7\n", 1))
+    args[1] = scene_file
+    done = subprocess.run(_cli(args + ["--out", full]), capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert "3 starts; the result is start" in done.stdout
+    proc = subprocess.Popen(_cli(args + ["--out", part], delay=0.3),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        log = part / "log.jsonl"
+        if log.is_file() and len(log.read_text().splitlines()) >= 2:
+            break
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    state = json.loads((part / "state.json").read_text())
+    assert 1 <= state["iteration"] < 5 and np.shape(state["p"]) == (3, 2)
+    rc = subprocess.run(_cli(["run", "--resume", part, "--no-progress"]), capture_output=True,
+                        text=True, timeout=300)
+    assert rc.returncode == 0, rc.stderr
+    a = json.loads((full / "summary.json").read_text())
+    b = json.loads((part / "summary.json").read_text())
+    assert b["status"] == "complete" and b["iterations"] == 5
+    np.testing.assert_allclose(b["final"]["p"], a["final"]["p"], rtol=1e-6, atol=1e-12)
+    assert b["starts"]["chosen"] == a["starts"]["chosen"]
+    np.testing.assert_allclose(b["starts"]["final_loss"], a["starts"]["final_loss"], rtol=1e-6)
+    refused = subprocess.run(_cli(["run", "--resume", part, "--starts", 4]),
+                             capture_output=True, text=True, timeout=300)
+    assert refused.returncode != 0 and "--starts" in refused.stderr

@@ -222,3 +222,64 @@ def test_scene_backend_options_reach_only_the_scenes_own_plugin(scene):
     assert other.renderer.options.max_pairs is None
     given = cg.Pipeline(own, simulator_options={"dtype": "float32"})
     assert given.simulator.options.dtype == "float32"
+
+
+@pytest.mark.parametrize("sim, ren", list(itertools.product(DOUBLE_SIMS, DOUBLE_RENS)))
+@pytest.mark.parametrize("keyframes", [1, 3])
+def test_batch_equals_its_members(scene, sim, ren, keyframes):
+    """evaluate_batch: each member's loss and gradient equal evaluating it alone (the doubles
+    do not batch natively, so the simulator's default member loop runs; the renderer gets every
+    member's frames in one call)."""
+    pipe = cg.Pipeline(scene, simulator=sim, renderer=ren, fused=False)
+    rng = np.random.default_rng(keyframes)
+    P = rng.uniform(0, 0.4, (3, keyframes, 2) if keyframes > 1 else (3, 2))
+    P[1] = 0.0  # slack cables in one member
+    batch = pipe.evaluate_batch(P)
+    assert batch.losses.shape == (3,) and batch.grads.shape == P.shape
+    assert cg.frameworks.to_numpy(batch.X).shape[:2] == (3, len(scene.simulation.frame_times))
+    for b in range(3):
+        alone = pipe.evaluate(P[b])
+        assert batch.losses[b] == pytest.approx(alone.loss, rel=1e-6, abs=1e-12)
+        np.testing.assert_allclose(batch.grads[b], alone.grad, rtol=1e-5,
+                                   atol=1e-6 * np.abs(alone.grad).max())
+        member = batch.member(b)
+        np.testing.assert_allclose(cg.frameworks.to_numpy(
+            member.images["ball"].robot_depth), cg.frameworks.to_numpy(
+            alone.images["ball"].robot_depth), rtol=1e-6)
+
+
+def test_batch_is_one_renderer_call_and_reentrant(scene, monkeypatch):
+    pipe = cg.Pipeline(scene, simulator="test-linear", renderer="test-raycast")
+    calls = []
+    forward = type(pipe.renderer).forward
+    monkeypatch.setattr(type(pipe.renderer), "forward",
+                        lambda self, v, *a: calls.append(v.shape[0]) or forward(self, v, *a))
+    P1, P2 = np.array([[0.4, 0.1], [0.0, 0.2]]), np.array([[0.1, 0.35]])
+    l1, r1 = pipe.forward_batch(P1)
+    l2, r2 = pipe.forward_batch(P2)
+    assert calls == [2 * len(scene.simulation.frame_times), len(scene.simulation.frame_times)]
+    g2, g1 = pipe.vjp_batch(r2), pipe.vjp_batch(r1)
+    np.testing.assert_array_equal(g1, pipe.evaluate_batch(P1).grads)
+    np.testing.assert_array_equal(g2, pipe.evaluate_batch(P2).grads)
+    with pytest.raises(cg.InputError, match="residuals Pipeline.forward_batch returned"):
+        pipe.vjp_batch(r1.objective)
+
+
+@pytest.mark.parametrize("bad, match", [
+    (np.array([0.1, 0.2]), r"expected \(B, 2\) or \(B, K, 2\)"),
+    (np.zeros((0, 2)), "B >= 1"),
+    (np.array([[0.1, 0.2], [-0.1, 0.0]]), "batch member 1: pull ratios must be >= 0"),
+    (np.array([[0.1, 0.2], [np.nan, 0.0]]), "batch member 1: pull ratios must be finite"),
+    ([["a", "b"]], "must be numbers"),
+])
+def test_bad_batches_name_the_member(scene, bad, match):
+    pipe = cg.Pipeline(scene, simulator="test-linear", renderer="test-raycast")
+    with pytest.raises(cg.InputError, match=match):
+        pipe.evaluate_batch(bad)
+
+
+def test_a_blown_up_member_is_named(scene):
+    pipe = cg.Pipeline(scene, simulator="test-linear", renderer="test-raycast",
+                       simulator_options={"nan_above": 0.5})
+    with pytest.raises(cg.SimulationError, match="batch member 2: .*non-finite"):
+        pipe.evaluate_batch(np.array([[0.1, 0.1], [0.2, 0.0], [0.9, 0.0]]))

@@ -116,6 +116,55 @@ class PipelineResiduals:
     penalty_grads: tuple | None = None
 
 
+@dataclass
+class BatchResiduals:
+    """What :meth:`Pipeline.vjp_batch` needs from one :meth:`Pipeline.forward_batch`: the
+    simulator's and renderer's residuals of the whole batch, and each member's objective
+    residuals, images, penalty and penalty gradients (lists of B)."""
+
+    P: np.ndarray
+    X: Any
+    simulator: Any
+    renderer: list[Any]
+    objective: list[Any]
+    images: list[dict[str, ObjectImages]]
+    timings: dict[str, float]
+    penalties: np.ndarray
+    penalty_grads: list
+    X_simulated: Any = None
+    flat_images: dict[str, ObjectImages] | None = None
+
+
+@dataclass
+class BatchEvaluation:
+    """One evaluation of a batch of pull ratios (:meth:`Pipeline.evaluate_batch`).
+
+    **Fields:**
+
+    - `losses`: ``(B,)`` float64, each member's loss (penalty included).
+    - `grads`: ``dl_b/dP_b`` float64 shaped like `P` (None for a forward only).
+    - `P`: the batch evaluated, ``(B, C)`` or ``(B, K, C)`` float64.
+    - `timings`: seconds per stage for the whole batch, as :class:`Evaluation`'s.
+    - `X`: ``(B, T, N, 3)`` in the simulator's framework.
+    - `images`: one ``{object name: ObjectImages}`` per member, in the renderer's framework.
+    - `penalties`: ``(B,)`` the cable-limit penalty in each loss.
+    """
+
+    losses: np.ndarray
+    grads: np.ndarray | None
+    P: np.ndarray
+    timings: dict[str, float] = field(default_factory=dict)
+    X: Any = field(default=None, repr=False)
+    images: list[dict[str, ObjectImages]] | None = field(default=None, repr=False)
+    penalties: np.ndarray | None = None
+
+    def member(self, b: int) -> Evaluation:
+        """Member `b` as an :class:`Evaluation` (its timings are the batch's)."""
+        return Evaluation(float(self.losses[b]), None if self.grads is None else self.grads[b],
+                          self.P[b], dict(self.timings), "generic", self.X[b], self.images[b],
+                          float(self.penalties[b]))
+
+
 @dataclass(frozen=True)
 class CameraGroup:
     """Rigs rendered in one call: their views concatenated, with each rig's slice of them."""
@@ -340,31 +389,85 @@ class Pipeline:
         t0 = time.perf_counter()
         X, sim_res = self.simulator.forward(p)
         synchronize(X)
-        t1 = time.perf_counter()
-        timings["simulate"] = t1 - t0
+        timings["simulate"] = time.perf_counter() - t0
         self._check_finite(X, p)
+        X_sim = X
+        (loss,), X, ren_res, _, (obj_res,), (images,), (penalty,), (grads,) = \
+            self._downstream(X, p[None], timings, batched=False)
+        return loss, PipelineResiduals(p, X, sim_res, ren_res, obj_res, images, timings,
+                                       penalty, None if grads is None else (*grads, X_sim))
+
+    def forward_batch(self, P) -> tuple[np.ndarray, BatchResiduals]:
+        """Run the stages forward for a batch of pull ratios: one batched rollout (native where
+        the simulator batches, ``Simulator.batched``; member by member otherwise), the frames of
+        every member rendered in one call per camera group, the objective per member.
+
+        **Arguments:**
+
+        - `P`: ``(B, C)`` or ``(B, K, C)`` pull ratios.
+
+        **Returns:** ``(losses, residuals)``: ``(B,)`` float64 losses and what
+        :meth:`vjp_batch` needs.
+        """
+        P = self.simulator.check_pull_ratios_batch(P)
+        timings: dict[str, float] = {}
+        t0 = time.perf_counter()
+        X, sim_res = self.simulator.forward_batch(P)
+        synchronize(X)
+        timings["simulate"] = time.perf_counter() - t0
+        self._check_finite_batch(X, P)
+        X_sim = X
+        losses, X, ren_res, flat_images, obj_res, images, penalties, grads = \
+            self._downstream(X, P, timings, batched=True)
+        return np.asarray(losses, np.float64), BatchResiduals(
+            P, X, sim_res, ren_res, obj_res, images, timings, np.asarray(penalties), grads,
+            X_sim, flat_images)
+
+    def _downstream(self, X, P: np.ndarray, timings: dict, *, batched: bool):
+        """Render, score and penalise the rollouts `X` (``(T, N, 3)``, or ``(B, T, N, 3)`` when
+        `batched`) of the pull ratios `P` ``(B, ...)``. Returns the per-member losses, the
+        rendered positions (the scene's frames), the renderer's residuals and images of the
+        whole batch, and per member the objective's residuals, images, penalty and penalty
+        gradients."""
+        t1 = time.perf_counter()
+        B = len(P)
         X_limits = X
         if self._frame_index is not None:
             # The simulator returned the limit times too: the scene's frames are rendered.
-            X = to_numpy(X)[self._frame_index]
-        images, ren_res = self._render(to_framework(X, self.render_framework, self.device))
+            X = to_numpy(X)[..., self._frame_index, :, :]
+        Xr = to_framework(X, self.render_framework, self.device)
+        T = int(Xr.shape[-3])
+        # Every member's frames in one renderer call per camera group.
+        flat = Xr.reshape((B * T,) + tuple(Xr.shape[-2:])) if batched else Xr
+        images, ren_res = self._render(flat)
         t2 = time.perf_counter()
         timings["render"] = t2 - t1
-        loss, obj_res = self.objective.forward(self._objective_images(images))
-        loss_value = float(to_numpy(loss))
-        penalty, penalty_grads = 0.0, None
-        if self.limits:
-            # The rest state (t = 0) counts too: a cable with p(0) > 0 is already under
-            # tension p k l there; its positions are constant, so only dp sees it.
-            rest = np.asarray(self.scene.robot.nodes, dtype=np.float64)[None]
-            penalty, dX_pen, dp_pen = limit_penalty(
-                self.scene, np.concatenate([rest, to_numpy(X_limits).astype(np.float64)]),
-                np.concatenate([[0.0], self.limit_times]), p)
-            penalty_grads = (dX_pen[1:], dp_pen, X_limits)
-            loss_value += penalty
+        losses, obj_res, member_images, penalties, grads = [], [], [], [], []
+        X_lim = to_numpy(X_limits) if self.limits else None
+        for b in range(B):
+            rows = slice(b * T, (b + 1) * T)
+            imgs = images if not batched else {n: ObjectImages(
+                im.name, im.role, im.robot_depth[rows], im.robot_mask[rows], im.object_depth,
+                im.object_mask) for n, im in images.items()}
+            loss, res = self.objective.forward(self._objective_images(imgs))
+            loss_value, penalty, penalty_grads = float(to_numpy(loss)), 0.0, None
+            if self.limits:
+                # The rest state (t = 0) counts too: a cable with p(0) > 0 is already under
+                # tension p k l there; its positions are constant, so only dp sees it.
+                rest = np.asarray(self.scene.robot.nodes, dtype=np.float64)[None]
+                member_X = X_lim[b] if batched else X_lim
+                penalty, dX_pen, dp_pen = limit_penalty(
+                    self.scene, np.concatenate([rest, member_X.astype(np.float64)]),
+                    np.concatenate([[0.0], self.limit_times]), P[b])
+                penalty_grads = (dX_pen[1:], dp_pen)
+                loss_value += penalty
+            losses.append(loss_value)
+            obj_res.append(res)
+            member_images.append(imgs)
+            penalties.append(penalty)
+            grads.append(penalty_grads)
         timings["objective"] = time.perf_counter() - t2
-        return loss_value, PipelineResiduals(p, X, sim_res, ren_res, obj_res, images, timings,
-                                             penalty, penalty_grads)
+        return losses, X, ren_res, images, obj_res, member_images, penalties, grads
 
     def loss(self, p) -> float:
         """The loss alone at pull ratios `p` (a forward pass)."""
@@ -372,8 +475,16 @@ class Pipeline:
 
     def _check_finite(self, X, p) -> None:
         if not all_finite(X):
-            raise SimulationError(
-                f"simulator {self.simulator_name!r} returned non-finite node positions for "
+            raise SimulationError(self._blowup(p))
+
+    def _check_finite_batch(self, X, P) -> None:
+        if not all_finite(X):
+            Xn = to_numpy(X)
+            b = next(b for b in range(len(P)) if not np.all(np.isfinite(Xn[b])))
+            raise SimulationError(f"batch member {b}: {self._blowup(P[b])}")
+
+    def _blowup(self, p) -> str:
+        return (f"simulator {self.simulator_name!r} returned non-finite node positions for "
                 f"pull ratios {np.round(p, 6).tolist()}: the rollout blew up (pull ratios too "
                 f"large for the time step {self.scene.simulation.dt:g} s); use smaller pull "
                 f"ratios (a lower learning rate, or [optimizer] upper) or a smaller dt")
@@ -417,38 +528,94 @@ class Pipeline:
         # Fractional (smooth) coverage has a gradient too; objectives without it give none.
         d_coverages = self.objective.coverage_vjp(residuals.objective, g)
         t1 = time.perf_counter()
-        dV = None
-        for group, res in zip(self.camera_groups, residuals.renderer, strict=True):
-            d_depth = self._group_cotangent(group, residuals.images, d_images)
-            if d_coverages:
-                d_cov = self._group_cotangent(group, residuals.images, d_coverages)
-                d = self.renderer.vjp(res, d_depth, d_cov)
-            else:
-                d = self.renderer.vjp(res, d_depth)
-            dV = d if dV is None else dV + d
-        n_nodes = self.scene.robot.num_nodes
-        dX = scatter_rows(dV, self._gather_index, n_nodes, axis=1)
-        synchronize(dX)
+        dX = self._render_vjp(residuals.renderer, residuals.images, d_images, d_coverages)
         t2 = time.perf_counter()
         dp_penalty, like = 0.0, residuals.X
         if residuals.penalty_grads is not None:
-            # The penalty's cotangent joins the renderer's (float64 sum, then the sim's dtype);
-            # the renderer's goes to the rows of the scene's frames among the limit times.
             dX_pen, dp_penalty, like = residuals.penalty_grads
-            full = g * dX_pen
-            rows = slice(None) if self._frame_index is None else self._frame_index
-            full[rows] += to_numpy(dX).astype(np.float64)
-            dX = full
+            dX = self._add_penalty(dX, g * dX_pen)
             dp_penalty = g * np.asarray(dp_penalty, np.float64).ravel()
         dX = astype_like(to_framework(dX, self.sim_framework, self.device), like)
         dp = to_numpy(self.simulator.vjp(residuals.simulator, dX)).astype(np.float64)
         dp = dp.ravel() + dp_penalty
+        self._backward_timings(residuals.timings, t0, t1, t2)
+        return dp.reshape(residuals.p.shape)
+
+    def vjp_batch(self, residuals: BatchResiduals, g: float = 1.0) -> np.ndarray:
+        """``g * dl_b/dP_b`` of every member, for the :meth:`forward_batch` that returned
+        `residuals` (member b's gradient is that of its own loss only).
+
+        **Returns:** a float64 numpy array shaped like that forward's ``P``.
+        """
+        if not isinstance(residuals, BatchResiduals):
+            raise InputError(f"Pipeline.vjp_batch takes the residuals Pipeline.forward_batch "
+                             f"returned, got {type(residuals).__name__}")
+        t0 = time.perf_counter()
+        members = [(self.objective.vjp(r, g), self.objective.coverage_vjp(r, g))
+                   for r in residuals.objective]
+        d_images = self._batch_cotangent(residuals, [d for d, _ in members])
+        d_coverages = self._batch_cotangent(residuals, [c for _, c in members])
+        t1 = time.perf_counter()
+        dX = self._render_vjp(residuals.renderer, residuals.flat_images, d_images, d_coverages)
+        B = len(residuals.P)
+        dX = dX.reshape((B, -1) + tuple(dX.shape[1:]))
+        t2 = time.perf_counter()
+        dp_penalty = np.zeros(residuals.P.shape)
+        if self.limits:
+            dX = self._add_penalty(dX, g * np.stack([d[0] for d in residuals.penalty_grads]))
+            dp_penalty = g * np.stack([np.asarray(d[1], np.float64).reshape(
+                residuals.P.shape[1:]) for d in residuals.penalty_grads])
+        dX = astype_like(to_framework(dX, self.sim_framework, self.device),
+                         residuals.X_simulated)
+        dP = to_numpy(self.simulator.vjp_batch(residuals.simulator, dX)).astype(np.float64)
+        dP = dP.reshape(residuals.P.shape) + dp_penalty
+        self._backward_timings(residuals.timings, t0, t1, t2)
+        return dP
+
+    def _batch_cotangent(self, residuals: BatchResiduals, per_member: list[dict]) -> dict:
+        """Members' ``{object: (T, V, H, W)}`` cotangents joined into the batch's
+        ``(B T, V, H, W)`` per object (zero for members that left an object out)."""
+        rfw, out = self.render_framework, {}
+        for name in {n for d in per_member for n in d}:
+            parts = []
+            for d, images in zip(per_member, residuals.images, strict=True):
+                like = images[name].robot_depth
+                g = d.get(name)
+                parts.append(like * 0 if g is None else
+                             astype_like(to_framework(g, rfw, self.device), like))
+            out[name] = adapter_of(parts[0]).concat(parts, axis=0)
+        return out
+
+    def _render_vjp(self, renderer_residuals, images, d_images, d_coverages):
+        """``dl/dX`` at the rendered frames (leading axis the renderer's batch) from the depth
+        and coverage cotangents of every rig, one renderer VJP per camera group."""
+        dV = None
+        for group, res in zip(self.camera_groups, renderer_residuals, strict=True):
+            d_depth = self._group_cotangent(group, images, d_images)
+            if d_coverages:
+                d_cov = self._group_cotangent(group, images, d_coverages)
+                d = self.renderer.vjp(res, d_depth, d_cov)
+            else:
+                d = self.renderer.vjp(res, d_depth)
+            dV = d if dV is None else dV + d
+        dX = scatter_rows(dV, self._gather_index, self.scene.robot.num_nodes, axis=1)
+        synchronize(dX)
+        return dX
+
+    def _add_penalty(self, dX, dX_penalty: np.ndarray) -> np.ndarray:
+        """The penalty's cotangent (at every limit time) plus the renderer's (at the scene's
+        frames among them), summed in float64; frames are the second-last-but-one axis."""
+        rows = slice(None) if self._frame_index is None else self._frame_index
+        full = np.array(dX_penalty, dtype=np.float64)
+        full[..., rows, :, :] += to_numpy(dX).astype(np.float64)
+        return full
+
+    @staticmethod
+    def _backward_timings(tm: dict, t0: float, t1: float, t2: float) -> None:
         t3 = time.perf_counter()
-        tm = residuals.timings
         tm.update(backward_objective=t1 - t0, backward_render=t2 - t1, backward_simulate=t3 - t2,
                   backward=t3 - t0)
         tm["total"] = sum(tm[s] for s in STAGES)
-        return dp.reshape(residuals.p.shape)
 
     def _group_cotangent(self, group: CameraGroup, images, d_images):
         """``(T, V, H, W)`` depth cotangent of one camera group: each rig's objective gradient
@@ -496,6 +663,16 @@ class Pipeline:
             res.timings["total"] = sum(res.timings.get(s, 0.0) for s in STAGES)
         return Evaluation(loss, dp, res.p, res.timings, "generic", res.X, res.images,
                           res.penalty)
+
+    def evaluate_batch(self, P, *, grad: bool = True) -> BatchEvaluation:
+        """Losses (and with `grad`, each member's gradient) of a batch of pull ratios `P`
+        ``(B, C)`` or ``(B, K, C)``, as a :class:`BatchEvaluation` (always the generic path)."""
+        losses, res = self.forward_batch(P)
+        dP = self.vjp_batch(res) if grad else None
+        if not grad:
+            res.timings["total"] = sum(res.timings.get(s, 0.0) for s in STAGES)
+        return BatchEvaluation(losses, dP, res.P, res.timings, res.X, res.images,
+                               res.penalties)
 
     # ----------------------------------------------------------------------------------------
     def _fused_evaluate(self, p) -> Evaluation:

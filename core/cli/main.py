@@ -42,8 +42,9 @@ def _cmd_plugins(args) -> int:
                 state = f"missing: pip install 'cablegrad[{r['extra']}]'"
             else:
                 state = f"unavailable: {r.get('error')}"
+            batch = f"batch {r['batch']:<7} " if "batch" in r else ""
             print(f"  {r['name']:<12} {r['framework']:<6} devices {','.join(r['devices']):<9} "
-                  f"{state}")
+                  f"{batch}{state}")
     print("plugins:")
     for p in info["plugins"]:
         state = "loaded" if p["available"] else f"unavailable: {p['error']}"

@@ -17,7 +17,7 @@ EXIT_INTERRUPTED = 130
 #: What ``--resume`` may change, and what it refuses (the run's own settings).
 RESUME_MAY_CHANGE = ("--iterations", "--lr", "--no-artifacts", "--no-progress")
 RESUME_REFUSES = ("simulator", "renderer", "objective", "device", "method", "result", "variant",
-                  "coverage")
+                  "coverage", "starts", "seed")
 
 
 def _refused_on_resume(args) -> list[str]:
@@ -107,7 +107,8 @@ def _run_or_resume(args, out):
         pipe = Pipeline(scene, simulator=args.simulator, renderer=args.renderer,
                         objective=args.objective, device=args.device)
         result = optimize(pipe, iterations=args.iterations, lr=args.lr, method=args.method,
-                          result=args.result, out=out, progress=progress,
+                          result=args.result, starts=args.starts, seed=args.seed, out=out,
+                          progress=progress,
                           artifacts=not args.no_artifacts)
     s = result.summary
     print(f"run folder: {result.out}")
@@ -115,6 +116,10 @@ def _run_or_resume(args, out):
           f" {s['iterations']} iterations ({result.stopped})")
     print(f"  loss {s['loss'][0]:.6g} -> {result.loss:.6g}; pull ratios "
           f"{[round(v, 6) for v in result.p.ravel().tolist()]}")
+    if s.get("starts"):
+        st = s["starts"]
+        print(f"  {st['count']} starts; the result is start {st['chosen']}'s (final losses "
+              f"{', '.join(f'{v:.4g}' for v in st['final_loss'])}; plots/starts.png)")
     for name, m in s.get("metrics", {}).items():
         print(f"  {name}: " + ", ".join(f"{k} {v}" for k, v in m.items()))
     cables = s.get("cable_readout") or {}
@@ -194,8 +199,8 @@ def _optimizer_argument(name: str, text: str) -> dict:
     from cablegrad.settings import check_value, schema_of
 
     key = schema_of(OptimizerSettings)[name]
-    convert = {"posint": int, "positive": float, "nonneg": float, "number": float}.get(key.kind,
-                                                                                       str)
+    convert = {"posint": int, "count": int, "positive": float, "nonneg": float,
+               "number": float}.get(key.kind, str)
 
     def parse(text: str):
         try:
@@ -249,6 +254,11 @@ def add_run_parsers(sub) -> None:
     p.add_argument("--result", **_optimizer_argument(
         "result", "the run's result: the pull ratios after the last step (last) or the "
                   "iterate of lowest loss (best)"))
+    p.add_argument("--starts", **_optimizer_argument(
+        "starts", "multi-start: optimise p = 0 and STARTS - 1 starting points drawn inside "
+                  "[0, upper] together, one batched rollout per iteration; the result is the "
+                  "best start's"))
+    p.add_argument("--seed", **_optimizer_argument("seed", "seed of the drawn starting points"))
     p.add_argument("--device", help="cpu or cuda:N")
     p.add_argument("--out", type=Path, help="run folder (default runs/<scene>-<date>-<time>)")
     p.add_argument("--resume", type=Path, metavar="DIR",

@@ -372,6 +372,8 @@ def _row(kind: str, name: str, cls: Any) -> dict[str, Any]:
         row["class"] = f"{cls.__module__}.{cls.__qualname__}"
         if kind == "simulators":
             row["physics"] = str(getattr(cls, "physics", "cablegrad"))
+            # Batches: native, or member by member (the pipeline loops, Simulator's default).
+            row["batch"] = "native" if getattr(cls, "batched", False) is True else "looped"
     except Exception as exc:  # noqa: BLE001 - a class attribute that raises
         row.update(available=False, error=f"its attributes raised {_describe_exception(exc)}")
         row.setdefault("devices", [])

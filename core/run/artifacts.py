@@ -32,23 +32,49 @@ def _figure(rows=1, cols=1, size=(6, 4)):
     return fig, fig.subplots(rows, cols, squeeze=False)
 
 
-def write_convergence_plots(out: Path, history: list[dict], cable_names: list[str]) -> list[str]:
+def write_convergence_plots(out: Path, history: list[dict], cable_names: list[str],
+                            start: int | None = None) -> list[str]:
     """``plots/loss.png``, ``plots/pull_ratios.png`` and ``plots/gradients.png`` (one line per
-    cable, and per keyframe when p has keyframes)."""
+    cable, and per keyframe when p has keyframes). For a multi-start run, `start` is the chosen
+    start: its loss, pull ratios and gradients are drawn, and ``plots/starts.png`` shows every
+    start's loss."""
     subfolder(out, "plots")
     it = [r["iteration"] for r in history]
+    multi = start is not None and bool(history) and "starts" in history[0]
+
+    def of_start(r: dict, key: str):
+        return r["starts"][key][start] if multi else r[key]
+
     files = []
     fig, ax = _figure()
-    ax[0, 0].plot(it, [r["loss"] for r in history], marker="o", ms=3)
+    ax[0, 0].plot(it, [of_start(r, "loss") for r in history], marker="o", ms=3,
+                  label=f"start {start} (the result)" if multi else None)
+    if multi:
+        ax[0, 0].plot(it, [r["loss"] for r in history], ls="--", lw=1,
+                      label="lowest of all starts")
+        ax[0, 0].legend(fontsize=7)
     ax[0, 0].set(xlabel="iteration", ylabel="loss", title="loss")
     ax[0, 0].grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(inside(out, "plots/loss.png"))
     files.append("plots/loss.png")
+    if multi:
+        fig, ax = _figure()
+        losses = np.array([r["starts"]["loss"] for r in history])
+        for i in range(losses.shape[1]):
+            ax[0, 0].plot(it, losses[:, i], lw=2.5 if i == start else 1,
+                          alpha=1.0 if i == start else 0.6,
+                          label=f"start {i}" + (" (the result)" if i == start else ""))
+        ax[0, 0].set(xlabel="iteration", ylabel="loss", title=f"{losses.shape[1]} starts")
+        ax[0, 0].grid(alpha=0.3)
+        ax[0, 0].legend(fontsize=6, ncol=2)
+        fig.tight_layout()
+        fig.savefig(inside(out, "plots/starts.png"))
+        files.append("plots/starts.png")
     for key, label, name in (("p", "pull ratio", "pull_ratios"), ("grad", "dl/dp", "gradients")):
         fig, ax = _figure()
-        values = np.array([np.ravel(r[key]) for r in history])
-        shape = np.shape(history[0][key])
+        values = np.array([np.ravel(of_start(r, key)) for r in history])
+        shape = np.shape(of_start(history[0], key))
         for j in range(values.shape[1]):
             if len(shape) == 1:
                 lab = cable_names[j]
@@ -283,7 +309,7 @@ def write_cable_outputs(out: Path, scene, readout) -> list[str]:
 
 
 def write_artifacts(pipe, out: Path, history: list[dict], p0: np.ndarray, final,
-                    outputs: dict) -> tuple[dict, list[str]]:
+                    outputs: dict, start: int | None = None) -> tuple[dict, list[str]]:
     """Every end-of-run output.
 
     **Arguments:**
@@ -292,6 +318,7 @@ def write_artifacts(pipe, out: Path, history: list[dict], p0: np.ndarray, final,
     - `out`: the run folder; `history`: the log's rows; `p0`: the start.
     - `final`: the :class:`cablegrad.chain.pipeline.Evaluation` of the result.
     - `outputs`: the run's output settings (snapshot times, resolution, trajectory frames).
+    - `start`: the chosen start of a multi-start run (None for one start).
 
     **Returns:** ``(metrics, files written)``.
     """
@@ -300,7 +327,7 @@ def write_artifacts(pipe, out: Path, history: list[dict], p0: np.ndarray, final,
     from cablegrad.run.metrics import task_metrics
 
     scene = pipe.scene
-    files = write_convergence_plots(out, history, [c.name for c in scene.cables])
+    files = write_convergence_plots(out, history, [c.name for c in scene.cables], start)
     p = final.p
     before = pipe.evaluate(p0, grad=False).images_as("numpy")
     after = final.images_as("numpy")

@@ -67,25 +67,50 @@ class OptimizeResult:
 
 
 def _check_settings(method, lr, iterations, tolerance, upper, keyframes, n_cables,
-                    result="last"):
+                    result="last", starts=1, seed=0):
     # The declarations of OptimizerSettings are the ones the scene file and the command line
     # check against: one set of checks, one set of messages.
     given = {"method": method, "lr": lr, "iterations": iterations, "tolerance": tolerance,
              # A Python caller may bound p with a tuple or an array: check it as a list.
              "upper": upper if upper is None or np.ndim(upper) == 0
              else np.asarray(upper).tolist(),
-             "keyframes": keyframes, "result": result}
+             "keyframes": keyframes, "result": result, "starts": starts, "seed": seed}
     check_table(schema_of(OptimizerSettings), given, "optimizer settings", error=InputError)
     if upper is not None:
         u = np.asarray(upper, dtype=np.float64)
         if u.ndim > 1 or (u.ndim == 1 and u.size != n_cables):
             raise InputError(f"optimizer settings: upper must be one number > 0 or one per "
                              f"cable ({n_cables}), got {upper!r}")
+    if starts > 1 and upper is None:
+        raise InputError(f"optimizer settings: starts = {starts} draws starting points inside "
+                         f"[0, upper], but upper is not set; set [optimizer] upper (one number "
+                         f"or one per cable: the largest pull ratio worth trying), or starts = 1")
+
+
+def draw_starts(shape: tuple, starts: int, upper, seed: int) -> np.ndarray:
+    """The starting points of a multi-start run: p = 0 (the paper's start) and ``starts - 1``
+    points of a seeded Latin hypercube in ``[0, upper]`` (every pull ratio's range cut into
+    ``starts - 1`` strata, each used once).
+
+    **Returns:** ``(starts,) + shape`` float64.
+    """
+    from scipy.stats import qmc
+
+    P = np.zeros((starts,) + tuple(shape))
+    if starts > 1:
+        unit = qmc.LatinHypercube(d=int(np.prod(shape)), seed=seed).random(starts - 1)
+        high = np.broadcast_to(np.asarray(upper, np.float64), shape).ravel()
+        P[1:] = (unit * high).reshape((starts - 1,) + tuple(shape))
+    return P
 
 
 def _step(method, p, grad, lr, adam, upper, loss=None):
     """One clipped step; returns the new p and the method's updated memory (the Adam moments,
     or the L-BFGS state of :func:`_lbfgs_step`, which also needs the `loss` at `p`)."""
+    if method == "lbfgs" and isinstance(adam, list):
+        # Multi-start: one L-BFGS memory per start.
+        steps = [_lbfgs_step(p[i], grad[i], loss[i], lr, adam[i], upper) for i in range(len(p))]
+        return np.stack([q for q, _ in steps]), [m for _, m in steps]
     if method == "lbfgs":
         return _lbfgs_step(p, grad, loss, lr, adam, upper)
     if method == "gd":
@@ -194,7 +219,8 @@ def _check_names(scene, default_out_used: bool, artifacts: bool) -> None:
 def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
              method: str | None = None, upper=None, tolerance: float | None = None,
              out: str | Path | None = None, keyframes: int | None = None,
-             result: str | None = None, snapshot_times=None, progress: bool = True,
+             result: str | None = None, starts: int | None = None, seed: int | None = None,
+             snapshot_times=None, progress: bool = True,
              artifacts: bool = True,
              render_resolution: int = 256, trajectory_frames: int = 24,
              cable_interval: float = 1e-3, callback=None,
@@ -208,8 +234,10 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
       or one per cable), `tolerance` (stop when the loss changes by less between iterations;
       0: never),
       `keyframes` (1: constant p; K >= 2: K keyframes in time), `result` (``"last"``: the
-      pull ratios after the last step; ``"best"``: the evaluated iterate of lowest loss):
-      default to the scene's ``[optimizer]`` table.
+      pull ratios after the last step; ``"best"``: the evaluated iterate of lowest loss),
+      `starts` (multi-start: p = 0 and ``starts - 1`` points drawn inside ``[0, upper]``
+      with `seed`, see :func:`draw_starts`, optimised in lockstep by one batched evaluation
+      per iteration): default to the scene's ``[optimizer]`` table.
     - `out`: the run folder (created atomically with its first state; it may exist if empty).
       Default ``runs/<scene>-<date>-<time>``.
     - `snapshot_times`: times (s) of the exterior snapshots (default: start, middle, end).
@@ -225,7 +253,11 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
       An exception it raises ends the run as any other failure does.
 
     Starts from p = 0; every step is clipped at 0 (and at `upper`). The folder is locked while
-    the run goes on (docs/running.md says what a run folder guarantees).
+    the run goes on (docs/running.md says what a run folder guarantees). With ``starts > 1``
+    each ``log.jsonl`` row holds every start (``starts``: their losses, p and gradients) and,
+    at the top level, the start of lowest loss at that iteration (``start``); the result is
+    the start whose final loss (``result = "last"``) or best iterate (``"best"``) is lowest,
+    named in ``summary.json``'s ``starts``.
 
     **Returns:** an :class:`OptimizeResult`.
 
@@ -245,8 +277,11 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
     upper = s.upper if upper is None else upper
     keyframes = s.keyframes if keyframes is None else keyframes
     result = s.result if result is None else result
+    starts = s.starts if starts is None else starts
+    seed = s.seed if seed is None else seed
     n_cables = pipe.num_cables
-    _check_settings(method, lr, iterations, tolerance, upper, keyframes, n_cables, result)
+    _check_settings(method, lr, iterations, tolerance, upper, keyframes, n_cables, result,
+                    starts, seed)
     if snapshot_times is None:
         duration = pipe.scene.simulation.duration
         snapshot_times = [0.0, duration / 2, duration]
@@ -257,7 +292,7 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
         scene = pipe.scene
         _check_names(scene, out is None, artifacts)
         shape = (n_cables,) if keyframes == 1 else (keyframes, n_cables)
-        p0 = np.zeros(shape)
+        p0 = np.zeros(shape) if starts == 1 else draw_starts(shape, starts, upper, seed)
         info = {
             "cablegrad_version": __version__,
             "scene": scene.name,
@@ -271,7 +306,8 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
             "optimizer": {"method": method, "lr": lr, "iterations": int(iterations),
                           "tolerance": tolerance,
                           "upper": None if upper is None else np.asarray(upper).tolist(),
-                          "keyframes": int(keyframes), "result": result},
+                          "keyframes": int(keyframes), "result": result,
+                          "starts": int(starts), "seed": int(seed)},
             "outputs": {"artifacts": bool(artifacts),
                         "snapshot_times": [float(t) for t in snapshot_times],
                         "render_resolution": render_resolution,
@@ -283,9 +319,11 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
         }
         if _run_info:
             info.update(_run_info)
+        memory = {"t": 0, "m": np.zeros(p0.shape).tolist(), "v": np.zeros(p0.shape).tolist()}
+        if method == "lbfgs" and starts > 1:
+            memory = [{} for _ in range(starts)]
         state = {"iteration": 0, "p": p0.tolist(), "p0": p0.tolist(), "prev_loss": None,
-                 "adam": {"t": 0, "m": np.zeros(shape).tolist(), "v": np.zeros(shape).tolist()},
-                 "stopped": None}
+                 "adam": memory, "stopped": None}
 
         def first_state(folder: Path) -> None:
             # Every file the folder starts with, written before it appears under its name.
@@ -308,6 +346,7 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
     try:
         return _run(pipe, out, info, state, history, iterations=iterations, lr=lr,
                     method=method, upper=upper, tolerance=tolerance, result=result,
+                    starts=starts,
                     progress=progress, artifacts=artifacts, callback=callback)
     finally:
         lock.release()
@@ -317,8 +356,27 @@ def _one_line(text) -> str:
     return " ".join(str(text).split())
 
 
+def _evaluate(pipe, p: np.ndarray, starts: int):
+    """One iteration's evaluation: ``(loss, grad, row fields)`` of a single start, or of every
+    start in one batched evaluation (the top-level loss, p and gradient then the lowest start's,
+    the starts' own under ``starts``)."""
+    if starts == 1:
+        ev = pipe.evaluate(p)
+        return ev.loss, ev.grad, {"p": p.tolist(), "grad": ev.grad.tolist(),
+                                  "timings": ev.timings, "path": ev.path}
+    ev = pipe.evaluate_batch(p)
+    finite = np.isfinite(ev.losses)
+    best = int(np.argmin(np.where(finite, ev.losses, np.inf))) if finite.any() else 0
+    return ev.losses, ev.grads, {
+        "loss": float(ev.losses[best]), "p": p[best].tolist(), "grad": ev.grads[best].tolist(),
+        "start": best, "starts": {"loss": ev.losses.tolist(), "p": p.tolist(),
+                                  "grad": ev.grads.tolist()},
+        "timings": ev.timings, "path": "batch"}
+
+
 def _run(pipe, out: Path, info: dict, state: dict, history: list[dict], *, iterations, lr,
-         method, upper, tolerance, result, progress, artifacts, callback=None) -> OptimizeResult:
+         method, upper, tolerance, result, progress, artifacts, callback=None,
+         starts=1) -> OptimizeResult:
     """The loop and the end of a run whose folder is created and locked."""
     log_path = inside(out, "log.jsonl")
     p = np.asarray(state["p"], dtype=np.float64)
@@ -333,7 +391,7 @@ def _run(pipe, out: Path, info: dict, state: dict, history: list[dict], *, itera
             phase = f"iteration {k}"
             t_start = time.perf_counter()
             try:
-                ev = pipe.evaluate(p)
+                loss, grad, fields = _evaluate(pipe, p, starts)
             except CablegradError as exc:
                 hint = (f" The learning rate {lr:g} is probably too large for this scene; "
                         f"resume with a lower one: {resume_command(out, lr=f'{lr / 10:g}')}."
@@ -341,42 +399,53 @@ def _run(pipe, out: Path, info: dict, state: dict, history: list[dict], *, itera
                 msg = (f"{_one_line(exc)} (at iteration {k}, p = {np.round(p, 6).tolist()})."
                        f"{hint} The run folder {out} keeps the {k} iterations before it")
                 raise _fail(out, info, history, msg, type(exc), exc) from exc
-            if not (np.isfinite(ev.loss) and np.all(np.isfinite(ev.grad))):
-                msg = (f"the loss became non-finite at iteration {k} (loss {ev.loss}, gradient "
-                       f"{np.asarray(ev.grad).tolist()}, p = {np.round(p, 6).tolist()}): the "
+            if not (np.all(np.isfinite(loss)) and np.all(np.isfinite(grad))):
+                msg = (f"the loss became non-finite at iteration {k} (loss "
+                       f"{np.asarray(loss).tolist()}, gradient {np.asarray(grad).tolist()}, "
+                       f"p = {np.round(p, 6).tolist()}): the "
                        f"learning rate {lr:g} is probably too large for this scene; resume "
                        f"with a lower one ({resume_command(out, lr=f'{lr / 10:g}')}) or bound "
                        f"p with [optimizer] upper. The run folder {out} keeps the {k} "
                        f"iterations before it")
                 raise _fail(out, info, history, msg, SimulationError)
-            row = {"iteration": k, "loss": ev.loss, "p": p.tolist(), "grad": ev.grad.tolist(),
-                   "timings": {key: float(v) for key, v in ev.timings.items()},
-                   "path": ev.path, "seconds": time.perf_counter() - t_start}
+            row = {"iteration": k, "loss": float(np.min(loss)), **fields,
+                   "seconds": time.perf_counter() - t_start}
+            row["timings"] = {key: float(v) for key, v in row["timings"].items()}
             append_line(log_path, row)
             history.append(row)
             stopped, adam_before = None, adam
-            if tolerance > 0 and state["prev_loss"] is not None and \
-                    abs(ev.loss - state["prev_loss"]) < tolerance:
+            # Multi-start: the run stops when every start has settled.
+            previous = state.get("prev_losses", state["prev_loss"])
+            if tolerance > 0 and previous is not None and \
+                    np.all(np.abs(np.asarray(loss) - np.asarray(previous)) < tolerance):
                 stopped = "tolerance"
             else:
-                p, adam = _step(method, p, ev.grad, lr, adam, upper, ev.loss)
+                p, adam = _step(method, p, grad, lr, adam, upper, loss)
             # adam_before: the moments before this step, so a resume with another learning rate
             # can redo the step (see resume).
-            state = {**state, "iteration": k + 1, "p": p.tolist(), "prev_loss": ev.loss,
+            state = {**state, "iteration": k + 1, "p": p.tolist(), "prev_loss": row["loss"],
                      "adam": adam, "adam_before": adam_before, "stopped": stopped}
+            if starts > 1:
+                state["prev_losses"] = np.asarray(loss).tolist()
             write_json(inside(out, "state.json"), state)
             write_json(inside(out, "summary.json"), _summary(info, history, status="running"))
             bar.update(1)
-            bar.set_postfix(loss=f"{ev.loss:.4g}", p=np.array2string(p, precision=3))
+            bar.set_postfix(loss=f"{row['loss']:.4g}",
+                            p=np.array2string(np.asarray(row["p"]), precision=3))
             if callback is not None:
                 callback(row)
 
         stopped = state["stopped"] or "iterations"
         summary = _summary(info, history, status="complete", stopped=stopped)
-        if result == "best" and history:
-            p = np.asarray(summary["best"]["p"], dtype=np.float64)
         phase = "the final evaluation"
-        final = pipe.evaluate(p, grad=False)
+        p0 = np.asarray(state["p0"])
+        if starts > 1:
+            p, final, summary["starts"] = _pick_start(pipe, p, history, result)
+            p0 = p0[summary["starts"]["chosen"]]
+        else:
+            if result == "best" and history:
+                p = np.asarray(summary["best"]["p"], dtype=np.float64)
+            final = pipe.evaluate(p, grad=False)
         final_loss = final.loss
         # The loss includes the cable-limit penalty (0 without limits): recorded apart.
         summary["final"] = {"p": p.tolist(), "loss": final_loss, "result": result,
@@ -388,7 +457,8 @@ def _run(pipe, out: Path, info: dict, state: dict, history: list[dict], *, itera
 
             phase = "writing the artifacts (plots, maps, snapshots, GIF, ParaView series)"
             summary["metrics"], summary["files"] = write_artifacts(
-                pipe, out, history, np.asarray(state["p0"]), final, info["outputs"])
+                pipe, out, history, p0, final, info["outputs"],
+                summary["starts"]["chosen"] if starts > 1 else None)
             # Peaks of the dense readout (cables.csv), limits checked along it and at frames.
             summary["cable_readout"] = summary["metrics"].pop("cables")
         else:
@@ -421,6 +491,33 @@ def _run(pipe, out: Path, info: dict, state: dict, history: list[dict], *, itera
     finally:
         bar.close()
     return OptimizeResult(p, final_loss, history, out, stopped, summary)
+
+
+def _pick_start(pipe, P: np.ndarray, history: list[dict], result: str):
+    """The result of a multi-start run: the start whose final p (``result = "last"``, all
+    evaluated in one batch) or best logged iterate (``"best"``) has the lowest loss.
+
+    **Returns:** ``(p, final Evaluation, the summary's "starts" entry)``.
+    """
+    losses = np.array([r["starts"]["loss"] for r in history]) if history else \
+        np.zeros((0, len(P)))
+    finite = np.where(np.isfinite(losses), losses, np.inf)
+    best_iteration = [int(np.argmin(finite[:, i])) if len(finite) else None
+                      for i in range(len(P))]
+    entry = {"count": len(P), "p0": history[0]["starts"]["p"] if history else P.tolist(),
+             "best_loss": [float(finite[j, i]) if j is not None else None
+                           for i, j in enumerate(best_iteration)],
+             "best_iteration": best_iteration}
+    if result == "best" and history:
+        candidates = np.array([history[j]["starts"]["p"][i]
+                               for i, j in enumerate(best_iteration)])
+        batch = pipe.evaluate_batch(candidates, grad=False)
+    else:
+        candidates = P
+        batch = pipe.evaluate_batch(P, grad=False)
+    chosen = int(np.argmin(np.where(np.isfinite(batch.losses), batch.losses, np.inf)))
+    entry.update(final_loss=batch.losses.tolist(), chosen=chosen)
+    return candidates[chosen], batch.member(chosen), entry
 
 
 def _jsonable(options: dict) -> dict:
@@ -556,16 +653,18 @@ def resume(out: str | Path, *, progress: bool = True, iterations: int | None = N
                 # The state's p came from the last logged iteration's step with the old rate
                 # (after a blow-up, it is the p that failed): redo that step with the new one.
                 last = history[-1]
-                p, adam = _step(opt["method"], np.asarray(last["p"], dtype=np.float64),
-                                np.asarray(last["grad"], dtype=np.float64), lr,
-                                state["adam_before"], opt["upper"], last["loss"])
+                row = last.get("starts", last)  # multi-start: every start's step is redone
+                p, adam = _step(opt["method"], np.asarray(row["p"], dtype=np.float64),
+                                np.asarray(row["grad"], dtype=np.float64), lr,
+                                state["adam_before"], opt["upper"],
+                                np.asarray(row["loss"]) if "starts" in last else last["loss"])
                 state = {**state, "p": p.tolist(), "adam": adam}
         if artifacts is not None and bool(artifacts) != o.get("artifacts", True):
             changes["artifacts"] = bool(artifacts)
         _check_settings(opt["method"], changes.get("lr", opt["lr"]),
                         changes.get("iterations", opt["iterations"]), opt["tolerance"],
                         opt["upper"], opt["keyframes"], len(info.get("cables", [])) or 1,
-                        opt.get("result", "last"))
+                        opt.get("result", "last"), opt.get("starts", 1), opt.get("seed", 0))
         if info.get("scene_file"):
             text = inside(out, info["scene_file"]).read_text()
             # Parse the scene as run, with relative paths taken from where it was run.
@@ -596,7 +695,8 @@ def resume(out: str | Path, *, progress: bool = True, iterations: int | None = N
             write_json(inside(out, "state.json"), state)
         return optimize(pipe, iterations=opt["iterations"], lr=opt["lr"], method=opt["method"],
                         upper=opt["upper"], tolerance=opt["tolerance"],
-                        keyframes=opt["keyframes"], result=opt.get("result", "last"), out=out,
+                        keyframes=opt["keyframes"], result=opt.get("result", "last"),
+                        starts=opt.get("starts", 1), seed=opt.get("seed", 0), out=out,
                         snapshot_times=o["snapshot_times"], progress=progress,
                         artifacts=o.get("artifacts", True),
                         render_resolution=o["render_resolution"],

@@ -219,6 +219,11 @@ class OptimizerSettings:
     - `result`: ``"last"`` (the pull ratios after the last step, the paper's) or ``"best"`` (the
       evaluated iterate of lowest loss: for landscapes so rough that the last step may leave a
       good basin).
+    - `starts`: the number of starting points optimised together (multi-start): p = 0, the
+      paper's start, and ``starts - 1`` points drawn inside ``[0, upper]`` (Latin hypercube,
+      seeded by `seed`), evaluated in one batched rollout per iteration. The run's result is
+      the best start's.
+    - `seed`: the seed of those starting points.
     """
 
     method: str = option("gd", kind="str", choices=OPTIMIZER_METHODS,
@@ -236,6 +241,10 @@ class OptimizerSettings:
     result: str = option("last", kind="str", choices=OPTIMIZER_RESULTS,
                          doc="the run's result: last (the pull ratios after the last step) or "
                              "best (the iterate of lowest loss)")
+    starts: int = option(1, kind="posint",
+                         doc="starting points optimised together in one batched rollout: p = 0 "
+                             "and starts - 1 drawn inside [0, upper] (needs upper)")
+    seed: int = option(0, kind="count", doc="seed of the drawn starting points")
 
 
 @dataclass(frozen=True)

@@ -340,6 +340,45 @@ class SimulatorContract:
             for g in gs:
                 _assert_same(g, g0, self.repeat_rtol, f"VJP of forward {name}")
 
+    # -- batches ----------------------------------------------------------------------------
+
+    #: Relative difference allowed between a batch member and the member run alone (a native
+    #: batch may sum in another order).
+    batch_rtol: ClassVar[float] = 1e-5
+
+    @pytest.mark.parametrize("keyframes", [1, 3], ids=["constant", "keyframed"])
+    def test_batch_equals_its_members(self, make_simulator, scene, keyframes):
+        """forward_batch / vjp_batch of B = 3 different members (one with slack cables) equal
+        each member's forward / vjp; B = 1 too. Native or the base class's member loop."""
+        rng = np.random.default_rng(keyframes)
+        C, T, N = len(scene.cables), len(scene.simulation.frame_times), scene.robot.num_nodes
+        P = rng.uniform(0.0, 1.0, (3, keyframes, C) if keyframes > 1 else (3, C))
+        P[1] = 0.0
+        W = rng.standard_normal((3, T, N, 3))
+        sim = make_simulator(scene)
+        X, residuals = sim.forward_batch(P)
+        assert framework_of(X) == type(sim).framework and device_of(X) == sim.device
+        Xn = to_numpy(X)
+        assert Xn.shape == (3, T, N, 3)
+        dP = to_numpy(sim.vjp_batch(residuals, self.cotangent(sim, X, W)))
+        assert dP.shape == P.shape
+        for b in range(3):
+            Xb, rb = sim.forward(P[b])
+            _assert_same(Xn[b], Xb, self.batch_rtol, f"batch member {b}'s X")
+            gb = to_numpy(sim.vjp(rb, self.cotangent(sim, Xb, W[b])))
+            _assert_same(dP[b], gb, self.batch_rtol, f"batch member {b}'s VJP")
+        X1, r1 = sim.forward_batch(P[:1])
+        _assert_same(to_numpy(X1)[0], Xn[0], self.batch_rtol, "a batch of one")
+        _assert_same(to_numpy(sim.vjp_batch(r1, self.cotangent(sim, X1, W[:1])))[0], dP[0],
+                     self.batch_rtol, "the VJP of a batch of one")
+
+    @pytest.mark.parametrize("bad, match", [
+        (np.array([0.1, 0.2]), "B, "), (np.array([[0.1, 0.2], [-0.1, 0.0]]), "member 1"),
+    ], ids=["unbatched", "negative-member"])
+    def test_rejects_bad_batches(self, make_simulator, scene, bad, match):
+        with pytest.raises(InputError, match=match):
+            make_simulator(scene).forward_batch(bad)
+
 
 # ============================================================================ renderers
 
