@@ -302,9 +302,9 @@ def test_multi_start_killed_run_resumes_to_the_same_result(tmp_path):
     full, part = tmp_path / "full", tmp_path / "part"
     # The starts are drawn inside [0, upper]: the shipped scene with an upper bound.
     text = cg.load_scene("gradcheck").source_text
-    assert "[optimizer]\n" in text
+    assert "[optimizer]" not in text
     scene_file = tmp_path / "scene.toml"
-    scene_file.write_text(text.replace("[optimizer]\n", "[optimizer]\nupper = 0.7\n", 1))
+    scene_file.write_text(text + "\n[optimizer]\nupper = 0.7\n")
     args[1] = scene_file
     done = subprocess.run(_cli(args + ["--out", full]), capture_output=True, text=True,
                           timeout=300)
