@@ -2,7 +2,7 @@
 
 Imported only when a WarpSimulator is constructed. Every rollout is a batch of B independent
 members of one mesh (a single forward is the batch B = 1) that advance together: each kernel is
-one 2-d launch over (member, thread) per step. The rollout is split into checkpoint segments of
+one launch over B x its threads per step. The rollout is split into checkpoint segments of
 ``S`` steps that all run on one set of device buffers per batch size (a :class:`Workspace`):
 positions and velocities ``(S + 1, B, N)``, forces ``(S, B, N)``. The forward pass keeps only
 the state at segment boundaries; the backward pass walks the segments in reverse, reloads each
@@ -288,25 +288,25 @@ class WarpEngine:
 
     def _launch_steps(self, w: Workspace, steps: int, num_keys: int):
         p = self._pull_buffer(w, num_keys)
-        dim = (w.B, self.M + self.num_map + self.N * self.num_contacts)
+        dim = w.B * (self.M + self.num_map + self.N * self.num_contacts)
         for j in range(steps):
             wp.launch(self.k["forces"], dim=dim, device=self.device,
                       inputs=self._force_inputs(w.xs, w.vs, j, j, w.segment, self.S, p,
                                                 num_keys, f=w.fs))
-            wp.launch(self.k["integrate"], dim=(w.B, self.N), device=self.device,
+            wp.launch(self.k["integrate"], dim=w.B * self.N, device=self.device,
                       inputs=[w.xs, w.vs, w.fs, j, w.segment, self.S, self.scalar(self.dt),
                               self.decay, self.inv_mass, self.gravity, self.frame_at,
                               w.frames])
 
     def _start_segment(self, w: Workspace):
         w.fs.zero_()
-        wp.launch(self.k["load_state"], dim=(w.B, self.N), device=self.device,
+        wp.launch(self.k["load_state"], dim=w.B * self.N, device=self.device,
                   inputs=[w.bx, w.bv, w.segment, w.xs, w.vs])
 
     def _forward_segment(self, w: Workspace, steps: int, num_keys: int):
         self._start_segment(w)
         self._launch_steps(w, steps, num_keys)
-        wp.launch(self.k["store_state"], dim=(w.B, self.N), device=self.device,
+        wp.launch(self.k["store_state"], dim=w.B * self.N, device=self.device,
                   inputs=[w.xs, w.vs, steps, w.segment, w.bx, w.bv, w.speed2, w.bad])
         wp.launch(self.k["shift_segment"], dim=1, device=self.device, inputs=[w.segment, 1])
 
@@ -340,17 +340,17 @@ class WarpEngine:
                    for i, a in enumerate(aux_inputs)]
 
         def launches(record):
-            out = [wp.launch(k["integrate_adjoint"], dim=(B, N), device=dev, record_cmd=record,
+            out = [wp.launch(k["integrate_adjoint"], dim=B * N, device=dev, record_cmd=record,
                              inputs=[j, w.segment, self.S, self.scalar(self.dt),
                                      self.decay, self.inv_mass, self.frame_at, w.d_frames,
                                      w.adj_x, w.adj_v, w.adj_f]),
-                   wp.launch(k["elastic_adjoint"], dim=(B, self.M), device=dev,
+                   wp.launch(k["elastic_adjoint"], dim=B * self.M, device=dev,
                              record_cmd=record,
                              inputs=[w.xs, w.vs, j, self.tets, self.dm_inv, self.volume,
                                      *self.material, w.adj_f, w.adj_x, w.adj_v])]
             if aux_dim:
                 # Warp's generated adjoint of the cable and contact threads of `forces`.
-                out.append(wp.launch(k["forces"], dim=(B, aux_dim), device=dev,
+                out.append(wp.launch(k["forces"], dim=B * aux_dim, device=dev,
                                      inputs=aux_inputs, adj_inputs=aux_adj, adjoint=True,
                                      record_cmd=record))
             return out
@@ -572,7 +572,7 @@ class WarpEngine:
         va = wp.array(np.asarray(v, self.np_dtype)[None, None], dtype=vec3, device=self.device)
         f = wp.zeros((1, 1, self.N), dtype=vec3, device=self.device)
         seg = wp.array(np.array([step], np.int32), dtype=int, device=self.device)
-        dim = (1, self.M + self.num_map + self.N * self.num_contacts)
+        dim = self.M + self.num_map + self.N * self.num_contacts
         wp.launch(self.k["forces"], dim=dim, device=self.device,
                   inputs=self._force_inputs(xa, va, 0, 0, seg, 1, pbuf, len(keys),
                                             elastic="elastic" in terms, cables="cables" in terms,

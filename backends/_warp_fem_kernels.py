@@ -2,7 +2,8 @@
 
 One kernel factory per scalar type (float32 or float64). Every kernel advances a batch of B
 independent rollouts of one mesh at once: states are ``(rows, B, N)`` arrays, launches are 2-d
-``(B, threads)`` with ``member, tid = wp.tid()``, and a single rollout is the batch B = 1. A
+``B * threads`` split by ``batch_thread`` into (member, thread), member-major, and a single
+rollout is the batch B = 1 (the very same threads and sums as an unbatched kernel). A
 time step is two launches: ``forces`` (one thread per tetrahedron, per entry of the cable force
 map and per contact pair, all scattering into the step's force array) and ``integrate`` (one
 thread per node: gravity, semi-implicit Euler, frame output). Its reverse is
@@ -35,6 +36,18 @@ def _build(scalar):  # noqa: C901 - one closure per scalar type keeps the kernel
     vec3 = wp.types.vector(3, scalar)
     vec4 = wp.types.vector(4, scalar)
     mat33 = wp.types.matrix((3, 3), scalar)
+
+    @wp.func
+    def batch_thread(tid: int, per_member: int):
+        # (member, thread of the member) of thread `tid` of a launch over B * per_member threads.
+        # The division is skipped for member 0 (all of B = 1): on CPU an integer division per
+        # thread costs about 10 % of a step.
+        member = int(0)  # noqa: UP018 - a Warp variable the branch may reassign
+        i = tid
+        if tid >= per_member:
+            member = tid // per_member
+            i = tid - member * per_member
+        return member, i
 
     @wp.func
     def elastic_tet(e: int, x: wp.array3d(dtype=vec3), v: wp.array3d(dtype=vec3), j: int,
@@ -301,11 +314,12 @@ def _build(scalar):  # noqa: C901 - one closure per scalar type keeps the kernel
                c_grid: wp.array(dtype=wp.vec4i), grid_values: wp.array(dtype=scalar),
                f: wp.array3d(dtype=vec3)):
         # One launch for every force of step j of every batch member (state in row `row` of x,
-        # v, f; launch dim (B, threads)): threads [0, num_tets) are tetrahedra, the next num_map
-        # threads are entries of the cable force map M, the last num_pairs threads are (contact
-        # object, node) pairs. Each scatters into f[row, member]; no thread loops, so Warp's
-        # generated adjoint (used for cables and contact) is exact.
-        member, tid = wp.tid()
+        # v, f; B * (num_tets + num_map + num_pairs) threads): per member, threads [0, num_tets)
+        # are tetrahedra, the next num_map threads are entries of the cable force map M, the
+        # last num_pairs threads are (contact object, node) pairs. Each scatters into
+        # f[row, member]; no thread loops, so Warp's generated adjoint (used for cables and
+        # contact) is exact.
+        member, tid = batch_thread(wp.tid(), num_tets + num_map + num_pairs)
         if tid < num_tets:
             elastic_tet(tid, x, v, row, member, tets, dm_inv, volume, mu, lam, alpha, k_d, k_v,
                         f)
@@ -331,7 +345,7 @@ def _build(scalar):  # noqa: C901 - one closure per scalar type keeps the kernel
                   gravity: vec3, frame_at: wp.array(dtype=int), frames: wp.array3d(dtype=vec3)):
         # Semi-implicit Euler; fixed nodes (zero inverse mass) keep x and v = 0 exactly. `decay`
         # = 1 / (1 + alpha dt) applies the mass-proportional damping -alpha m v implicitly.
-        member, i = wp.tid()
+        member, i = batch_thread(wp.tid(), x.shape[2])
         w = inv_mass[i]
         x_new = x[j, member, i]
         v_new = vec3(scalar(0.0), scalar(0.0), scalar(0.0))
@@ -352,7 +366,7 @@ def _build(scalar):  # noqa: C901 - one closure per scalar type keeps the kernel
                           adj_v: wp.array2d(dtype=vec3), adj_f: wp.array2d(dtype=vec3)):
         # Reverse of `integrate` at step j: on entry adj_x, adj_v hold dl/dx_{j+1}, dl/dv_{j+1};
         # on exit the part of dl/dx_j, dl/dv_j that bypasses the forces, and adj_f = dl/df_j.
-        member, i = wp.tid()
+        member, i = batch_thread(wp.tid(), adj_x.shape[1])
         ax = adj_x[member, i]
         fr = frame_at[segment[0] * segment_steps + j + 1]
         if fr >= 0:
@@ -375,7 +389,7 @@ def _build(scalar):  # noqa: C901 - one closure per scalar type keeps the kernel
                         adj_x: wp.array2d(dtype=vec3), adj_v: wp.array2d(dtype=vec3)):
         # Hand-written reverse of `elastic_tet` (about the cost of the forward, where Warp's
         # generated adjoint costs several times it): adj_x, adj_v += (df/dx)^T adj_f, ...
-        member, e = wp.tid()
+        member, e = batch_thread(wp.tid(), tets.shape[0])
         t = tets[e]
         x0 = x[j, member, t[0]]
         d1 = x[j, member, t[1]] - x0
@@ -456,7 +470,7 @@ def _build(scalar):  # noqa: C901 - one closure per scalar type keeps the kernel
     def load_state(bx: wp.array3d(dtype=vec3), bv: wp.array3d(dtype=vec3),
                    segment: wp.array(dtype=int), x: wp.array3d(dtype=vec3),
                    v: wp.array3d(dtype=vec3)):
-        member, i = wp.tid()
+        member, i = batch_thread(wp.tid(), x.shape[2])
         b = segment[0]
         x[0, member, i] = bx[b, member, i]
         v[0, member, i] = bv[b, member, i]
@@ -468,7 +482,7 @@ def _build(scalar):  # noqa: C901 - one closure per scalar type keeps the kernel
                     bad: wp.array2d(dtype=int)):
         # Saves the segment's end state and the stability guard's numbers (per batch member)
         # for this boundary.
-        member, i = wp.tid()
+        member, i = batch_thread(wp.tid(), x.shape[2])
         b = segment[0] + 1
         xi = x[last, member, i]
         vi = v[last, member, i]

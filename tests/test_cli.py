@@ -134,3 +134,19 @@ def test_every_command_has_help(command, capsys):
         main([*command, "--help"])
     assert exc.value.code == 0
     assert "usage: cablegrad" in capsys.readouterr().out
+
+
+def test_plugins_shows_batching_and_survives_a_closed_pipe():
+    """Each simulator says whether it batches natively; a reader that stops early (`| head`)
+    ends the command quietly with exit 0, no BrokenPipeError traceback."""
+    import subprocess
+    import sys
+
+    proc = subprocess.run(f"{sys.executable} -m cablegrad plugins | head -2", shell=True,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0
+    assert "Traceback" not in proc.stderr and "BrokenPipe" not in proc.stderr, proc.stderr
+    full = subprocess.run([sys.executable, "-m", "cablegrad", "plugins"], capture_output=True,
+                          text=True, timeout=120).stdout
+    sims = full.split("renderers:")[0]
+    assert "batch looped" in sims or "batch native" in sims

@@ -312,6 +312,13 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("cablegrad: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except BrokenPipeError:
+        # The reader of our output went away (`cablegrad plugins | head`): nothing to report.
+        # Point stdout at devnull so the interpreter's flush at exit does not raise again.
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_OK
 
 
 if __name__ == "__main__":
