@@ -34,27 +34,24 @@ def element_accelerations(u, v, idx, B, BV, invm, mu: float, lam: float, alpha: 
 
     **Arguments:**
 
-    - `u`, `v`: ``(3, N)`` displacements and velocities, or ``(3, nb, N)`` for a batch of nb
-      rollouts.
-    - `idx`: ``(4 M,)`` node of corner a of element m at ``a M + m``; for a batch ``(4 nb M,)``,
-      node of corner a of element m of member b at ``(a nb + b) M + m``, offset by ``b N`` (the
-      batch's nodes numbered member after member).
-    - `B`: ``(4, 3, M)`` shape-function gradients; `BV`: ``-V_e B`` (force weights); for a batch
-      ``(4, 3, 1, M)`` (the same for every member).
-    - `invm`: ``(N,)`` inverse lumped masses, zero on fixed nodes.
+    - `u`, `v`: ``(3, N)`` displacements and velocities, or ``(3, N, nb)`` for a batch of nb
+      rollouts (the member axis innermost).
+    - `idx`: ``(4 M,)`` node of corner a of element m at ``a M + m``.
+    - `B`: ``(4, 3, M)`` shape-function gradients; `BV`: ``-V_e B`` (force weights); both with a
+      trailing axis of length 1 for a batch (``(4, 3, M, 1)``).
+    - `invm`: ``(N,)`` inverse lumped masses, zero on fixed nodes (``(N, 1)`` for a batch).
     - `mu`, `lam`, `alpha`, `kd`: material constants (docs/physics.md).
     - `kv`: factor of warp.sim's volumetric damping (`kd` under damping_model "warp.sim"); 0
       leaves the term out.
 
-    A batch runs the same operations as one rollout, on tensors with the batch axis before the
-    element axis, so each member's numbers are those of a rollout of its own.
+    A batch runs the same operations as one rollout with a member axis after the element axis,
+    so each member's numbers are those of a rollout of its own.
     """
-    shape = u.shape
-    M = B.shape[-1]
-    S = shape[1:-1]              # () for one rollout, (nb,) for a batch
+    M = B.shape[2]
+    S = u.shape[2:]              # () for one rollout, (nb,) for a batch
     # One gather for u and v; unbind (not indexing) so that autograd's backward of each piece is
     # one stack rather than a zero-filled copy of the whole tensor per component.
-    uve = torch.cat([u, v]).view(6, -1).index_select(1, idx).view(6, 4, *S, M)
+    uve = torch.cat([u, v]).index_select(1, idx).view(6, 4, M, *S)
     e0, e1, e2, e3 = uve.unbind(1)
     b0, b1, b2, b3 = B.unbind(0)
     # G[k, l] = sum_a u_a[k] B_a[l] = (Ds Dm^-1 - I)[k, l] in rows 0-2; dF from v in rows 3-5.
@@ -82,13 +79,64 @@ def element_accelerations(u, v, idx, B, BV, invm, mu: float, lam: float, alpha: 
                       + c20 * u20 + c21 * u21 + c22 * u22)
     P = torch.stack([a * f00 + b * c00, a * f01 + b * c01, a * f02 + b * c02,
                      a * f10 + b * c10, a * f11 + b * c11, a * f12 + b * c12,
-                     a * f20 + b * c20, a * f21 + b * c21, a * f22 + b * c22]).view(3, 3, *S, M)
+                     a * f20 + b * c20, a * f21 + b * c21, a * f22 + b * c22]).view(3, 3, M, *S)
     p0, p1, p2 = (P + kd * dF).unbind(1)
     w0, w1, w2 = BV.unbind(1)
     # Force on corner a: H = -V P Dm^-T gives f_a = -V P B_a.
     fe = p0[:, None] * w0 + p1[:, None] * w1 + p2[:, None] * w2
-    f = torch.zeros((3, u.numel() // 3), dtype=u.dtype, device=u.device)
-    return f.index_add(1, idx, fe.reshape(3, -1)).view(shape) * invm
+    f = torch.zeros_like(u)
+    return f.index_add(1, idx, fe.reshape(3, 4 * M, *S)) * invm
+
+
+def element_accelerations_unrolled(u, v, idx, B, BV, invm, mu: float, lam: float,
+                                   alpha: float, kd: float, kv: float = 0.0):
+    """:func:`element_accelerations` written one tensor per component (24 gathered
+    ``(M, *S)`` tensors in, one ``index_add`` per force component out), the same arithmetic in
+    the same order, so the same numbers.
+
+    This is the form ``torch.compile`` turns into one loop over the elements that keeps every
+    intermediate in registers (the grouped form makes it store the 18-component ``(G, dF)`` and
+    the forces between loops); with the member axis innermost, the loop loads each corner's
+    values of all members as one vector. Eager it costs more operations than the grouped form.
+    """
+    M = B.shape[2]
+    e = [[w.index_select(0, idx[a * M:(a + 1) * M]) for w in (*u, *v)] for a in range(4)]
+    b = [[B[a, col] for col in range(3)] for a in range(4)]
+
+    def comp(c, col):    # sum_a e_a[c] B_a[col], in the grouped form's order
+        return (e[0][c] * b[0][col] + e[1][c] * b[1][col] + e[2][c] * b[2][col]
+                + e[3][c] * b[3][col])
+
+    f00, f01, f02 = comp(0, 0) + 1.0, comp(0, 1), comp(0, 2)
+    f10, f11, f12 = comp(1, 0), comp(1, 1) + 1.0, comp(1, 2)
+    f20, f21, f22 = comp(2, 0), comp(2, 1), comp(2, 2) + 1.0
+    dF = [[comp(3 + k, col) for col in range(3)] for k in range(3)]
+    c00, c01, c02 = f11 * f22 - f12 * f21, f12 * f20 - f10 * f22, f10 * f21 - f11 * f20
+    c10, c11, c12 = f02 * f21 - f01 * f22, f00 * f22 - f02 * f20, f01 * f20 - f00 * f21
+    c20, c21, c22 = f01 * f12 - f02 * f11, f02 * f10 - f00 * f12, f00 * f11 - f01 * f10
+    J = f00 * c00 + f01 * c01 + f02 * c02
+    Ic = (f00 * f00 + f01 * f01 + f02 * f02 + f10 * f10 + f11 * f11 + f12 * f12
+          + f20 * f20 + f21 * f21 + f22 * f22)
+    a = mu * (1.0 - 1.0 / (Ic + 1.0))
+    bb = lam * (J - alpha)
+    F = ((f00, f01, f02), (f10, f11, f12), (f20, f21, f22))
+    C = ((c00, c01, c02), (c10, c11, c12), (c20, c21, c22))
+    if kv:
+        U = [[dF[k][col] - e[0][3 + k] * b[0][col] for col in range(3)] for k in range(3)]
+        bb = bb + kv * (C[0][0] * U[0][0] + C[0][1] * U[0][1] + C[0][2] * U[0][2]
+                        + C[1][0] * U[1][0] + C[1][1] * U[1][1] + C[1][2] * U[1][2]
+                        + C[2][0] * U[2][0] + C[2][1] * U[2][1] + C[2][2] * U[2][2])
+    P = [[a * F[k][col] + bb * C[k][col] + kd * dF[k][col] for col in range(3)]
+         for k in range(3)]
+    w = [[BV[a_, col] for col in range(3)] for a_ in range(4)]
+    out = []
+    for k in range(3):
+        fk = torch.zeros_like(u[k])
+        for a_ in range(4):
+            fe = P[k][0] * w[a_][0] + P[k][1] * w[a_][1] + P[k][2] * w[a_][2]
+            fk = fk.index_add(0, idx[a_ * M:(a_ + 1) * M], fe)
+        out.append(fk)
+    return torch.stack(out) * invm
 
 
 # ----------------------------------------------------------------------------------------------
@@ -273,10 +321,11 @@ class TorchFEM:
         L = self.checkpoint_every
         self.segments = [(n0, min(n0 + L, self.num_steps)) for n0 in range(0, self.num_steps, L)]
         self._build(scene)
-        self._batch_idx: dict[int, torch.Tensor] = {}
-        self._element_fn = element_accelerations
+        self._compiled_step = None
         if compile:
-            self._element_fn = torch.compile(element_accelerations, dynamic=False)
+            # The whole step in one graph (and, under the backward's tape, its adjoint in
+            # another): one compiled call per step instead of about 150 tensor operations.
+            self._compiled_step = torch.compile(self._step_unrolled, dynamic=False)
 
     # --- constants ------------------------------------------------------------------------
     def _build(self, scene):
@@ -327,17 +376,13 @@ class TorchFEM:
             self.map_weights = t(cm.map_weights)
         self.contacts = [ContactObject(o, dtype, device) for o in scene.objects
                          if o.contact.enabled]
-
-    # --- batches ----------------------------------------------------------------------------
-    def batch_indices(self, nb: int):
-        """``(4 nb M,)`` element corner nodes of a batch of nb rollouts, numbered as
-        :func:`element_accelerations` states (cached per batch size)."""
-        idx = self._batch_idx.get(nb)
-        if idx is None:
-            offsets = self.N * torch.arange(nb, dtype=torch.int64, device=self.device)
-            idx = (self.idx.view(4, 1, self.M) + offsets[:, None]).reshape(-1)
-            self._batch_idx[nb] = idx
-        return idx
+        # The constants a state meets, for one rollout ([0]) and, with a trailing member axis of
+        # length 1, for a batch ([1]).
+        names = ["B", "BV", "invm", "gravity", "X0T"]
+        if self.num_intervals:
+            names += ["via_weights", "rest_spans", "via_damping", "map_weights"]
+        one = {k: getattr(self, k) for k in names}
+        self._consts = (one, {k: c[..., None] for k, c in one.items()})
 
     # --- pull ratios in time ----------------------------------------------------------------
     def time_weights(self, K: int, n0: int, n1: int):
@@ -356,67 +401,78 @@ class TorchFEM:
 
     def spring_coefficients(self, p, n0: int, n1: int, batched: bool = False):
         """``(n1 - n0, I)`` spring stiffness p_c(t_n) k_c of every cable interval at each step;
-        ``(n1 - n0, nb, I)`` for a batch `p` ``(nb, C)`` or ``(nb, K, C)`` (`batched` True)."""
+        ``(n1 - n0, I, nb)`` for a batch `p` ``(nb, C)`` or ``(nb, K, C)`` (`batched` True)."""
         if batched:
             # One product per member, the same as a rollout of its own computes.
             p3 = p.reshape(p.shape[0], -1, self.num_cables)
             w = self.time_weights(p3.shape[1], n0, n1)
-            pt = torch.stack([w @ pb for pb in p3], 1)                      # (n, nb, C)
-        else:
-            p2 = p.reshape(-1, self.num_cables)
-            pt = self.time_weights(p2.shape[0], n0, n1) @ p2
-        return pt[..., self.interval_cable] * self.interval_k
+            pt = torch.stack([w @ pb for pb in p3], 2)                     # (n, C, nb)
+            return pt[:, self.interval_cable] * self.interval_k[:, None]
+        p2 = p.reshape(-1, self.num_cables)
+        pt = self.time_weights(p2.shape[0], n0, n1) @ p2
+        return pt[:, self.interval_cable] * self.interval_k
 
     # --- forces -----------------------------------------------------------------------------
-    # States are (3, N) for one rollout and (3, nb, N) for a batch; per-node constants (3, N)
-    # take a batch axis ([:, None]) before they meet a batch's state.
+    # States are (3, N) for one rollout and (3, N, nb) for a batch (member axis innermost); a
+    # batch's constants carry a trailing axis of length 1 (self._for(S)).
+    def _for(self, S: tuple) -> dict:
+        """The constants that meet a state with trailing batch shape `S` (() or (nb,))."""
+        return self._consts[len(S)]
+
     def cable_accelerations(self, u, v, kp):
         """Cable accelerations shaped like `u`: via-point damping and interval springs of
-        stiffness `kp` ``(I,)`` (``(nb, I)`` for a batch), mapped to the nodes by the cable
+        stiffness `kp` ``(I,)`` (``(I, nb)`` for a batch), mapped to the nodes by the cable
         model's force map, over the masses."""
         H4 = self.via_nodes
-        S = u.shape[1:-1]
-        hu = (u.index_select(-1, H4).view(3, *S, -1, 4) * self.via_weights).sum(-1)  # (3, *S, H)
-        hv = (v.index_select(-1, H4).view(3, *S, -1, 4) * self.via_weights).sum(-1)
-        rest = self.rest_spans[:, None] if S else self.rest_spans
-        spring = kp * (rest + hu[..., self.ib] - hu[..., self.ia])           # (3, *S, I)
-        f = (-self.via_damping * hv).index_add(-1, self.ia, spring).index_add(-1, self.ib,
-                                                                              -spring)
-        F = torch.zeros_like(u).index_add(-1, self.map_nodes,
-                                          self.map_weights * f[..., self.map_vias])
-        return F * self.invm
+        S = u.shape[2:]
+        c = self._for(S)
+        hu = (u.index_select(1, H4).view(3, -1, 4, *S) * c["via_weights"]).sum(2)  # (3, H, *S)
+        hv = (v.index_select(1, H4).view(3, -1, 4, *S) * c["via_weights"]).sum(2)
+        spring = kp * (c["rest_spans"] + hu[:, self.ib] - hu[:, self.ia])        # (3, I, *S)
+        f = (-c["via_damping"] * hv).index_add(1, self.ia, spring).index_add(1, self.ib, -spring)
+        F = torch.zeros_like(u).index_add(1, self.map_nodes,
+                                          c["map_weights"] * f[:, self.map_vias])
+        return F * c["invm"]
 
     def contact_accelerations(self, u, v):
         """Contact accelerations shaped like `u`, from every object with contact enabled."""
-        X0T = self.X0T[:, None] if u.dim() == 3 else self.X0T
-        x, vt = (X0T + u).reshape(3, -1).T, v.reshape(3, -1).T      # (nb N, 3) points
+        c = self._for(u.shape[2:])
+        # Points (N, 3) or, for a batch, (N nb, 3) node by node, member by member.
+        x, vt = (c["X0T"] + u).reshape(3, -1).T, v.reshape(3, -1).T
         fc = self.contacts[0].force(x, vt)
         for obj in self.contacts[1:]:
             fc = fc + obj.force(x, vt)
-        return fc.T.reshape(u.shape) * self.invm
+        return fc.T.reshape(u.shape) * c["invm"]
 
-    def accelerations(self, u, v, kp):
+    def accelerations(self, u, v, kp, element_fn=None):
         """Node accelerations at displacement `u`, velocity `v` (both ``(3, N)``, or
-        ``(3, nb, N)`` for a batch) and spring coefficients `kp` ``(I,)`` (``(nb, I)``): total
-        force over mass, plus gravity on free nodes."""
-        if u.dim() == 3:
-            idx, B, BV = self.batch_indices(u.shape[1]), self.B[:, :, None], self.BV[:, :, None]
-            gravity = self.gravity[:, None]
-        else:
-            idx, B, BV, gravity = self.idx, self.B, self.BV, self.gravity
-        a = self._element_fn(u, v, idx, B, BV, self.invm, *self.material_constants) + gravity
+        ``(3, N, nb)`` for a batch) and spring coefficients `kp` ``(I,)`` (``(I, nb)``): total
+        force over mass, plus gravity on free nodes. `element_fn`: the element computation
+        (default :func:`element_accelerations`)."""
+        c = self._for(u.shape[2:])
+        a = (element_fn or element_accelerations)(u, v, self.idx, c["B"], c["BV"], c["invm"],
+                                                  *self.material_constants) + c["gravity"]
         if self.num_intervals:
             a = a + self.cable_accelerations(u, v, kp)
         if self.contacts:
             a = a + self.contact_accelerations(u, v)
         return a
 
-    def step(self, u, v, kp):
-        """One semi-implicit Euler step."""
-        v = v + self.dt * self.accelerations(u, v, kp)
+    def step_eager(self, u, v, kp, element_fn=None):
+        """One semi-implicit Euler step (`element_fn` as :meth:`accelerations` takes it)."""
+        v = v + self.dt * self.accelerations(u, v, kp, element_fn)
         if self.decay != 1.0:
             v = v * self.decay     # mass-proportional damping, implicit: v / (1 + alpha dt)
         return u + self.dt * v, v
+
+    def _step_unrolled(self, u, v, kp):
+        return self.step_eager(u, v, kp, element_accelerations_unrolled)
+
+    def step(self, u, v, kp):
+        """One semi-implicit Euler step: eager, or the whole step compiled (option `compile`)."""
+        if self._compiled_step is not None:
+            return self._compiled_step(u, v, kp)
+        return self.step_eager(u, v, kp)
 
     def run_segment(self, u, v, p, n0: int, n1: int):
         """Steps n0..n1-1 from state (u, v) (a batch's when `u` is ``(3, nb, N)``).
@@ -435,9 +491,9 @@ class TorchFEM:
     def check_state(self, u, v, n: int):
         """The stability guard at step `n`: every node's speed at most ``max_speed``, the state
         finite; for a batch, each member's (the error names the members that failed)."""
-        # Per-node speed squared, its maximum over the nodes: () or (nb,).
-        speed = torch.sqrt((v * v).sum(0).amax(-1))
-        finite = (torch.isfinite(u).all(0) & torch.isfinite(v).all(0)).all(-1)
+        # Per-node speed, its maximum over the nodes: () or (nb,).
+        speed = torch.sqrt((v * v).sum(0).amax(0))
+        finite = (torch.isfinite(u).all(0) & torch.isfinite(v).all(0)).all(0)
         good = finite & (speed <= self.max_speed)
         if bool(good.all()):
             return
@@ -448,7 +504,7 @@ class TorchFEM:
             finite, speed = bool(finite[first]), float(speed[first])
             members = ", ".join(str(b) for b in bad)
             who = (f"batch member {first}: " if len(bad) == 1 else
-                   f"batch members {members} (of {u.shape[1]}); member {first}: ")
+                   f"batch members {members} (of {u.shape[2]}); member {first}: ")
         else:
             finite, speed, who = bool(finite), float(speed), ""
         what = ("positions or velocities became NaN or inf" if not finite else
@@ -461,8 +517,8 @@ class TorchFEM:
             f"expected")
 
     def zeros_state(self, nb: int | None = None):
-        """The rest state: zero displacement and velocity, ``(3, N)`` or ``(3, nb, N)``."""
-        shape = (3, self.N) if nb is None else (3, nb, self.N)
+        """The rest state: zero displacement and velocity, ``(3, N)`` or ``(3, N, nb)``."""
+        shape = (3, self.N) if nb is None else (3, self.N, nb)
         z = torch.zeros(shape, dtype=self.dtype, device=self.device)
         return z, z.clone()
 
@@ -497,8 +553,8 @@ class _CheckpointedRollout(torch.autograd.Function):
                 model.check_state(u, v, n1)
         ctx.model, ctx.boundaries, ctx.batched = model, boundaries, batched
         ctx.save_for_backward(p)
-        if batched:    # (T, 3, nb, N) -> (nb, T, N, 3)
-            return model.X0 + torch.stack(frames).permute(2, 0, 3, 1)
+        if batched:    # (T, 3, N, nb) -> (nb, T, N, 3)
+            return model.X0 + torch.stack(frames).permute(3, 0, 2, 1)
         return model.X0 + torch.stack(frames).transpose(1, 2)
 
     @staticmethod
@@ -510,7 +566,7 @@ class _CheckpointedRollout(torch.autograd.Function):
         frame_of = model._frame_index
 
         def frame_grad(k):     # the cotangent of frame k in the state's layout
-            return dX[:, k].permute(2, 0, 1) if ctx.batched else dX[k].T
+            return dX[:, k].permute(2, 1, 0) if ctx.batched else dX[k].T
 
         for s in range(len(model.segments) - 1, -1, -1):
             n0, n1 = model.segments[s]

@@ -7,7 +7,10 @@ one launch over B x its threads per step. The rollout is split into checkpoint s
 positions and velocities ``(S + 1, B, N)``, forces ``(S, B, N)``. The forward pass keeps only
 the state at segment boundaries; the backward pass walks the segments in reverse, reloads each
 one's start state, recomputes it and runs its adjoint through a ``wp.Tape`` recorded once per
-segment length. Memory is therefore boundaries + one segment, whatever the number of steps. On
+segment length. The recompute leaves out the segment's last step (the adjoint needs the states
+at the start of each step only) and, for the last segment, is skipped altogether where the
+buffers still hold that segment from the same forward (a VJP right after its forward). Memory
+is therefore boundaries + one segment, whatever the number of steps. On
 CUDA every segment (forward, and recompute + adjoint) is one captured CUDA graph; on CPU the
 forward segment is a captured Warp CPU graph and the adjoint replays the tape.
 
@@ -21,7 +24,7 @@ and :meth:`WarpEngine.vjp` loads it back into the buffers first; so any number o
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import warp as wp
@@ -55,6 +58,8 @@ class WarpResiduals:
       single forward).
     - `bx`, `bv`: ``(segments + 1, B, N)`` positions and velocities at the segment boundaries
       (copies: the engine's buffers are reused by the next forward).
+    - `token`: identifies this forward to the workspace that ran it (see
+      :attr:`Workspace.holds`).
     """
 
     p_shape: tuple
@@ -62,6 +67,7 @@ class WarpResiduals:
     keys: np.ndarray
     bx: wp.array
     bv: wp.array
+    token: object = field(default_factory=object, compare=False, repr=False)
 
     @property
     def num_keys(self) -> int:
@@ -93,6 +99,9 @@ class Workspace:
         self.speed2 = wp.zeros((segments + 1, B), dtype=scalar, device=dev)
         self.bad = wp.zeros((segments + 1, B), dtype=int, device=dev)
         self.segment = wp.zeros(1, dtype=int, device=dev)
+        # Every member's rest shape: the state at boundary 0.
+        self.x0 = wp.array(np.broadcast_to(engine.X0.astype(engine.np_dtype), (1, B, N, 3)),
+                           dtype=vec3, device=dev)
         self.frames = wp.zeros((B, engine.T, N), dtype=vec3, device=dev)
         self.d_frames = wp.zeros((B, engine.T, N), dtype=vec3, device=dev)
         # Adjoint state, carried backwards through every step and segment in place.
@@ -102,6 +111,9 @@ class Workspace:
         self.graphs: dict = {}
         self.tapes: dict = {}
         self.pulls: dict = {}
+        # The token of the forward whose last segment's states the segment buffers still hold
+        # (None: none does), so that its VJP need not recompute that segment.
+        self.holds: object | None = None
 
     def arrays(self) -> list:
         return [self.xs, self.vs, self.fs, self.bx, self.bv, self.frames, self.d_frames,
@@ -167,7 +179,6 @@ class WarpEngine:
         masses = scene.node_masses()
         inv_mass = np.where(scene.fixed_mask, 0.0, 1.0 / masses)
         self.X0 = X0
-        self.x0 = self._arr(X0.astype(sc), k["vec3"])
         self.tets = self._arr(tets.astype(np.int32), wp.vec4i)
         self.dm_inv = self._arr(np.linalg.inv(Dm).astype(sc), k["mat33"])
         self.volume = self._arr(np.asarray(mesh.rest_volumes, sc), self.scalar)
@@ -408,8 +419,9 @@ class WarpEngine:
         """
         B, num_keys = keys.shape[:2]
         w = self._workspace(B)
+        w.holds = None
         self._load_pull_ratios(w, keys)
-        w.bx[0:1].assign(np.broadcast_to(self.X0.astype(self.np_dtype), (1, B, self.N, 3)))
+        w.bx[0:1].assign(w.x0)
         w.bv.zero_()
         w.speed2.zero_()
         w.bad.zero_()
@@ -425,7 +437,9 @@ class WarpEngine:
                 self._check_guard(w, checked + 1, b + 1, batched)
                 checked = b + 1
         self._check_guard(w, checked + 1, self.num_segments, batched)
-        return w, WarpResiduals(p_shape, batched, keys, wp.clone(w.bx), wp.clone(w.bv))
+        residuals = WarpResiduals(p_shape, batched, keys, wp.clone(w.bx), wp.clone(w.bv))
+        w.holds = residuals.token
+        return w, residuals
 
     def _load_pull_ratios(self, w: Workspace, keys: np.ndarray):
         """Put the ``(B, K, C)`` keyframe pull ratios into the pull buffer the graphs read."""
@@ -494,7 +508,9 @@ class WarpEngine:
 
     def _adjoint(self, residuals: WarpResiduals, d_frames):
         """Load `residuals` and the ``(B, T, N)`` frame cotangent `d_frames` into the buffers,
-        then recompute every segment and run its adjoint, last first.
+        then recompute every segment and run its adjoint, last first. The last segment is not
+        recomputed where the buffers still hold it from that forward (the VJP right after its
+        forward: the recompute would give the very same states).
 
         **Returns:** ``dl/dp`` as a warp array of shape ``residuals.p_shape``.
         """
@@ -508,14 +524,23 @@ class WarpEngine:
         pbuf.grad.zero_()
         w.adj_x.zero_()
         w.adj_v.zero_()
+        resident = w.holds is residuals.token
         for b in reversed(range(self.num_segments)):
             steps = self.S if b < self.num_segments - 1 else self.tail
             w.segment.fill_(b)
             tape = self._tape(w, steps, num_keys)
+            if resident and b == self.num_segments - 1:
+                if self.device.is_cuda:
+                    self._run(w, ("adj", steps, num_keys), tape.backward)
+                else:
+                    tape.backward()
+                continue
 
             def recompute(steps=steps):
+                # The adjoint of step j reads the state at j only: the segment's last step,
+                # whose result is the next boundary, is not recomputed.
                 self._start_segment(w)
-                self._launch_steps(w, steps, num_keys)
+                self._launch_steps(w, steps - 1, num_keys)
 
             if self.device.is_cuda:
                 # Recompute and adjoint of the segment as one CUDA graph.
@@ -527,6 +552,8 @@ class WarpEngine:
             else:
                 self._run(w, ("rec", steps, num_keys), recompute)
                 tape.backward()
+        # The buffers now hold segment 0 of this forward: its last one where that is the only one.
+        w.holds = residuals.token if self.num_segments == 1 else None
         dp = pbuf.grad if self.C else wp.zeros((w.B, num_keys, 0), dtype=self.scalar,
                                                device=self.device)
         return wp.clone(dp).reshape(residuals.p_shape)
@@ -572,11 +599,16 @@ class WarpEngine:
         va = wp.array(np.asarray(v, self.np_dtype)[None, None], dtype=vec3, device=self.device)
         f = wp.zeros((1, 1, self.N), dtype=vec3, device=self.device)
         seg = wp.array(np.array([step], np.int32), dtype=int, device=self.device)
-        dim = self.M + self.num_map + self.N * self.num_contacts
-        wp.launch(self.k["forces"], dim=dim, device=self.device,
-                  inputs=self._force_inputs(xa, va, 0, 0, seg, 1, pbuf, len(keys),
-                                            elastic="elastic" in terms, cables="cables" in terms,
-                                            contact="contact" in terms, f=f))
+        chosen = dict(elastic="elastic" in terms, cables="cables" in terms,
+                      contact="contact" in terms)
+        # Only the chosen terms' threads: `forces` splits its threads into batch members by
+        # their count.
+        dim = ((self.M if chosen["elastic"] else 0) + (self.num_map if chosen["cables"] else 0)
+               + (self.N * self.num_contacts if chosen["contact"] else 0))
+        if dim:
+            wp.launch(self.k["forces"], dim=dim, device=self.device,
+                      inputs=self._force_inputs(xa, va, 0, 0, seg, 1, pbuf, len(keys), **chosen,
+                                                f=f))
         return f.numpy()[0, 0].astype(np.float64)
 
 

@@ -9,6 +9,14 @@ recomputation) <= 3x forward, peak memory of a 40,000-step gradient <= 1.5 GB; o
 forward <= 20 us per step. Kernel compilation is kept out of the timings (warm-up rollouts first).
 Timings are per step: a whole rollout's time over its number of steps.
 
+Batches (issue 16): ``test_batched_*`` time :meth:`forward_batch` and forward + :meth:`vjp_batch`
+on the paper's short trunk (``benchmarks._common.trunk_scene``: 2716 nodes, 10,368 tetrahedra, three
+cables) for B = 1 and 8 members on CPU and B = 1, 8 and 64 on CUDA (skipped without a CUDA device);
+each reports the whole batch's time per step and its ratio to B = 1 measured in the same session,
+which is where "B = 8 costs <= 4x B = 1 per step on CPU" is read off:
+
+    python -m pytest benchmarks/bench_warp_sim.py --benchmark-only -k batched -s
+
 Peak memory is measured in a fresh subprocess that runs one 40,000-step forward + vjp: on CPU the
 process's peak resident set size (``resource.getrusage(RUSAGE_SELF).ru_maxrss``, which sees Warp's
 host allocations, unlike tracemalloc); on CUDA Warp's memory-pool high-water mark
@@ -117,6 +125,76 @@ def test_forward_backward_time_per_step(benchmark, device):
                                 forward_ms_per_step=forward_time / STEPS * 1e3)
     print(f"\n[{device}] forward + backward: {per_step * 1e6:.1f} us/step, {ratio:.2f}x the "
           f"forward ({forward_time / STEPS * 1e6:.1f} us/step measured alongside)")
+
+
+BATCH_STEPS = {"cpu": 100, "cuda:0": 2000}      # steps per timed batched rollout
+_CUDA = pytest.mark.skipif(not wp.is_cuda_available(), reason="no CUDA device")
+BATCHES = [("cpu", 1), ("cpu", 8)] + [pytest.param("cuda:0", B, marks=_CUDA) for B in (1, 8, 64)]
+_BATCH_ONE: dict = {}          # (measurement, device) -> B = 1's seconds per step
+
+
+def _batched_sim(device, B):
+    """A warm simulator of the paper's short trunk and its batch: the first forward_batch and
+    vjp_batch of this B compile the kernels, capture the graphs and record the tapes."""
+    import cablegrad as cg
+
+    from ._common import PULL
+    from ._common import trunk_scene as paper_trunk
+
+    steps = BATCH_STEPS[device]
+    sim = cg.simulator("warp", paper_trunk(steps), device=device)
+    # Members differ (timing does not depend on p, but a batch of copies would hide a member
+    # mix-up from anyone reading the outputs).
+    P = PULL[None] * np.linspace(0.5, 1.5, B)[:, None]
+    X, residuals = sim.forward_batch(P)
+    dX = wp.ones(X.shape, dtype=X.dtype, device=X.device)
+    sim.vjp_batch(residuals, dX)
+    _sync(device)
+    return sim, P, dX, steps
+
+
+def _record_batch(benchmark, what, device, B, steps):
+    if benchmark.stats is None:   # --benchmark-disable: the code ran once, untimed
+        return
+    per_step = benchmark.stats.stats.median / steps
+    if B == 1:
+        _BATCH_ONE[what, device] = per_step
+    info = {"measurement": what, "device": device, "batch": B, "steps_per_round": steps,
+            "median_s_per_step": per_step, "median_s_per_member_step": per_step / B,
+            "min_s_per_step": benchmark.stats.stats.min / steps}
+    ratio = ""
+    if (what, device) in _BATCH_ONE:
+        info["ratio_to_batch_of_one"] = per_step / _BATCH_ONE[what, device]
+        ratio = f", {info['ratio_to_batch_of_one']:.2f}x B = 1"
+    benchmark.extra_info.update(info)
+    print(f"\n[{device}] B = {B} {what}: {per_step * 1e6:.0f} us/step for the batch "
+          f"({per_step / B * 1e6:.1f} us per member-step{ratio}; median of "
+          f"{len(benchmark.stats.stats.data)} rollouts of {steps} steps)")
+
+
+@pytest.mark.parametrize("device, B", BATCHES)
+def test_batched_forward_time_per_step(benchmark, device, B):
+    sim, P, _, steps = _batched_sim(device, B)
+
+    def run():
+        sim.forward_batch(P)
+        _sync(device)
+
+    benchmark.pedantic(run, rounds=3, warmup_rounds=1)
+    _record_batch(benchmark, "forward", device, B, steps)
+
+
+@pytest.mark.parametrize("device, B", BATCHES)
+def test_batched_forward_backward_time_per_step(benchmark, device, B):
+    sim, P, dX, steps = _batched_sim(device, B)
+
+    def run():
+        _, residuals = sim.forward_batch(P)
+        sim.vjp_batch(residuals, dX)
+        _sync(device)
+
+    benchmark.pedantic(run, rounds=3, warmup_rounds=1)
+    _record_batch(benchmark, "forward+backward", device, B, steps)
 
 
 _CHILD = r"""

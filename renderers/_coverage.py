@@ -144,14 +144,16 @@ def find_records(face_ids: np.ndarray, depth: np.ndarray, vertices: np.ndarray,
         return Records.empty()
     n_img = B * V
     # The view transform in float64 here, from the world positions, so that both rasterizers
-    # make the same choices from the same vertices.
+    # make the same choices from the same vertices; products and sums written out, so that a
+    # port to another framework can repeat them bit for bit (the torch renderer's does).
     world = np.asarray(vertices, np.float64)
-    vv = np.einsum("vij,bvnj->bvni", cameras.rotations.astype(np.float64),
-                   world[:, None] - cameras.centers.astype(np.float64)[None, :, None])
-    vv = vv.reshape(n_img, -1, 3)
+    rel = world[:, None] - cameras.centers.astype(np.float64)[None, :, None]
+    rcol = cameras.rotations.astype(np.float64)[None, :, None]  # [..., j]: column j
+    vv = (rcol[..., 0] * rel[..., 0:1] + rcol[..., 1] * rel[..., 1:2]
+          + rcol[..., 2] * rel[..., 2:3]).reshape(n_img, -1, 3)
     tri = vv[:, faces]  # (I, F, 3, 3)
-    facing = np.sign(np.einsum("ifk,ifk->if", tri[:, :, 0],
-                               _cross(tri[:, :, 1], tri[:, :, 2])))
+    d = tri[:, :, 0] * _cross(tri[:, :, 1], tri[:, :, 2])
+    facing = np.sign(d[..., 0] + d[..., 1] + d[..., 2])
     # Silhouette edges: one face, or two faces facing opposite ways. Each edge once.
     f_idx = np.repeat(np.arange(F), 3)
     k_idx = np.tile(np.arange(3), F)

@@ -2,16 +2,17 @@
 
 Two stages, as in the JAX rasterizer (cablegrad.renderers._jax_raster_impl):
 
-1. **Visibility, no gradient** (:func:`winning_faces`). Every triangle of every image (batch x
+1. **Visibility, no gradient** (:func:`nearest_keys`). Every triangle of every image (batch x
    view) gets a screen bounding box; the box's rows are cut to the triangle's exact span of
    columns, the pixels on the spans are enumerated in chunks of bounded size (never all pixels
    against all triangles), and a scatter-max over an ``int64`` key
-   ``(float32 bits of 1/z << 32) | face`` keeps the nearest triangle per pixel (positive floats
-   order like their bit patterns; ``1/z`` is linear along a span, so it needs no division).
-2. **Depth, differentiable** (:func:`depth_from_triangles`). For the winning triangle of each
+   ``(float32 bits of 1/z << 32) | (image * F + face)`` keeps the nearest triangle per pixel
+   (positive floats order like their bit patterns; ``1/z`` is linear along a span, so it needs
+   no division).
+2. **Depth, differentiable** (:func:`depth_of_winners`). For the winning triangle of each
    covered pixel the depth is recomputed from its view-space corners as
    ``z = (n . v0) / (n . r)`` (``n`` the triangle's normal, ``r`` the pixel's ray with forward
-   component 1), which is perspective correct; autograd gives the VJP.
+   component 1), which is perspective correct; its backward is written out.
 
 **Homogeneous edge functions.** With view-space corners ``v0, v1, v2`` and a pixel ray
 ``r = (x, y, 1)``, ``E_k = r . (v_i x v_j)`` over the three edges are the barycentric
@@ -29,9 +30,19 @@ plane); this is the cheapest conservative box that stays small for triangles bes
 identical corners with opposite orientation, hence exactly negated, so their span bounds
 ``x = s y + q`` are bitwise equal, one lower and one upper: a closed mesh has no cracks and no
 pixel is drawn twice by one surface.
+
+**Speed.** All images of a call (every frame of the batch, every view) go through the same
+tensor operations, so their number, not the image count, sets the cost of small images on a
+GPU; the code keeps it low (per-triangle and per-row tables gathered once per row or pixel,
+stage two dense over the images with no index lists) and reads sizes from the device only
+where an allocation needs them (a handful of scalar reads per call). Smooth coverage
+(:func:`find_records`) runs on the device too, with the numpy code's arithmetic.
 """
 
 from __future__ import annotations
+
+import functools
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -44,6 +55,12 @@ DEFAULT_MAX_PAIRS = 1 << 21
 # Bounding boxes are widened by this many pixels so rounding never drops a boundary pixel (the
 # spans decide which pixels are drawn; a wider box only costs a few rows).
 _BOX_SLACK = 1e-3
+# A stage-one key keeps the triangle's index (image * F + face) in its low 32 bits.
+_INDEX_BITS = 32
+_INDEX_MASK = (1 << _INDEX_BITS) - 1
+# Uncovered pixels send their (zero) stage-two gradient rows to this many spare planes, spread
+# so that no single address takes every atomic add on a GPU.
+_SPARE_PLANES = 256
 
 
 def as_tensor(x, *, dtype, device, name: str) -> torch.Tensor:
@@ -70,40 +87,92 @@ def as_tensor(x, *, dtype, device, name: str) -> torch.Tensor:
 
 def check_faces(faces: torch.Tensor, num_vertices: int) -> torch.Tensor:
     """Validate an ``(F, 3)`` face list against ``num_vertices`` and return it as int64."""
+    faces = _face_shape(faces)
+    _raise_bad_inputs(None, faces, num_vertices)
+    return faces
+
+
+def check_vertices(vertices: torch.Tensor) -> None:
+    """Raise InputError unless `vertices` are ``(B, Nv, 3)`` finite positions."""
+    _vertex_shape(vertices)
+    _raise_bad_inputs(vertices, None, 0)
+
+
+def check_inputs(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """:func:`check_vertices` and :func:`check_faces` with one read from the device for both;
+    returns the faces as int64."""
+    _vertex_shape(vertices)
+    faces = _face_shape(faces)
+    _raise_bad_inputs(vertices, faces, vertices.shape[1])
+    return faces
+
+
+def _vertex_shape(vertices):
+    if vertices.ndim != 3 or vertices.shape[-1] != 3:
+        hint = "; add a batch axis with vertices[None]" if vertices.ndim == 2 else ""
+        raise InputError(f"vertices must be (B, Nv, 3) positions, got shape "
+                         f"{tuple(vertices.shape)}{hint}")
+
+
+def _face_shape(faces):
     if faces.ndim != 2 or faces.shape[1] != 3:
         raise InputError(f"faces must be (F, 3) vertex indices (triangles), got shape "
                          f"{tuple(faces.shape)}")
     if faces.is_floating_point() or faces.dtype == torch.bool:
         raise InputError(f"faces must hold integer vertex indices, got dtype {faces.dtype}")
-    faces = faces.to(torch.int64)
-    if faces.numel():
-        lo, hi = torch.stack(torch.aminmax(faces)).tolist()
-        if lo < 0 or hi >= num_vertices:
-            bad = int(((faces < 0) | (faces >= num_vertices)).any(1).nonzero()[0, 0])
-            raise InputError(
-                f"face {bad} indexes vertices {faces[bad].tolist()} but there are "
-                f"{num_vertices} vertices (0..{num_vertices - 1}); faces must index the "
-                f"vertices array they are rendered with")
-    return faces
+    return faces.to(torch.int64)
 
 
-def check_vertices(vertices: torch.Tensor) -> None:
-    if vertices.ndim != 3 or vertices.shape[-1] != 3:
-        hint = "; add a batch axis with vertices[None]" if vertices.ndim == 2 else ""
-        raise InputError(f"vertices must be (B, Nv, 3) positions, got shape "
-                         f"{tuple(vertices.shape)}{hint}")
-    if vertices.numel() and not bool(torch.isfinite(vertices).all()):
-        bad = (~torch.isfinite(vertices)).any(-1).nonzero()[0].tolist()
-        raise InputError(f"vertices contain NaN or inf (first at batch {bad[0]}, vertex "
-                         f"{bad[1]}); a simulation that blew up cannot be rendered")
+def _raise_bad_inputs(vertices, faces, num_vertices: int) -> None:
+    """Check finiteness of `vertices` and the range of `faces` (either may be None) with a
+    single host read per device, and raise the InputError that names the first bad entry."""
+    flags = {}
+    if vertices is not None and vertices.numel():
+        flags["vertices"] = (vertices.device, torch.isfinite(vertices).all())
+    if faces is not None and faces.numel():
+        lo, hi = torch.aminmax(faces)
+        flags["faces"] = (faces.device, (lo >= 0) & (hi < num_vertices))
+    by_device: dict = {}
+    for name, (device, ok) in flags.items():
+        by_device.setdefault(device, []).append((name, ok))
+    bad = set()
+    for items in by_device.values():
+        for (name, _), ok in zip(items, torch.stack([ok for _, ok in items]).tolist(),
+                                 strict=True):
+            if not ok:
+                bad.add(name)
+    if "vertices" in bad:
+        where = (~torch.isfinite(vertices)).any(-1).nonzero()[0].tolist()
+        raise InputError(f"vertices contain NaN or inf (first at batch {where[0]}, vertex "
+                         f"{where[1]}); a simulation that blew up cannot be rendered")
+    if "faces" in bad:
+        first = int(((faces < 0) | (faces >= num_vertices)).any(1).nonzero()[0, 0])
+        raise InputError(
+            f"face {first} indexes vertices {faces[first].tolist()} but there are "
+            f"{num_vertices} vertices (0..{num_vertices - 1}); faces must index the "
+            f"vertices array they are rendered with")
 
 
 def pixel_coordinates(cameras, dtype, device) -> torch.Tensor:
     """``(N,)`` tangent-plane coordinate of pixel centres: column j looks along x = c[j],
     row i along y = -c[i] (``Cameras.pixel_rays``), computed in float64 as there."""
-    n, t = cameras.resolution, cameras.tan_half_fov
-    c = (2 * (np.arange(n) + 0.5) / n - 1) * t
-    return torch.as_tensor(c, dtype=dtype, device=device)
+    return _pixel_tables(cameras.resolution, float(cameras.tan_half_fov), dtype,
+                         torch.device(device))[0]
+
+
+@functools.lru_cache(maxsize=16)
+def _pixel_tables(n: int, tan_half_fov: float, dtype, device):
+    """Per-resolution constants on the device: the pixel coordinates ``c`` (n,), the rays of
+    an image's pixels ``(H W, 3)`` as ``(x, y, 1)`` and negated, ``-(x, y, 1)`` (stage two's
+    backward), and the spread of the spare planes over an image's pixels."""
+    c = (2 * (np.arange(n) + 0.5) / n - 1) * tan_half_fov
+    cx = np.broadcast_to(c[None, :], (n, n)).reshape(-1)
+    cy = np.broadcast_to(-c[:, None], (n, n)).reshape(-1)
+    rays = np.stack([cx, cy, np.ones(n * n)], axis=1)
+    c_t = torch.as_tensor(c, dtype=dtype).to(device)
+    rays_t = torch.as_tensor(rays, dtype=dtype).to(device)
+    spare = torch.arange(n * n, device=device) % _SPARE_PLANES
+    return c_t, rays_t, -rays_t, spare
 
 
 def to_view(vertices: torch.Tensor, cameras) -> torch.Tensor:
@@ -115,69 +184,82 @@ def to_view(vertices: torch.Tensor, cameras) -> torch.Tensor:
 
 
 def cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Cross product over the last axis (written out: much faster than ``torch.linalg.cross``
-    on CPU for many small vectors, and the same arithmetic for every caller)."""
-    ax, ay, az = a.unbind(-1)
-    bx, by, bz = b.unbind(-1)
-    return torch.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], dim=-1)
+    """Cross product over the last axis, as ``a[1 2 0] b[2 0 1] - a[2 0 1] b[1 2 0]`` (the
+    arithmetic of the written-out formula, in a few operations on all components at once)."""
+    return a.roll(-1, -1) * b.roll(1, -1) - a.roll(1, -1) * b.roll(-1, -1)
 
 
 def gather_triangles(view_vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    """``(B, V, F, 3, 3)`` view-space corners of every face (differentiable)."""
+    """``(B, V, F, 3, 3)`` view-space corners of every face (differentiable).
+
+    The corners are gathered as rows of one ``(B V Nv, 3)`` table, so the backward is one
+    row scatter-add."""
     B, V, Nv, _ = view_vertices.shape
-    flat = view_vertices.reshape(B * V, Nv, 3).index_select(1, faces.reshape(-1))
+    base = torch.arange(0, B * V * Nv, Nv, device=faces.device)
+    index = (base[:, None] + faces.reshape(1, -1)).reshape(-1)
+    flat = view_vertices.reshape(B * V * Nv, 3).index_select(0, index)
     return flat.reshape(B, V, faces.shape[0], 3, 3)
 
 
-def _clipped_extent(tri: torch.Tensor, near: float):
-    """Screen extent ``(umin, umax, wmin, wmax)`` of the part of triangles ``(T, 3, 3)`` with
-    ``z >= near``: the projections of its corners there and of its edges' crossings of the near
-    plane (the corners of the clipped polygon)."""
+def _clipped_extent(tri: torch.Tensor, near: float) -> torch.Tensor:
+    """Screen extent ``(T, 2, 2)``: (min, max) of ``(x / z, -y / z)`` over the part of triangles
+    ``(T, 3, 3)`` with ``z >= near``: the projections of its corners there and of its edges'
+    crossings of the near plane (the corners of the clipped polygon)."""
     z = tri[..., 2]
     zb = z.roll(-1, dims=-1)
     crosses = (z - near) * (zb - near) < 0
     s = ((near - z) / torch.where(crosses, zb - z, torch.ones_like(z))).unsqueeze(-1)
     points = torch.cat([tri, tri + s * (tri.roll(-1, dims=-2) - tri)], dim=-2)  # (T, 6, 3)
-    valid = torch.cat([z >= near, crosses], dim=-1)
-    pz = torch.where(valid, points[..., 2], torch.ones_like(points[..., 2]))
-    u, w = points[..., 0] / pz, points[..., 1] / pz
-    inf = torch.full_like(u, float("inf"))
-    return (torch.where(valid, u, inf).amin(-1), torch.where(valid, u, -inf).amax(-1),
-            torch.where(valid, w, inf).amin(-1), torch.where(valid, w, -inf).amax(-1))
+    valid = torch.cat([z >= near, crosses], dim=-1).unsqueeze(-1)
+    pz = torch.where(valid, points[..., 2:], 1.0)
+    q = points[..., :2] * _constants(tri.dtype, tri.device).flip_y / pz
+    inf = float("inf")
+    return torch.stack([torch.where(valid, q, inf).amin(-2), torch.where(valid, q, -inf).amax(-2)],
+                       dim=-2)
+
+
+class _Constants(NamedTuple):
+    flip_y: torch.Tensor  # (1, -1)
+    slack: torch.Tensor  # (-box slack, +box slack) as a column
+
+
+@functools.lru_cache(maxsize=16)
+def _constants(dtype, device) -> _Constants:
+    """Small constant tensors on the device (made once, not copied to it per call)."""
+    return _Constants(torch.tensor([1.0, -1.0], dtype=dtype).to(device),
+                      torch.tensor([[-_BOX_SLACK], [_BOX_SLACK]], dtype=dtype).to(device))
 
 
 def _screen_boxes(tri: torch.Tensor, cameras):
-    """Pixel boxes ``(i0, i1, j0, j1)`` (inclusive) of triangles ``(..., 3, 3)`` clipped to
-    ``z >= near``, their ``det = v0 . (v1 x v2)`` and whether they can cover any pixel."""
+    """Pixel boxes of triangles ``(T, 3, 3)`` clipped to ``z >= near``: ``(T, 2, 2)`` int64
+    ``[[j0, i0], [j1, i1]]`` (first and last column and row, inclusive), their
+    ``det = v0 . (v1 x v2)`` and whether they can cover any pixel."""
     n, t = cameras.resolution, cameras.tan_half_fov
     near, far = cameras.near, cameras.far
     z = tri[..., 2]
-    zmin = z.amin(-1)
-    u, w = tri[..., 0] / z, tri[..., 1] / z
-    umin, umax, wmin, wmax = u.amin(-1), u.amax(-1), w.amin(-1), w.amax(-1)
+    zmin, zmax = torch.aminmax(z, dim=-1)
+    # (x / z, -y / z): both grow with the pixel index (column, row).
+    const = _constants(tri.dtype, tri.device)
+    q = tri[..., :2] * const.flip_y / z[..., None]
+    extent = torch.stack(torch.aminmax(q, dim=-2), dim=-2)  # (T, 2: min max, 2: col row)
     # Few triangles cross the near plane (those beside the camera): clip only those.
-    crossing = ((zmin < near) & (z.amax(-1) >= near)).nonzero(as_tuple=True)
-    if crossing[0].numel():
-        extent = _clipped_extent(tri[crossing], near)
-        for full, part in zip((umin, umax, wmin, wmax), extent, strict=True):
-            full.index_put_(crossing, part)
+    crossing = ((zmin < near) & (zmax >= near)).nonzero().squeeze(1)
+    if crossing.numel():
+        extent.index_copy_(0, crossing, _clipped_extent(tri.index_select(0, crossing), near))
     # Column j's centre sits at u = (2 (j + 0.5) / n - 1) t, row i's at w = (1 - 2 (i + 0.5) / n) t.
-    half = n / 2
-    lo, hi = -1.0, float(n)
-    j0 = torch.ceil(((umin / t + 1) * half - 0.5 - _BOX_SLACK).clamp(lo, hi)).clamp(min=0)
-    j1 = torch.floor(((umax / t + 1) * half - 0.5 + _BOX_SLACK).clamp(lo, hi)).clamp(max=n - 1)
-    i0 = torch.ceil(((1 - wmax / t) * half - 0.5 - _BOX_SLACK).clamp(lo, hi)).clamp(min=0)
-    i1 = torch.floor(((1 - wmin / t) * half - 0.5 + _BOX_SLACK).clamp(lo, hi)).clamp(max=n - 1)
+    pix = (((extent / t + 1) * (n / 2) - 0.5) + const.slack).clamp(-1.0, float(n))
+    box = torch.stack([torch.ceil(pix[:, 0]).clamp(min=0),
+                       torch.floor(pix[:, 1]).clamp(max=n - 1)], dim=1).to(torch.int64)
     det = (tri[..., 0, :] * cross(tri[..., 1, :], tri[..., 2, :])).sum(-1)
-    visible = (z.amax(-1) >= near) & (zmin <= far) & (det != 0) & (j1 >= j0) & (i1 >= i0)
-    return (i0.to(torch.int64), i1.to(torch.int64), j0.to(torch.int64), j1.to(torch.int64),
-            det, visible)
+    visible = (zmax >= near) & (zmin <= far) & (det != 0) & (box[:, 1] >= box[:, 0]).all(-1)
+    return box, det, visible
 
 
 @torch.no_grad()
-def winning_faces(triangles: torch.Tensor, cameras,
-                  max_pairs: int = DEFAULT_MAX_PAIRS) -> torch.Tensor:
-    """Stage one: the nearest face per pixel, without gradient.
+def nearest_keys(triangles: torch.Tensor, cameras,
+                 max_pairs: int = DEFAULT_MAX_PAIRS) -> torch.Tensor:
+    """Stage one: per pixel, the key ``(float32 bits of 1/z) << 32 | (image F + face)`` of the
+    nearest triangle, without gradient; :func:`decode_keys` reads it.
 
     Each triangle's box is cut into rows. On a row the edge function ``E_k`` is linear in the
     ray's x, so ``E_k >= 0`` holds on one side of ``x = s_k y + q_k``; the triangle's pixels on
@@ -185,70 +267,68 @@ def winning_faces(triangles: torch.Tensor, cameras,
     sharing an edge compute that bound from bitwise identical numbers (``s, q`` are ratios of
     the edge's coefficients, which only change sign), one as a lower and one as an upper bound,
     so a closed mesh leaves no pixel uncovered. Only the pixels on the spans are enumerated,
-    each given its inverse depth ``(n . r) / det`` and tested against the clip range. Triangles are
-    processed in chunks whose boxes hold at most `max_pairs` pixels together (or one triangle,
-    if its box alone is larger).
+    each given its inverse depth ``(n . r) / det``; those nearer than the near plane (or NaN)
+    are dropped here, those beyond the far plane keep a key below :func:`far_key` and
+    :func:`decode_keys` counts them as uncovered. Triangles are processed in chunks whose boxes
+    hold at most `max_pairs` pixels together (or one triangle, if its box alone is larger).
 
     **Arguments:**
 
-    - `triangles`: ``(B, V, F, 3, 3)`` view-space corners (:func:`gather_triangles`).
+    - `triangles`: ``(I, F, 3, 3)`` view-space corners of every image's faces.
     - `cameras`: the :class:`cablegrad.Cameras` the vertices were transformed with.
     - `max_pairs`: chunk size in (triangle, pixel) pairs (bounds the memory).
 
-    **Returns:** ``(B, V, H, W)`` int64 face index per pixel, ``-1`` where nothing is hit.
+    **Returns:** ``(I H W,)`` int64 keys; 0 where no triangle is in front of the near plane.
     """
-    B, V, num_faces = triangles.shape[:3]
+    images, num_faces = triangles.shape[:2]
     n = cameras.resolution
     device = triangles.device
-    images = B * V
-    none = torch.full((B, V, n, n), -1, dtype=torch.int64, device=device)
+    keys = torch.zeros(images * n * n, dtype=torch.int64, device=device)
     if num_faces == 0 or images == 0:
-        return none
-    tri = triangles.reshape(images, num_faces, 3, 3)
-    i0, i1, j0, j1, det, visible = _screen_boxes(tri, cameras)
+        return keys
+    if images * num_faces > _INDEX_MASK:
+        raise InputError(f"{images} images x {num_faces} faces is more triangles than one "
+                         f"render can index (2^32); render the batch in parts")
+    box, det, visible = _screen_boxes(triangles.reshape(-1, 3, 3), cameras)
 
-    # Keep only triangles with a non-empty box; they are listed as (image, face).
-    sel = visible.reshape(-1).nonzero().squeeze(1)
-    if sel.numel() == 0:
-        return none
-    tri = tri.reshape(-1, 3, 3).index_select(0, sel)
-    i0, j0 = i0.reshape(-1).index_select(0, sel), j0.reshape(-1).index_select(0, sel)
-    i1, j1 = i1.reshape(-1).index_select(0, sel), j1.reshape(-1).index_select(0, sel)
-    det = det.reshape(-1).index_select(0, sel)
-    heights = i1 - i0 + 1
-    areas = heights * (j1 - j0 + 1)
-    sign = torch.sign(det)
+    # Keep only triangles with a non-empty box; `index` is image * F + face.
+    index = visible.nonzero().squeeze(1)
+    if index.numel() == 0:
+        return keys
+    tri = triangles.reshape(-1, 3, 3).index_select(0, index)
+    box, det = box.index_select(0, index), det.index_select(0, index)
+    size = box[:, 1] - box[:, 0] + 1  # (T, 2): columns, rows
+    heights = size[:, 1]
+    areas = size[:, 0] * heights
     # Edge functions E_k = r . (v_i x v_j) = a_k x + e_k y + g_k for r = (x, y, 1), oriented
-    # so that inside means every E_k >= 0; then the depth is |det| / sum_k E_k.
-    v0, v1, v2 = tri.unbind(-2)
-    edges = torch.stack([cross(v1, v2), cross(v2, v0), cross(v0, v1)],
-                        dim=1) * sign[:, None, None]  # (T, 3, 3)
+    # so that inside means every E_k >= 0; then 1 / z = sum_k E_k / |det|.
+    edges = cross(tri.roll(-1, dims=1), tri.roll(-2, dims=1)) * torch.sign(det)[:, None, None]
     a, e, g = edges.unbind(-1)  # (T, 3) each
     # E_k >= 0 <=> x >= s_k y + q_k where a_k > 0 (a lower bound), x <= where a_k < 0 (upper);
     # an edge with a_k = 0 is horizontal in the image and E_k = e_k y + g_k decides whole rows.
     # Bounds an edge does not impose are -inf / +inf, so each row takes one max and one min.
+    # Row table (T, 2, 3, 3): [slopes, intercepts] x [lower, upper, horizontal] x edge.
     horizontal = a == 0
-    a_safe = torch.where(horizontal, torch.ones_like(a), a)
-    slope, intercept = -e / a_safe, -g / a_safe
-    inf = torch.full_like(a, float("inf"))
-    zero = torch.zeros_like(a)
+    line = -edges[..., 1:] / torch.where(horizontal, 1.0, a)[..., None]  # (T, 3, 2): s, q
+    slope, intercept = line.unbind(-1)
     lower, upper = a > 0, a < 0
-    row_table = torch.cat([
-        torch.where(lower, slope, zero), torch.where(lower, intercept, -inf),
-        torch.where(upper, slope, zero), torch.where(upper, intercept, inf),
-        torch.where(horizontal, e, zero), torch.where(horizontal, g, zero)], dim=1)  # (T, 18)
-    image = torch.div(sel, num_faces, rounding_mode="floor")
-    face = sel - image * num_faces
-    row_ints = torch.stack([j0, j1, image * (n * n), face], dim=1)  # (T, 4)
-    # Per triangle: the sums giving n . r = A x + E y + G, and |det|.
-    plane = torch.stack([a.sum(1), e.sum(1), g.sum(1), det.abs()], dim=1)
-    c = pixel_coordinates(cameras, triangles.dtype, device)
+    inf = float("inf")
+    row_table = torch.stack([
+        torch.stack([torch.where(lower, slope, 0.0), torch.where(upper, slope, 0.0),
+                     torch.where(horizontal, e, 0.0)], dim=1),
+        torch.stack([torch.where(lower, intercept, -inf), torch.where(upper, intercept, inf),
+                     torch.where(horizontal, g, 0.0)], dim=1)], dim=1)
+    image = torch.div(index, num_faces, rounding_mode="floor")
+    # Per triangle: 1 / z = alpha x + (E y + G) / |det| with (A, E, G) the sums of the edges.
+    plane = edges.sum(1)
+    absdet = det.abs()
+    alpha = plane[:, 0] / absdet
+    c, _, _, _ = _pixel_tables(n, float(cameras.tan_half_fov), triangles.dtype, device)
+    minus_c = -c
     t, half = cameras.tan_half_fov, n / 2
-    near, far = cameras.near, cameras.far
-    # Per pixel, the largest key (inverse-depth bits << 32 | face) is the nearest hit; 0: none.
-    keys = torch.zeros(images * n * n, dtype=torch.int64, device=device)
+    near_inv = 1 / cameras.near
 
-    # One host sync for the sizes (they decide the chunks); most scenes need a single chunk.
+    # One host read for the sizes (they decide the chunks); most scenes need a single chunk.
     largest, total_area, total_rows = torch.stack(
         [areas.max(), areas.sum(), heights.sum()]).tolist()
     budget = max(int(max_pairs), largest)
@@ -261,115 +341,157 @@ def winning_faces(triangles: torch.Tensor, cameras,
                                                            device=device)).tolist()
         chunks = [(lo, hi, None) for lo, hi in zip(bounds[:-1], bounds[1:], strict=True)
                   if hi > lo]
+    # Per triangle, the integers a row needs: first row's offset, first and last column, the
+    # image's first pixel.
+    tri_ints = torch.stack([torch.cumsum(heights, 0) - heights - box[:, 0, 1], box[:, 0, 0],
+                            box[:, 1, 0], image * (n * n), index], dim=1)
+    tri_floats = torch.stack([plane[:, 1], plane[:, 2], absdet, alpha], dim=1)
     for lo, hi, row_count in chunks:
         # Rows: one entry per (triangle, row of its box).
         h = heights[lo:hi]
-        row_count = int(h.sum()) if row_count is None else row_count
-        local = torch.repeat_interleave(torch.arange(hi - lo, device=device), h,
+        if row_count is None:
+            row_count = int(h.sum())
+        owner = torch.repeat_interleave(torch.arange(lo, hi, device=device), h,
                                         output_size=row_count)
-        first_row = torch.cumsum(h, 0) - h - i0[lo:hi]
-        row = torch.arange(row_count, device=device) - first_row.index_select(0, local)
-        owner = local + lo
-        ry = -c.index_select(0, row)[:, None]
+        ri = tri_ints.index_select(0, owner)
+        row = torch.arange(row_count, device=device) - ri[:, 0]
+        if lo:  # the first-row offsets count the rows of the chunks before
+            row += heights[:lo].sum()
+        ry = minus_c.index_select(0, row)
         rt = row_table.index_select(0, owner)
-        ri = row_ints.index_select(0, owner)
-        xlo = torch.addcmul(rt[:, 3:6], rt[:, 0:3], ry).amax(1)
-        xhi = torch.addcmul(rt[:, 9:12], rt[:, 6:9], ry).amin(1)
-        blocked = (torch.addcmul(rt[:, 15:18], rt[:, 12:15], ry) < 0).any(1)
-        col_lo = torch.ceil(((xlo / t + 1) * half - 0.5).clamp(-1.0, float(n))).to(torch.int64)
-        col_hi = torch.floor(((xhi / t + 1) * half - 0.5).clamp(-1.0, float(n))).to(torch.int64)
-        col_lo = torch.maximum(col_lo, ri[:, 0])
-        col_hi = torch.minimum(col_hi, ri[:, 1])
+        bounds_ = torch.addcmul(rt[:, 1], rt[:, 0], ry[:, None, None])
+        xlo, xhi = bounds_[:, 0].amax(1), bounds_[:, 1].amin(1)
+        blocked = (bounds_[:, 2] < 0).any(1)
+        cols = ((torch.stack([xlo, xhi], dim=1) / t + 1) * half - 0.5).clamp(-1.0, float(n))
+        col_lo = torch.maximum(torch.ceil(cols[:, 0]).to(torch.int64), ri[:, 1])
+        col_hi = torch.minimum(torch.floor(cols[:, 1]).to(torch.int64), ri[:, 2])
         width = (col_hi - col_lo + 1).clamp(min=0).masked_fill_(blocked, 0)
-        spans = width.nonzero().squeeze(1)
-        if spans.numel() == 0:
-            continue
-        width = width.index_select(0, spans)
-        owner = owner.index_select(0, spans)
         span_start = torch.cumsum(width, 0) - width
-        size = int(span_start[-1] + width[-1])
+        size_ = int(span_start[-1] + width[-1])
+        if size_ == 0:
+            continue
+        # Per row: offsets from the running pixel count to its pixel index and its column,
+        # the triangle index, and 1 / z = alpha x + beta along the row.
+        col_offset = col_lo - span_start
+        row_ints = torch.stack([ri[:, 3] + row * n + col_offset, col_offset, ri[:, 4]], dim=1)
+        rf = tri_floats.index_select(0, owner)
+        beta = torch.addcmul(rf[:, 1], rf[:, 0], ry) / rf[:, 2]
+        row_floats = torch.stack([rf[:, 3], beta], dim=1)
         # Pixels: one entry per pixel of every span; `which` says whose span it is.
-        marks = torch.zeros(size, dtype=torch.int64, device=device)
-        marks.index_fill_(0, span_start[1:], 1)
-        which = torch.cumsum(marks, 0)
-        ar = torch.arange(size, device=device)
-        col_offset = col_lo.index_select(0, spans) - span_start
-        pix_offset = ri[:, 2].index_select(0, spans) + row.index_select(0, spans) * n + col_offset
-        span_face = ri[:, 3].index_select(0, spans)
-        col = ar + col_offset.index_select(0, which)
-        pixel = ar + pix_offset.index_select(0, which)
-        del marks, ar
-        # 1 / z = (A x + E y + G) / |det| is linear along a span: w = alpha x + beta.
-        span_plane = plane.index_select(0, owner)
-        alpha = span_plane[:, 0] / span_plane[:, 3]
-        beta = torch.addcmul(span_plane[:, 2], span_plane[:, 1],
-                             ry.squeeze(1).index_select(0, spans)) / span_plane[:, 3]
-        inv_depth = torch.addcmul(beta.index_select(0, which), alpha.index_select(0, which),
-                                  c.index_select(0, col))
-        clipped = ~((inv_depth >= 1 / far) & (inv_depth <= 1 / near))  # NaN counts as clipped
-        inv_bits = inv_depth.to(torch.float32).view(torch.int32).to(torch.int64)
-        key = (inv_bits << 32) | span_face.index_select(0, which)
-        key.masked_fill_(clipped, 0)
-        keys.scatter_reduce_(0, pixel, key, reduce="amax", include_self=True)
-        del which, col, pixel, inv_depth, clipped, inv_bits, key
-    ids = torch.where(keys == 0, -1, keys & 0xFFFFFFFF)
-    return ids.reshape(B, V, n, n)
+        which = torch.repeat_interleave(torch.arange(row_count, device=device), width,
+                                        output_size=size_)
+        ar = torch.arange(size_, device=device)
+        pi = row_ints.index_select(0, which)
+        pf = row_floats.index_select(0, which)
+        inv_depth = torch.addcmul(pf[:, 1], pf[:, 0], c.index_select(0, ar + pi[:, 1]))
+        key = (inv_depth.to(torch.float32).view(torch.int32).to(torch.int64) << _INDEX_BITS) \
+            | pi[:, 2]
+        # Nearer than the near plane, or NaN: dropped (beyond the far plane: see far_key).
+        key = torch.where(inv_depth <= near_inv, key, 0)
+        keys.scatter_reduce_(0, ar + pi[:, 0], key, reduce="amax", include_self=True)
+    return keys
+
+
+def far_key(cameras) -> int:
+    """The smallest key of a pixel in front of the far plane (``1 / z >= 1 / far``, compared
+    in float32)."""
+    bits = int(np.array([1 / cameras.far], np.float32).view(np.int32)[0])
+    return bits << _INDEX_BITS
+
+
+def decode_keys(keys: torch.Tensor, cameras) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(covered, index)`` of stage-one keys: whether a triangle is within the clip range at
+    each pixel and its index ``image F + face`` (any valid index where not covered)."""
+    return keys >= far_key(cameras), keys & _INDEX_MASK
+
+
+def winning_faces(triangles: torch.Tensor, cameras,
+                  max_pairs: int = DEFAULT_MAX_PAIRS) -> torch.Tensor:
+    """Stage one as face indices: ``(B, V, H, W)`` int64 index of the visible face of each
+    pixel, ``-1`` where nothing is hit (:func:`nearest_keys` of ``(B, V, F, 3, 3)``
+    view-space corners)."""
+    B, V, F = triangles.shape[:3]
+    n = cameras.resolution
+    keys = nearest_keys(triangles.reshape(B * V, F, 3, 3), cameras, max_pairs)
+    covered, index = decode_keys(keys, cameras)
+    image = torch.arange(B * V, device=keys.device).repeat_interleave(n * n)
+    return torch.where(covered, index - image * F, -1).reshape(B, V, n, n)
 
 
 class _PlaneDepth(torch.autograd.Function):
-    """``z = d / (n . r)`` per covered pixel from gathered face planes ``(n, d)``, scattered into
-    a flat image; the backward is written out (``dz/dd = 1 / (n . r)``,
-    ``dz/dn = -z r / (n . r)``) so it costs a few passes over the covered pixels."""
+    """``z = d / (n . r)`` at every pixel from the face planes ``(n, d)`` of its winning
+    triangle, 0 where none; dense over the images (no index lists). The backward is written out
+    (``dz/dd = 1 / (n . r)``, ``dz/dn = -z r / (n . r)``): a few passes over the pixels."""
 
     @staticmethod
-    def forward(ctx, planes, plane_index, covered, rx, ry, num_pixels):
-        plane = planes.index_select(0, plane_index)  # (P, 4)
-        inv = 1 / (plane[:, 0] * rx + plane[:, 1] * ry + plane[:, 2])
-        z = plane[:, 3] * inv
-        ctx.save_for_backward(plane_index, covered, rx, ry, inv, z)
+    def forward(ctx, planes, index, covered, rays, minus_rays, spare):
+        images, pixels = covered.shape
+        # Uncovered pixels read (and send their zero gradients to) zero planes past the real
+        # ones, spread over several so that no one address takes every atomic add on a GPU.
+        target = torch.where(covered, index, spare + planes.shape[0])
+        padded = torch.cat([planes, planes.new_zeros((_SPARE_PLANES, 4))])
+        plane = padded.index_select(0, target.reshape(-1)).reshape(images, pixels, 4)
+        den = plane[..., 0] * rays[:, 0] + plane[..., 1] * rays[:, 1] + plane[..., 2]
+        inv = torch.where(covered, 1 / den, 0.0)
+        z = torch.where(covered, plane[..., 3] * inv, 0.0)
+        ctx.save_for_backward(target, covered, minus_rays, inv, z)
         ctx.num_planes = planes.shape[0]
-        depth = torch.zeros(num_pixels, dtype=planes.dtype, device=planes.device)
-        return depth.index_put_((covered,), z)
+        return z
 
     @staticmethod
     def backward(ctx, grad_depth):
-        plane_index, covered, rx, ry, inv, z = ctx.saved_tensors
-        g = grad_depth.index_select(0, covered) * inv
-        gz = -g * z
-        rows = torch.stack([gz * rx, gz * ry, gz, g], dim=1)
-        grad = torch.zeros((ctx.num_planes, 4), dtype=rows.dtype, device=rows.device)
-        return grad.index_add_(0, plane_index, rows), None, None, None, None, None
+        target, covered, minus_rays, inv, z = ctx.saved_tensors
+        g = torch.where(covered, grad_depth * inv, 0.0)
+        rows = torch.cat([(g * z)[..., None] * minus_rays, g[..., None]], dim=-1)
+        grad = torch.zeros((ctx.num_planes + _SPARE_PLANES, 4), dtype=rows.dtype,
+                           device=rows.device)
+        grad.index_add_(0, target.reshape(-1), rows.reshape(-1, 4))
+        return grad[:ctx.num_planes], None, None, None, None, None
+
+
+def face_planes(triangles: torch.Tensor) -> torch.Tensor:
+    """``(..., 4)`` plane ``(n, n . v0)`` of triangles ``(..., 3, 3)``, ``n = (v1 - v0) x
+    (v2 - v0)`` (differentiable)."""
+    v0 = triangles[..., 0, :]
+    sides = triangles[..., 1:, :] - v0[..., None, :]
+    normal = cross(sides[..., 0, :], sides[..., 1, :])
+    return torch.cat([normal, (normal * v0).sum(-1, keepdim=True)], dim=-1)
+
+
+def depth_of_winners(triangles: torch.Tensor, covered: torch.Tensor, index: torch.Tensor,
+                     cameras) -> torch.Tensor:
+    """Stage two: differentiable depth of the winning triangles of stage one.
+
+    **Arguments:**
+
+    - `triangles`: ``(I, F, 3, 3)`` view-space corners (the gradient flows to these).
+    - `covered`, `index`: ``(I, H W)`` whether each pixel is covered and its triangle's index
+      ``image F + face`` (:func:`decode_keys` of :func:`nearest_keys`).
+    - `cameras`: the cameras (for the pixel rays).
+
+    **Returns:** ``(I, H, W)`` depth ``z = (n . v0) / (n . r)``, 0 where not covered.
+    """
+    images = triangles.shape[0]
+    n = cameras.resolution
+    _, rays, minus_rays, spare = _pixel_tables(n, float(cameras.tan_half_fov),
+                                               triangles.dtype, triangles.device)
+    planes = face_planes(triangles).reshape(-1, 4)
+    depth = _PlaneDepth.apply(planes, index, covered, rays, minus_rays, spare)
+    return depth.reshape(images, n, n)
 
 
 def depth_from_triangles(triangles: torch.Tensor, face_ids: torch.Tensor,
                          cameras) -> torch.Tensor:
-    """Stage two: differentiable depth of the given winning faces.
-
-    **Arguments:**
-
-    - `triangles`: ``(B, V, F, 3, 3)`` view-space corners (the gradient flows to these).
-    - `face_ids`: ``(B, V, H, W)`` int64 winning face per pixel, ``-1`` for none (stage one).
-    - `cameras`: the cameras (for the pixel rays).
-
-    **Returns:** ``(B, V, H, W)`` depth ``z = (n . v0) / (n . r)``, 0 where ``face_ids < 0``.
-    """
-    B, V, H, W = face_ids.shape
-    num_faces = triangles.shape[2]
-    v0, v1, v2 = triangles.unbind(-2)
-    normal = cross(v1 - v0, v2 - v0)
-    offset = (normal * v0).sum(-1, keepdim=True)
-    planes = torch.cat([normal, offset], dim=-1).reshape(-1, 4)
-    flat_ids = face_ids.reshape(-1)
-    covered = (flat_ids >= 0).nonzero().squeeze(1)
-    image = torch.div(covered, H * W, rounding_mode="floor")
-    pix = covered - image * (H * W)
-    row = torch.div(pix, W, rounding_mode="floor")
-    col = pix - row * W
-    c = pixel_coordinates(cameras, triangles.dtype, triangles.device)
-    plane_index = image * num_faces + flat_ids.index_select(0, covered)
-    depth = _PlaneDepth.apply(planes, plane_index, covered, c.index_select(0, col),
-                              -c.index_select(0, row), B * V * H * W)
-    return depth.reshape(B, V, H, W)
+    """Stage two from face indices: ``(B, V, H, W)`` depth of the given winning faces of
+    view-space corners ``(B, V, F, 3, 3)`` (``face_ids`` ``-1``: none, depth 0)."""
+    B, V, F = triangles.shape[:3]
+    n = cameras.resolution
+    ids = face_ids.reshape(B * V, n * n)
+    image = torch.arange(B * V, device=ids.device)[:, None]
+    covered = ids >= 0
+    index = torch.where(covered, image * F + ids, 0)
+    return depth_of_winners(triangles.reshape(B * V, F, 3, 3), covered, index,
+                            cameras).reshape(B, V, n, n)
 
 
 def depth_from_faces(view_vertices: torch.Tensor, faces: torch.Tensor, face_ids: torch.Tensor,
@@ -378,16 +500,208 @@ def depth_from_faces(view_vertices: torch.Tensor, faces: torch.Tensor, face_ids:
     return depth_from_triangles(gather_triangles(view_vertices, faces), face_ids, cameras)
 
 
-def smooth_coverage(view_vertices: torch.Tensor, depth: torch.Tensor, face_ids: torch.Tensor,
-                    records, cameras, width: float) -> tuple[torch.Tensor, torch.Tensor]:
+# ------------------------------------------------------------------------------------------
+# smooth coverage
+
+
+class Records(NamedTuple):
+    """:class:`cablegrad.renderers._coverage.Records` as torch tensors on the device (the same
+    fields and meaning)."""
+
+    pixel: torch.Tensor
+    image: torch.Tensor
+    covered: torch.Tensor
+    start: torch.Tensor
+    end: torch.Tensor
+    valid: torch.Tensor
+    outer_sign: torch.Tensor
+
+    def __len__(self) -> int:  # type: ignore[override]
+        return int(self.pixel.shape[0])
+
+
+class SilhouetteEdges(NamedTuple):
+    """The mesh's edges as smooth coverage tests them (each once), device tensors ``(E,)``:
+    their ends, the third corner of their face and that face, and the face across (``-1``:
+    none)."""
+
+    start: torch.Tensor
+    end: torch.Tensor
+    third: torch.Tensor
+    face: torch.Tensor
+    across: torch.Tensor
+
+    @staticmethod
+    def of(faces: np.ndarray, device) -> SilhouetteEdges:
+        """The edges of an ``(F, 3)`` face list (numpy), as
+        :func:`cablegrad.renderers._coverage.find_records` enumerates them."""
+        from cablegrad.renderers._coverage import edge_neighbours
+
+        faces = np.asarray(faces, np.int64)
+        F = faces.shape[0]
+        f_idx = np.repeat(np.arange(F), 3)
+        k_idx = np.tile(np.arange(3), F)
+        nb = edge_neighbours(faces).reshape(-1)
+        once = (nb < 0) | (f_idx < nb)
+        f_idx, k_idx, nb = f_idx[once], k_idx[once], nb[once]
+        table = np.stack([faces[f_idx, (k_idx + 1) % 3], faces[f_idx, (k_idx + 2) % 3],
+                          faces[f_idx, k_idx], f_idx, nb])
+        return SilhouetteEdges(*torch.as_tensor(table).to(device).unbind(0))
+
+
+def _stable_lexsort(minor: torch.Tensor, major: torch.Tensor) -> torch.Tensor:
+    """``np.lexsort((minor, major))``: the order sorting by `major`, ties by `minor`, ties of
+    both in input order."""
+    order = torch.sort(minor, stable=True).indices
+    return order.index_select(0, torch.sort(major.index_select(0, order), stable=True).indices)
+
+
+def _groups(sorted_pixel: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(group, slot)`` of entries sorted by pixel: which pixel's group each is (0, 1, ...)
+    and its rank within that group."""
+    first = torch.ones_like(sorted_pixel, dtype=torch.bool)
+    first[1:] = sorted_pixel[1:] != sorted_pixel[:-1]
+    group = torch.cumsum(first, 0) - 1
+    ar = torch.arange(sorted_pixel.shape[0], device=sorted_pixel.device)
+    start = torch.where(first, ar, 0).cummax(0).values
+    return group, ar - start
+
+
+def _no_records(device, dtype) -> Records:
+    z = torch.zeros(0, dtype=torch.int64, device=device)
+    e = torch.zeros((0, 1), dtype=torch.int64, device=device)
+    return Records(z, z, torch.zeros(0, dtype=torch.bool, device=device), e, e,
+                   torch.zeros((0, 1), dtype=torch.bool, device=device),
+                   torch.ones((0, 1), dtype=torch.float64, device=device))
+
+
+def find_records(covered: torch.Tensor, depth: torch.Tensor, vertices: torch.Tensor,
+                 faces: torch.Tensor, edges: SilhouetteEdges, cameras,
+                 width: float) -> Records:
+    """:func:`cablegrad.renderers._coverage.find_records` on the device: the same records from
+    the same float64 arithmetic (the numpy function is the reference; a test holds them equal).
+
+    **Arguments:**
+
+    - `covered`: ``(I, H, W)`` bool, the hard coverage; `depth`: ``(I, H, W)`` hard depth.
+    - `vertices`: ``(B, Nv, 3)`` world positions (``I = B V``); `faces`: ``(F, 3)`` int64.
+    - `edges`: the faces' :class:`SilhouetteEdges`.
+    - `cameras`, `width`: the cameras and the soft width in pixels.
+
+    **Returns:** :class:`Records` (int64, bool and float64 tensors on the device).
+    """
+    from cablegrad.renderers._coverage import MAX_EDGES
+
+    I, H, W = covered.shape
+    device = covered.device
+    f64 = torch.float64
+    if faces.shape[0] == 0 or I == 0:
+        return _no_records(device, f64)
+    # The view transform in float64, from the world positions, as the numpy code does.
+    world = vertices.detach().to(f64)
+    rot = torch.as_tensor(cameras.rotations, dtype=f64).to(device)
+    cen = torch.as_tensor(cameras.centers, dtype=f64).to(device)
+    rel = world[:, None] - cen[None, :, None]
+    rcol = rot[None, :, None]  # (1, V, 1, 3, 3): rcol[..., j] is column j
+    vv = (rcol[..., 0] * rel[..., 0:1] + rcol[..., 1] * rel[..., 1:2]
+          + rcol[..., 2] * rel[..., 2:3]).reshape(I, -1, 3)
+    Nv = vv.shape[1]
+    flat = vv.reshape(-1, 3)
+    base = torch.arange(0, I * Nv, Nv, device=device)[:, None]
+    # Which way each face faces, in each image (the sign of v0 . (v1 x v2)).
+    tri = flat.index_select(0, (base + faces.reshape(1, -1)).reshape(-1)).reshape(I, -1, 3, 3)
+    d = tri[:, :, 0] * cross(tri[:, :, 1], tri[:, :, 2])
+    facing = torch.sign(d[..., 0] + d[..., 1] + d[..., 2])  # (I, F)
+    # Silhouette edges (one face, or two facing opposite ways) with every end in front.
+    sil = (edges.across < 0) | (facing.index_select(1, edges.face)
+                                != facing.index_select(1, edges.across.clamp(min=0)))
+    ahead = vv[..., 2] >= cameras.near  # (I, Nv)
+    front = ahead.index_select(1, edges.start) & ahead.index_select(1, edges.end) & \
+        ahead.index_select(1, edges.third)
+    img, e = (sil & front).nonzero().unbind(1)
+    if img.numel() == 0:
+        return _no_records(device, f64)
+    a, b = edges.start.index_select(0, e), edges.end.index_select(0, e)
+    ends = torch.stack([a, b, edges.third.index_select(0, e)], 1) + img[:, None] * Nv
+    pts = flat.index_select(0, ends.reshape(-1)).reshape(-1, 3, 3)  # (M, [a, b, c], xyz)
+    n, t = cameras.resolution, cameras.tan_half_fov
+    half = n / 2
+    x, y, z = pts.unbind(-1)
+    pix = torch.stack([(x / z / t + 1) * half - 0.5, (1 - y / z / t) * half - 0.5], dim=-1)
+    pa, pb = pix[:, 0], pix[:, 1]  # (M, 2) each; pix[:, 2] is the third corner
+    lo = torch.floor(torch.minimum(pa, pb) - width).clamp(0, n - 1).to(torch.int64)
+    hi = torch.ceil(torch.maximum(pa, pb) + width).clamp(0, n - 1).to(torch.int64)
+    span = hi - lo + 1  # (M, 2): columns, rows (lo <= hi always)
+    area = span[:, 0] * span[:, 1]
+    owner = torch.repeat_interleave(torch.arange(img.numel(), device=device), area)
+    if owner.numel() == 0:
+        return _no_records(device, f64)
+    local = torch.arange(owner.numel(), device=device) - \
+        (torch.cumsum(area, 0) - area).index_select(0, owner)
+    cols = span[:, 0].index_select(0, owner)
+    lo_o = lo.index_select(0, owner)
+    px = torch.stack([lo_o[:, 0] + local % cols,
+                      lo_o[:, 1] + torch.div(local, cols, rounding_mode="floor")], -1)
+    pa_o, pb_o, pc_o = pix.index_select(0, owner).unbind(1)
+    p = px.to(f64)
+    ab = pb_o - pa_o
+    den = ab[:, 0] * ab[:, 0] + ab[:, 1] * ab[:, 1]
+    rel_p = p - pa_o
+    u = ((rel_p[:, 0] * ab[:, 0] + rel_p[:, 1] * ab[:, 1])
+         / torch.where(den > 0, den, 1.0)).clamp(0.0, 1.0)
+    gap = p - (pa_o + u[:, None] * ab)
+    dist = torch.sqrt(gap[:, 0] * gap[:, 0] + gap[:, 1] * gap[:, 1])
+    # The outer side: the pixel and the edge's face on opposite sides of the edge's line.
+    side_p = ab[:, 0] * (p[:, 1] - pa_o[:, 1]) - ab[:, 1] * (p[:, 0] - pa_o[:, 0])
+    side_c = ab[:, 0] * (pc_o[:, 1] - pa_o[:, 1]) - ab[:, 1] * (pc_o[:, 0] - pa_o[:, 0])
+    pixel = (img.index_select(0, owner) * H + px[:, 1]) * W + px[:, 0]
+    hit = covered.reshape(-1).index_select(0, pixel)
+    z_ends = z[:, :2].index_select(0, owner)
+    z_edge = 1 / ((1 - u) / z_ends[:, 0] + u / z_ends[:, 1])
+    z_hard = depth.reshape(-1).index_select(0, pixel)
+    keep = (dist < width) & (side_p * side_c < 0) & (~hit | (z_edge < z_hard * (1 - 1e-6)))
+    kept = keep.nonzero().squeeze(1)
+    if kept.numel() == 0:
+        return _no_records(device, f64)
+    pixel, owner, hit, z_edge, dist = (v.index_select(0, kept) for v in
+                                       (pixel, owner, hit, z_edge, dist))
+    sign = torch.where(side_c.index_select(0, kept) > 0, -1.0, 1.0).to(f64)
+    # Each pixel's MAX_EDGES nearest edges (in the image), then sorted front to back.
+    order = _stable_lexsort(dist, pixel)
+    _, slot = _groups(pixel.index_select(0, order))
+    order = order[slot < MAX_EDGES]
+    pixel, owner, hit, z_edge, sign = (v.index_select(0, order) for v in
+                                       (pixel, owner, hit, z_edge, sign))
+    order = _stable_lexsort(z_edge, pixel)
+    pixel, owner, hit, sign = (v.index_select(0, order) for v in (pixel, owner, hit, sign))
+    group, slot = _groups(pixel)
+    P, K = (int(v) + 1 for v in torch.stack([group[-1], slot.max()]).tolist())
+    at = (group, slot)
+    start = torch.zeros((P, K), dtype=torch.int64, device=device).index_put_(
+        at, a.index_select(0, owner))
+    end = torch.zeros_like(start).index_put_(at, b.index_select(0, owner))
+    valid = torch.zeros((P, K), dtype=torch.bool, device=device).index_put_(
+        at, torch.ones_like(hit))
+    outer_sign = torch.ones((P, K), dtype=f64, device=device).index_put_(at, sign)
+    # Per pixel: its group's first entry (every entry of a group has its pixel and coverage).
+    head = torch.zeros(P, dtype=torch.int64, device=device).index_put_(
+        (group,), torch.arange(group.numel(), device=device))
+    head_pixel = pixel.index_select(0, head)
+    return Records(head_pixel, torch.div(head_pixel, H * W, rounding_mode="floor"),
+                   hit.index_select(0, head), start, end, valid, outer_sign)
+
+
+def smooth_coverage(view_vertices: torch.Tensor, depth: torch.Tensor, covered: torch.Tensor,
+                    records: Records, cameras, width: float
+                    ) -> tuple[torch.Tensor, torch.Tensor]:
     """Smooth mode: depth and coverage with the soft outline of `records`
-    (:func:`cablegrad.renderers._coverage.find_records`), differentiable in the vertices.
+    (:func:`find_records`), differentiable in the vertices.
 
     **Arguments:**
 
     - `view_vertices`: ``(B, V, Nv, 3)`` view-space vertices (the gradient flows to these).
-    - `depth`: ``(B, V, H, W)`` hard depth (:func:`depth_from_triangles`).
-    - `face_ids`: ``(B, V, H, W)`` winning faces; `records`: the soft-coverage records.
+    - `depth`: ``(B, V, H, W)`` hard depth (stage two).
+    - `covered`: ``(B, V, H, W)`` hard coverage (bool); `records`: the soft-coverage records.
     - `cameras`: the cameras; `width`: the soft width in pixels.
 
     **Returns:** ``(depth, coverage)``. Each recorded edge ``e`` of a pixel has opacity
@@ -398,35 +712,31 @@ def smooth_coverage(view_vertices: torch.Tensor, depth: torch.Tensor, face_ids: 
     front, its hard depth exactly); an uncovered one gets coverage ``max_e a_e`` (the profile
     of its distance to the mesh's projection) and depth ``sum w_e z_e / (1 - T)``.
     """
-    B, V, H, W = face_ids.shape
-    dtype, device = view_vertices.dtype, view_vertices.device
-    hard = (face_ids >= 0).to(dtype)
+    B, V, H, W = covered.shape
+    dtype = view_vertices.dtype
+    hard = covered.to(dtype)
     if len(records) == 0:
         return depth, hard
-
-    def ix(a):
-        return torch.as_tensor(a, dtype=torch.int64, device=device)
-
-    flat = view_vertices.reshape(B * V, -1, 3)
-    image = ix(records.image)[:, None]
-    valid = torch.as_tensor(records.valid, device=device)
-    pa3, pb3 = flat[image, ix(records.start)], flat[image, ix(records.end)]  # (P, K, 3)
+    Nv = view_vertices.shape[2]
+    flat = view_vertices.reshape(-1, 3)
+    valid = records.valid
+    ends = torch.stack([records.start, records.end], -1) + (records.image * Nv)[:, None, None]
+    p3 = flat.index_select(0, ends.reshape(-1)).reshape(*ends.shape, 3)  # (P, K, 2, 3)
     n, tan = cameras.resolution, cameras.tan_half_fov
-
-    def to_pixels(p):
-        z = torch.where(valid, p[..., 2], torch.ones_like(p[..., 2]))
-        return torch.stack([(p[..., 0] / z / tan + 1) * (n / 2) - 0.5,
-                            (1 - p[..., 1] / z / tan) * (n / 2) - 0.5], dim=-1), z
-
-    (pa, za), (pb, zb) = to_pixels(pa3), to_pixels(pb3)
-    pix = ix(records.pixel)
-    local = pix % (H * W)
+    z = torch.where(valid[..., None], p3[..., 2], 1.0)
+    pix = torch.stack([(p3[..., 0] / z / tan + 1) * (n / 2) - 0.5,
+                       (1 - p3[..., 1] / z / tan) * (n / 2) - 0.5], dim=-1)  # (P, K, 2, 2)
+    pa, pb = pix[:, :, 0], pix[:, :, 1]
+    za, zb = z.unbind(-1)
+    pix_index = records.pixel
+    local = pix_index % (H * W)
     centre = torch.stack([local % W, torch.div(local, W, rounding_mode="floor")], -1)
     centre = centre.to(dtype)[:, None, :]
     ab = pb - pa
     den = (ab * ab).sum(-1)
-    u = (((centre - pa) * ab).sum(-1) / torch.where(den > 0, den, torch.ones_like(den))
-         ).clamp(0.0, 1.0)
+    den_safe = torch.where(den > 0, den, 1.0)
+    to_a = centre - pa
+    u = ((to_a * ab).sum(-1) / den_safe).clamp(0.0, 1.0)
     gap = centre - (pa + u[..., None] * ab)
     dist = torch.sqrt((gap * gap).sum(-1).clamp(min=1e-30))
     # The quadratic B-spline profile (_coverage.profile): C1, and its slopes at pixel spacing
@@ -435,24 +745,22 @@ def smooth_coverage(view_vertices: torch.Tensor, depth: torch.Tensor, face_ids: 
     alpha = torch.where(x < 1, 1 - 0.5 * x * x, 0.5 * (2 - x) * (2 - x))
     # Fade an edge out where the pixel nears its line's extension past an end (the outer side
     # ends there): the factor is 1 wherever the nearest point is inside the edge.
-    side = torch.as_tensor(records.outer_sign, dtype=dtype, device=device) * (
-        ab[..., 0] * (centre[..., 1] - pa[..., 1]) - ab[..., 1] * (centre[..., 0] - pa[..., 0])
-    ) / torch.sqrt(torch.where(den > 0, den, torch.ones_like(den)))
-    alpha = alpha * (side / dist).clamp(0.0, 1.0)
-    alpha = torch.where(valid, alpha, torch.zeros_like(alpha))
-    z = 1 / ((1 - u) / za + u / zb)  # 1 / z is linear along the projected edge
+    side = records.outer_sign.to(dtype) * (ab[..., 0] * to_a[..., 1] - ab[..., 1] * to_a[..., 0]
+                                          ) / torch.sqrt(den_safe)
+    alpha = torch.where(valid, alpha * (side / dist).clamp(0.0, 1.0), 0.0)
+    z_edge = 1 / ((1 - u) / za + u / zb)  # 1 / z is linear along the projected edge
     through = torch.cumprod(1 - alpha, dim=1)
     before = torch.cat([torch.ones_like(through[:, :1]), through[:, :-1]], dim=1)
     weight = alpha * before
-    front = (weight * torch.where(valid, z, torch.zeros_like(z))).sum(1)
+    front = (weight * torch.where(valid, z_edge, 0.0)).sum(1)
     rest = through[:, -1]
-    covered = torch.as_tensor(records.covered, device=device)
     opacity = weight.sum(1)  # = 1 - rest, without its cancellation for faint edges
-    new_depth = torch.where(covered, rest * depth.reshape(-1)[pix] + front,
-                            front / torch.where(opacity > 0, opacity, torch.ones_like(opacity)))
+    flat_depth = depth.reshape(-1)
+    new_depth = torch.where(records.covered, rest * flat_depth.index_select(0, pix_index) + front,
+                            front / torch.where(opacity > 0, opacity, 1.0))
     # Coverage is the nearest edge's opacity (the distance to the mesh's projection); the
     # composite 1 - T would count a corner's two edges twice.
-    new_cov = torch.where(covered, torch.ones_like(opacity), alpha.amax(1))
+    new_cov = torch.where(records.covered, 1.0, alpha.amax(1))
     shape = (B, V, H, W)
-    out_depth = depth.reshape(-1).index_put((pix,), new_depth).reshape(shape)
-    return out_depth, hard.reshape(-1).index_put((pix,), new_cov).reshape(shape)
+    return (flat_depth.index_put((pix_index,), new_depth).reshape(shape),
+            hard.reshape(-1).index_put((pix_index,), new_cov).reshape(shape))

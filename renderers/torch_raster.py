@@ -88,10 +88,7 @@ class TorchRasterizer(Renderer):
         self._max_pairs = (impl.DEFAULT_MAX_PAIRS if self.options.max_pairs is None
                            else self.options.max_pairs)
         self._smooth = self.options.coverage == "smooth"
-        if self._smooth:
-            from cablegrad.renderers._coverage import NeighbourCache
-
-            self._neighbours = NeighbourCache()
+        self._edges = _EdgeCache()
 
     # -- inputs -----------------------------------------------------------------------------
 
@@ -101,10 +98,19 @@ class TorchRasterizer(Renderer):
                              f"{type(cameras).__name__}")
         impl = self._impl
         v = impl.as_tensor(vertices, dtype=self._dtype, device=self.device, name="vertices")
-        impl.check_vertices(v)
         f = impl.as_tensor(faces, dtype=None, device=self.device, name="faces")
-        f = impl.check_faces(f, v.shape[1])
-        return v, f
+        return v, impl.check_inputs(v, f)
+
+    def _stage_one(self, v, f, cameras):
+        """View-space vertices ``(B, V, Nv, 3)``, corners ``(B V, F, 3, 3)`` (differentiable
+        where `v` is) and the stage-one ``(covered, index)``, each ``(B V, H W)``."""
+        impl = self._impl
+        view = impl.to_view(v, cameras)
+        tri = impl.gather_triangles(view, f)
+        tri = tri.reshape(tri.shape[0] * tri.shape[1], *tri.shape[2:])
+        keys = impl.nearest_keys(tri.detach(), cameras, self._max_pairs)
+        covered, index = impl.decode_keys(keys.reshape(tri.shape[0], -1), cameras)
+        return view, tri, covered, index
 
     # -- the Renderer contract --------------------------------------------------------------
 
@@ -123,27 +129,27 @@ class TorchRasterizer(Renderer):
         evaluation.
         """
         torch = self._torch
+        impl = self._impl
         v, f = self._inputs(vertices, faces, cameras)
         user_graph = v.requires_grad
+        shape = (v.shape[0], cameras.num_views, cameras.resolution, cameras.resolution)
         with torch.enable_grad():
             if not user_graph:
                 v = v.detach().requires_grad_(True)
-            view = self._impl.to_view(v, cameras)
-            tri = self._impl.gather_triangles(view, f)
-            ids = self._impl.winning_faces(tri.detach(), cameras, self._max_pairs)
-            depth = self._impl.depth_from_triangles(tri, ids, cameras)
+            view, tri, covered, index = self._stage_one(v, f, cameras)
+            depth = impl.depth_of_winners(tri, covered, index, cameras)
+            mask = covered.reshape(shape)
             if self._smooth:
-                from cablegrad.renderers._coverage import SOFT_WIDTH, find_records
+                from cablegrad.renderers._coverage import SOFT_WIDTH
 
-                records = find_records(ids.cpu().numpy(), depth.detach().cpu().numpy(),
-                                       v.detach().cpu().numpy(), f.cpu().numpy(),
-                                       self._neighbours(f.cpu().numpy()), cameras)
-                depth, coverage = self._impl.smooth_coverage(view, depth, ids, records, cameras,
-                                                             SOFT_WIDTH)
+                records = impl.find_records(covered.reshape(depth.shape), depth.detach(), v, f,
+                                            self._edges(faces, f), cameras, SOFT_WIDTH)
+                depth, coverage = impl.smooth_coverage(view, depth.reshape(shape), mask,
+                                                       records, cameras, SOFT_WIDTH)
                 out = ((depth, coverage) if user_graph else
                        (depth.detach(), coverage.detach()))
                 return out, _Residuals(v, depth, coverage)
-        mask = ids >= 0
+            depth = depth.reshape(shape)
         return (depth if user_graph else depth.detach(), mask), _Residuals(v, depth)
 
     def vjp(self, residuals, d_depth, d_coverage=None):
@@ -189,8 +195,11 @@ class TorchRasterizer(Renderer):
         """Stage one only: ``(B, V, H, W)`` int64 index of the visible face, ``-1`` for none."""
         v, f = self._inputs(vertices, faces, cameras)
         with self._torch.no_grad():
-            tri = self._impl.gather_triangles(self._impl.to_view(v, cameras), f)
-            return self._impl.winning_faces(tri, cameras, self._max_pairs)
+            _, tri, covered, index = self._stage_one(v, f, cameras)
+            image = self._torch.arange(tri.shape[0], device=index.device)[:, None]
+            ids = self._torch.where(covered, index - image * f.shape[0], -1)
+        return ids.reshape(v.shape[0], cameras.num_views, cameras.resolution,
+                           cameras.resolution)
 
     def shade(self, vertices, faces, cameras: Cameras, face_colors=None) -> np.ndarray:
         """A Lambert-shaded colour image of one mesh, for snapshots.
@@ -211,3 +220,33 @@ class TorchRasterizer(Renderer):
             raise InputError(f"shade takes one mesh's vertices (Nv, 3), got {verts.shape}")
         ids = to_numpy(self.face_ids(verts[None], faces, cameras))[0]
         return shade_faces(ids, verts, np.asarray(to_numpy(faces)), cameras, face_colors)
+
+
+class _EdgeCache:
+    """The :class:`~cablegrad.renderers._torch_raster_impl.SilhouetteEdges` of the last few
+    face lists (a cache of a pure function of the faces, which never changes a result): a torch
+    tensor is known by identity and version (the cache holds it, so its identity is not
+    reused), anything else by its contents."""
+
+    def __init__(self, size: int = 8):
+        self._size = size
+        self._store: dict = {}
+
+    def __call__(self, faces, faces_on_device):
+        from cablegrad.renderers._torch_raster_impl import SilhouetteEdges, torch
+
+        device = faces_on_device.device
+        if isinstance(faces, torch.Tensor):
+            key = ("tensor", id(faces), faces._version, str(device))
+        else:
+            from cablegrad.frameworks import to_numpy
+
+            data = np.ascontiguousarray(to_numpy(faces), dtype=np.int64)
+            key = ("array", data.shape, data.tobytes(), str(device))
+        got = self._store.get(key)
+        if got is None:
+            if len(self._store) >= self._size:
+                self._store.pop(next(iter(self._store)))
+            edges = SilhouetteEdges.of(faces_on_device.cpu().numpy(), device)
+            got = self._store[key] = (faces, edges)  # holding `faces` keeps its id unused
+        return got[1]

@@ -334,3 +334,34 @@ def test_multi_start_killed_run_resumes_to_the_same_result(tmp_path):
     refused = subprocess.run(_cli(["run", "--resume", part, "--starts", 4]),
                              capture_output=True, text=True, timeout=300)
     assert refused.returncode != 0 and "--starts" in refused.stderr
+
+
+@pytest.mark.parametrize("args, match", [
+    (["--upper", "-1"], "upper must be a number > 0"),
+    (["--upper", "1,,2"], "upper must be"),
+    (["--upper", "0.5,0.5,0.5"], "upper must be one number > 0 or one per cable"),
+    (["--starts", "0"], "starts must be an integer > 0"),
+    (["--starts", "3"], r"inside \[0, upper\].*set \[optimizer\] upper"),
+    (["--starts", "2", "--upper", "1", "--seed", "-2"], "seed must be an integer >= 0"),
+])
+def test_cli_upper_starts_and_seed_are_checked(tmp_path, capsys, args, match):
+    try:
+        rc = main(["run", "gradcheck", "--simulator", "test-linear", "--renderer",
+                   "test-raycast", "--iterations", "1", "--no-progress", "--no-artifacts",
+                   "--out", str(tmp_path / "run"), *args])
+    except SystemExit as exc:  # argparse's usage error
+        rc = exc.code
+    assert rc in (2, EXIT_INPUT)
+    import re
+    assert re.search(match, capsys.readouterr().err)
+    assert not (tmp_path / "run").exists()
+
+
+def test_cli_upper_bounds_the_run(tmp_path, capsys):
+    rc = main(["run", "gradcheck", "--simulator", "test-linear", "--renderer", "test-raycast",
+               "--iterations", "3", "--lr", "50", "--upper", "0.05,0.02", "--no-progress",
+               "--no-artifacts", "--out", str(tmp_path / "run")])
+    assert rc == 0
+    s = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert s["optimizer"]["upper"] == [0.05, 0.02]
+    assert np.all(np.asarray(s["pull_ratios"]) <= [0.05, 0.02])

@@ -460,3 +460,184 @@ def test_damping_model_is_declared_and_checked(tmp_path):
     path.write_text(path.read_text().replace("warp.sim", "newton"))
     with pytest.raises(SceneError, match="damping_model"):
         cg.load_scene(path)
+
+
+# --------------------------------------------------------------------------- batches
+# Three members per batch: one pulling both cables, one fully slack (p = 0), one with a slack
+# cable; the keyframed members also change in time.
+BATCH_P = {
+    "constant": np.array([[3.0, 0.4], [0.0, 0.0], [2.0, 0.0]]),
+    "keyframed": np.array([[[0.5, 0.2], [2.5, 0.6], [4.0, 0.3]],
+                           [[0.0, 0.0], [0.0, 0.0], [0.0, 0.0]],
+                           [[0.0, 1.5], [0.0, 0.8], [0.0, 2.5]]]),
+}
+
+
+def batch_scene():
+    # 120 steps in segments of 25: four full segments and a tail of 20; pulling cable0 presses
+    # the tip into the wall, so the contact threads take part.
+    return beam_scene(steps=120, frames=3, contact=True)
+
+
+def assert_same(got, want, device, what):
+    """Equal bit for bit on CPU (a batch member runs the same threads in the same order as the
+    member alone); to float32 rounding on CUDA, whose atomic adds may sum in another order."""
+    got, want = to_numpy(got), to_numpy(want)
+    assert got.shape == want.shape, what
+    if device == "cpu":
+        np.testing.assert_array_equal(got, want, err_msg=what)
+    else:
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6 * np.abs(want).max(),
+                                   err_msg=what)
+
+
+@pytest.mark.parametrize("keyframed, dtype, graphs", [
+    (False, "float32", True), (True, "float32", True), (True, "float64", True),
+    (True, "float32", False),
+], ids=["constant", "keyframed", "keyframed-float64", "keyframed-no-graphs"])
+@pytest.mark.parametrize("device", DEVICES)
+def test_batch_members_equal_single_rollouts(device, keyframed, dtype, graphs):
+    """forward_batch / vjp_batch of B = 3 different members and of B = 1 return, member by
+    member, what forward / vjp of that member alone return; X is a (B, T, N, 3) warp array of
+    the simulator's dtype and device, dP a warp array shaped like P."""
+    scene = batch_scene()
+    P = BATCH_P["keyframed" if keyframed else "constant"]
+    sim = sim_of(scene, device=device, dtype=dtype, checkpoint_every=25, graphs=graphs)
+    assert type(sim).batched
+    X, residuals = sim.forward_batch(P)
+    scalar = wp.float32 if dtype == "float32" else wp.float64
+    T, N = len(scene.simulation.frame_times), scene.robot.num_nodes
+    assert isinstance(X, wp.array) and X.dtype == scalar and X.shape == (3, T, N, 3)
+    assert str(X.device) == device
+    W = np.random.default_rng(3).standard_normal(X.shape)
+    dP = sim.vjp_batch(residuals, W)
+    assert isinstance(dP, wp.array) and dP.dtype == scalar and dP.shape == P.shape
+    Xn, dPn = to_numpy(X), to_numpy(dP)
+    for b in range(3):
+        Xb, rb = sim.forward(P[b])
+        assert_same(Xn[b], Xb, device, f"member {b}'s X")
+        assert_same(dPn[b], sim.vjp(rb, W[b]), device, f"member {b}'s dP")
+    X1, r1 = sim.forward_batch(P[2:])
+    assert_same(to_numpy(X1)[0], Xn[2], device, "a batch of one: X")
+    assert_same(to_numpy(sim.vjp_batch(r1, W[2:]))[0], dPn[2], device, "a batch of one: dP")
+    # The members really differ: the slack member does not bend towards the wall.
+    assert np.abs(Xn[0] - Xn[1]).max() > 1e-4 and np.abs(dPn[0] - dPn[2]).max() > 0
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_batched_forwards_in_flight_have_independent_vjps(device):
+    """Two batches of one size share that size's buffers, graphs and tapes; a batch of another
+    size and a single forward run in between. Their VJPs, taken in reverse order and one
+    repeated, equal those of fresh simulators, and no forward's X changes."""
+    scene = batch_scene()
+    K = BATCH_P["keyframed"]
+    runs = {"P1": ("batch", K[:2]), "P2": ("batch", K[1:] + 0.25), "P3": ("batch", 0.5 * K),
+            "p": ("single", K[0])}
+    rng = np.random.default_rng(11)
+    sim = sim_of(scene, device=device, checkpoint_every=25)
+    out = {}
+    for name, (kind, P) in runs.items():
+        X, r = sim.forward_batch(P) if kind == "batch" else sim.forward(P)
+        out[name] = (X, to_numpy(X).copy(), r, rng.standard_normal(X.shape))
+    grads = {}
+    for name in ["p", "P3", "P2", "P1", "P2"]:
+        kind = runs[name][0]
+        X, _, r, W = out[name]
+        g = to_numpy(sim.vjp_batch(r, W) if kind == "batch" else sim.vjp(r, W))
+        grads.setdefault(name, []).append(g)
+    for name, (kind, P) in runs.items():
+        X, X_then, _, W = out[name]
+        fresh = sim_of(scene, device=device, checkpoint_every=25)
+        X_ref, r_ref = fresh.forward_batch(P) if kind == "batch" else fresh.forward(P)
+        g_ref = fresh.vjp_batch(r_ref, W) if kind == "batch" else fresh.vjp(r_ref, W)
+        assert np.array_equal(to_numpy(X), X_then), f"{name}'s X changed"
+        assert_same(X_then, X_ref, device, f"{name}'s X")
+        for g in grads[name]:
+            assert_same(g, g_ref, device, f"{name}'s VJP")
+    assert not np.allclose(grads["P1"][0][1], grads["P2"][0][0])   # member K[1], other W
+
+
+@pytest.mark.parametrize("bad, match", [
+    (np.array([1.0, 0.5]), r"\(B, 2\)"),
+    (np.zeros((0, 2)), "B >= 1"),
+    (np.zeros((2, 3)), r"batch member 0: pull ratios have shape \(3,\)"),
+    (np.zeros((2, 1, 2)), "batch member 0: .*K >= 2"),
+    (np.array([[0.1, 0.2], [0.3, 0.0], [0.0, -0.5]]), "batch member 2: .*>= 0"),
+    (np.array([[0.1, 0.2], [np.inf, 0.0]]), "batch member 1: .*finite"),
+], ids=["unbatched", "empty", "cables", "one-keyframe", "negative-member", "inf-member"])
+def test_rejects_bad_batches(bad, match):
+    sim = sim_of(beam_scene(steps=20, frames=1))
+    with pytest.raises(cg.InputError, match=match):
+        sim.forward_batch(bad)
+
+
+def test_rejects_bad_batch_cotangents_and_residuals():
+    scene = beam_scene(steps=20, frames=1)
+    sim = sim_of(scene)
+    N = scene.robot.num_nodes
+    _, batch = sim.forward_batch(np.zeros((3, 2)))
+    _, single = sim.forward(np.zeros(2))
+    with pytest.raises(cg.InputError, match="residuals must be what forward_batch"):
+        sim.vjp_batch(None, np.zeros((3, 1, N, 3)))
+    with pytest.raises(cg.InputError, match="come from forward: pass them to vjp"):
+        sim.vjp_batch(single, np.zeros((3, 1, N, 3)))
+    with pytest.raises(cg.InputError, match="come from forward_batch: pass them to vjp_batch"):
+        sim.vjp(batch, np.zeros((1, N, 3)))
+    for shape in ((2, 1, N, 3), (1, N, 3), (3, 2, N, 3)):
+        with pytest.raises(cg.InputError, match=rf"expected \(3, 1, {N}, 3\) \(members"):
+            sim.vjp_batch(batch, np.zeros(shape))
+    dX = np.zeros((3, 1, N, 3))
+    dX[1, 0, 5, 2] = np.nan
+    with pytest.raises(cg.InputError, match=r"NaN or inf \(batch member 1\)"):
+        sim.vjp_batch(batch, dX)
+    with pytest.raises(cg.InputError, match="another simulator"):
+        sim_of(beam_scene(steps=20, frames=1, cells=(2, 6, 2))).vjp_batch(batch, dX)
+
+
+def test_stability_guard_names_the_unstable_batch_member():
+    """Without gravity a slack member stays at rest, so only the pulled members trip a tiny
+    max_speed at the first boundary (step 25); the message names the first and lists all. A
+    member that blows up to NaN is named likewise, and the simulator works on afterwards."""
+    scene = beam_scene(steps=100, frames=1, gravity=(0.0, 0.0, 0.0))
+    sim = sim_of(scene, checkpoint_every=25, max_speed=1e-3)
+    with pytest.raises(cg.SimulationError, match="^batch member 1: the rollout became unstable "
+                                                 "by step 25 ") as info:
+        sim.forward_batch(np.array([[0.0, 0.0], [5.0, 0.0], [0.0, 0.0]]))
+    assert "batch members" not in str(info.value)
+    with pytest.raises(cg.SimulationError, match="^batch member 0: .*step 25 .*; batch members "
+                                                 "0, 2 are unstable by then"):
+        sim.forward_batch(np.array([[5.0, 0.0], [0.0, 0.0], [0.0, 5.0]]))
+    edge = beam_scene(steps=400, frames=1, dt=0.99 * scene.stable_dt())
+    sim = sim_of(edge, checkpoint_every=50)
+    P = np.array([[1.0, 0.5], [0.0, 0.0], [1e6, 1e6]])
+    with pytest.raises(cg.SimulationError, match="^batch member 2: the rollout became unstable"):
+        sim.forward_batch(P)
+    X, _ = sim.forward_batch(P[:2])
+    assert_same(to_numpy(X)[0], sim.forward(P[0])[0], "cpu", "member 0 after the failure")
+
+
+# --------------------------------------------------------------------------- float32 vs float64
+def test_float32_gradient_agrees_with_float64():
+    """The float32 rollout's gradient (batched, keyframed, with contact) is the float64 one to
+    1e-4 of the largest gradient component of each member.
+
+    Why 1e-4: float32 keeps 24 bits (unit roundoff 6e-8), and node positions are absolute
+    coordinates of up to ~0.1 m whose motion here is ~1e-3 m, so every stored position carries a
+    relative error of ~1e-5 of the displacement. Through 300 forward and 300 adjoint steps of
+    such rounding this test's members differed by 1e-6 to 8e-6 of their largest component
+    (cotangent seeds 0 to 2); over 1000 steps by up to 1.3e-4, so the tolerance holds for short
+    rollouts only. 1e-4 leaves a margin of ten for other summation orders (CUDA); anything
+    larger is an error beyond float32 rounding."""
+    scene = beam_scene(steps=300, frames=3, contact=True)
+    P = BATCH_P["keyframed"]
+    W = np.random.default_rng(0).standard_normal((3, 3, scene.robot.num_nodes, 3))
+    grads = {}
+    for dtype in ("float32", "float64"):
+        sim = sim_of(scene, dtype=dtype, checkpoint_every=40)
+        _, residuals = sim.forward_batch(P)
+        grads[dtype] = to_numpy(sim.vjp_batch(residuals, W)).astype(np.float64)
+    for b in range(len(P)):
+        g32, g64 = grads["float32"][b], grads["float64"][b]
+        scale = np.abs(g64).max()
+        assert scale > 0
+        assert np.abs(g32 - g64).max() <= 1e-4 * scale, (b, g32, g64)

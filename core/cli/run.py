@@ -17,7 +17,7 @@ EXIT_INTERRUPTED = 130
 #: What ``--resume`` may change, and what it refuses (the run's own settings).
 RESUME_MAY_CHANGE = ("--iterations", "--lr", "--no-artifacts", "--no-progress")
 RESUME_REFUSES = ("simulator", "renderer", "objective", "device", "method", "result", "variant",
-                  "coverage", "starts", "seed")
+                  "coverage", "upper", "starts", "seed")
 
 
 def _refused_on_resume(args) -> list[str]:
@@ -107,7 +107,8 @@ def _run_or_resume(args, out):
         pipe = Pipeline(scene, simulator=args.simulator, renderer=args.renderer,
                         objective=args.objective, device=args.device)
         result = optimize(pipe, iterations=args.iterations, lr=args.lr, method=args.method,
-                          result=args.result, starts=args.starts, seed=args.seed, out=out,
+                          result=args.result, upper=args.upper, starts=args.starts,
+                          seed=args.seed, out=out,
                           progress=progress,
                           artifacts=not args.no_artifacts)
     s = result.summary
@@ -185,6 +186,12 @@ def _cmd_gradcheck(args) -> int:
     return 0
 
 
+def _bound_value(text: str):
+    """``"2.5"`` -> 2.5, ``"1,2,3"`` -> [1.0, 2.0, 3.0] (one bound, or one per cable)."""
+    parts = [float(x) for x in text.split(",")]
+    return parts[0] if len(parts) == 1 and "," not in text else parts
+
+
 def _optimizer_argument(name: str, text: str) -> dict:
     """The ``add_argument`` keywords of the option setting the optimizer's `name`.
 
@@ -200,7 +207,7 @@ def _optimizer_argument(name: str, text: str) -> dict:
 
     key = schema_of(OptimizerSettings)[name]
     convert = {"posint": int, "count": int, "positive": float, "nonneg": float,
-               "number": float}.get(key.kind, str)
+               "number": float, "bound": _bound_value}.get(key.kind, str)
 
     def parse(text: str):
         try:
@@ -254,6 +261,9 @@ def add_run_parsers(sub) -> None:
     p.add_argument("--result", **_optimizer_argument(
         "result", "the run's result: the pull ratios after the last step (last) or the "
                   "iterate of lowest loss (best)"))
+    p.add_argument("--upper", **_optimizer_argument(
+        "upper", "upper bound on the pull ratios: one number, or one per cable separated by "
+                 "commas"))
     p.add_argument("--starts", **_optimizer_argument(
         "starts", "multi-start: optimise p = 0 and STARTS - 1 starting points drawn inside "
                   "[0, upper] together, one batched rollout per iteration; the result is the "
