@@ -1,12 +1,16 @@
 """Warp kernels of the FEM simulator (imported only when a :class:`WarpSimulator` is built).
 
 One kernel factory per scalar type (float32 or float64). Every kernel advances a batch of B
-independent rollouts of one mesh at once: states are ``(rows, B, N)`` arrays, launches are 2-d
-``B * threads`` split by ``batch_thread`` into (member, thread), member-major, and a single
-rollout is the batch B = 1 (the very same threads and sums as an unbatched kernel). A
-time step is two launches: ``forces`` (one thread per tetrahedron, per entry of the cable force
-map and per contact pair, all scattering into the step's force array) and ``integrate`` (one
-thread per node: gravity, semi-implicit Euler, frame output). Its reverse is
+independent rollouts of one mesh at once: states are ``(rows, B, N)`` arrays, and a launch runs
+``B * threads`` threads that ``batch_thread`` splits into (member, thread), member-major. A
+single rollout is the batch B = 1 (the very same threads and sums as an unbatched kernel), and
+each member of a batch sums in that same order. (Member-minor order, the members of an element
+on consecutive threads over ``(rows, N, B)`` states, was measured 7 % slower per member-step on
+CPU at B = 8.)
+
+A time step is two launches: ``forces`` (one thread per tetrahedron, per entry of the cable
+force map and per contact pair, all scattering into the step's force array) and ``integrate``
+(one thread per node: gravity, semi-implicit Euler, frame output). Its reverse is
 ``integrate_adjoint``, the hand-written ``elastic_adjoint`` and, where the scene has cables or
 contact, Warp's generated adjoint of ``forces`` restricted to those threads. Everything else
 runs once per checkpoint segment.
@@ -40,8 +44,9 @@ def _build(scalar):  # noqa: C901 - one closure per scalar type keeps the kernel
     @wp.func
     def batch_thread(tid: int, per_member: int):
         # (member, thread of the member) of thread `tid` of a launch over B * per_member threads.
-        # The division is skipped for member 0 (all of B = 1): on CPU an integer division per
-        # thread costs about 10 % of a step.
+        # The division is skipped for member 0 (all of B = 1): on CPU, unravelling a 2-d launch
+        # index (an integer division per thread) made a forward step of the short trunk ~9 %
+        # slower.
         member = int(0)  # noqa: UP018 - a Warp variable the branch may reassign
         i = tid
         if tid >= per_member:

@@ -513,6 +513,9 @@ def test_batch_members_equal_single_rollouts(device, keyframed, dtype, graphs):
     dP = sim.vjp_batch(residuals, W)
     assert isinstance(dP, wp.array) and dP.dtype == scalar and dP.shape == P.shape
     Xn, dPn = to_numpy(X), to_numpy(dP)
+    # A warp cotangent on the device is taken as it is (no host copy): the same dP.
+    W_device = wp.array(W.astype(Xn.dtype), dtype=scalar, device=device)
+    assert_same(sim.vjp_batch(residuals, W_device), dPn, device, "dP of a warp cotangent")
     for b in range(3):
         Xb, rb = sim.forward(P[b])
         assert_same(Xn[b], Xb, device, f"member {b}'s X")
@@ -528,7 +531,8 @@ def test_batch_members_equal_single_rollouts(device, keyframed, dtype, graphs):
 def test_batched_forwards_in_flight_have_independent_vjps(device):
     """Two batches of one size share that size's buffers, graphs and tapes; a batch of another
     size and a single forward run in between. Their VJPs, taken in reverse order and one
-    repeated, equal those of fresh simulators, and no forward's X changes."""
+    repeated, equal those of fresh simulators, and no forward's X changes. (The VJPs of the
+    last forward of each size skip recomputing the last segment, the others recompute it.)"""
     scene = batch_scene()
     K = BATCH_P["keyframed"]
     runs = {"P1": ("batch", K[:2]), "P2": ("batch", K[1:] + 0.25), "P3": ("batch", 0.5 * K),
@@ -554,7 +558,7 @@ def test_batched_forwards_in_flight_have_independent_vjps(device):
         assert_same(X_then, X_ref, device, f"{name}'s X")
         for g in grads[name]:
             assert_same(g, g_ref, device, f"{name}'s VJP")
-    assert not np.allclose(grads["P1"][0][1], grads["P2"][0][0])   # member K[1], other W
+    assert not np.allclose(grads["P1"][0], grads["P2"][0])   # the evaluations really differ
 
 
 @pytest.mark.parametrize("bad, match", [
