@@ -477,7 +477,7 @@ class WarpEngine:
             f"{what}. The time step is {self.dt:g} s; the largest stable time step is estimated "
             f"at {self.scene.stable_dt():.3g} s (Scene.stable_dt, at rest). Reduce "
             f"[simulation] dt, lower the pull ratios or stiffnesses, or raise max_speed if the "
-            f"motion is genuinely that fast")
+            f"motion is genuinely that fast", members=members if batched else None)
 
     def vjp(self, residuals: WarpResiduals, dX):
         """The gradient of ``sum(dX * X)`` with respect to the pull ratios of the forward that

@@ -23,7 +23,15 @@ class MissingFrameworkError(PluginError, ImportError):
 
 
 class SimulationError(CablegradError, RuntimeError):
-    """A rollout that became unstable (NaN, inf or runaway velocities)."""
+    """A rollout that became unstable (NaN, inf or runaway velocities).
+
+    `members`: for a batch of rollouts, the members found unstable (None where not known), so a
+    multi-start run can drop them and go on with the others.
+    """
+
+    def __init__(self, message: str = "", members=None):
+        super().__init__(message)
+        self.members = None if members is None else tuple(int(m) for m in members)
 
 
 class InputError(CablegradError, ValueError):

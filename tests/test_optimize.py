@@ -365,3 +365,38 @@ def test_cli_upper_bounds_the_run(tmp_path, capsys):
     s = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert s["optimizer"]["upper"] == [0.05, 0.02]
     assert np.all(np.asarray(s["pull_ratios"]) <= [0.05, 0.02])
+
+
+def test_a_start_that_blows_up_is_dropped_and_the_others_go_on(tmp_path):
+    """Starts whose rollout blows up (here: any p above 0.5) are dropped, logged and named in
+    summary.json; the run finishes with the others. When every start fails, the run fails
+    with each start's reason."""
+    from cablegrad.run.optimize import draw_starts
+
+    scene = cg.load_scene("gradcheck")
+    pipe = cg.Pipeline(scene, simulator="test-linear", renderer="test-raycast",
+                       simulator_options={"nan_above": 0.5})
+    P0 = draw_starts((2,), 5, 1.0, 0)
+    doomed = {str(i) for i in range(5) if np.any(P0[i] > 0.5)}
+    assert doomed and len(doomed) < 5
+    with pytest.warns(UserWarning, match="dropped at iteration 0"):
+        r = cg.optimize(pipe, starts=5, seed=0, upper=1.0, iterations=3, lr=0.01,
+                        method="adam", out=tmp_path / "run", progress=False, artifacts=False)
+    s = r.summary
+    assert s["status"] == "complete"
+    assert set(s["starts"]["failed"]) == doomed
+    assert str(s["starts"]["chosen"]) not in doomed
+    first = r.history[0]
+    assert set(first["failed_starts"]) == doomed
+    for i in range(5):
+        assert (first["starts"]["loss"][i] is None) == (str(i) in doomed)
+        assert (s["starts"]["final_loss"][i] is None) == (str(i) in doomed)
+    # A dropped start keeps its p; the live ones move.
+    np.testing.assert_array_equal([r.history[-1]["starts"]["p"][int(i)] for i in doomed],
+                                  [P0[int(i)] for i in doomed])
+    all_fail = cg.Pipeline(scene, simulator="test-linear", renderer="test-raycast",
+                           simulator_options={"nan_above": -1.0})
+    with pytest.raises(cg.SimulationError, match="every start failed: start 0: .*start 2"):
+        cg.optimize(all_fail, starts=3, upper=1.0, iterations=2, out=tmp_path / "all",
+                    progress=False, artifacts=False)
+    assert json.loads((tmp_path / "all" / "summary.json").read_text())["status"] == "failed"

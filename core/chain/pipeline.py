@@ -480,8 +480,9 @@ class Pipeline:
     def _check_finite_batch(self, X, P) -> None:
         if not all_finite(X):
             Xn = to_numpy(X)
-            b = next(b for b in range(len(P)) if not np.all(np.isfinite(Xn[b])))
-            raise SimulationError(f"batch member {b}: {self._blowup(P[b])}")
+            bad = [b for b in range(len(P)) if not np.all(np.isfinite(Xn[b]))]
+            raise SimulationError(f"batch member {bad[0]}: {self._blowup(P[bad[0]])}",
+                                  members=bad)
 
     def _blowup(self, p) -> str:
         return (f"simulator {self.simulator_name!r} returned non-finite node positions for "

@@ -119,8 +119,9 @@ def _run_or_resume(args, out):
           f"{[round(v, 6) for v in result.p.ravel().tolist()]}")
     if s.get("starts"):
         st = s["starts"]
+        losses = ", ".join("failed" if v is None else f"{v:.4g}" for v in st["final_loss"])
         print(f"  {st['count']} starts; the result is start {st['chosen']}'s (final losses "
-              f"{', '.join(f'{v:.4g}' for v in st['final_loss'])}; plots/starts.png)")
+              f"{losses}; plots/starts.png)")
     for name, m in s.get("metrics", {}).items():
         print(f"  {name}: " + ", ".join(f"{k} {v}" for k, v in m.items()))
     cables = s.get("cable_readout") or {}

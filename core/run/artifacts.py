@@ -60,7 +60,7 @@ def write_convergence_plots(out: Path, history: list[dict], cable_names: list[st
     files.append("plots/loss.png")
     if multi:
         fig, ax = _figure()
-        losses = np.array([r["starts"]["loss"] for r in history])
+        losses = np.array([r["starts"]["loss"] for r in history], dtype=float)  # None: failed
         for i in range(losses.shape[1]):
             ax[0, 0].plot(it, losses[:, i], lw=2.5 if i == start else 1,
                           alpha=1.0 if i == start else 0.6,

@@ -14,6 +14,7 @@ import json
 import shlex
 import time
 import traceback
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -107,10 +108,6 @@ def draw_starts(shape: tuple, starts: int, upper, seed: int) -> np.ndarray:
 def _step(method, p, grad, lr, adam, upper, loss=None):
     """One clipped step; returns the new p and the method's updated memory (the Adam moments,
     or the L-BFGS state of :func:`_lbfgs_step`, which also needs the `loss` at `p`)."""
-    if method == "lbfgs" and isinstance(adam, list):
-        # Multi-start: one L-BFGS memory per start.
-        steps = [_lbfgs_step(p[i], grad[i], loss[i], lr, adam[i], upper) for i in range(len(p))]
-        return np.stack([q for q, _ in steps]), [m for _, m in steps]
     if method == "lbfgs":
         return _lbfgs_step(p, grad, loss, lr, adam, upper)
     if method == "gd":
@@ -128,6 +125,25 @@ def _step(method, p, grad, lr, adam, upper, loss=None):
     if upper is not None:
         p = np.minimum(p, np.asarray(upper, dtype=np.float64))
     return p, adam
+
+
+def _step_starts(method, P, grads, lr, memory, upper, losses, live: list[int]):
+    """One step of every live start of a multi-start run (:func:`_step` on each one's p,
+    gradient and memory); failed starts keep their p and memory."""
+    P = np.array(P, np.float64)
+    if method == "lbfgs":
+        memory = list(memory)
+        for i in live:
+            P[i], memory[i] = _lbfgs_step(P[i], grads[i], losses[i], lr, memory[i], upper)
+        return P, memory
+    sub = {"t": memory["t"], "m": np.asarray(memory["m"])[live],
+           "v": np.asarray(memory["v"])[live]}
+    P[live], sub = _step(method, P[live], grads[live], lr, sub, upper)
+    if method == "gd":
+        return P, memory
+    m, v = np.asarray(memory["m"], np.float64), np.asarray(memory["v"], np.float64)
+    m[live], v[live] = sub["m"], sub["v"]
+    return P, {"t": sub["t"], "m": m.tolist(), "v": v.tolist()}
 
 
 def _lbfgs_step(p, grad, loss, lr, memory, upper):
@@ -356,22 +372,61 @@ def _one_line(text) -> str:
     return " ".join(str(text).split())
 
 
-def _evaluate(pipe, p: np.ndarray, starts: int):
+def _evaluate(pipe, p: np.ndarray, starts: int, failed: dict):
     """One iteration's evaluation: ``(loss, grad, row fields)`` of a single start, or of every
     start in one batched evaluation (the top-level loss, p and gradient then the lowest start's,
-    the starts' own under ``starts``)."""
+    the starts' own under ``starts``; a failed start's are None).
+
+    A start whose rollout blows up (:class:`SimulationError`) is dropped for the rest of the run:
+    recorded in `failed` (start -> why, updated in place) while the others go on. Only when
+    every start has failed does the error reach the caller.
+    """
     if starts == 1:
         ev = pipe.evaluate(p)
         return ev.loss, ev.grad, {"p": p.tolist(), "grad": ev.grad.tolist(),
                                   "timings": ev.timings, "path": ev.path}
-    ev = pipe.evaluate_batch(p)
-    finite = np.isfinite(ev.losses)
-    best = int(np.argmin(np.where(finite, ev.losses, np.inf))) if finite.any() else 0
-    return ev.losses, ev.grads, {
-        "loss": float(ev.losses[best]), "p": p[best].tolist(), "grad": ev.grads[best].tolist(),
-        "start": best, "starts": {"loss": ev.losses.tolist(), "p": p.tolist(),
-                                  "grad": ev.grads.tolist()},
+    while True:
+        active = [i for i in range(starts) if str(i) not in failed]
+        if not active:
+            raise SimulationError("every start failed: " + "; ".join(
+                f"start {i}: {why}" for i, why in sorted(failed.items(), key=lambda kv:
+                                                         int(kv[0]))))
+        try:
+            ev = pipe.evaluate_batch(p[active])
+            break
+        except SimulationError as exc:
+            members = exc.members or _unstable_members(pipe, p[active])
+            if not members:
+                raise
+            for m in members:
+                failed[str(active[m])] = " ".join(str(exc).split()) if exc.members else \
+                    "its rollout blew up (found by evaluating the starts one by one)"
+    losses = np.full(starts, np.nan)
+    grads = np.full(p.shape, np.nan)
+    losses[active], grads[active] = ev.losses, ev.grads
+    best = active[int(np.argmin(ev.losses))]
+    return losses, grads, {
+        "loss": float(losses[best]), "p": p[best].tolist(), "grad": grads[best].tolist(),
+        "start": best, "starts": {"loss": _with_none(losses), "p": p.tolist(),
+                                  "grad": _with_none(grads)},
         "timings": ev.timings, "path": "batch"}
+
+
+def _unstable_members(pipe, P: np.ndarray) -> list[int]:
+    """The members of `P` whose rollout fails alone (for a simulator whose batch error does not
+    name them)."""
+    bad = []
+    for b, p in enumerate(P):
+        try:
+            pipe.evaluate(p, grad=False)
+        except SimulationError:
+            bad.append(b)
+    return bad
+
+
+def _with_none(a: np.ndarray) -> list:
+    """`a` as nested lists with NaN (a failed start's entries) as None: JSON has no NaN."""
+    return np.where(np.isnan(a), None, a).tolist()
 
 
 def _run(pipe, out: Path, info: dict, state: dict, history: list[dict], *, iterations, lr,
@@ -390,8 +445,9 @@ def _run(pipe, out: Path, info: dict, state: dict, history: list[dict], *, itera
                 break
             phase = f"iteration {k}"
             t_start = time.perf_counter()
+            failed = dict(state.get("failed_starts", {}))
             try:
-                loss, grad, fields = _evaluate(pipe, p, starts)
+                loss, grad, fields = _evaluate(pipe, p, starts, failed)
             except CablegradError as exc:
                 hint = (f" The learning rate {lr:g} is probably too large for this scene; "
                         f"resume with a lower one: {resume_command(out, lr=f'{lr / 10:g}')}."
@@ -399,7 +455,10 @@ def _run(pipe, out: Path, info: dict, state: dict, history: list[dict], *, itera
                 msg = (f"{_one_line(exc)} (at iteration {k}, p = {np.round(p, 6).tolist()})."
                        f"{hint} The run folder {out} keeps the {k} iterations before it")
                 raise _fail(out, info, history, msg, type(exc), exc) from exc
-            if not (np.all(np.isfinite(loss)) and np.all(np.isfinite(grad))):
+            live = [i for i in range(starts) if str(i) not in failed] if starts > 1 else \
+                slice(None)
+            if not (np.all(np.isfinite(np.atleast_1d(loss)[live])) and
+                    np.all(np.isfinite(np.atleast_1d(grad)[live]))):
                 msg = (f"the loss became non-finite at iteration {k} (loss "
                        f"{np.asarray(loss).tolist()}, gradient {np.asarray(grad).tolist()}, "
                        f"p = {np.round(p, 6).tolist()}): the "
@@ -408,8 +467,14 @@ def _run(pipe, out: Path, info: dict, state: dict, history: list[dict], *, itera
                        f"p with [optimizer] upper. The run folder {out} keeps the {k} "
                        f"iterations before it")
                 raise _fail(out, info, history, msg, SimulationError)
-            row = {"iteration": k, "loss": float(np.min(loss)), **fields,
+            row = {"iteration": k, "loss": float(np.nanmin(loss)), **fields,
                    "seconds": time.perf_counter() - t_start}
+            new_failures = {i: why for i, why in failed.items()
+                            if i not in state.get("failed_starts", {})}
+            if new_failures:
+                row["failed_starts"] = new_failures
+                for i, why in sorted(new_failures.items(), key=lambda kv: int(kv[0])):
+                    warnings.warn(f"start {i} dropped at iteration {k}: {why}", stacklevel=2)
             row["timings"] = {key: float(v) for key, v in row["timings"].items()}
             append_line(log_path, row)
             history.append(row)
@@ -417,8 +482,12 @@ def _run(pipe, out: Path, info: dict, state: dict, history: list[dict], *, itera
             # Multi-start: the run stops when every start has settled.
             previous = state.get("prev_losses", state["prev_loss"])
             if tolerance > 0 and previous is not None and \
-                    np.all(np.abs(np.asarray(loss) - np.asarray(previous)) < tolerance):
+                    np.all(np.abs(np.atleast_1d(np.asarray(loss, float))[live] -
+                                  np.atleast_1d(np.asarray(previous, float))[live])
+                           < tolerance):
                 stopped = "tolerance"
+            elif starts > 1:
+                p, adam = _step_starts(method, p, grad, lr, adam, upper, loss, live)
             else:
                 p, adam = _step(method, p, grad, lr, adam, upper, loss)
             # adam_before: the moments before this step, so a resume with another learning rate
@@ -426,7 +495,8 @@ def _run(pipe, out: Path, info: dict, state: dict, history: list[dict], *, itera
             state = {**state, "iteration": k + 1, "p": p.tolist(), "prev_loss": row["loss"],
                      "adam": adam, "adam_before": adam_before, "stopped": stopped}
             if starts > 1:
-                state["prev_losses"] = np.asarray(loss).tolist()
+                state["prev_losses"] = _with_none(np.asarray(loss, float))
+                state["failed_starts"] = failed
             write_json(inside(out, "state.json"), state)
             write_json(inside(out, "summary.json"), _summary(info, history, status="running"))
             bar.update(1)
@@ -440,7 +510,8 @@ def _run(pipe, out: Path, info: dict, state: dict, history: list[dict], *, itera
         phase = "the final evaluation"
         p0 = np.asarray(state["p0"])
         if starts > 1:
-            p, final, summary["starts"] = _pick_start(pipe, p, history, result)
+            p, final, summary["starts"] = _pick_start(pipe, p, history, result,
+                                                      state.get("failed_starts", {}))
             p0 = p0[summary["starts"]["chosen"]]
         else:
             if result == "best" and history:
@@ -493,31 +564,39 @@ def _run(pipe, out: Path, info: dict, state: dict, history: list[dict], *, itera
     return OptimizeResult(p, final_loss, history, out, stopped, summary)
 
 
-def _pick_start(pipe, P: np.ndarray, history: list[dict], result: str):
-    """The result of a multi-start run: the start whose final p (``result = "last"``, all
-    evaluated in one batch) or best logged iterate (``"best"``) has the lowest loss.
+def _pick_start(pipe, P: np.ndarray, history: list[dict], result: str, failed: dict):
+    """The result of a multi-start run: of the starts that did not fail, the one whose final p
+    (``result = "last"``, all evaluated in one batch) or best logged iterate (``"best"``) has
+    the lowest loss.
 
     **Returns:** ``(p, final Evaluation, the summary's "starts" entry)``.
     """
-    losses = np.array([r["starts"]["loss"] for r in history]) if history else \
-        np.zeros((0, len(P)))
+    live = [i for i in range(len(P)) if str(i) not in failed]
+    losses = np.array([r["starts"]["loss"] for r in history], dtype=np.float64) if history \
+        else np.zeros((0, len(P)))
     finite = np.where(np.isfinite(losses), losses, np.inf)
-    best_iteration = [int(np.argmin(finite[:, i])) if len(finite) else None
-                      for i in range(len(P))]
+    best_iteration = [int(np.argmin(finite[:, i])) if len(finite) and np.isfinite(
+        finite[:, i]).any() else None for i in range(len(P))]
     entry = {"count": len(P), "p0": history[0]["starts"]["p"] if history else P.tolist(),
              "best_loss": [float(finite[j, i]) if j is not None else None
                            for i, j in enumerate(best_iteration)],
-             "best_iteration": best_iteration}
+             "best_iteration": best_iteration, "failed": dict(failed)}
+    if not live:
+        raise SimulationError("every start failed: " + "; ".join(
+            f"start {i}: {why}" for i, why in failed.items()))
     if result == "best" and history:
-        candidates = np.array([history[j]["starts"]["p"][i]
-                               for i, j in enumerate(best_iteration)])
-        batch = pipe.evaluate_batch(candidates, grad=False)
+        candidates = np.array([history[best_iteration[i]]["starts"]["p"][i]
+                               if best_iteration[i] is not None else P[i]
+                               for i in range(len(P))])
     else:
         candidates = P
-        batch = pipe.evaluate_batch(P, grad=False)
-    chosen = int(np.argmin(np.where(np.isfinite(batch.losses), batch.losses, np.inf)))
-    entry.update(final_loss=batch.losses.tolist(), chosen=chosen)
-    return candidates[chosen], batch.member(chosen), entry
+    batch = pipe.evaluate_batch(candidates[live], grad=False)
+    final_loss = np.full(len(P), np.nan)
+    final_loss[live] = batch.losses
+    k = int(np.argmin(np.where(np.isfinite(batch.losses), batch.losses, np.inf)))
+    chosen = live[k]
+    entry.update(final_loss=_with_none(final_loss), chosen=chosen)
+    return candidates[chosen], batch.member(k), entry
 
 
 def _jsonable(options: dict) -> dict:
@@ -653,11 +732,17 @@ def resume(out: str | Path, *, progress: bool = True, iterations: int | None = N
                 # The state's p came from the last logged iteration's step with the old rate
                 # (after a blow-up, it is the p that failed): redo that step with the new one.
                 last = history[-1]
-                row = last.get("starts", last)  # multi-start: every start's step is redone
-                p, adam = _step(opt["method"], np.asarray(row["p"], dtype=np.float64),
-                                np.asarray(row["grad"], dtype=np.float64), lr,
-                                state["adam_before"], opt["upper"],
-                                np.asarray(row["loss"]) if "starts" in last else last["loss"])
+                if "starts" in last:  # multi-start: every live start's step is redone
+                    row, failed = last["starts"], state.get("failed_starts", {})
+                    live = [i for i in range(len(row["p"])) if str(i) not in failed]
+                    p, adam = _step_starts(opt["method"], np.asarray(row["p"], np.float64),
+                                           np.asarray(row["grad"], np.float64), lr,
+                                           state["adam_before"], opt["upper"],
+                                           np.asarray(row["loss"], np.float64), live)
+                else:
+                    p, adam = _step(opt["method"], np.asarray(last["p"], dtype=np.float64),
+                                    np.asarray(last["grad"], dtype=np.float64), lr,
+                                    state["adam_before"], opt["upper"], last["loss"])
                 state = {**state, "p": p.tolist(), "adam": adam}
         if artifacts is not None and bool(artifacts) != o.get("artifacts", True):
             changes["artifacts"] = bool(artifacts)
