@@ -6,14 +6,19 @@ Layout (docs/physics.md, every constant precomputed once):
   (one contiguous row per coordinate), so that the deformation gradient ``F = I + G`` is exact at
   rest, keeps float32 precision for small displacements, and every element quantity is a
   contiguous ``(M,)`` vector: the element computation is a chain of elementwise operations
-  (which ``torch.compile`` fuses into one loop when asked) between one gather
-  (``index_select``) and one scatter (``index_add``);
+  between one gather (``index_select``) and one scatter (``index_add``);
+- a batch of nb rollouts advancing together stores ``(3, N, nb)``, the member axis innermost:
+  the same operations with a trailing member axis (constants broadcast along it), so each
+  member's numbers are its own rollout's, and a compiled step loads one node's values of all
+  members as one vector;
 - ``G = sum_a u_a B_a^T`` with ``B_a`` the shape-function gradients (rows of Dm^-1, and minus their
   sum for node 0), so ``G = Ds Dm^-1 - I``; likewise ``dF`` from ``v``;
 - node accelerations are the element forces ``-V P B_a`` scattered to the nodes and divided by the
   lumped masses (zero on fixed nodes), plus cables, contact and gravity on free nodes.
 
-Gradients are PyTorch autograd through these operations, over checkpointed segments.
+Gradients are PyTorch autograd through these operations, over checkpointed segments; with the
+``compile`` option the whole step is one ``torch.compile`` graph, and its adjoint (from
+AOTAutograd) another, so the backward's tape holds one node per step.
 """
 
 from __future__ import annotations
@@ -291,7 +296,7 @@ class TorchFEM:
     `checkpoint_every` None or an integer >= 1, `max_speed` > 0, `compile`).
 
     Holds nothing about an evaluation: each rollout's boundary states live in its autograd
-    graph.
+    graph. :meth:`rollout` runs one rollout, :meth:`rollout_batch` a batch.
     """
 
     def __init__(self, scene, device: str = "cpu", dtype: str = "float32",
@@ -383,6 +388,7 @@ class TorchFEM:
             names += ["via_weights", "rest_spans", "via_damping", "map_weights"]
         one = {k: getattr(self, k) for k in names}
         self._consts = (one, {k: c[..., None] for k, c in one.items()})
+        self._expanded: dict[int, dict] = {}
 
     # --- pull ratios in time ----------------------------------------------------------------
     def time_weights(self, K: int, n0: int, n1: int):
@@ -417,7 +423,20 @@ class TorchFEM:
     # batch's constants carry a trailing axis of length 1 (self._for(S)).
     def _for(self, S: tuple) -> dict:
         """The constants that meet a state with trailing batch shape `S` (() or (nb,))."""
-        return self._consts[len(S)]
+        if not S:
+            return self._consts[0]
+        if self.device.type == "cpu" and self._compiled_step is None:
+            # Eager on the CPU, the element constants expanded to (M, nb) once per batch size:
+            # a product of two (M, nb) tensors runs at memory speed, one broadcasting a length-1
+            # member axis about 1.3 times slower per step, measured on the trunk at nb = 8.
+            c = self._expanded.get(S[0])
+            if c is None:
+                c = dict(self._consts[1])
+                c["B"], c["BV"] = (c[k].expand(*c[k].shape[:-1], S[0]).contiguous()
+                                   for k in ("B", "BV"))
+                self._expanded = {S[0]: c}       # the last batch size only
+            return c
+        return self._consts[1]
 
     def cable_accelerations(self, u, v, kp):
         """Cable accelerations shaped like `u`: via-point damping and interval springs of
@@ -469,13 +488,19 @@ class TorchFEM:
         return self.step_eager(u, v, kp, element_accelerations_unrolled)
 
     def step(self, u, v, kp):
-        """One semi-implicit Euler step: eager, or the whole step compiled (option `compile`)."""
+        """One semi-implicit Euler step: the whole step compiled (option `compile`), or eager.
+
+        Eager, one rollout and CUDA batches take the grouped element computation (the fewest
+        operations); CPU batches the unrolled one, whose ``(M, nb)`` operands cost less memory
+        traffic than the grouped form's 18-component ones (the same forces either way)."""
         if self._compiled_step is not None:
             return self._compiled_step(u, v, kp)
+        if u.dim() == 3 and self.device.type == "cpu":
+            return self._step_unrolled(u, v, kp)
         return self.step_eager(u, v, kp)
 
     def run_segment(self, u, v, p, n0: int, n1: int):
-        """Steps n0..n1-1 from state (u, v) (a batch's when `u` is ``(3, nb, N)``).
+        """Steps n0..n1-1 from state (u, v) (a batch's when `u` is ``(3, N, nb)``).
 
         **Returns:** ``(u, v, frames)`` with the displacements at every frame step in
         (n0, n1], in order."""
@@ -498,6 +523,7 @@ class TorchFEM:
         if bool(good.all()):
             return
         good, finite, speed = good.cpu().numpy(), finite.cpu().numpy(), speed.cpu().numpy()
+        bad = None
         if u.dim() == 3:
             bad = np.flatnonzero(~good)
             first = int(bad[0])
@@ -514,7 +540,7 @@ class TorchFEM:
             f"The largest stable time step estimated at rest (Scene.stable_dt) is "
             f"{self.stable_dt:.3g} s (dt = {self.dt:g} s); reduce dt, lower the "
             f"pull ratios or the cable/contact stiffness, or raise max_speed if such speeds are "
-            f"expected")
+            f"expected", members=bad)
 
     def zeros_state(self, nb: int | None = None):
         """The rest state: zero displacement and velocity, ``(3, N)`` or ``(3, N, nb)``."""
@@ -531,8 +557,10 @@ class TorchFEM:
 
     def rollout_batch(self, P):
         """Node positions ``(nb, T, N, 3)`` of nb rollouts advanced together, differentiable in
-        `P` ``(nb, C)`` or ``(nb, K, C)``."""
+        `P` ``(nb, C)`` or ``(nb, K, C)``. A batch of one is the rollout of its member."""
         P = P.to(dtype=self.dtype, device=self.device)
+        if P.shape[0] == 1:
+            return self.rollout(P[0])[None]
         return _CheckpointedRollout.apply(P, self, True)
 
 

@@ -28,7 +28,8 @@ class TorchOptions:
         doc="steps per checkpoint segment (none: the length that minimises memory)")
     max_speed: float = max_speed_option()
     compile: bool = option(False, kind="bool",
-                           doc="compile the element computation with torch.compile")
+                           doc="compile the whole time step (forward and backward) with "
+                               "torch.compile; on CPU, batches pay only with it")
 
 
 class TorchResiduals(NamedTuple):
@@ -82,9 +83,11 @@ class TorchSimulator(Simulator):
       number of steps, which minimises memory). ``checkpoint_every >= steps`` makes the whole
       rollout one segment, recomputed once under one tape by the backward pass.
     - `max_speed`: the stability guard's speed limit (m/s, default 50).
-    - `compile`: compile the element computation (gather, stress, scatter) and its autograd
-      backward with ``torch.compile`` (default False; needs a C++ compiler on CPU and takes
-      about half a minute once per simulator).
+    - `compile`: compile each step (elements, cables, contact, the update) into one graph with
+      ``torch.compile``, and its adjoint into another (default False; needs a C++ compiler on
+      CPU, and compiles once per simulator and batch size, forward and backward apart, each
+      taking tens of seconds). It pays most for batches on the CPU, where the eager batch is
+      bound by memory traffic (see benchmarks/bench_torch_sim.py).
 
     :meth:`forward` returns a ``torch.Tensor`` ``(T, N, 3)`` and residuals holding the rollout's
     autograd graph (so :meth:`vjp` may be called any number of times, in any order with other

@@ -493,3 +493,215 @@ def test_warp_sim_damping_accelerations_match_numpy_reference():
 def test_warp_sim_damping_gradient_matches_central_differences():
     scene = warp_sim_damping(beam_scene(steps=150, frames=2, damping=5.0))
     fd_check(scene, np.array([6.0, 0.5]), checkpoint_every=30)
+
+
+# --- batches -----------------------------------------------------------------------------------
+
+def batch_members(C: int, keyframes: int):
+    """Three members differing in p: one pulling both cables, one slack (p = 0), one pulling
+    mostly the other cable; keyframed ``(3, K, C)`` when `keyframes` > 1."""
+    P = np.array([[2.0, 0.4], [0.0, 0.0], [0.3, 3.0]])[:, :C]
+    if keyframes > 1:
+        ramp = np.linspace(0.5, 1.5, keyframes)[:, None]
+        P = P[:, None, :] * ramp
+        P[2, 0] = 0.0      # member 2 starts slack, then pulls
+    return P
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("case", ["plain", "contact", "transpose"])
+@pytest.mark.parametrize("keyframes", [1, 3], ids=["constant", "keyframed"])
+def test_batch_equals_members(case, keyframes, device):
+    """forward_batch / vjp_batch of B = 3 different members (one slack) equal each member's
+    forward / vjp over checkpointed segments, with contact and either cable force map; B = 1 is
+    the member's own rollout, bit for bit."""
+    scene = beam_scene(steps=60, frames=3, contact=case == "contact",
+                       mapping="transpose" if case == "transpose" else "pinv")
+    sim = make(scene, device=device, checkpoint_every=25)
+    assert type(sim).batched
+    P = batch_members(2, keyframes)
+    W = np.random.default_rng(10).standard_normal((3, 3, scene.robot.num_nodes, 3))
+    X, residuals = sim.forward_batch(P)
+    assert X.shape == (3, 3, scene.robot.num_nodes, 3) and X.device.type == device
+    assert not X.requires_grad
+    dP = sim.vjp_batch(residuals, W)
+    assert isinstance(dP, torch.Tensor) and dP.shape == P.shape
+    X, dP = to_numpy(X), to_numpy(dP)
+    for b in range(3):
+        Xb, rb = sim.forward(P[b])
+        gb = to_numpy(sim.vjp(rb, W[b]))
+        np.testing.assert_allclose(X[b], to_numpy(Xb), rtol=0, atol=1e-7)
+        np.testing.assert_allclose(dP[b], gb, rtol=1e-5, atol=1e-5 * np.abs(gb).max())
+    assert np.abs(X[0] - X[1]).max() > 1e-4       # the members really differ
+    X1, r1 = sim.forward_batch(P[:1])
+    Xm, rm = sim.forward(P[0])
+    assert torch.equal(X1[0], Xm)
+    assert torch.equal(sim.vjp_batch(r1, W[:1])[0], sim.vjp(rm, W[0]))
+
+
+def test_batch_gradient_matches_central_differences():
+    """The batch's VJP is the gradient of a sum of per-member losses (float64)."""
+    scene = beam_scene(steps=100, frames=2, contact=True)
+    sim = make(scene, dtype="float64", checkpoint_every=30)
+    P = batch_members(2, 2)
+    W = np.random.default_rng(11).standard_normal((3, 2, scene.robot.num_nodes, 3))
+    _, residuals = sim.forward_batch(P)
+    dP = to_numpy(sim.vjp_batch(residuals, W))
+    h = 1e-4
+
+    def loss(Q):
+        return np.sum(W * to_numpy(sim.forward_batch(Q)[0]))
+
+    for b, i in ((0, (1, 0)), (1, (0, 1)), (2, (1, 1))):
+        e = np.zeros_like(P)
+        e[(b, *i)] = h
+        # Central differences; forward ones at a slack cable (p = 0 cannot go lower).
+        fd = ((loss(P + e) - loss(P - e)) / (2 * h) if P[(b, *i)] > 0 else
+              (loss(P + e) - loss(P)) / h)
+        assert dP[(b, *i)] == pytest.approx(fd, rel=1e-2, abs=1e-2 * np.abs(dP).max())
+
+
+def test_batch_warp_sim_damping_and_mass_damping_equal_members():
+    scene = warp_sim_damping(beam_scene(steps=60, frames=2, damping=5.0, mass_damping=3.0))
+    sim = make(scene, dtype="float64", checkpoint_every=20)
+    P = batch_members(2, 1)
+    W = np.random.default_rng(12).standard_normal((3, 2, scene.robot.num_nodes, 3))
+    X, residuals = sim.forward_batch(P)
+    dP = to_numpy(sim.vjp_batch(residuals, W))
+    for b in range(3):
+        Xb, rb = sim.forward(P[b])
+        np.testing.assert_allclose(to_numpy(X[b]), to_numpy(Xb), rtol=0, atol=1e-14)
+        np.testing.assert_allclose(dP[b], to_numpy(sim.vjp(rb, W[b])), rtol=1e-10)
+
+
+def test_batches_in_flight_have_independent_vjps():
+    """Two batched forwards, their VJPs in reverse order and repeated: each equals a fresh
+    simulator's, and neither X changes."""
+    scene = beam_scene(steps=60, frames=2, contact=True)
+    PA, PB = batch_members(2, 1), batch_members(2, 3)[:2]
+    rng = np.random.default_rng(13)
+    WA = rng.standard_normal((3, 2, scene.robot.num_nodes, 3))
+    WB = rng.standard_normal((2, 2, scene.robot.num_nodes, 3))
+    sim = make(scene, checkpoint_every=15)
+    XA, rA = sim.forward_batch(PA)
+    XA_then = XA.clone()
+    XB, rB = sim.forward_batch(PB)
+    gB = sim.vjp_batch(rB, WB)
+    gA = sim.vjp_batch(rA, WA)
+    gA_again = sim.vjp_batch(rA, WA)
+    for P, W, X, grads in ((PA, WA, XA, (gA, gA_again)), (PB, WB, XB, (gB,))):
+        fresh = make(scene, checkpoint_every=15)
+        X0, r0 = fresh.forward_batch(P)
+        g0 = fresh.vjp_batch(r0, W)
+        assert torch.equal(X, X0)
+        for g in grads:
+            assert torch.equal(g, g0)
+    assert torch.equal(XA, XA_then)
+
+
+def test_torch_autograd_through_forward_batch_equals_vjp_batch():
+    scene = beam_scene(steps=40, frames=2)
+    sim = make(scene, dtype="float64")
+    P = torch.tensor(batch_members(2, 1), requires_grad=True)
+    X, residuals = sim.forward_batch(P)
+    assert X.requires_grad
+    dP = sim.vjp_batch(residuals, 2 * X.detach())
+    (X ** 2).sum().backward()
+    torch.testing.assert_close(P.grad, dP)
+
+
+@pytest.mark.parametrize("bad, match", [
+    (np.array([1.0, 0.0]), r"batched pull ratios have shape \(2,\)"),
+    (np.zeros((2, 3)), "batch member 0: pull ratios have shape"),
+    (np.zeros((0, 2)), "B >= 1"),
+    (np.array([[0.5, 0.0], [0.2, -0.1]]), r"batch member 1: pull ratios must be >= 0"),
+    (np.array([[[0.5, 0.0], [0.5, 0.0]], [[0.5, np.nan], [0.2, 0.0]]]),
+     "batch member 1: pull ratios must be finite"),
+])
+def test_rejects_bad_batches(bad, match):
+    with pytest.raises(cg.InputError, match=match):
+        make(beam_scene(steps=10, frames=1)).forward_batch(bad)
+
+
+def test_rejects_bad_batch_dx_and_residuals():
+    sim = make(beam_scene(steps=10, frames=1))
+    X, residuals = sim.forward_batch(np.zeros((2, 2)))
+    with pytest.raises(cg.InputError, match="residuals must be what forward_batch"):
+        sim.vjp_batch(sim.forward(np.zeros(2))[1], np.zeros(X.shape))
+    with pytest.raises(cg.InputError, match=r"dX has shape \(1, 1, \d+, 3\); expected \(2, "):
+        sim.vjp_batch(residuals, np.zeros((1, *X.shape[1:])))
+
+
+def test_unstable_batch_member_is_named():
+    """The guard checks each member: only member 1 (pulling) moves faster than max_speed, and
+    the error names it, the step and the stable time step."""
+    scene = beam_scene(steps=100, frames=1, gravity=(0.0, 0.0, 0.0))
+    sim = make(scene, max_speed=1e-3, checkpoint_every=25)
+    sim.forward_batch(np.zeros((2, 2)))    # at rest: no member trips the guard
+    with pytest.raises(cg.SimulationError, match=r"^batch member 1: the rollout became unstable "
+                                                 r"by step 25 .*" f"{scene.stable_dt():.3g} s"):
+        sim.forward_batch(np.array([[0.0, 0.0], [5.0, 0.0], [0.0, 0.0]]))
+    with pytest.raises(cg.SimulationError, match=r"^batch members 0, 2 \(of 3\); member 0: "):
+        sim.forward_batch(np.array([[5.0, 0.0], [0.0, 0.0], [0.0, 5.0]]))
+
+
+def test_guard_limits_each_node_speed():
+    """max_speed bounds the fastest node's speed (not a norm over all nodes): a limit just above
+    the fastest node's speed passes, one just below trips."""
+    scene = beam_scene(steps=40, frames=1)
+    sim = make(scene, checkpoint_every=40, dtype="float64")
+    m = sim.model
+    with torch.no_grad():
+        u, v = m.zeros_state()
+        u, v, _ = m.run_segment(u, v, torch.tensor([3.0, 0.0], dtype=m.dtype), 0, 40)
+    fastest = float(torch.linalg.vector_norm(v, dim=0).max())
+    make(scene, checkpoint_every=40, max_speed=1.001 * fastest).forward(np.array([3.0, 0.0]))
+    with pytest.raises(cg.SimulationError, match=f"a node moves at {fastest:.3g} m/s"):
+        make(scene, checkpoint_every=40, max_speed=0.999 * fastest).forward(np.array([3.0, 0.0]))
+
+
+def test_unrolled_element_forces_equal_grouped():
+    """The element computation written one component at a time (what compile and CPU batches
+    use) gives the grouped form's numbers bit for bit, for one rollout and a batch."""
+    scene = warp_sim_damping(beam_scene())
+    m = make(scene).model
+    rng = np.random.default_rng(14)
+    for shape, consts in (((3, m.N), m._consts[0]), ((3, m.N, 4), m._consts[1])):
+        u = torch.as_tensor(1e-3 * rng.standard_normal(shape), dtype=m.dtype)
+        v = torch.as_tensor(0.1 * rng.standard_normal(shape), dtype=m.dtype)
+        args = (u, v, m.idx, consts["B"], consts["BV"], consts["invm"], *m.material_constants)
+        assert torch.equal(impl.element_accelerations_unrolled(*args),
+                           impl.element_accelerations(*args))
+
+
+def test_grouped_batch_rollout_equals_members():
+    """The grouped element computation with a member axis (what eager CUDA batches run) gives
+    each member's rollout bit for bit, on the CPU too."""
+    scene = beam_scene(steps=40, frames=2, contact=True)
+    sim = make(scene, checkpoint_every=15)
+    m = sim.model
+    m.step = m.step_eager          # the grouped form for batches as well (CUDA's choice)
+    P = batch_members(2, 2)
+    X = sim.forward_batch(P)[0]
+    for b in range(3):
+        assert torch.equal(X[b], sim.forward(P[b])[0])
+
+
+@pytest.mark.slow
+def test_compiled_batch_equals_eager_members():
+    """compile = True (the whole step through torch.compile, and its adjoint) for a batch with
+    contact and keyframes: equal to the eager members to rounding. Slow: four graphs to
+    compile (batch and single, forward and backward)."""
+    scene = beam_scene(steps=30, frames=2, contact=True)
+    P = batch_members(2, 2)
+    W = np.random.default_rng(15).standard_normal((3, 2, scene.robot.num_nodes, 3))
+    compiled, eager = make(scene, compile=True), make(scene)
+    X, residuals = compiled.forward_batch(P)
+    dP = to_numpy(compiled.vjp_batch(residuals, W))
+    for b in range(3):
+        Xb, rb = eager.forward(P[b])
+        gb = to_numpy(eager.vjp(rb, W[b]))
+        np.testing.assert_allclose(to_numpy(X[b]), to_numpy(Xb), rtol=0, atol=1e-6)
+        np.testing.assert_allclose(dP[b], gb, rtol=1e-4, atol=1e-4 * np.abs(gb).max())
+    X1, r1 = compiled.forward_batch(P[:1])
+    np.testing.assert_allclose(to_numpy(X1[0]), to_numpy(X[0]), rtol=0, atol=1e-6)
