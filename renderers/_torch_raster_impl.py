@@ -42,6 +42,7 @@ where an allocation needs them (a handful of scalar reads per call). Smooth cove
 from __future__ import annotations
 
 import functools
+import sys
 from typing import NamedTuple
 
 import numpy as np
@@ -55,9 +56,11 @@ DEFAULT_MAX_PAIRS = 1 << 21
 # Bounding boxes are widened by this many pixels so rounding never drops a boundary pixel (the
 # spans decide which pixels are drawn; a wider box only costs a few rows).
 _BOX_SLACK = 1e-3
-# A stage-one key keeps the triangle's index (image * F + face) in its low 32 bits.
+# A stage-one key keeps the triangle's index (image * F + face) in its low 32 bits, read and
+# written as the key's first int32 (little-endian); triangle and pixel indices stay below 2^31.
 _INDEX_BITS = 32
 _INDEX_MASK = (1 << _INDEX_BITS) - 1
+_MAX_INDEX = (1 << 31) - 1
 # Uncovered pixels send their (zero) stage-two gradient rows to this many spare planes, spread
 # so that no single address takes every atomic add on a GPU.
 _SPARE_PLANES = 256
@@ -162,101 +165,136 @@ def pixel_coordinates(cameras, dtype, device) -> torch.Tensor:
 
 @functools.lru_cache(maxsize=16)
 def _pixel_tables(n: int, tan_half_fov: float, dtype, device):
-    """Per-resolution constants on the device: the pixel coordinates ``c`` (n,), the rays of
-    an image's pixels ``(H W, 3)`` as ``(x, y, 1)`` and negated, ``-(x, y, 1)`` (stage two's
-    backward), and the spread of the spare planes over an image's pixels."""
+    """Per-resolution constants on the device: the pixel coordinates ``c`` (n,), the rays
+    ``(x, y)`` of an image's pixels ``(2, H W)`` (forward component 1), the same negated as
+    complex numbers ``-(x + i y)`` (stage two's backward), and the spread of the spare planes
+    over an image's pixels."""
     c = (2 * (np.arange(n) + 0.5) / n - 1) * tan_half_fov
     cx = np.broadcast_to(c[None, :], (n, n)).reshape(-1)
     cy = np.broadcast_to(-c[:, None], (n, n)).reshape(-1)
-    rays = np.stack([cx, cy, np.ones(n * n)], axis=1)
     c_t = torch.as_tensor(c, dtype=dtype).to(device)
-    rays_t = torch.as_tensor(rays, dtype=dtype).to(device)
+    rays = torch.as_tensor(np.stack([cx, cy]), dtype=dtype).to(device)
+    minus_rays = torch.complex(-rays[0], -rays[1])
     spare = torch.arange(n * n, device=device) % _SPARE_PLANES
-    return c_t, rays_t, -rays_t, spare
+    return c_t, rays, minus_rays, spare
+
+
+def camera_tensors(cameras, dtype, device) -> tuple[torch.Tensor, torch.Tensor]:
+    """The cameras' rotations ``(V, 3, 3)`` and centres ``(V, 3)`` on the device, copied there
+    once per rig (a copy from host memory waits for the device)."""
+    rot = np.ascontiguousarray(cameras.rotations, np.float64)
+    cen = np.ascontiguousarray(cameras.centers, np.float64)
+    return _camera_tensors(rot.tobytes(), cen.tobytes(), len(cen), dtype, torch.device(device))
+
+
+@functools.lru_cache(maxsize=64)
+def _camera_tensors(rot: bytes, cen: bytes, views: int, dtype, device):
+    r = np.frombuffer(rot, np.float64).reshape(views, 3, 3).copy()
+    c = np.frombuffer(cen, np.float64).reshape(views, 3).copy()
+    return (torch.as_tensor(r, dtype=dtype).to(device), torch.as_tensor(c, dtype=dtype).to(device))
 
 
 def to_view(vertices: torch.Tensor, cameras) -> torch.Tensor:
     """View-space vertices ``(B, V, Nv, 3)``: ``R (x - c)`` per view (R used as a linear map)."""
-    rot = torch.as_tensor(cameras.rotations, dtype=vertices.dtype, device=vertices.device)
-    cen = torch.as_tensor(cameras.centers, dtype=vertices.dtype, device=vertices.device)
+    rot, cen = camera_tensors(cameras, vertices.dtype, vertices.device)
     rel = vertices[:, None] - cen[None, :, None]
     return torch.einsum("vij,bvnj->bvni", rot, rel)
 
 
-def cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Cross product over the last axis, as ``a[1 2 0] b[2 0 1] - a[2 0 1] b[1 2 0]`` (the
+def cross(a: torch.Tensor, b: torch.Tensor, dim: int = -1) -> torch.Tensor:
+    """Cross product over axis `dim`, as ``a[1 2 0] b[2 0 1] - a[2 0 1] b[1 2 0]`` (the
     arithmetic of the written-out formula, in a few operations on all components at once)."""
-    return a.roll(-1, -1) * b.roll(1, -1) - a.roll(1, -1) * b.roll(-1, -1)
+    order = _constants(a.dtype, a.device).cross_order
+    pa, pb = a.index_select(dim, order), b.index_select(dim, order)  # [1 2 0 2 0 1]
+    first, second = pa.split(3, dim), pb.split(3, dim)
+    return first[0] * second[1] - first[1] * second[0]
 
 
 def gather_triangles(view_vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    """``(B, V, F, 3, 3)`` view-space corners of every face (differentiable).
+    """``(B, V, F, 3, 3)`` view-space corners of every face (differentiable): the layout of
+    :func:`corner_columns`, transposed."""
+    B, V = view_vertices.shape[:2]
+    cols = corner_columns(view_vertices, faces)  # (3, 3, B V F)
+    return cols.permute(2, 1, 0).reshape(B, V, faces.shape[0], 3, 3)
 
-    The corners are gathered as rows of one ``(B V Nv, 3)`` table, so the backward is one
-    row scatter-add."""
+
+def corner_columns(view_vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """``(3 coordinates, 3 corners, B V F)`` view-space corners of every face of every image
+    (differentiable), image-major (``image F + face`` along the last axis).
+
+    Columns, not rows: every operation on triangles then runs over one long axis (a CPU does
+    those many times faster than operations over short trailing axes), and the gather's
+    backward is one scatter-add per coordinate row.
+    """
     B, V, Nv, _ = view_vertices.shape
+    columns = view_vertices.reshape(B * V * Nv, 3).t()  # (3, B V Nv)
     base = torch.arange(0, B * V * Nv, Nv, device=faces.device)
-    index = (base[:, None] + faces.reshape(1, -1)).reshape(-1)
-    flat = view_vertices.reshape(B * V * Nv, 3).index_select(0, index)
-    return flat.reshape(B, V, faces.shape[0], 3, 3)
+    index = faces.t()[:, None, :] + base[None, :, None]  # (3 corners, B V, F)
+    return columns.index_select(1, index.reshape(-1)).reshape(3, 3, -1)
 
 
 def _clipped_extent(tri: torch.Tensor, near: float) -> torch.Tensor:
-    """Screen extent ``(T, 2, 2)``: (min, max) of ``(x / z, -y / z)`` over the part of triangles
-    ``(T, 3, 3)`` with ``z >= near``: the projections of its corners there and of its edges'
-    crossings of the near plane (the corners of the clipped polygon)."""
-    z = tri[..., 2]
-    zb = z.roll(-1, dims=-1)
+    """Screen extent ``(4, T)``: min of ``x / z``, min of ``-y / z``, max of ``x / z``, max of
+    ``-y / z`` over the part of triangles ``(3, 3, T)`` (coordinate, corner) with ``z >= near``:
+    the projections of its corners there and of its edges' crossings of the near plane (the
+    corners of the clipped polygon)."""
+    z = tri[2]
+    zb = z.roll(-1, 0)
     crosses = (z - near) * (zb - near) < 0
-    s = ((near - z) / torch.where(crosses, zb - z, torch.ones_like(z))).unsqueeze(-1)
-    points = torch.cat([tri, tri + s * (tri.roll(-1, dims=-2) - tri)], dim=-2)  # (T, 6, 3)
-    valid = torch.cat([z >= near, crosses], dim=-1).unsqueeze(-1)
-    pz = torch.where(valid, points[..., 2:], 1.0)
-    q = points[..., :2] * _constants(tri.dtype, tri.device).flip_y / pz
+    s = (near - z) / torch.where(crosses, zb - z, torch.ones_like(z))
+    points = torch.cat([tri, tri + s * (tri.roll(-1, 1) - tri)], dim=1)  # (3, 6, T)
+    valid = torch.cat([z >= near, crosses], dim=0)
+    pz = torch.where(valid, points[2], 1.0)
+    q = torch.stack([points[0] / pz, -(points[1] / pz)])  # (2, 6, T)
     inf = float("inf")
-    return torch.stack([torch.where(valid, q, inf).amin(-2), torch.where(valid, q, -inf).amax(-2)],
-                       dim=-2)
+    return torch.cat([torch.where(valid, q, inf).amin(1), torch.where(valid, q, -inf).amax(1)])
+
+
+def _screen_boxes(tri: torch.Tensor, cameras):
+    """Pixel boxes of triangles ``(3, 3, T)`` (coordinate, corner) clipped to ``z >= near``:
+    ``(4, T)`` int64 first column, first row, last column, last row (inclusive), their
+    ``det = v0 . (v1 x v2)`` and whether they can cover any pixel."""
+    n, t = cameras.resolution, cameras.tan_half_fov
+    near, far = cameras.near, cameras.far
+    z = tri[2]
+    zmin, zmax = z.amin(0), z.amax(0)
+    # (x / z, -y / z): both grow with the pixel index (column, row).
+    q = torch.stack([tri[0] / z, -(tri[1] / z)])  # (2, 3, T)
+    extent = torch.cat([q.amin(1), q.amax(1)])  # (4, T)
+    # Few triangles cross the near plane (those beside the camera): clip only those.
+    crossing = ((zmin < near) & (zmax >= near)).nonzero().squeeze(1)
+    if crossing.numel():
+        extent.index_copy_(1, crossing, _clipped_extent(tri.index_select(2, crossing), near))
+    # Column j's centre sits at u = (2 (j + 0.5) / n - 1) t, row i's at w = (1 - 2 (i + 0.5) / n) t.
+    slack = _constants(tri.dtype, tri.device).slack
+    pix = (((extent / t + 1) * (n / 2) - 0.5) + slack).clamp(-1.0, float(n))
+    box = torch.cat([torch.ceil(pix[:2]).clamp(min=0),
+                     torch.floor(pix[2:]).clamp(max=n - 1)]).to(torch.int64)
+    d = tri[:, 0] * cross(tri[:, 1], tri[:, 2], dim=0)
+    det = d[0] + d[1] + d[2]
+    visible = (zmax >= near) & (zmin <= far) & (det != 0) & (box[2] >= box[0]) & \
+        (box[3] >= box[1])
+    return box, det, visible
 
 
 class _Constants(NamedTuple):
-    flip_y: torch.Tensor  # (1, -1)
-    slack: torch.Tensor  # (-box slack, +box slack) as a column
+    slack: torch.Tensor  # (-box slack, -box slack, +box slack, +box slack) as a column
+    spare_planes: torch.Tensor  # (_SPARE_PLANES, 4) planes (0, 0, 1, 0) of uncovered pixels
+    cross_order: torch.Tensor  # the components (1, 2, 0, 2, 0, 1) of a cross product
 
 
 @functools.lru_cache(maxsize=16)
 def _constants(dtype, device) -> _Constants:
     """Small constant tensors on the device (made once, not copied to it per call)."""
-    return _Constants(torch.tensor([1.0, -1.0], dtype=dtype).to(device),
-                      torch.tensor([[-_BOX_SLACK], [_BOX_SLACK]], dtype=dtype).to(device))
-
-
-def _screen_boxes(tri: torch.Tensor, cameras):
-    """Pixel boxes of triangles ``(T, 3, 3)`` clipped to ``z >= near``: ``(T, 2, 2)`` int64
-    ``[[j0, i0], [j1, i1]]`` (first and last column and row, inclusive), their
-    ``det = v0 . (v1 x v2)`` and whether they can cover any pixel."""
-    n, t = cameras.resolution, cameras.tan_half_fov
-    near, far = cameras.near, cameras.far
-    z = tri[..., 2]
-    zmin, zmax = torch.aminmax(z, dim=-1)
-    # (x / z, -y / z): both grow with the pixel index (column, row).
-    const = _constants(tri.dtype, tri.device)
-    q = tri[..., :2] * const.flip_y / z[..., None]
-    extent = torch.stack(torch.aminmax(q, dim=-2), dim=-2)  # (T, 2: min max, 2: col row)
-    # Few triangles cross the near plane (those beside the camera): clip only those.
-    crossing = ((zmin < near) & (zmax >= near)).nonzero().squeeze(1)
-    if crossing.numel():
-        extent.index_copy_(0, crossing, _clipped_extent(tri.index_select(0, crossing), near))
-    # Column j's centre sits at u = (2 (j + 0.5) / n - 1) t, row i's at w = (1 - 2 (i + 0.5) / n) t.
-    pix = (((extent / t + 1) * (n / 2) - 0.5) + const.slack).clamp(-1.0, float(n))
-    box = torch.stack([torch.ceil(pix[:, 0]).clamp(min=0),
-                       torch.floor(pix[:, 1]).clamp(max=n - 1)], dim=1).to(torch.int64)
-    det = (tri[..., 0, :] * cross(tri[..., 1, :], tri[..., 2, :])).sum(-1)
-    visible = (zmax >= near) & (zmin <= far) & (det != 0) & (box[:, 1] >= box[:, 0]).all(-1)
-    return box, det, visible
+    spare = torch.zeros((_SPARE_PLANES, 4), dtype=dtype)
+    spare[:, 2] = 1
+    return _Constants(torch.tensor([[-_BOX_SLACK], [-_BOX_SLACK], [_BOX_SLACK], [_BOX_SLACK]],
+                                   dtype=dtype).to(device), spare.to(device),
+                      torch.tensor([1, 2, 0, 2, 0, 1]).to(device))
 
 
 @torch.no_grad()
-def nearest_keys(triangles: torch.Tensor, cameras,
+def nearest_keys(corners: torch.Tensor, images: int, cameras,
                  max_pairs: int = DEFAULT_MAX_PAIRS) -> torch.Tensor:
     """Stage one: per pixel, the key ``(float32 bits of 1/z) << 32 | (image F + face)`` of the
     nearest triangle, without gradient; :func:`decode_keys` reads it.
@@ -267,66 +305,72 @@ def nearest_keys(triangles: torch.Tensor, cameras,
     sharing an edge compute that bound from bitwise identical numbers (``s, q`` are ratios of
     the edge's coefficients, which only change sign), one as a lower and one as an upper bound,
     so a closed mesh leaves no pixel uncovered. Only the pixels on the spans are enumerated,
-    each given its inverse depth ``(n . r) / det``; those nearer than the near plane (or NaN)
-    are dropped here, those beyond the far plane keep a key below :func:`far_key` and
-    :func:`decode_keys` counts them as uncovered. Triangles are processed in chunks whose boxes
-    hold at most `max_pairs` pixels together (or one triangle, if its box alone is larger).
+    each given its inverse depth ``(n . r) / det`` and tested against the clip range (on its
+    float32 bits). Triangles are processed in chunks whose boxes hold at most `max_pairs`
+    pixels together (or one triangle, if its box alone is larger).
 
     **Arguments:**
 
-    - `triangles`: ``(I, F, 3, 3)`` view-space corners of every image's faces.
+    - `corners`: ``(3, 3, I F)`` view-space corners of every image's faces
+      (:func:`corner_columns`); `images`: ``I``.
     - `cameras`: the :class:`cablegrad.Cameras` the vertices were transformed with.
     - `max_pairs`: chunk size in (triangle, pixel) pairs (bounds the memory).
 
-    **Returns:** ``(I H W,)`` int64 keys; 0 where no triangle is in front of the near plane.
+    **Returns:** ``(I H W,)`` int64 keys. A pixel that no triangle covers within the clip range
+    keeps a key below :func:`far_key` whose low half is the index of a spare plane
+    (``I F + pixel % 256``, see :func:`depth_of_winners`).
     """
-    images, num_faces = triangles.shape[:2]
     n = cameras.resolution
-    device = triangles.device
-    keys = torch.zeros(images * n * n, dtype=torch.int64, device=device)
-    if num_faces == 0 or images == 0:
+    device = corners.device
+    num_tri = corners.shape[2]
+    if sys.byteorder != "little":
+        raise InputError("the torch renderer reads int64 keys as int32 halves and needs a "
+                         "little-endian machine; use the jax renderer here")
+    if num_tri + _SPARE_PLANES > _MAX_INDEX or images * n * n > _MAX_INDEX:
+        raise InputError(f"{images} images of {num_tri // max(images, 1)} faces at {n} x {n} "
+                         f"pixels are more triangles or pixels than one render can index "
+                         f"(2^31); render the batch in parts")
+    _, _, _, spare = _pixel_tables(n, float(cameras.tan_half_fov), corners.dtype, device)
+    keys = (spare + num_tri).repeat(images)
+    if num_tri == 0 or images == 0:
         return keys
-    if images * num_faces > _INDEX_MASK:
-        raise InputError(f"{images} images x {num_faces} faces is more triangles than one "
-                         f"render can index (2^32); render the batch in parts")
-    box, det, visible = _screen_boxes(triangles.reshape(-1, 3, 3), cameras)
+    box, det, visible = _screen_boxes(corners, cameras)
 
     # Keep only triangles with a non-empty box; `index` is image * F + face.
     index = visible.nonzero().squeeze(1)
     if index.numel() == 0:
         return keys
-    tri = triangles.reshape(-1, 3, 3).index_select(0, index)
-    box, det = box.index_select(0, index), det.index_select(0, index)
-    size = box[:, 1] - box[:, 0] + 1  # (T, 2): columns, rows
-    heights = size[:, 1]
-    areas = size[:, 0] * heights
+    tri = corners.reshape(9, -1).index_select(1, index).reshape(3, 3, -1)
+    box, det = box.index_select(1, index), det.index_select(0, index)
+    heights = box[3] - box[1] + 1
+    areas = (box[2] - box[0] + 1) * heights
     # Edge functions E_k = r . (v_i x v_j) = a_k x + e_k y + g_k for r = (x, y, 1), oriented
     # so that inside means every E_k >= 0; then 1 / z = sum_k E_k / |det|.
-    edges = cross(tri.roll(-1, dims=1), tri.roll(-2, dims=1)) * torch.sign(det)[:, None, None]
-    a, e, g = edges.unbind(-1)  # (T, 3) each
+    edges = cross(tri.roll(-1, 1), tri.roll(-2, 1), dim=0) * torch.sign(det)  # (3, 3, T)
+    a, e, g = edges  # (3 edges, T) each
     # E_k >= 0 <=> x >= s_k y + q_k where a_k > 0 (a lower bound), x <= where a_k < 0 (upper);
     # an edge with a_k = 0 is horizontal in the image and E_k = e_k y + g_k decides whole rows.
-    # Bounds an edge does not impose are -inf / +inf, so each row takes one max and one min.
-    # Row table (T, 2, 3, 3): [slopes, intercepts] x [lower, upper, horizontal] x edge.
-    horizontal = a == 0
-    line = -edges[..., 1:] / torch.where(horizontal, 1.0, a)[..., None]  # (T, 3, 2): s, q
-    slope, intercept = line.unbind(-1)
-    lower, upper = a > 0, a < 0
-    inf = float("inf")
-    row_table = torch.stack([
-        torch.stack([torch.where(lower, slope, 0.0), torch.where(upper, slope, 0.0),
-                     torch.where(horizontal, e, 0.0)], dim=1),
-        torch.stack([torch.where(lower, intercept, -inf), torch.where(upper, intercept, inf),
-                     torch.where(horizontal, g, 0.0)], dim=1)], dim=1)
-    image = torch.div(index, num_faces, rounding_mode="floor")
+    # Bounds an edge does not impose are -inf / +inf (slope 0), and a non-horizontal edge
+    # has E = 0 + 0 y in the horizontal rows: each row takes one max and two mins.
+    horizontal, lower, upper = a == 0, a > 0, a < 0
+    a_safe = _where(horizontal, torch.ones_like(a), a)
+    slope, intercept = -e / a_safe, -g / a_safe
+    zero = torch.zeros_like(a)
+    inf = torch.full_like(a, float("inf"))
+    image = torch.div(index, num_tri // images, rounding_mode="floor")
     # Per triangle: 1 / z = alpha x + (E y + G) / |det| with (A, E, G) the sums of the edges.
-    plane = edges.sum(1)
     absdet = det.abs()
-    alpha = plane[:, 0] / absdet
-    c, _, _, _ = _pixel_tables(n, float(cameras.tan_half_fov), triangles.dtype, device)
+    plane = edges[:, 0] + edges[:, 1] + edges[:, 2]  # (3, T)
+    alpha = plane[0] / absdet
+    tri_floats = torch.cat([  # (22, T): slopes (9), intercepts (9) of the three roles, E, G...
+        _where(lower, slope, zero), _where(upper, slope, zero), _where(horizontal, e, zero),
+        _where(lower, intercept, -inf), _where(upper, intercept, inf),
+        _where(horizontal, g, zero), plane[1:], absdet[None], alpha[None]])
+    c, _, _, _ = _pixel_tables(n, float(cameras.tan_half_fov), corners.dtype, device)
     minus_c = -c
     t, half = cameras.tan_half_fov, n / 2
-    near_inv = 1 / cameras.near
+    near_bits, far_bits = (int(np.array([1 / d], np.float32).view(np.int32)[0])
+                           for d in (cameras.near, cameras.far))
 
     # One host read for the sizes (they decide the chunks); most scenes need a single chunk.
     largest, total_area, total_rows = torch.stack(
@@ -341,11 +385,12 @@ def nearest_keys(triangles: torch.Tensor, cameras,
                                                            device=device)).tolist()
         chunks = [(lo, hi, None) for lo, hi in zip(bounds[:-1], bounds[1:], strict=True)
                   if hi > lo]
-    # Per triangle, the integers a row needs: first row's offset, first and last column, the
-    # image's first pixel.
-    tri_ints = torch.stack([torch.cumsum(heights, 0) - heights - box[:, 0, 1], box[:, 0, 0],
-                            box[:, 1, 0], image * (n * n), index], dim=1)
-    tri_floats = torch.stack([plane[:, 1], plane[:, 2], absdet, alpha], dim=1)
+    # Per triangle, what its rows need: the offset of its first row, its first and last
+    # column, its image's first pixel and its index.
+    tri_ints = torch.stack([torch.cumsum(heights, 0) - heights - box[1], box[0], box[2],
+                            image * (n * n), index])  # (5, T)
+    # Column coordinate of every pixel (c[j] at pixel i n + j of an image, for any image).
+    cx = c.repeat(images * n)
     for lo, hi, row_count in chunks:
         # Rows: one entry per (triangle, row of its box).
         h = heights[lo:hi]
@@ -353,43 +398,69 @@ def nearest_keys(triangles: torch.Tensor, cameras,
             row_count = int(h.sum())
         owner = torch.repeat_interleave(torch.arange(lo, hi, device=device), h,
                                         output_size=row_count)
-        ri = tri_ints.index_select(0, owner)
-        row = torch.arange(row_count, device=device) - ri[:, 0]
+        first_row, j0, j1, image_pixel, tri_index = tri_ints.index_select(1, owner)
+        rf = tri_floats.index_select(1, owner)
+        row = torch.arange(row_count, device=device) - first_row
         if lo:  # the first-row offsets count the rows of the chunks before
             row += heights[:lo].sum()
         ry = minus_c.index_select(0, row)
-        rt = row_table.index_select(0, owner)
-        bounds_ = torch.addcmul(rt[:, 1], rt[:, 0], ry[:, None, None])
-        xlo, xhi = bounds_[:, 0].amax(1), bounds_[:, 1].amin(1)
-        blocked = (bounds_[:, 2] < 0).any(1)
-        cols = ((torch.stack([xlo, xhi], dim=1) / t + 1) * half - 0.5).clamp(-1.0, float(n))
-        col_lo = torch.maximum(torch.ceil(cols[:, 0]).to(torch.int64), ri[:, 1])
-        col_hi = torch.minimum(torch.floor(cols[:, 1]).to(torch.int64), ri[:, 2])
-        width = (col_hi - col_lo + 1).clamp(min=0).masked_fill_(blocked, 0)
+        bound = torch.addcmul(rf[9:18], rf[:9], ry)  # (9, R): lower, upper, horizontal
+        cols = ((torch.stack([bound[:3].amax(0), bound[3:6].amin(0)]) / t + 1) * half
+                - 0.5).clamp(-1.0, float(n))
+        col_lo = torch.maximum(torch.ceil(cols[0]).to(torch.int64), j0)
+        col_hi = torch.minimum(torch.floor(cols[1]).to(torch.int64), j1)
+        # A horizontal edge with E < 0 on the row blocks it.
+        width = (col_hi - col_lo + 1).clamp_(min=0).mul_(bound[6:9].amin(0) >= 0)
         span_start = torch.cumsum(width, 0) - width
-        size_ = int(span_start[-1] + width[-1])
-        if size_ == 0:
+        pairs = int(span_start[-1] + width[-1])
+        if pairs == 0:
             continue
-        # Per row: offsets from the running pixel count to its pixel index and its column,
-        # the triangle index, and 1 / z = alpha x + beta along the row.
-        col_offset = col_lo - span_start
-        row_ints = torch.stack([ri[:, 3] + row * n + col_offset, col_offset, ri[:, 4]], dim=1)
-        rf = tri_floats.index_select(0, owner)
-        beta = torch.addcmul(rf[:, 1], rf[:, 0], ry) / rf[:, 2]
-        row_floats = torch.stack([rf[:, 3], beta], dim=1)
+        # Per row, packed so that each pixel gathers it in two reads: a key template (the
+        # triangle index in its low half, the offset from the running pair count to the pixel
+        # index in its high half, two int32), and 1 / z = alpha x + beta along the row.
+        offset = image_pixel + row * n + col_lo - span_start
+        template = torch.stack([tri_index, offset], dim=1).to(torch.int32).view(torch.int64)
+        beta = torch.addcmul(rf[19], rf[18], ry) / rf[20]
+        line = _pack(torch.stack([rf[21], beta], dim=1))
         # Pixels: one entry per pixel of every span; `which` says whose span it is.
-        which = torch.repeat_interleave(torch.arange(row_count, device=device), width,
-                                        output_size=size_)
-        ar = torch.arange(size_, device=device)
-        pi = row_ints.index_select(0, which)
-        pf = row_floats.index_select(0, which)
-        inv_depth = torch.addcmul(pf[:, 1], pf[:, 0], c.index_select(0, ar + pi[:, 1]))
-        key = (inv_depth.to(torch.float32).view(torch.int32).to(torch.int64) << _INDEX_BITS) \
-            | pi[:, 2]
-        # Nearer than the near plane, or NaN: dropped (beyond the far plane: see far_key).
-        key = torch.where(inv_depth <= near_inv, key, 0)
-        keys.scatter_reduce_(0, ar + pi[:, 0], key, reduce="amax", include_self=True)
+        which = torch.repeat_interleave(width, output_size=pairs)
+        key = template.squeeze(1).index_select(0, which)
+        halves = key.view(torch.int32).view(pairs, 2)  # little-endian: (low, high)
+        pixel = torch.arange(pairs, device=device).add_(halves[:, 1])
+        ab = _unpack(line.index_select(0, which), corners.dtype)
+        inv_depth = torch.addcmul(ab[:, 1], ab[:, 0], cx.index_select(0, pixel))
+        # The high half becomes the float32 bits of 1 / z, or -1 (a negative key, which
+        # never wins) outside the clip range 1 / far <= 1 / z <= 1 / near or for NaN: positive
+        # floats order like their bits, so (near - bits) | (bits - far) < 0 says outside.
+        bits = inv_depth.to(torch.float32).view(torch.int32)
+        outside = (near_bits - bits).bitwise_or_(bits - far_bits).bitwise_right_shift_(31)
+        torch.bitwise_or(bits, outside, out=halves[:, 1])
+        keys.scatter_reduce_(0, pixel, key, reduce="amax", include_self=True)
     return keys
+
+
+def _where(condition: torch.Tensor, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """``torch.where(condition, x, y)`` for same-shaped tensors of a 4- or 8-byte type, without
+    gradient: on a CPU as bit operations (several times faster there than ``torch.where``)."""
+    if condition.device.type != "cpu" or x.element_size() not in (4, 8):
+        return torch.where(condition, x, y)
+    bits = torch.int32 if x.element_size() == 4 else torch.int64
+    xb, yb = x.view(bits), y.view(bits)
+    return ((xb ^ yb) & condition.to(bits).neg_() ^ yb).view(x.dtype)
+
+
+def _pack(pairs: torch.Tensor) -> torch.Tensor:
+    """``(M, 2)`` floats as ``(M,)`` elements of twice their size (bits unchanged), for a
+    one-dimensional gather (much faster than a gather of rows on a CPU)."""
+    wide = torch.int64 if pairs.dtype == torch.float32 else torch.complex128
+    return pairs.contiguous().view(wide).squeeze(1)
+
+
+def _unpack(packed: torch.Tensor, dtype) -> torch.Tensor:
+    """The inverse of :func:`_pack`: ``(M, 2)`` of `dtype`."""
+    if packed.dtype == torch.complex128:
+        packed = torch.view_as_real(packed)
+    return packed.view(dtype).reshape(-1, 2)
 
 
 def far_key(cameras) -> int:
@@ -401,8 +472,14 @@ def far_key(cameras) -> int:
 
 def decode_keys(keys: torch.Tensor, cameras) -> tuple[torch.Tensor, torch.Tensor]:
     """``(covered, index)`` of stage-one keys: whether a triangle is within the clip range at
-    each pixel and its index ``image F + face`` (any valid index where not covered)."""
-    return keys >= far_key(cameras), keys & _INDEX_MASK
+    each pixel and its index ``image F + face``, a spare plane's where not covered (an int32
+    view of the keys' low halves)."""
+    return keys >= far_key(cameras), keys.view(torch.int32)[..., 0::2]
+
+
+def triangle_columns(triangles: torch.Tensor) -> torch.Tensor:
+    """``(3 coordinates, 3 corners, T)`` of triangles ``(..., 3, 3)`` (differentiable)."""
+    return triangles.reshape(-1, 3, 3).permute(2, 1, 0)
 
 
 def winning_faces(triangles: torch.Tensor, cameras,
@@ -412,71 +489,82 @@ def winning_faces(triangles: torch.Tensor, cameras,
     view-space corners)."""
     B, V, F = triangles.shape[:3]
     n = cameras.resolution
-    keys = nearest_keys(triangles.reshape(B * V, F, 3, 3), cameras, max_pairs)
-    covered, index = decode_keys(keys, cameras)
-    image = torch.arange(B * V, device=keys.device).repeat_interleave(n * n)
+    keys = nearest_keys(triangle_columns(triangles), B * V, cameras, max_pairs)
+    covered, index = decode_keys(keys.reshape(B * V, n * n), cameras)
+    image = torch.arange(B * V, device=keys.device)[:, None]
     return torch.where(covered, index - image * F, -1).reshape(B, V, n, n)
 
 
 class _PlaneDepth(torch.autograd.Function):
-    """``z = d / (n . r)`` at every pixel from the face planes ``(n, d)`` of its winning
+    """``z = d / (n . r)`` at every pixel from the face plane ``(n, d)`` of its winning
     triangle, 0 where none; dense over the images (no index lists). The backward is written out
-    (``dz/dd = 1 / (n . r)``, ``dz/dn = -z r / (n . r)``): a few passes over the pixels."""
+    (``dz/dd = 1 / (n . r)``, ``dz/dn = -z r / (n . r)``): a few passes over the pixels.
+
+    Uncovered pixels read the plane ``(0, 0, 1, 0)`` (``n . r = 1``, ``z = 0``, exactly) from
+    spare rows past the real planes (stage one's keys name them), and send their gradients
+    there, spread over several rows so that no one address takes every atomic add on a GPU.
+    A plane's four numbers travel as one or two complex numbers (bits unchanged): a gather or
+    scatter-add of those is one pass, much faster on a CPU than one of rows, and adds the
+    components as the reals would be."""
 
     @staticmethod
-    def forward(ctx, planes, index, covered, rays, minus_rays, spare):
-        images, pixels = covered.shape
-        # Uncovered pixels read (and send their zero gradients to) zero planes past the real
-        # ones, spread over several so that no one address takes every atomic add on a GPU.
-        target = torch.where(covered, index, spare + planes.shape[0])
-        padded = torch.cat([planes, planes.new_zeros((_SPARE_PLANES, 4))])
-        plane = padded.index_select(0, target.reshape(-1)).reshape(images, pixels, 4)
-        den = plane[..., 0] * rays[:, 0] + plane[..., 1] * rays[:, 1] + plane[..., 2]
-        inv = torch.where(covered, 1 / den, 0.0)
-        z = torch.where(covered, plane[..., 3] * inv, 0.0)
-        ctx.save_for_backward(target, covered, minus_rays, inv, z)
+    def forward(ctx, planes, index, rays, minus_rays):
+        images, pixels = index.shape
+        target = index.reshape(-1)
+        padded = torch.cat([planes, _constants(planes.dtype, planes.device).spare_planes])
+        wide = padded.view(torch.complex128)  # (M, 1) for float32, (M, 2) for float64
+        plane = torch.view_as_real(wide.index_select(0, target) if wide.shape[1] > 1 else
+                                   wide.squeeze(1).index_select(0, target))
+        plane = plane.view(planes.dtype).reshape(images, pixels, 4)
+        inv = 1 / (plane[..., 0] * rays[0] + plane[..., 1] * rays[1] + plane[..., 2])
+        z = plane[..., 3] * inv
+        ctx.save_for_backward(target, minus_rays, inv, z)
         ctx.num_planes = planes.shape[0]
         return z
 
     @staticmethod
     def backward(ctx, grad_depth):
-        target, covered, minus_rays, inv, z = ctx.saved_tensors
-        g = torch.where(covered, grad_depth * inv, 0.0)
-        rows = torch.cat([(g * z)[..., None] * minus_rays, g[..., None]], dim=-1)
-        grad = torch.zeros((ctx.num_planes + _SPARE_PLANES, 4), dtype=rows.dtype,
-                           device=rows.device)
-        grad.index_add_(0, target.reshape(-1), rows.reshape(-1, 4))
-        return grad[:ctx.num_planes], None, None, None, None, None
+        target, minus_rays, inv, z = ctx.saved_tensors
+        g = grad_depth * inv
+        gz = g * z
+        # Per pixel (dz/dn, dz/dd) = (-gz r, g), as complex pairs (x, y) and (1, d); the
+        # product of a real and a complex number is the two real products.
+        pairs = ((gz * minus_rays).reshape(-1), torch.complex(-gz, g).reshape(-1))
+        sums = [torch.zeros(ctx.num_planes + _SPARE_PLANES, dtype=p.dtype, device=p.device)
+                .scatter_add_(0, target, p) for p in pairs]
+        grad = torch.stack([torch.view_as_real(s) for s in sums], dim=1).reshape(-1, 4)
+        return grad[:ctx.num_planes], None, None, None
 
 
-def face_planes(triangles: torch.Tensor) -> torch.Tensor:
-    """``(..., 4)`` plane ``(n, n . v0)`` of triangles ``(..., 3, 3)``, ``n = (v1 - v0) x
-    (v2 - v0)`` (differentiable)."""
-    v0 = triangles[..., 0, :]
-    sides = triangles[..., 1:, :] - v0[..., None, :]
-    normal = cross(sides[..., 0, :], sides[..., 1, :])
-    return torch.cat([normal, (normal * v0).sum(-1, keepdim=True)], dim=-1)
+def face_planes(corners: torch.Tensor) -> torch.Tensor:
+    """``(T, 4)`` plane ``(n, n . v0)`` of triangles ``(3, 3, T)`` (coordinate, corner),
+    ``n = (v1 - v0) x (v2 - v0)`` (differentiable)."""
+    v0 = corners[:, 0]
+    sides = corners[:, 1:] - v0[:, None]
+    normal = cross(sides[:, 0], sides[:, 1], dim=0)
+    offset = normal * v0
+    return torch.cat([normal, (offset[0] + offset[1] + offset[2])[None]]).t()
 
 
-def depth_of_winners(triangles: torch.Tensor, covered: torch.Tensor, index: torch.Tensor,
-                     cameras) -> torch.Tensor:
+def depth_of_winners(corners: torch.Tensor, index: torch.Tensor, cameras) -> torch.Tensor:
     """Stage two: differentiable depth of the winning triangles of stage one.
 
     **Arguments:**
 
-    - `triangles`: ``(I, F, 3, 3)`` view-space corners (the gradient flows to these).
-    - `covered`, `index`: ``(I, H W)`` whether each pixel is covered and its triangle's index
-      ``image F + face`` (:func:`decode_keys` of :func:`nearest_keys`).
+    - `corners`: ``(3, 3, I F)`` view-space corners (:func:`corner_columns`; the gradient
+      flows to these).
+    - `index`: ``(I, H W)`` each pixel's triangle ``image F + face``, or where no triangle
+      covers it a spare plane ``I F + k``, ``0 <= k < 256`` (:func:`decode_keys` of
+      :func:`nearest_keys`).
     - `cameras`: the cameras (for the pixel rays).
 
     **Returns:** ``(I, H, W)`` depth ``z = (n . v0) / (n . r)``, 0 where not covered.
     """
-    images = triangles.shape[0]
+    images = index.shape[0]
     n = cameras.resolution
-    _, rays, minus_rays, spare = _pixel_tables(n, float(cameras.tan_half_fov),
-                                               triangles.dtype, triangles.device)
-    planes = face_planes(triangles).reshape(-1, 4)
-    depth = _PlaneDepth.apply(planes, index, covered, rays, minus_rays, spare)
+    _, rays, minus_rays, _ = _pixel_tables(n, float(cameras.tan_half_fov), corners.dtype,
+                                           corners.device)
+    depth = _PlaneDepth.apply(face_planes(corners), index, rays, minus_rays)
     return depth.reshape(images, n, n)
 
 
@@ -488,10 +576,10 @@ def depth_from_triangles(triangles: torch.Tensor, face_ids: torch.Tensor,
     n = cameras.resolution
     ids = face_ids.reshape(B * V, n * n)
     image = torch.arange(B * V, device=ids.device)[:, None]
-    covered = ids >= 0
-    index = torch.where(covered, image * F + ids, 0)
-    return depth_of_winners(triangles.reshape(B * V, F, 3, 3), covered, index,
-                            cameras).reshape(B, V, n, n)
+    _, _, _, spare = _pixel_tables(n, float(cameras.tan_half_fov), triangles.dtype,
+                                   triangles.device)
+    index = torch.where(ids >= 0, image * F + ids, spare + B * V * F)
+    return depth_of_winners(triangle_columns(triangles), index, cameras).reshape(B, V, n, n)
 
 
 def depth_from_faces(view_vertices: torch.Tensor, faces: torch.Tensor, face_ids: torch.Tensor,
@@ -599,19 +687,20 @@ def find_records(covered: torch.Tensor, depth: torch.Tensor, vertices: torch.Ten
         return _no_records(device, f64)
     # The view transform in float64, from the world positions, as the numpy code does.
     world = vertices.detach().to(f64)
-    rot = torch.as_tensor(cameras.rotations, dtype=f64).to(device)
-    cen = torch.as_tensor(cameras.centers, dtype=f64).to(device)
+    rot, cen = camera_tensors(cameras, f64, device)
     rel = world[:, None] - cen[None, :, None]
     rcol = rot[None, :, None]  # (1, V, 1, 3, 3): rcol[..., j] is column j
     vv = (rcol[..., 0] * rel[..., 0:1] + rcol[..., 1] * rel[..., 1:2]
           + rcol[..., 2] * rel[..., 2:3]).reshape(I, -1, 3)
     Nv = vv.shape[1]
     flat = vv.reshape(-1, 3)
-    base = torch.arange(0, I * Nv, Nv, device=device)[:, None]
+    columns = flat.t().contiguous()  # (3, I Nv)
+    base = torch.arange(0, I * Nv, Nv, device=device)
     # Which way each face faces, in each image (the sign of v0 . (v1 x v2)).
-    tri = flat.index_select(0, (base + faces.reshape(1, -1)).reshape(-1)).reshape(I, -1, 3, 3)
-    d = tri[:, :, 0] * cross(tri[:, :, 1], tri[:, :, 2])
-    facing = torch.sign(d[..., 0] + d[..., 1] + d[..., 2])  # (I, F)
+    corner = (faces.t()[:, None, :] + base[None, :, None]).reshape(-1)
+    tri = columns.index_select(1, corner).reshape(3, 3, -1)  # (coordinate, corner, I F)
+    d = tri[:, 0] * cross(tri[:, 1], tri[:, 2], dim=0)
+    facing = torch.sign(d[0] + d[1] + d[2]).reshape(I, -1)
     # Silhouette edges (one face, or two facing opposite ways) with every end in front.
     sil = (edges.across < 0) | (facing.index_select(1, edges.face)
                                 != facing.index_select(1, edges.across.clamp(min=0)))
@@ -622,42 +711,42 @@ def find_records(covered: torch.Tensor, depth: torch.Tensor, vertices: torch.Ten
     if img.numel() == 0:
         return _no_records(device, f64)
     a, b = edges.start.index_select(0, e), edges.end.index_select(0, e)
-    ends = torch.stack([a, b, edges.third.index_select(0, e)], 1) + img[:, None] * Nv
-    pts = flat.index_select(0, ends.reshape(-1)).reshape(-1, 3, 3)  # (M, [a, b, c], xyz)
+    ends = torch.stack([a, b, edges.third.index_select(0, e)]) + img * Nv
+    x, y, z = columns.index_select(1, ends.reshape(-1)).reshape(3, 3, -1)  # (corner, M) each
     n, t = cameras.resolution, cameras.tan_half_fov
     half = n / 2
-    x, y, z = pts.unbind(-1)
-    pix = torch.stack([(x / z / t + 1) * half - 0.5, (1 - y / z / t) * half - 0.5], dim=-1)
-    pa, pb = pix[:, 0], pix[:, 1]  # (M, 2) each; pix[:, 2] is the third corner
-    lo = torch.floor(torch.minimum(pa, pb) - width).clamp(0, n - 1).to(torch.int64)
-    hi = torch.ceil(torch.maximum(pa, pb) + width).clamp(0, n - 1).to(torch.int64)
-    span = hi - lo + 1  # (M, 2): columns, rows (lo <= hi always)
-    area = span[:, 0] * span[:, 1]
+    px_x, px_y = (x / z / t + 1) * half - 0.5, (1 - y / z / t) * half - 0.5  # (3, M) each
+    lo_x = torch.floor(torch.minimum(px_x[0], px_x[1]) - width).clamp(0, n - 1).to(torch.int64)
+    lo_y = torch.floor(torch.minimum(px_y[0], px_y[1]) - width).clamp(0, n - 1).to(torch.int64)
+    hi_x = torch.ceil(torch.maximum(px_x[0], px_x[1]) + width).clamp(0, n - 1).to(torch.int64)
+    hi_y = torch.ceil(torch.maximum(px_y[0], px_y[1]) + width).clamp(0, n - 1).to(torch.int64)
+    cols = hi_x - lo_x + 1  # lo <= hi always
+    area = cols * (hi_y - lo_y + 1)
     owner = torch.repeat_interleave(torch.arange(img.numel(), device=device), area)
     if owner.numel() == 0:
         return _no_records(device, f64)
-    local = torch.arange(owner.numel(), device=device) - \
-        (torch.cumsum(area, 0) - area).index_select(0, owner)
-    cols = span[:, 0].index_select(0, owner)
-    lo_o = lo.index_select(0, owner)
-    px = torch.stack([lo_o[:, 0] + local % cols,
-                      lo_o[:, 1] + torch.div(local, cols, rounding_mode="floor")], -1)
-    pa_o, pb_o, pc_o = pix.index_select(0, owner).unbind(1)
-    p = px.to(f64)
-    ab = pb_o - pa_o
-    den = ab[:, 0] * ab[:, 0] + ab[:, 1] * ab[:, 1]
-    rel_p = p - pa_o
-    u = ((rel_p[:, 0] * ab[:, 0] + rel_p[:, 1] * ab[:, 1])
-         / torch.where(den > 0, den, 1.0)).clamp(0.0, 1.0)
-    gap = p - (pa_o + u[:, None] * ab)
-    dist = torch.sqrt(gap[:, 0] * gap[:, 0] + gap[:, 1] * gap[:, 1])
+    # Per candidate (edge, pixel of its box): the edge's numbers, gathered as rows.
+    edge_ints = torch.stack([lo_x, lo_y, cols, img, torch.cumsum(area, 0) - area], dim=1)
+    edge_floats = torch.stack([px_x[0], px_y[0], px_x[1], px_y[1], px_x[2], px_y[2],
+                               z[0], z[1]], dim=1)
+    lx, ly, cols, img_o, first = edge_ints.index_select(0, owner).unbind(1)
+    pa0, pa1, pb0, pb1, pc0, pc1, za, zb = edge_floats.index_select(0, owner).unbind(1)
+    local = torch.arange(owner.numel(), device=device) - first
+    px0 = lx + local % cols
+    px1 = ly + torch.div(local, cols, rounding_mode="floor")
+    p0, p1 = px0.to(f64), px1.to(f64)
+    ab0, ab1 = pb0 - pa0, pb1 - pa1
+    den = ab0 * ab0 + ab1 * ab1
+    r0, r1 = p0 - pa0, p1 - pa1
+    u = ((r0 * ab0 + r1 * ab1) / torch.where(den > 0, den, 1.0)).clamp(0.0, 1.0)
+    g0, g1 = p0 - (pa0 + u * ab0), p1 - (pa1 + u * ab1)
+    dist = torch.sqrt(g0 * g0 + g1 * g1)
     # The outer side: the pixel and the edge's face on opposite sides of the edge's line.
-    side_p = ab[:, 0] * (p[:, 1] - pa_o[:, 1]) - ab[:, 1] * (p[:, 0] - pa_o[:, 0])
-    side_c = ab[:, 0] * (pc_o[:, 1] - pa_o[:, 1]) - ab[:, 1] * (pc_o[:, 0] - pa_o[:, 0])
-    pixel = (img.index_select(0, owner) * H + px[:, 1]) * W + px[:, 0]
+    side_p = ab0 * r1 - ab1 * r0
+    side_c = ab0 * (pc1 - pa1) - ab1 * (pc0 - pa0)
+    pixel = (img_o * H + px1) * W + px0
     hit = covered.reshape(-1).index_select(0, pixel)
-    z_ends = z[:, :2].index_select(0, owner)
-    z_edge = 1 / ((1 - u) / z_ends[:, 0] + u / z_ends[:, 1])
+    z_edge = 1 / ((1 - u) / za + u / zb)
     z_hard = depth.reshape(-1).index_select(0, pixel)
     keep = (dist < width) & (side_p * side_c < 0) & (~hit | (z_edge < z_hard * (1 - 1e-6)))
     kept = keep.nonzero().squeeze(1)

@@ -1,7 +1,8 @@
 """The ``torch`` renderer: a two-stage hard depth rasterizer in PyTorch (CPU and CUDA).
 
 Importing this module imports no framework; PyTorch is imported when a renderer is built. The
-algorithm and its treatment of the near plane are described in ``_torch_raster_impl``.
+algorithm, its treatment of the near plane and what makes it fast are described in
+``_torch_raster_impl``.
 """
 
 from __future__ import annotations
@@ -56,10 +57,15 @@ class TorchRasterizer(Renderer):
     Depth is exact for the winning triangle of each pixel, and so is its gradient. In hard mode
     the mask is boolean and the winner piecewise constant, so gradients ignore silhouette motion;
     in smooth mode the mask is a float coverage in [0, 1], blended across silhouette edges
-    (:mod:`cablegrad.renderers._coverage`), and :meth:`vjp` takes its cotangent too. The
-    renderer keeps nothing of an evaluation: each
-    :meth:`forward` returns the residuals its :meth:`vjp` needs (the depth's autograd graph),
-    so one instance serves any number of rigs and evaluations in flight.
+    (:mod:`cablegrad.renderers._coverage`; the records are found on the device, with the
+    numpy reference's arithmetic), and :meth:`vjp` takes its cotangent too. The renderer keeps
+    nothing of an evaluation: each :meth:`forward` returns the residuals its :meth:`vjp` needs
+    (the depth's autograd graph), so one instance serves any number of rigs and evaluations in
+    flight. It does keep caches of pure functions of its inputs (the checked device copy of
+    the last few face lists and their silhouette edges, the cameras' device tensors), which
+    never change a result.
+
+    All frames of the batch and all views are rendered by one set of tensor operations.
     """
 
     framework = "torch"
@@ -88,7 +94,7 @@ class TorchRasterizer(Renderer):
         self._max_pairs = (impl.DEFAULT_MAX_PAIRS if self.options.max_pairs is None
                            else self.options.max_pairs)
         self._smooth = self.options.coverage == "smooth"
-        self._edges = _EdgeCache()
+        self._faces = _FaceCache()
 
     # -- inputs -----------------------------------------------------------------------------
 
@@ -98,19 +104,19 @@ class TorchRasterizer(Renderer):
                              f"{type(cameras).__name__}")
         impl = self._impl
         v = impl.as_tensor(vertices, dtype=self._dtype, device=self.device, name="vertices")
-        f = impl.as_tensor(faces, dtype=None, device=self.device, name="faces")
-        return v, impl.check_inputs(v, f)
+        impl.check_vertices(v)
+        return v, self._faces.faces(faces, v.shape[1], self.device)
 
     def _stage_one(self, v, f, cameras):
-        """View-space vertices ``(B, V, Nv, 3)``, corners ``(B V, F, 3, 3)`` (differentiable
+        """View-space vertices ``(B, V, Nv, 3)``, corners ``(3, 3, B V F)`` (differentiable
         where `v` is) and the stage-one ``(covered, index)``, each ``(B V, H W)``."""
         impl = self._impl
         view = impl.to_view(v, cameras)
-        tri = impl.gather_triangles(view, f)
-        tri = tri.reshape(tri.shape[0] * tri.shape[1], *tri.shape[2:])
-        keys = impl.nearest_keys(tri.detach(), cameras, self._max_pairs)
-        covered, index = impl.decode_keys(keys.reshape(tri.shape[0], -1), cameras)
-        return view, tri, covered, index
+        corners = impl.corner_columns(view, f)
+        images = v.shape[0] * cameras.num_views
+        keys = impl.nearest_keys(corners.detach(), images, cameras, self._max_pairs)
+        covered, index = impl.decode_keys(keys.reshape(images, -1), cameras)
+        return view, corners, covered, index
 
     # -- the Renderer contract --------------------------------------------------------------
 
@@ -136,14 +142,15 @@ class TorchRasterizer(Renderer):
         with torch.enable_grad():
             if not user_graph:
                 v = v.detach().requires_grad_(True)
-            view, tri, covered, index = self._stage_one(v, f, cameras)
-            depth = impl.depth_of_winners(tri, covered, index, cameras)
+            view, corners, covered, index = self._stage_one(v, f, cameras)
+            depth = impl.depth_of_winners(corners, index, cameras)
             mask = covered.reshape(shape)
             if self._smooth:
                 from cablegrad.renderers._coverage import SOFT_WIDTH
 
                 records = impl.find_records(covered.reshape(depth.shape), depth.detach(), v, f,
-                                            self._edges(faces, f), cameras, SOFT_WIDTH)
+                                            self._faces.edges(faces, v.shape[1], self.device),
+                                            cameras, SOFT_WIDTH)
                 depth, coverage = impl.smooth_coverage(view, depth.reshape(shape), mask,
                                                        records, cameras, SOFT_WIDTH)
                 out = ((depth, coverage) if user_graph else
@@ -195,8 +202,8 @@ class TorchRasterizer(Renderer):
         """Stage one only: ``(B, V, H, W)`` int64 index of the visible face, ``-1`` for none."""
         v, f = self._inputs(vertices, faces, cameras)
         with self._torch.no_grad():
-            _, tri, covered, index = self._stage_one(v, f, cameras)
-            image = self._torch.arange(tri.shape[0], device=index.device)[:, None]
+            _, _, covered, index = self._stage_one(v, f, cameras)
+            image = self._torch.arange(covered.shape[0], device=index.device)[:, None]
             ids = self._torch.where(covered, index - image * f.shape[0], -1)
         return ids.reshape(v.shape[0], cameras.num_views, cameras.resolution,
                            cameras.resolution)
@@ -222,31 +229,53 @@ class TorchRasterizer(Renderer):
         return shade_faces(ids, verts, np.asarray(to_numpy(faces)), cameras, face_colors)
 
 
-class _EdgeCache:
-    """The :class:`~cablegrad.renderers._torch_raster_impl.SilhouetteEdges` of the last few
-    face lists (a cache of a pure function of the faces, which never changes a result): a torch
-    tensor is known by identity and version (the cache holds it, so its identity is not
-    reused), anything else by its contents."""
+class _FaceCache:
+    """The validated device copy of the last few face lists, with their silhouette edges once
+    smooth coverage asks (a cache of pure functions of the faces, which never changes a
+    result): a torch tensor is known by identity and version (the cache holds it, so its
+    identity is not reused), anything else by its contents. Checking a face list on the
+    device and copying one there each wait for the device; with the cache, a render of the
+    same faces does neither."""
 
     def __init__(self, size: int = 8):
         self._size = size
         self._store: dict = {}
 
-    def __call__(self, faces, faces_on_device):
-        from cablegrad.renderers._torch_raster_impl import SilhouetteEdges, torch
+    def _entry(self, faces, num_vertices: int, device: str) -> dict:
+        from cablegrad.renderers import _torch_raster_impl as impl
 
-        device = faces_on_device.device
+        torch = impl.torch
         if isinstance(faces, torch.Tensor):
-            key = ("tensor", id(faces), faces._version, str(device))
+            key = ("tensor", id(faces), faces._version, num_vertices, device)
         else:
             from cablegrad.frameworks import to_numpy
 
-            data = np.ascontiguousarray(to_numpy(faces), dtype=np.int64)
-            key = ("array", data.shape, data.tobytes(), str(device))
+            try:
+                data = np.ascontiguousarray(to_numpy(faces))
+            except (TypeError, ValueError) as e:
+                raise InputError(f"faces must be an array (numpy or torch), got "
+                                 f"{type(faces).__name__}") from e
+            key = ("array", data.shape, data.dtype.str, data.tobytes(), num_vertices, device)
         got = self._store.get(key)
         if got is None:
+            # Checked where the faces are (a host array on the host), then moved.
+            local = impl.as_tensor(faces, dtype=None, device=None, name="faces")
+            local = impl.check_faces(local, num_vertices)
             if len(self._store) >= self._size:
                 self._store.pop(next(iter(self._store)))
-            edges = SilhouetteEdges.of(faces_on_device.cpu().numpy(), device)
-            got = self._store[key] = (faces, edges)  # holding `faces` keeps its id unused
-        return got[1]
+            # Holding `faces` keeps its id from being reused while the entry lives.
+            got = self._store[key] = {"held": faces, "faces": local.to(device), "edges": None}
+        return got
+
+    def faces(self, faces, num_vertices: int, device: str):
+        """`faces` as validated ``(F, 3)`` int64 on `device` (InputError if they are not)."""
+        return self._entry(faces, num_vertices, device)["faces"]
+
+    def edges(self, faces, num_vertices: int, device: str):
+        """The :class:`~cablegrad.renderers._torch_raster_impl.SilhouetteEdges` of `faces`."""
+        from cablegrad.renderers._torch_raster_impl import SilhouetteEdges
+
+        entry = self._entry(faces, num_vertices, device)
+        if entry["edges"] is None:
+            entry["edges"] = SilhouetteEdges.of(entry["faces"].cpu().numpy(), device)
+        return entry["edges"]

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 import cablegrad as cg
+from cablegrad.errors import InputError
 from cablegrad.frameworks import to_numpy
 from cablegrad.plugin import registry
 from cablegrad.testing import sphere_mesh
@@ -527,6 +528,123 @@ def test_torch_keeps_a_callers_graph():
     g = ren.vjp(residuals, np.ones(tuple(depth.shape), np.float32))  # keeps the caller's graph
     depth.sum().backward()
     torch.testing.assert_close(vt.grad, g)
+
+
+def test_torch_chunking_does_not_change_smooth_images():
+    v, f = sphere_mesh(0.05, subdivisions=3)
+    cams = cg.look_at((0.0, 0.02, 0.25), (0.0, 0.0, 0.0), resolution=40, fov=40)
+    d1, m1, _ = render("torch", v, f, cams, coverage="smooth")
+    d2, m2, _ = render("torch", v, f, cams, coverage="smooth", max_pairs=300)
+    assert ((m1 > 0) & (m1 < 1)).any()
+    np.testing.assert_array_equal(m1, m2)
+    np.testing.assert_array_equal(d1, d2)
+
+
+def _record_scenes():
+    """Scenes with silhouettes for the smooth-coverage records: an outside view of a sphere,
+    a batch of two bumpy spheres, and loose triangles that cross the near plane."""
+    rng = np.random.default_rng(5)
+    v, f = sphere_mesh(0.05, subdivisions=3)
+    yield v[None], f, cg.look_at((0.03, 0.1, 0.2), (0.0, 0.0, 0.0), resolution=48, fov=45)
+    bumpy = v * (1 + 0.05 * rng.random((len(v), 1)))
+    cams = cg.Cameras.concat([cg.look_at(e, (0.0, 0.0, 0.0), resolution=32, fov=40)
+                              for e in [(0.2, 0.0, 0.0), (0.0, -0.15, 0.15)]])
+    yield np.stack([bumpy, bumpy * 0.8 + 0.01]), f, cams
+    tris = rng.normal(size=(40, 3)) * 0.2
+    yield tris[None], np.arange(40)[:39].reshape(13, 3), cg.cube_rig(np.zeros(3),
+                                                                       resolution=24, near=0.05)
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_torch_smooth_records_equal_the_numpy_records(dtype):
+    """The torch port of find_records makes the choices of the numpy reference, bit for bit."""
+    torch = pytest.importorskip("torch")
+    from cablegrad.renderers import _coverage
+    from cablegrad.renderers import _torch_raster_impl as impl
+
+    for vertices, faces, cams in _record_scenes():
+        ren = cg.renderer("torch", dtype=dtype)
+        (depth, mask), _ = ren.forward(vertices, faces, cams)
+        ids = to_numpy(ren.face_ids(vertices, faces, cams))
+        verts = np.asarray(vertices, np.float32 if dtype == "float32" else np.float64)
+        want = _coverage.find_records(ids, to_numpy(depth), verts, faces,
+                                      _coverage.edge_neighbours(faces), cams)
+        images = depth.shape[0] * depth.shape[1]
+        got = impl.find_records(mask.reshape(images, *mask.shape[2:]),
+                                depth.reshape(images, *depth.shape[2:]),
+                                torch.as_tensor(verts), torch.as_tensor(faces),
+                                impl.SilhouetteEdges.of(faces, "cpu"), cams,
+                                _coverage.SOFT_WIDTH)
+        assert len(want) > 0
+        for name, a, b in zip(want._fields, want, got, strict=True):
+            np.testing.assert_array_equal(to_numpy(b), a, err_msg=name)
+
+
+def test_torch_keys_name_the_nearest_triangle_or_a_spare_plane():
+    torch = pytest.importorskip("torch")
+    from cablegrad.renderers import _torch_raster_impl as impl
+
+    # A small quad in front of a large one; the large one beyond the far plane in the first
+    # mesh of the batch and within it in the second.
+    near_quad, f = quad([0.0, 0.0, 0.5], (0.0, 0.0, 1.0), 0.4)
+    far_quad, _ = quad([0.0, 0.0, 3.0], (0.0, 0.0, 1.0), 12.0)
+    v = np.stack([np.concatenate([near_quad, far_quad]),
+                  np.concatenate([near_quad, far_quad * [1.0, 1.0, 0.5]])])
+    faces = np.concatenate([f, f + 4])
+    cams = cg.look_at([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], resolution=16, fov=60, far=2.0)
+    vt = torch.tensor(v, dtype=torch.float32)
+    corners = impl.corner_columns(impl.to_view(vt, cams), torch.tensor(faces))
+    keys = impl.nearest_keys(corners, 2, cams)
+    covered, index = impl.decode_keys(keys.reshape(2, -1), cams)
+    F = len(faces)
+    index = index.long()
+    face = index - torch.arange(2)[:, None] * F
+    assert covered[0].any() and not covered[0].all() and covered[1].all()
+    assert ((face[0][covered[0]] == 0) | (face[0][covered[0]] == 1)).all()
+    assert set(face[1].unique().tolist()) == {0, 1, 2, 3}
+    # Uncovered pixels (the far quad beyond the far plane) name spare planes past the real
+    # ones, several of them.
+    spare = index[0][~covered[0]]
+    assert ((spare >= 2 * F) & (spare < 2 * F + 256)).all() and spare.unique().numel() > 1
+    depth, mask, _ = render("torch", v, faces, cams)
+    assert np.array_equal(mask[:, 0], to_numpy(covered).reshape(2, 16, 16))
+    assert np.all(depth[~mask] == 0)
+
+
+def test_torch_face_cache_follows_changes_to_the_faces():
+    torch = pytest.importorskip("torch")
+    v, f = sphere_mesh(0.05, subdivisions=1)
+    cams = cg.cube_rig(np.zeros(3), resolution=8)
+    for smooth in ("hard", "smooth"):
+        ren = cg.renderer("torch", coverage=smooth)
+        ft = torch.tensor(f)
+        ren.forward(v[None], ft, cams)
+        ft[0, 0] = len(v)  # in place: the next render checks the faces again
+        with pytest.raises(InputError, match="face 0 indexes"):
+            ren.forward(v[None], ft, cams)
+        fn = f.copy()
+        (d1, _), _ = ren.forward(v[None], fn, cams)
+        fn[:] = fn[::-1]  # the same triangles in another order: same images
+        (d2, _), _ = ren.forward(v[None], fn, cams)
+        np.testing.assert_array_equal(to_numpy(d1), to_numpy(d2))
+        fn[0, 0] = -1
+        with pytest.raises(InputError, match="face"):
+            ren.forward(v[None], fn, cams)
+
+
+def test_torch_bit_select_equals_where():
+    torch = pytest.importorskip("torch")
+    from cablegrad.renderers import _torch_raster_impl as impl
+
+    rng = np.random.default_rng(0)
+    for dtype in (torch.float32, torch.float64, torch.int32, torch.int64):
+        x = torch.tensor(rng.normal(size=1000) * 10).to(dtype)
+        y = torch.tensor(rng.normal(size=1000) * 10).to(dtype)
+        if dtype.is_floating_point:
+            x[:4] = torch.tensor([float("nan"), float("inf"), -0.0, float("-inf")])
+        condition = torch.tensor(rng.random(1000) < 0.5)
+        got, want = impl._where(condition, x, y), torch.where(condition, x, y)
+        assert torch.equal(got.view(torch.uint8), want.view(torch.uint8))
 
 
 @pytest.mark.skipif("not __import__('torch').cuda.is_available()")
