@@ -400,3 +400,22 @@ def test_a_start_that_blows_up_is_dropped_and_the_others_go_on(tmp_path):
         cg.optimize(all_fail, starts=3, upper=1.0, iterations=2, out=tmp_path / "all",
                     progress=False, artifacts=False)
     assert json.loads((tmp_path / "all" / "summary.json").read_text())["status"] == "failed"
+
+
+def test_result_best_keeps_a_later_failed_starts_best_iterate(tmp_path):
+    """With result = "best", a start that blows up late still offers its evaluated iterates:
+    start 1 (seed 5: p0 = [0.195, 0.192]) descends fastest, then its steps cross the blow-up
+    threshold p > 0.5 at iteration 4; its iterate 3 stays the lowest of the run."""
+    pipe = cg.Pipeline(cg.load_scene("gradcheck"), simulator="test-linear",
+                       renderer="test-raycast", simulator_options={"nan_above": 0.5})
+    with pytest.warns(UserWarning, match="start 1 dropped at iteration 4"):
+        r = cg.optimize(pipe, starts=2, seed=5, upper=1.0, iterations=5, lr=0.1,
+                        method="adam", result="best", out=tmp_path / "run", progress=False,
+                        artifacts=False)
+    s = r.summary
+    losses = np.array([row["starts"]["loss"] for row in r.history], dtype=float)
+    assert np.isnan(losses[4, 1]) and not np.isnan(losses[:4, 1]).any()
+    assert s["starts"]["failed"].keys() == {"1"} and s["starts"]["chosen"] == 1
+    assert np.nanargmin(losses) == 3 * 2 + 1  # iteration 3, start 1
+    assert r.loss == pytest.approx(np.nanmin(losses), rel=1e-9)
+    np.testing.assert_allclose(r.p, r.history[3]["starts"]["p"][1])

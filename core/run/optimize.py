@@ -565,9 +565,9 @@ def _run(pipe, out: Path, info: dict, state: dict, history: list[dict], *, itera
 
 
 def _pick_start(pipe, P: np.ndarray, history: list[dict], result: str, failed: dict):
-    """The result of a multi-start run: of the starts that did not fail, the one whose final p
-    (``result = "last"``, all evaluated in one batch) or best logged iterate (``"best"``) has
-    the lowest loss.
+    """The result of a multi-start run: the start whose final p (``result = "last"``, all
+    evaluated in one batch; failed starts have none) or best logged iterate (``"best"``; a
+    start that failed later keeps the iterates it had) has the lowest loss.
 
     **Returns:** ``(p, final Evaluation, the summary's "starts" entry)``.
     """
@@ -581,6 +581,9 @@ def _pick_start(pipe, P: np.ndarray, history: list[dict], result: str, failed: d
              "best_loss": [float(finite[j, i]) if j is not None else None
                            for i, j in enumerate(best_iteration)],
              "best_iteration": best_iteration, "failed": dict(failed)}
+    if result == "best" and history:
+        # A start that failed later still has its evaluated best iterate.
+        live = [i for i in range(len(P)) if best_iteration[i] is not None]
     if not live:
         raise SimulationError("every start failed: " + "; ".join(
             f"start {i}: {why}" for i, why in failed.items()))
