@@ -8,6 +8,7 @@ Rows come straight from the JSON (``stats`` and ``extra_info``); nothing is type
 from __future__ import annotations
 
 import json
+import re
 import sys
 
 
@@ -23,8 +24,12 @@ def tables(benchmarks: list[dict], machine: str) -> str:
     sims = [b for b in benchmarks if b["extra_info"].get("mean_s_per_step") is not None]
     pairs = [b for b in benchmarks if "renderer" in b["extra_info"] and "timings" in
              b["extra_info"]]
-    rest = [b for b in benchmarks if b not in sims and b not in pairs]
+    batches = [b for b in benchmarks if b not in sims and b not in pairs and
+               ("batch" in b["extra_info"] or "B" in b["extra_info"])]
+    rest = [b for b in benchmarks if b not in sims and b not in pairs and b not in batches]
     out = [f"Machine: {machine}", ""]
+    if batches:
+        out += _batch_table(batches)
     if sims:
         out += ["| simulator | device | measurement | mean per step (us) | min per step (us) | "
                 "vs Newton |", "| --- | --- | --- | --- | --- | --- |"]
@@ -61,6 +66,44 @@ def tables(benchmarks: list[dict], machine: str) -> str:
                        f"{s['rounds']} |")
         out.append("")
     return "\n".join(out)
+
+
+def _batch_size(b: dict) -> int:
+    e = b["extra_info"]
+    return int(e.get("batch", e.get("B", 1)))
+
+
+def _batch_time(b: dict) -> tuple[float, str]:
+    """(seconds, what they are) of a batched benchmark: per step, or per iteration."""
+    e = b["extra_info"]
+    if "median_s_per_step" in e:
+        return e["median_s_per_step"], "per step (median)"
+    if "ms_per_step" in e:
+        return e["ms_per_step"] / 1e3, "per step (mean)"
+    return b["stats"]["mean"], "per iteration"
+
+
+def _batch_table(batches: list[dict]) -> list[str]:
+    """Batched rows with each one's ratio to B = 1 of the same benchmark and settings (the
+    parameter id with its batch size taken out)."""
+    def key(b):
+        # "...[cpu-B8-eager]" and "...[cpu-8]" -> the same key as their B = 1 rows.
+        return re.sub(r"B\d+|(?<=-)\d+(?=\])", "B", b["name"])
+
+    one = {key(b): _batch_time(b)[0] for b in batches if _batch_size(b) == 1}
+    out = ["| benchmark | B | time (ms) | measured | per member (ms) | vs B = 1 | "
+           "throughput vs B = 1 | memory |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for b in batches:
+        B, (t, what), e = _batch_size(b), _batch_time(b), b["extra_info"]
+        base = one.get(key(b))
+        ratio = f"{t / base:.2f}x" if base else ""
+        gain = f"{B * base / t:.1f}x" if base else ""
+        mem = [f"{e[k]:.0f} MB {k.split('_')[0]}" for k in ("torch_cuda_peak_mb",
+                                                          "warp_cuda_peak_mb") if k in e]
+        extra = f" (compile {e['compile_s']:.0f} s)" if e.get("compile_s") else ""
+        out.append(f"| {b['name']}{extra} | {B} | {_ms(t)} | {what} | {_ms(t / B)} | {ratio} | "
+                   f"{gain} | {', '.join(mem)} |")
+    return out + [""]
 
 
 def main(paths: list[str]) -> None:

@@ -369,8 +369,8 @@ def _smooth_terms(vertices, rotations, centers, depth, hard, rec, tan_half, widt
                          - ab[..., 1] * (centre[..., 0] - pa[..., 0])) / jnp.sqrt(
         jnp.where(den > 0, den, 1.0))
     fade = jnp.clip(side / dist, 0.0, 1.0)  # 1 wherever the nearest point is inside the edge
-    alpha = jnp.where(valid, jnp.where(x < 1, 1 - 0.5 * x * x, 0.5 * (2 - x) * (2 - x)) * fade,
-                      0.0)
+    reach = jnp.where(valid, jnp.where(x < 1, 1 - 0.5 * x * x, 0.5 * (2 - x) * (2 - x)), 0.0)
+    alpha = reach * fade
     z = 1 / ((1 - u) / za + u / zb)  # 1 / z is linear along the projected edge
     through = jnp.cumprod(1 - alpha, axis=1)
     before = jnp.concatenate([jnp.ones_like(through[:, :1]), through[:, :-1]], axis=1)
@@ -384,7 +384,8 @@ def _smooth_terms(vertices, rotations, centers, depth, hard, rec, tan_half, widt
     target = jnp.where(row_ok, pixel, n_pix)  # padding is dropped
     new_depth = jnp.where(covered, rest * flat_depth[jnp.where(row_ok, pixel, 0)] + front,
                           front / jnp.where(opacity > 0, opacity, 1.0))
-    new_cov = jnp.where(covered, 1.0, jnp.max(alpha, axis=1))  # the nearest edge's
+    # The profile of the distance to the projection: the nearest edge's unfaded opacity.
+    new_cov = jnp.where(covered, 1.0, jnp.max(reach, axis=1))
     shape = (B, V, H, W)
     out_depth = flat_depth.at[target].set(new_depth, mode="drop").reshape(shape)
     out_cov = hard.reshape(-1).astype(alpha.dtype).at[target].set(new_cov, mode="drop")

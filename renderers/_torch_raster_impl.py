@@ -798,8 +798,9 @@ def smooth_coverage(view_vertices: torch.Tensor, depth: torch.Tensor, covered: t
     ``d_e`` (pixels) and depth ``z_e`` (perspective correct, at its nearest point); they are
     composited front to back with weights ``w_e = a_e prod_{front} (1 - a)``. A covered pixel
     keeps coverage 1 and gets ``T z_hard + sum w_e z_e`` (``T = prod (1 - a)``; with no edge in
-    front, its hard depth exactly); an uncovered one gets coverage ``max_e a_e`` (the profile
-    of its distance to the mesh's projection) and depth ``sum w_e z_e / (1 - T)``.
+    front, its hard depth exactly); an uncovered one gets coverage ``profile(min_e d_e)`` (the
+    profile of its distance to the mesh's projection, without the opacities' fades) and depth
+    ``sum w_e z_e / (1 - T)``.
     """
     B, V, H, W = covered.shape
     dtype = view_vertices.dtype
@@ -831,12 +832,13 @@ def smooth_coverage(view_vertices: torch.Tensor, depth: torch.Tensor, covered: t
     # The quadratic B-spline profile (_coverage.profile): C1, and its slopes at pixel spacing
     # sum to 1, so the covered area grows at a constant rate as an edge crosses the pixels.
     x = (dist * (2 / width)).clamp(0.0, 2.0)
-    alpha = torch.where(x < 1, 1 - 0.5 * x * x, 0.5 * (2 - x) * (2 - x))
+    reach = torch.where(valid, torch.where(x < 1, 1 - 0.5 * x * x, 0.5 * (2 - x) * (2 - x)),
+                        0.0)
     # Fade an edge out where the pixel nears its line's extension past an end (the outer side
     # ends there): the factor is 1 wherever the nearest point is inside the edge.
     side = records.outer_sign.to(dtype) * (ab[..., 0] * to_a[..., 1] - ab[..., 1] * to_a[..., 0]
                                           ) / torch.sqrt(den_safe)
-    alpha = torch.where(valid, alpha * (side / dist).clamp(0.0, 1.0), 0.0)
+    alpha = reach * (side / dist).clamp(0.0, 1.0)
     z_edge = 1 / ((1 - u) / za + u / zb)  # 1 / z is linear along the projected edge
     through = torch.cumprod(1 - alpha, dim=1)
     before = torch.cat([torch.ones_like(through[:, :1]), through[:, :-1]], dim=1)
@@ -847,9 +849,11 @@ def smooth_coverage(view_vertices: torch.Tensor, depth: torch.Tensor, covered: t
     flat_depth = depth.reshape(-1)
     new_depth = torch.where(records.covered, rest * flat_depth.index_select(0, pix_index) + front,
                             front / torch.where(opacity > 0, opacity, 1.0))
-    # Coverage is the nearest edge's opacity (the distance to the mesh's projection); the
-    # composite 1 - T would count a corner's two edges twice.
-    new_cov = torch.where(records.covered, 1.0, alpha.amax(1))
+    # Coverage is the profile of the distance to the mesh's projection: the nearest edge's
+    # unfaded opacity. Faded opacities would dip where a pixel beyond a corner has two edges
+    # with the same nearest point (the corner), and their max kink where the fades cross; the
+    # composite 1 - T would count those two edges twice.
+    new_cov = torch.where(records.covered, 1.0, reach.amax(1))
     shape = (B, V, H, W)
     return (flat_depth.index_put((pix_index,), new_depth).reshape(shape),
             hard.reshape(-1).index_put((pix_index,), new_cov).reshape(shape))

@@ -116,6 +116,39 @@ def test_smooth_coverage_is_continuous_and_its_vjp_is_its_derivative(name):
         assert analytic == pytest.approx(fd, rel=1e-4)
 
 
+@pytest.mark.parametrize("name", ["torch", "jax"])
+def test_uncovered_coverage_is_the_profile_of_the_distance_to_the_projection(name):
+    """Beyond a corner of the outline too: there a pixel's two edges share their nearest point
+    (the corner) and each fades out towards its line's extension; a coverage from the faded
+    opacities dipped between them and kinked where the fades crossed (the max switching
+    edges), which bent the loss's slope by 8.6 % on `example` near p = 0.3135."""
+    from cablegrad.renderers._coverage import point_segment_distance, to_pixels
+
+    # A square of two triangles, turned in its plane so that its corners fall between pixels.
+    turn = np.deg2rad(17.0)
+    c, s_ = np.cos(turn), np.sin(turn)
+    square = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], np.float64) @ np.array(
+        [[c, s_], [-s_, c]]) * 0.03
+    v = np.concatenate([square, np.zeros((4, 1))], axis=1)
+    f = np.array([[0, 1, 2], [0, 2, 3]])
+    cams = look_at((0.004, 0.003, 0.3), (0, 0, 0), resolution=32, fov=25)
+    _, hm = _render(name, "hard", v, f, cams)
+    _, sm = _render(name, "smooth", v, f, cams)
+    view = (v - cams.centers[0]) @ cams.rotations[0].T
+    corners = to_pixels(view, cams.resolution, cams.tan_half_fov)
+    rows, cols = np.nonzero(~hm[0])
+    centres = np.stack([cols, rows], axis=1).astype(np.float64)
+    dist = np.min([point_segment_distance(centres, np.broadcast_to(corners[k], centres.shape),
+                                          np.broadcast_to(corners[(k + 1) % 4], centres.shape))
+                   for k in range(4)], axis=0)
+    beyond_corner = np.zeros(len(centres), bool)
+    for k in range(4):  # nearest point a corner: outside both its edges' end normals
+        to_c = centres - corners[k]
+        beyond_corner |= (np.linalg.norm(to_c, axis=1) <= dist + 1e-9) & (dist < 2)
+    assert beyond_corner.sum() >= 8  # the test looks at corners
+    np.testing.assert_allclose(sm[0][rows, cols], profile(dist), atol=1e-9)
+
+
 def test_hard_coverage_has_no_coverage_gradient():
     v, f = _sphere(1)
     cams = look_at((0, 0, 0.3), (0, 0, 0), resolution=8, fov=30)
@@ -205,10 +238,12 @@ def test_smooth_gradient_matches_finite_differences_for_every_pair(partly_in_vie
         for sim in ("warp", "torch"):
             out = gradcheck(scene, simulators=[sim], renderers=["torch", "jax"], fd=True, p=p,
                             eps=eps)
-            # The issue asks 1e-2 (docs/rendering.md: met on the shipped example for steps 1e-3
-            # and 5e-3, 1.75e-2 at 2e-2); these variants measured at most 1.4e-2, while hard
-            # coverage is off by 30 % to 35 times.
-            assert out["fd_rel_diff"] < 2e-2, (eps, sim, out)
+            # The issue's 1e-2 (docs/rendering.md: at most 4.3e-3 on the shipped example for
+            # the three steps; here at most 8.6e-3), while hard coverage is off by 30 % to 35
+            # times. With the ball beside the tip the 1e-3 step measured 9.8e-3 (warp) and
+            # 1.1e-2 (torch), the two wider steps at most 3e-3: a local wiggle of its own.
+            limit = 1.5e-2 if partly_in_view and eps < 5e-3 else 1e-2
+            assert out["fd_rel_diff"] < limit, (eps, sim, out)
             assert out["pair_rel_diff"] < 1e-3, (eps, sim, out)
 
 
