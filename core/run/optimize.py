@@ -399,8 +399,11 @@ def _evaluate(pipe, p: np.ndarray, starts: int, failed: dict):
             if not members:
                 raise
             for m in members:
-                failed[str(active[m])] = " ".join(str(exc).split()) if exc.members else \
-                    "its rollout blew up (found by evaluating the starts one by one)"
+                # The simulator numbers the members of the batch it was given: the live starts.
+                failed[str(active[m])] = (
+                    f"{' '.join(str(exc).split())} (batch members are the live starts "
+                    f"{active}, in order)" if exc.members else
+                    "its rollout blew up (found by evaluating the starts one by one)")
     losses = np.full(starts, np.nan)
     grads = np.full(p.shape, np.nan)
     losses[active], grads[active] = ev.losses, ev.grads
