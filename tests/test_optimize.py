@@ -140,6 +140,18 @@ def _cli(args, delay=0.0):
     return [sys.executable, "-c", code, *map(str, args)]
 
 
+def _kill_after_two_iterations(proc, folder):
+    """SIGKILL the run `proc` once its folder's log has two lines (or after two minutes)."""
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        log = folder / "log.jsonl"
+        if log.is_file() and len(log.read_text().splitlines()) >= 2:
+            break
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+
+
 def test_killed_run_resumes_to_the_same_result(tmp_path):
     args = ["run", "gradcheck", "--simulator", SIM if not USING_DOUBLES else "test-linear",
             "--renderer", REN if not USING_DOUBLES else "test-raycast", "--iterations", 6,
@@ -148,14 +160,7 @@ def test_killed_run_resumes_to_the_same_result(tmp_path):
     subprocess.run(_cli(args + ["--out", full]), check=True, capture_output=True, timeout=300)
     proc = subprocess.Popen(_cli(args + ["--out", part], delay=0.3 if USING_DOUBLES else 0.0),
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 120
-    while time.time() < deadline:
-        log = part / "log.jsonl"
-        if log.is_file() and len(log.read_text().splitlines()) >= 2:
-            break
-        time.sleep(0.05)
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
+    _kill_after_two_iterations(proc, part)
     assert proc.returncode == -signal.SIGKILL
     state = json.loads((part / "state.json").read_text())
     assert 1 <= state["iteration"] < 6  # a kill between log line and state is fine too
@@ -312,14 +317,7 @@ def test_multi_start_killed_run_resumes_to_the_same_result(tmp_path):
     assert "3 starts; the result is start" in done.stdout
     proc = subprocess.Popen(_cli(args + ["--out", part], delay=0.3),
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 120
-    while time.time() < deadline:
-        log = part / "log.jsonl"
-        if log.is_file() and len(log.read_text().splitlines()) >= 2:
-            break
-        time.sleep(0.05)
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
+    _kill_after_two_iterations(proc, part)
     state = json.loads((part / "state.json").read_text())
     assert 1 <= state["iteration"] < 5 and np.shape(state["p"]) == (3, 2)
     rc = subprocess.run(_cli(["run", "--resume", part, "--no-progress"]), capture_output=True,

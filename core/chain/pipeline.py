@@ -386,10 +386,7 @@ class Pipeline:
         """
         p = self.simulator.check_pull_ratios(p)
         timings: dict[str, float] = {}
-        t0 = time.perf_counter()
-        X, sim_res = self.simulator.forward(p)
-        synchronize(X)
-        timings["simulate"] = time.perf_counter() - t0
+        X, sim_res = self._timed_rollout(self.simulator.forward, p, timings)
         self._check_finite(X, p)
         X_sim = X
         (loss,), X, ren_res, _, (obj_res,), (images,), (penalty,), (grads,) = \
@@ -411,10 +408,7 @@ class Pipeline:
         """
         P = self.simulator.check_pull_ratios_batch(P)
         timings: dict[str, float] = {}
-        t0 = time.perf_counter()
-        X, sim_res = self.simulator.forward_batch(P)
-        synchronize(X)
-        timings["simulate"] = time.perf_counter() - t0
+        X, sim_res = self._timed_rollout(self.simulator.forward_batch, P, timings)
         self._check_finite_batch(X, P)
         X_sim = X
         losses, X, ren_res, flat_images, obj_res, images, penalties, grads = \
@@ -422,6 +416,15 @@ class Pipeline:
         return np.asarray(losses, np.float64), BatchResiduals(
             P, X, sim_res, ren_res, obj_res, images, timings, np.asarray(penalties), grads,
             X_sim, flat_images)
+
+    @staticmethod
+    def _timed_rollout(rollout, p, timings: dict):
+        """``rollout(p)`` (a forward or batched forward), its seconds in ``timings``."""
+        t0 = time.perf_counter()
+        X, residuals = rollout(p)
+        synchronize(X)
+        timings["simulate"] = time.perf_counter() - t0
+        return X, residuals
 
     def _downstream(self, X, P: np.ndarray, timings: dict, *, batched: bool):
         """Render, score and penalise the rollouts `X` (``(T, N, 3)``, or ``(B, T, N, 3)`` when
