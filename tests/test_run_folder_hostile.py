@@ -587,7 +587,10 @@ def test_resume_cannot_shrink_the_iterations(stopped_run):
 
 
 SCRIPT = textwrap.dedent("""
-    import sys
+    import signal, sys
+    # A shell without job control starts background commands with SIGINT ignored, and Python
+    # then keeps it ignored: restore Ctrl-C, which the tests send.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     sys.path.insert(0, {here!r})
     import pipeline_doubles
     pipeline_doubles.register_doubles()
