@@ -69,6 +69,20 @@ def check_device(cls: type, device: str) -> str:
     return device
 
 
+def _float64(x: Any, expected: str) -> np.ndarray:
+    """Any array, list or number as float64 numpy; an InputError saying `expected` if not."""
+    from cablegrad.frameworks import to_numpy
+
+    try:
+        arr = to_numpy(x)
+    except TypeError:  # a list, tuple or number
+        arr = x
+    try:
+        return np.asarray(arr, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"{expected}; got {x!r}") from exc
+
+
 class Simulator(abc.ABC):
     """A differentiable simulator of the scene's soft robot.
 
@@ -114,17 +128,9 @@ class Simulator(abc.ABC):
 
     def check_pull_ratios(self, p: Any) -> np.ndarray:
         """Validate pull ratios and return them as a float64 numpy array ``(C,)`` or ``(K, C)``."""
-        from cablegrad.frameworks import to_numpy
 
-        try:
-            arr = to_numpy(p)
-        except TypeError:  # a list, tuple or number
-            arr = p
-        try:
-            arr = np.asarray(arr, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise InputError(f"pull ratios must be numbers: an array, or a list of numbers (one "
-                             f"per cable) or of such lists (one per keyframe); got {p!r}") from exc
+        arr = _float64(p, "pull ratios must be numbers: an array, or a list of numbers (one "
+                          "per cable) or of such lists (one per keyframe)")
         n_cables = len(self.scene.cables)
         if arr.ndim not in (1, 2) or arr.shape[-1] != n_cables or (arr.ndim == 2 and
                                                                    arr.shape[0] < 2):
@@ -145,17 +151,8 @@ class Simulator(abc.ABC):
     def check_pull_ratios_batch(self, P: Any) -> np.ndarray:
         """Validate a batch of pull ratios and return them as float64 numpy ``(B, C)`` or
         ``(B, K, C)``, B >= 1 (each member as :meth:`check_pull_ratios` demands)."""
-        from cablegrad.frameworks import to_numpy
 
-        try:
-            arr = to_numpy(P)
-        except TypeError:  # a list or tuple
-            arr = P
-        try:
-            arr = np.asarray(arr, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise InputError(f"batched pull ratios must be numbers: an array (B, C) or "
-                             f"(B, K, C); got {P!r}") from exc
+        arr = _float64(P, "batched pull ratios must be numbers: an array (B, C) or (B, K, C)")
         n_cables = len(self.scene.cables)
         if arr.ndim not in (2, 3) or arr.shape[0] < 1:
             raise InputError(
