@@ -1,13 +1,14 @@
-"""One whole batched optimisation iteration (simulate, render, objective, backward) of B
-members, :meth:`cablegrad.Pipeline.evaluate_batch`, against B = 1 in the same session.
+"""One whole batched optimisation iteration (simulate, render, objective, backward) of B members,
+:meth:`cablegrad.Pipeline.evaluate_batch`, against B = 1 in the same session.
 
 On CUDA: the full Reach scene (the paper's short trunk, 40,000 steps of 5e-5 s, six 256 x 256
 views on each of three loss frames, ``keyframes = 9`` pull ratios) for B = 1, 8 and 64 with the
-``warp`` simulator and ``jax`` renderer (the faster renderer on an H100 when this was written); the targets are B = 1 <= 1.0 s, B = 64 <= 4 s (16x the
-throughput of B = 1) and a B = 64 gradient in <= 8 GB of GPU memory. On CPU: the quick Reach
-scene (8000 steps), B = 1 and 8. ``extra_info`` holds the batch's seconds, seconds per member,
-the ratio to B = 1, the stage split and, on CUDA, PyTorch's and Warp's allocator high-water
-marks (reset before the timed iteration).
+``warp`` simulator and ``jax`` renderer (the faster renderer on an H100 when this was written);
+the targets are B = 1 <= 1.0 s, B = 64 <= 4 s (16x the throughput of B = 1) and a B = 64
+gradient in <= 8 GB of GPU memory. On CPU: the quick Reach scene (8000 steps), B = 1 and 8.
+``extra_info`` holds the batch's seconds, seconds per member, the ratio to B = 1, the stage
+split and, on CUDA, PyTorch's and Warp's allocator high-water marks (reset before the timed
+iteration).
 
     python -m pytest benchmarks/bench_batched_iteration.py --benchmark-only \
         --benchmark-json=batched.json
