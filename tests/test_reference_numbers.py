@@ -1,7 +1,19 @@
 """Losses and gradients equal, to rounding, what the code gave before the stateless-stage
 redesign. ``tests/data/reference_numbers.json`` was written by the pre-redesign code (one
 evaluation per entry: shipped scenes, every simulator x renderer pair, the fused path, and one
-keyframed case); these tests recompute each entry with today's code."""
+keyframed case); these tests recompute each entry with today's code.
+
+A reference point must not sit on a coverage edge: under hard coverage the loss jumps where a
+pixel centre crosses a triangle edge, and a point on such an edge gives one side on one machine
+and the other side on another (float rounding decides). The four quick-variant entries were
+first recorded at equal pull ratios on every cable, where the robots' symmetry put pixel centres
+exactly on edges: the Egg entry's loss moved by 7.57e-5 relative under a 1e-6 relative change of
+p, and a CI machine gave that other side. They were re-recorded on 2026-12-21 with the
+pre-redesign code (commit 991c469, run from a ``git archive`` copy) at asymmetric pull ratios
+``0.05 (1 + 0.4 sin(1.7 i + 0.3))`` (i the flat index), where today's code gives the same losses
+bit for bit and the gradients to 4e-6. ``test_reference_point_is_off_coverage_edges`` keeps every
+entry off edges.
+"""
 
 from __future__ import annotations
 
@@ -30,12 +42,6 @@ def _params():
     out = []
     for key, entry in REFERENCE.items():
         marks = [pytest.mark.slow] if entry["variant"] else []
-        if key == "egg-quick/warp/torch":
-            # Known, not yet traced (2026-12-17): the loss moved by 7.6e-5 relative
-            # (0.0046669641 vs 0.0046666116) after that session's changes; strict, so the
-            # marker must go when the cause is fixed or the number re-recorded with a reason.
-            marks.append(pytest.mark.xfail(strict=True, reason="egg quick loss moved 7.6e-5 "
-                                           "relative on 2026-12-17; cause not traced"))
         if not _installed(entry):
             marks.append(pytest.mark.skip(reason=f"{entry['simulator']} or "
                                                  f"{entry['renderer']} not installed"))
@@ -46,17 +52,42 @@ def _params():
 _SCENES: dict = {}
 
 
-@pytest.mark.parametrize("key", _params())
-def test_loss_and_gradient_unchanged(key):
-    entry = REFERENCE[key]
+def _pipeline(entry):
     scene_key = (entry["scene"].removesuffix(f"-{entry['variant']}"), entry["variant"])
     if scene_key not in _SCENES:
         _SCENES[scene_key] = cg.load_scene(*scene_key)
-    pipe = cg.Pipeline(_SCENES[scene_key], simulator=entry["simulator"],
+    return cg.Pipeline(_SCENES[scene_key], simulator=entry["simulator"],
                        renderer=entry["renderer"], fused=entry["path"] == "fused")
-    ev = pipe.evaluate(np.array(entry["p"]), path=entry["path"])
+
+
+def _gradient_tolerance(entry) -> float:
+    """Relative to the gradient's largest component. float32 rollouts: 1e-5. The quick
+    variants' rollouts are thousands of steps with hard coverage: there a 1e-6 relative change
+    of p moves the gradient by up to 1.9e-4 of its largest component (measured on all four,
+    2026-12-21) while the loss moves by at most 4e-7, so rounding that differs between
+    machines can move the gradient by about that much."""
+    return 1e-3 if entry["variant"] else 1e-5
+
+
+@pytest.mark.parametrize("key", _params())
+def test_loss_and_gradient_unchanged(key):
+    entry = REFERENCE[key]
+    ev = _pipeline(entry).evaluate(np.array(entry["p"]), path=entry["path"])
     assert ev.path == entry["path"]
     assert ev.loss == pytest.approx(entry["loss"], rel=1e-6, abs=1e-12)
     want = np.array(entry["grad"])
-    # float32 rollouts: equal to rounding, judged against the gradient's own scale.
-    np.testing.assert_allclose(ev.grad, want, rtol=1e-5, atol=1e-5 * np.abs(want).max())
+    tol = _gradient_tolerance(entry)
+    np.testing.assert_allclose(ev.grad, want, rtol=tol, atol=tol * np.abs(want).max())
+
+
+@pytest.mark.parametrize("key", [k for k in _params() if REFERENCE[k.values[0]]["path"] != "fused"])
+def test_reference_point_is_off_coverage_edges(key):
+    """Rounding-sized changes of p leave the loss within the comparison's tolerance: the
+    entry is not on a coverage edge (module docstring), so every machine sees the same side. The
+    fused entries share their forward with a generic twin and are left out."""
+    entry = REFERENCE[key]
+    pipe = _pipeline(entry)
+    p = np.array(entry["p"])
+    for step in (1e-6, -1e-6):
+        loss = pipe.evaluate(p * (1 + step), grad=False, path="generic").loss
+        assert loss == pytest.approx(entry["loss"], rel=1e-6, abs=1e-12), (key, step)
