@@ -59,9 +59,14 @@ def _reset_peaks(device: str) -> None:
 
 
 @pytest.mark.parametrize("device, variant, B", CASES)
-def test_batched_iteration(benchmark, device, variant, B):
+def test_batched_iteration(benchmark, device, variant, B, monkeypatch):
     pytest.importorskip("warp")
     pytest.importorskip("torch")
+    if device.startswith("cuda"):
+        # The memory estimate (cablegrad.scene.sizes) is PyTorch-tape-minded, about 0.6 GB per
+        # full-Reach member, so B = 64 is over the default 16 GB budget; the Warp rollout needs
+        # far less, and measuring how much is this benchmark's point.
+        monkeypatch.setenv("CABLEGRAD_MEMORY_BUDGET_GB", "80")
     scene = cg.load_scene("reach", variant=variant)
     pipe = cg.Pipeline(scene, simulator=PAIR[0], renderer=PAIR[1], device=device)
     K, C = scene.optimizer.keyframes, scene.num_cables

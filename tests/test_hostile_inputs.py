@@ -352,6 +352,49 @@ def test_absurd_keyframes_are_refused(tmp_path):
         cg.load_scene(path)
 
 
+def _budget_for_members(scene, members: float) -> str:
+    """A memory budget (GB, as the environment variable takes it) that holds about `members`
+    batch members of `scene` by its estimate."""
+    from cablegrad.scene.sizes import GB, scene_estimate
+
+    return f"{members * scene_estimate(scene, batch=1).total / GB:.9g}"
+
+
+def test_a_batch_beyond_the_budget_is_refused_before_it_runs(tmp_path, monkeypatch):
+    scene = cg.load_scene(tiny(tmp_path))
+    monkeypatch.setenv("CABLEGRAD_MEMORY_BUDGET_GB", _budget_for_members(scene, 10))
+    pipe = cg.Pipeline(scene, simulator="torch", renderer="torch")
+    assert pipe.evaluate_batch(np.full((3, scene.num_cables), 0.1)).losses.shape == (3,)
+    with pytest.raises(cg.InputError, match=r"a batch of 40 members: .* x 40 batch members "
+                                            r"needs ~.*fewer \[optimizer\] starts"):
+        pipe.evaluate_batch(np.full((40, scene.num_cables), 0.1))
+    with pytest.raises(cg.InputError, match="a batch of 40 members"):
+        pipe.forward_batch(np.zeros((40, scene.num_cables)))
+
+
+@pytest.mark.parametrize("where", ["command line", "scene file"])
+def test_too_many_starts_are_refused_before_the_run_folder_exists(tmp_path, where):
+    path = tiny(tmp_path, extra="[optimizer]\nstarts = 40\nupper = 1.0\n"
+                if where == "scene file" else "")
+    budget = _budget_for_members(cg.load_scene(tiny(tmp_path, name="one.toml")), 10)
+    out = tmp_path / "run"
+    args = ["--starts", "40", "--upper", "1"] if where == "command line" else []
+    r = cli("run", str(path), "--no-progress", "--out", str(out), *args,
+            env={"CABLEGRAD_MEMORY_BUDGET_GB": budget})
+    assert r.returncode == 3, r.stderr
+    assert "x 40 batch members needs" in r.stderr and "fewer [optimizer] starts" in r.stderr
+    assert len(r.stderr) < 2000   # the message names sizes, not 40 starting points
+    assert not out.exists()
+
+
+def test_failure_messages_summarise_a_large_batch():
+    from cablegrad.run.optimize import _short
+
+    assert _short([0.25, 1.0]) == "[0.25, 1.0]"
+    many = _short(np.linspace(0, 1, 100000).reshape(100000, 1))
+    assert len(many) < 200 and "(shape (100000, 1))" in many and "..." in many
+
+
 def test_many_via_points_are_located_as_a_search_of_every_element_would():
     from cablegrad.scene.generators import box_tet_mesh
 

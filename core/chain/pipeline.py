@@ -407,6 +407,8 @@ class Pipeline:
         :meth:`vjp_batch` needs.
         """
         P = self.simulator.check_pull_ratios_batch(P)
+        if len(P) > 1:
+            self.check_batch_memory(len(P))
         timings: dict[str, float] = {}
         X, sim_res = self._timed_rollout(self.simulator.forward_batch, P, timings)
         self._check_finite_batch(X, P)
@@ -416,6 +418,25 @@ class Pipeline:
         return np.asarray(losses, np.float64), BatchResiduals(
             P, X, sim_res, ren_res, obj_res, images, timings, np.asarray(penalties), grads,
             X_sim, flat_images)
+
+    def check_batch_memory(self, members: int) -> None:
+        """Refuse a batch whose rollouts and images need more memory than the scene's budget
+        (:mod:`cablegrad.scene.sizes`) before any of it is allocated: each member has its own.
+
+        **Arguments:**
+
+        - `members`: the batch size B.
+
+        **Raises:** :class:`cablegrad.InputError` naming the largest part, its numbers and what
+        to lower; :meth:`forward_batch` calls it for every batch of more than one member.
+        """
+        from cablegrad.scene.sizes import check_budget, scene_estimate
+
+        try:
+            check_budget(scene_estimate(self.scene, batch=members),
+                         self.scene.simulation.memory_budget_gb, f"a batch of {members} members")
+        except SceneError as e:
+            raise InputError(str(e)) from None
 
     @staticmethod
     def _timed_rollout(rollout, p, timings: dict):

@@ -298,6 +298,8 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
     n_cables = pipe.num_cables
     _check_settings(method, lr, iterations, tolerance, upper, keyframes, n_cables, result,
                     starts, seed)
+    if starts > 1:
+        pipe.check_batch_memory(starts)   # before the run folder, not at iteration 0
     if snapshot_times is None:
         duration = pipe.scene.simulation.duration
         snapshot_times = [0.0, duration / 2, duration]
@@ -370,6 +372,16 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
 
 def _one_line(text) -> str:
     return " ".join(str(text).split())
+
+
+def _short(values) -> str:
+    """An array for a message: every value up to 30 of them, else numpy's summary with the
+    first and last three (a multi-start batch can hold thousands)."""
+    a = np.round(np.asarray(values, dtype=np.float64), 6)
+    if a.size <= 30:
+        return str(a.tolist())
+    return np.array2string(a, threshold=30, edgeitems=3, separator=", ",
+                           max_line_width=10**6).replace("\n", "") + f" (shape {a.shape})"
 
 
 def _evaluate(pipe, p: np.ndarray, starts: int, failed: dict):
@@ -455,7 +467,7 @@ def _run(pipe, out: Path, info: dict, state: dict, history: list[dict], *, itera
                 hint = (f" The learning rate {lr:g} is probably too large for this scene; "
                         f"resume with a lower one: {resume_command(out, lr=f'{lr / 10:g}')}."
                         if isinstance(exc, SimulationError) and k > 0 else "")
-                msg = (f"{_one_line(exc)} (at iteration {k}, p = {np.round(p, 6).tolist()})."
+                msg = (f"{_one_line(exc)} (at iteration {k}, p = {_short(p)})."
                        f"{hint} The run folder {out} keeps the {k} iterations before it")
                 raise _fail(out, info, history, msg, type(exc), exc) from exc
             live = [i for i in range(starts) if str(i) not in failed] if starts > 1 else \
@@ -463,8 +475,8 @@ def _run(pipe, out: Path, info: dict, state: dict, history: list[dict], *, itera
             if not (np.all(np.isfinite(np.atleast_1d(loss)[live])) and
                     np.all(np.isfinite(np.atleast_1d(grad)[live]))):
                 msg = (f"the loss became non-finite at iteration {k} (loss "
-                       f"{np.asarray(loss).tolist()}, gradient {np.asarray(grad).tolist()}, "
-                       f"p = {np.round(p, 6).tolist()}): the "
+                       f"{_short(loss)}, gradient {_short(grad)}, "
+                       f"p = {_short(p)}): the "
                        f"learning rate {lr:g} is probably too large for this scene; resume "
                        f"with a lower one ({resume_command(out, lr=f'{lr / 10:g}')}) or bound "
                        f"p with [optimizer] upper. The run folder {out} keeps the {k} "

@@ -50,7 +50,7 @@ class SizeEstimate:
     - `parts`: ``{part: bytes}`` (``render``, ``simulation``, ``cables``, ``keyframes``).
     - `details`: ``{part: what the number is made of}``, for messages.
     - `advice`: ``{part: what to lower}``.
-    - `seconds_per_evaluation`: 2 x steps x elements (forward and backward) over
+    - `seconds_per_evaluation`: 2 x steps x elements x batch (forward and backward) over
       :data:`CPU_ELEMENT_STEPS_PER_SECOND`.
     """
 
@@ -110,7 +110,8 @@ def generator_size(generator: str, params: Mapping) -> tuple[int, int] | None:
 
 def estimate(*, nodes: int, elements: int, steps: int, frames: int,
              rigs: list[tuple[int, int]], keyframes: int = 1, cables: int = 1,
-             via_points: list[int] | None = None, iterations: int = 1) -> SizeEstimate:
+             via_points: list[int] | None = None, iterations: int = 1,
+             batch: int = 1) -> SizeEstimate:
     """Bytes of each part of a run.
 
     **Arguments:**
@@ -121,26 +122,32 @@ def estimate(*, nodes: int, elements: int, steps: int, frames: int,
     - `keyframes`, `cables`: the pull ratios' shape.
     - `via_points`: via points per cable.
     - `iterations`: optimizer iterations (the log keeps p and dl/dp of each).
+    - `batch`: members evaluated together (``[optimizer] starts``, or a batch given to
+      :meth:`cablegrad.Pipeline.evaluate_batch`): every member has its own rollout, tape and
+      images, so the rendering, simulation and keyframe parts scale with it.
 
     **Returns:** a :class:`SizeEstimate`.
     """
     out = SizeEstimate()
+    batch = max(1, int(batch))
+    members = f" x {batch} batch members" if batch > 1 else ""
+    fewer = "; or use fewer [optimizer] starts (--starts) / a smaller batch" if batch > 1 else ""
     pixels = sum(v * r * r for v, r in rigs)
     if rigs:
-        out.parts["render"] = pixels * (frames * BYTES_PER_PIXEL_FRAME + 8)
+        out.parts["render"] = batch * pixels * (frames * BYTES_PER_PIXEL_FRAME + 8)
         views = " + ".join(f"{v} views x {r}^2 px" for v, r in rigs)
-        out.details["render"] = f"{views} x {frames} frame(s)"
+        out.details["render"] = f"{views} x {frames} frame(s){members}"
         out.advice["render"] = "lower [render] resolution (or [objects.camera] resolution) or " \
-                               "the number of frames"
+                               "the number of frames" + fewer
     # Checkpointed rollout: boundary states plus one segment's tape, at the best segment length
     # (2 sqrt(steps 6 N 160 M) values), plus the frames and their cotangents.
     sim_values = 2 * math.sqrt(steps * 6 * nodes * TAPE_VALUES_PER_ELEMENT_STEP * elements) \
         + 3 * frames * nodes * 3
-    out.parts["simulation"] = 8 * sim_values
+    out.parts["simulation"] = 8 * sim_values * batch
     out.details["simulation"] = (f"{nodes} nodes, {elements} tetrahedra, {steps} steps, "
-                                 f"{frames} frame(s)")
+                                 f"{frames} frame(s){members}")
     out.advice["simulation"] = "coarsen the mesh (a generator's cells or resolution), or lower " \
-                               "duration / raise dt"
+                               "duration / raise dt" + fewer
     vias = list(via_points or [])
     if vias:
         # Per cable the dense W (H x local nodes) and the Gram matrix W W^T (H x H), float64.
@@ -150,11 +157,11 @@ def estimate(*, nodes: int, elements: int, steps: int, frames: int,
         out.advice["cables"] = "use fewer via points per cable (a few per block suffice)"
     if keyframes > 1:
         # p, dl/dp and Adam's two moments, in memory and once per iteration in log.jsonl.
-        out.parts["keyframes"] = 8 * keyframes * cables * (4 + 2 * iterations)
+        out.parts["keyframes"] = 8 * keyframes * cables * (4 + 2 * iterations) * batch
         out.details["keyframes"] = f"{keyframes} keyframes x {cables} cable(s) x {iterations} " \
-                                   f"iteration(s)"
-        out.advice["keyframes"] = "use fewer [optimizer] keyframes"
-    out.seconds_per_evaluation = 2 * steps * elements / CPU_ELEMENT_STEPS_PER_SECOND
+                                   f"iteration(s){members}"
+        out.advice["keyframes"] = "use fewer [optimizer] keyframes" + fewer
+    out.seconds_per_evaluation = 2 * steps * elements * batch / CPU_ELEMENT_STEPS_PER_SECOND
     return out
 
 
@@ -176,12 +183,14 @@ def check_budget(est: SizeEstimate, setting: float | None, where: str) -> None:
         f"[simulation] memory_budget_gb or {ENV_BUDGET} to raise it); {est.advice[part]}")
 
 
-def scene_estimate(scene) -> SizeEstimate:
-    """The :func:`estimate` of a built :class:`cablegrad.Scene`."""
+def scene_estimate(scene, batch: int | None = None) -> SizeEstimate:
+    """The :func:`estimate` of a built :class:`cablegrad.Scene` for `batch` members evaluated
+    together (default: the scene's ``[optimizer] starts``)."""
     sim = scene.simulation
     rigs = [(6, o.rig.resolution) for o in scene.objects if o.rig.enabled]
     return estimate(nodes=scene.robot.num_nodes, elements=scene.robot.num_tets,
                     steps=sim.num_steps, frames=len(sim.frame_times), rigs=rigs,
                     keyframes=scene.optimizer.keyframes, cables=scene.num_cables,
                     via_points=[len(c.via_points) for c in scene.cables],
-                    iterations=scene.optimizer.iterations)
+                    iterations=scene.optimizer.iterations,
+                    batch=scene.optimizer.starts if batch is None else batch)
