@@ -430,13 +430,9 @@ class Pipeline:
         **Raises:** :class:`cablegrad.InputError` naming the largest part, its numbers and what
         to lower; :meth:`forward_batch` calls it for every batch of more than one member.
         """
-        from cablegrad.scene.sizes import check_budget, scene_estimate
+        from cablegrad.scene.sizes import check_batch
 
-        try:
-            check_budget(scene_estimate(self.scene, batch=members),
-                         self.scene.simulation.memory_budget_gb, f"a batch of {members} members")
-        except SceneError as e:
-            raise InputError(str(e)) from None
+        check_batch(self.scene, members)
 
     @staticmethod
     def _timed_rollout(rollout, p, timings: dict):

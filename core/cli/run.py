@@ -99,7 +99,7 @@ def _run_or_resume(args, out):
 
             print(format_estimate(estimate(scene, simulator=args.simulator,
                                            renderer=args.renderer, objective=args.objective,
-                                           device=args.device)))
+                                           device=args.device, starts=args.starts)))
             return 0
         if out is None:
             # Chosen here so that Ctrl-C can name it.

@@ -7,6 +7,11 @@ compilation, first-call allocation) is timed on its own and left out. The simula
 step is the slope between the two lengths (forward plus backward), its fixed cost the intercept;
 the renderer's and objective's cost per frame come from the one-frame evaluations. The estimate
 of one iteration at the scene's own length is ``fixed + per_step * steps + per_frame * frames``.
+
+A multi-start run (``starts > 1``) evaluates every start in one batched rollout per iteration,
+so the timed evaluations are batches of that many members (:meth:`Pipeline.forward_batch` and
+``vjp_batch``): what a batch costs depends on the simulator (a native batch on a GPU costs
+little more than one member, Warp's on a CPU about one member each, a looped one exactly that).
 """
 
 from __future__ import annotations
@@ -24,10 +29,14 @@ def _shortened(scene, steps: int):
         sim, duration=duration, frame_times=np.array([duration])))
 
 
-def _timed(pipe, p) -> dict:
+def _timed(pipe, p, starts: int) -> dict:
     t0 = time.perf_counter()
-    _, res = pipe.forward(p)
-    pipe.vjp(res)
+    if starts > 1:
+        _, res = pipe.forward_batch(np.broadcast_to(p, (starts,) + p.shape).copy())
+        pipe.vjp_batch(res)
+    else:
+        _, res = pipe.forward(p)
+        pipe.vjp(res)
     tm = dict(res.timings)
     tm["wall"] = time.perf_counter() - t0
     return tm
@@ -35,7 +44,7 @@ def _timed(pipe, p) -> dict:
 
 def estimate(scene, *, simulator: str | None = None, renderer: str | None = None,
              objective: str | None = None, device: str | None = None, steps: int = 40,
-             repeats: int = 2) -> dict:
+             repeats: int = 2, starts: int | None = None) -> dict:
     """Time a few steps of `scene`'s pipeline and extrapolate to one full iteration.
 
     **Arguments:**
@@ -44,14 +53,29 @@ def estimate(scene, *, simulator: str | None = None, renderer: str | None = None
     - `simulator`, `renderer`, `objective`, `device`: as for :class:`cablegrad.Pipeline`.
     - `steps`: the shorter timed rollout (the longer one has ``3 * steps``).
     - `repeats`: timed evaluations per length (the fastest counts).
+    - `starts`: starting points evaluated together each iteration (default: the scene's
+      ``[optimizer] starts``); above 1 every timed evaluation is a batch of that many.
 
     **Returns:** a dict: ``warmup_s`` (the first evaluation, compilation included),
     ``sim_per_step_s``, ``sim_fixed_s``, ``render_per_frame_s`` (renderer and objective, forward
     and backward), ``steps``, ``frames``, ``simulate_s``, ``render_s``, ``iteration_s`` (the
     estimate), ``iterations`` and ``run_s`` (the scene's iteration count times the estimate),
-    and the plugin names and device.
+    ``starts``, and the plugin names and device.
+
+    **Raises:** :class:`cablegrad.InputError` for `starts` not a whole number >= 1, or a batch
+    of `starts` members above the memory budget.
     """
     from cablegrad.chain.pipeline import Pipeline
+    from cablegrad.errors import InputError
+
+    starts = scene.optimizer.starts if starts is None else starts
+    if isinstance(starts, bool) or not isinstance(starts, int | np.integer) or starts < 1:
+        raise InputError(f"starts must be a whole number >= 1, got {starts!r}")
+    starts = int(starts)
+    if starts > 1:
+        from cablegrad.scene.sizes import check_batch
+
+        check_batch(scene, starts)   # at the scene's own length, before any timing
 
     sim = scene.simulation
     full_steps = max(1, int(round(sim.duration / sim.dt)))
@@ -66,8 +90,8 @@ def estimate(scene, *, simulator: str | None = None, renderer: str | None = None
         names = dict(pipe.names)
         p = np.full((keys, pipe.num_cables), 0.1) if keys > 1 else np.full(pipe.num_cables, 0.1)
         if not timings:
-            timings["warmup"] = _timed(pipe, p)["wall"]
-        runs = [_timed(pipe, p) for _ in range(repeats)]
+            timings["warmup"] = _timed(pipe, p, starts)["wall"]
+        runs = [_timed(pipe, p, starts) for _ in range(repeats)]
         timings[n] = min(runs, key=lambda t: t["wall"])
     a, b = timings[steps], timings[3 * steps]
     sim_a = a["simulate"] + a["backward_simulate"]
@@ -84,7 +108,7 @@ def estimate(scene, *, simulator: str | None = None, renderer: str | None = None
             "render_per_frame_s": per_frame, "steps": full_steps, "frames": frames,
             "simulate_s": simulate, "render_s": render, "iteration_s": iteration,
             "iterations": iterations, "run_s": iteration * iterations,
-            "timed_steps": [steps, 3 * steps]}
+            "timed_steps": [steps, 3 * steps], "starts": starts}
 
 
 def format_estimate(e: dict) -> str:
@@ -92,9 +116,11 @@ def format_estimate(e: dict) -> str:
     def hms(s):
         return f"{s:.1f} s" if s < 120 else f"{s / 60:.1f} min" if s < 7200 else f"{s / 3600:.1f} h"
 
+    batch = (f"; {e['starts']} starts, timed as one batch of {e['starts']}"
+             if e.get("starts", 1) > 1 else "")
     return "\n".join([
         f"estimate for {e['scene']}: {e.get('simulator', '?')} simulator, "
-        f"{e.get('renderer', '?')} renderer, device {e['device']}",
+        f"{e.get('renderer', '?')} renderer, device {e['device']}{batch}",
         f"  warm-up (compilation, first call; not counted): {e['warmup_s']:.2f} s",
         f"  simulator, forward + backward: {e['sim_per_step_s'] * 1e3:.3f} ms per step x "
         f"{e['steps']} steps + {e['sim_fixed_s']:.3f} s = {hms(e['simulate_s'])} "

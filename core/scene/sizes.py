@@ -19,7 +19,7 @@ import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
-from cablegrad.errors import SceneError
+from cablegrad.errors import InputError, SceneError
 
 DEFAULT_BUDGET_GB = 16.0
 ENV_BUDGET = "CABLEGRAD_MEMORY_BUDGET_GB"
@@ -194,3 +194,17 @@ def scene_estimate(scene, batch: int | None = None) -> SizeEstimate:
                     via_points=[len(c.via_points) for c in scene.cables],
                     iterations=scene.optimizer.iterations,
                     batch=scene.optimizer.starts if batch is None else batch)
+
+
+def check_batch(scene, members: int) -> None:
+    """Refuse a batch of `members` members of `scene` (each with its own rollout, checkpoints
+    and images) whose estimate is above the scene's memory budget.
+
+    **Raises:** :class:`cablegrad.InputError` (the batch is the caller's input) with
+    :func:`check_budget`'s message.
+    """
+    try:
+        check_budget(scene_estimate(scene, batch=members), scene.simulation.memory_budget_gb,
+                     f"a batch of {members} members")
+    except SceneError as e:
+        raise InputError(str(e)) from None
