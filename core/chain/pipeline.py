@@ -56,6 +56,7 @@ from cablegrad.frameworks import (
 from cablegrad.plugin.interfaces import ObjectImages, Objective, Renderer, Simulator
 from cablegrad.scene.cable_readout import has_limits, limit_penalty, limit_times
 from cablegrad.scene.cameras import Cameras
+from cablegrad.scene.sizes import check_batch
 from cablegrad.settings import options_dict, schema_of
 
 STAGES = ("simulate", "render", "objective", "backward")
@@ -407,8 +408,8 @@ class Pipeline:
         :meth:`vjp_batch` needs.
         """
         P = self.simulator.check_pull_ratios_batch(P)
-        if len(P) > 1:
-            self.check_batch_memory(len(P))
+        if len(P) > 1:   # every member has its own rollout and images: refuse before any
+            check_batch(self.scene, len(P))
         timings: dict[str, float] = {}
         X, sim_res = self._timed_rollout(self.simulator.forward_batch, P, timings)
         self._check_finite_batch(X, P)
@@ -418,21 +419,6 @@ class Pipeline:
         return np.asarray(losses, np.float64), BatchResiduals(
             P, X, sim_res, ren_res, obj_res, images, timings, np.asarray(penalties), grads,
             X_sim, flat_images)
-
-    def check_batch_memory(self, members: int) -> None:
-        """Refuse a batch whose rollouts and images need more memory than the scene's budget
-        (:mod:`cablegrad.scene.sizes`) before any of it is allocated: each member has its own.
-
-        **Arguments:**
-
-        - `members`: the batch size B.
-
-        **Raises:** :class:`cablegrad.InputError` naming the largest part, its numbers and what
-        to lower; :meth:`forward_batch` calls it for every batch of more than one member.
-        """
-        from cablegrad.scene.sizes import check_batch
-
-        check_batch(self.scene, members)
 
     @staticmethod
     def _timed_rollout(rollout, p, timings: dict):

@@ -35,6 +35,7 @@ from cablegrad.run.folder import (
 )
 from cablegrad.scene.model import OPTIMIZER_METHODS, OptimizerSettings
 from cablegrad.scene.names import check_distinct, check_name
+from cablegrad.scene.sizes import check_batch
 from cablegrad.settings import check_table, options_dict, schema_of
 
 METHODS = OPTIMIZER_METHODS
@@ -299,7 +300,7 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
     _check_settings(method, lr, iterations, tolerance, upper, keyframes, n_cables, result,
                     starts, seed)
     if starts > 1:
-        pipe.check_batch_memory(starts)   # before the run folder, not at iteration 0
+        check_batch(pipe.scene, starts)   # before the run folder, not at iteration 0
     if snapshot_times is None:
         duration = pipe.scene.simulation.duration
         snapshot_times = [0.0, duration / 2, duration]

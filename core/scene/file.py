@@ -330,7 +330,7 @@ def _check_sizes(top: dict, size, where: str, cables) -> None:
     est = estimate(nodes=nodes, elements=elements, steps=steps, frames=frames, rigs=rigs,
                    keyframes=opt["keyframes"], cables=max(1, len(vias or [1])),
                    via_points=vias, iterations=opt["iterations"],
-                   batch=opt.get("starts") or 1)
+                   batch=opt["starts"])
     check_budget(est, s["memory_budget_gb"], where)
 
 

@@ -198,7 +198,8 @@ def scene_estimate(scene, batch: int | None = None) -> SizeEstimate:
 
 def check_batch(scene, members: int) -> None:
     """Refuse a batch of `members` members of `scene` (each with its own rollout, checkpoints
-    and images) whose estimate is above the scene's memory budget.
+    and images) whose estimate is above the scene's memory budget: ``Pipeline.forward_batch``,
+    ``optimize`` (before the run folder) and ``run --estimate`` call it.
 
     **Raises:** :class:`cablegrad.InputError` (the batch is the caller's input) with
     :func:`check_budget`'s message.
