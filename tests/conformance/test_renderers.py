@@ -3,11 +3,17 @@ use (:class:`cablegrad.testing.RendererContract`), one subclass per backend."""
 
 from __future__ import annotations
 
+import os
+
 import pytest
 
 from cablegrad.errors import MissingFrameworkError
 from cablegrad.plugin import registry
 from cablegrad.testing import RendererContract
+
+# The device the kit runs the built-ins on: the CPU here and in CI; a GPU machine sets
+# CABLEGRAD_TEST_DEVICE=cuda:0 to run the same contract on CUDA.
+TEST_DEVICE = os.environ.get("CABLEGRAD_TEST_DEVICE", "cpu")
 
 
 class BuiltinRenderer(RendererContract):
@@ -23,7 +29,7 @@ class BuiltinRenderer(RendererContract):
             cls = registry.lookup("renderers", self.name)
         except MissingFrameworkError as err:
             pytest.skip(str(err))
-        return lambda **options: cls(device="cpu", **options)
+        return lambda **options: cls(device=TEST_DEVICE, **options)
 
     def test_runs_on_the_cpu(self):
         assert "cpu" in registry.registered("renderers")[self.name].devices

@@ -4,12 +4,17 @@ use (:class:`cablegrad.testing.SimulatorContract`), one subclass per backend."""
 from __future__ import annotations
 
 import importlib.util
+import os
 
 import pytest
 
 from cablegrad.errors import MissingFrameworkError
 from cablegrad.plugin import registry
 from cablegrad.testing import SimulatorContract
+
+# The device the kit runs the built-ins on: the CPU here and in CI; a GPU machine sets
+# CABLEGRAD_TEST_DEVICE=cuda:0 to run the same contract on CUDA.
+TEST_DEVICE = os.environ.get("CABLEGRAD_TEST_DEVICE", "cpu")
 
 
 class BuiltinSimulator(SimulatorContract):
@@ -27,7 +32,7 @@ class BuiltinSimulator(SimulatorContract):
             cls = registry.lookup("simulators", self.name)
         except MissingFrameworkError as err:
             pytest.skip(str(err))
-        return lambda scene, **options: cls(scene, device="cpu", **options)
+        return lambda scene, **options: cls(scene, device=TEST_DEVICE, **options)
 
     def test_runs_on_the_cpu(self):
         assert "cpu" in registry.registered("simulators")[self.name].devices
