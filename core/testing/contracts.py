@@ -87,6 +87,27 @@ def _assert_same(actual: Any, expected: Any, rtol: float, what: str) -> None:
     np.testing.assert_allclose(a, e, rtol=rtol, atol=rtol * scale, err_msg=what)
 
 
+def _check_gradient_type(g: Any, framework: str, device: str, dtype, of: str) -> None:
+    """A VJP's result: an array of the stage's framework, on its device, of `dtype` (that of
+    the output `of` it is the transpose for)."""
+    found = framework_of(g)
+    assert found == framework, (
+        f"the VJP returned a {found} array ({type(g).__name__}); the stage's arrays are "
+        f"{framework}")
+    assert device_of(g) == device, f"the VJP is on {device_of(g)}, the stage on {device}"
+    gn = to_numpy(g)
+    assert gn.dtype == dtype, (
+        f"the VJP is {gn.dtype}; the stage computes in {np.dtype(dtype)} ({of}'s dtype), and "
+        f"its gradients keep that precision")
+
+
+def mirrored(cameras: Cameras) -> Cameras:
+    """`cameras` with each image mirrored left to right: the view's right axis negated, which
+    flips the sign of det R (and the screen-space winding of every triangle)."""
+    rotations = cameras.rotations * np.array([-1.0, 1.0, 1.0])[None, :, None]
+    return dataclasses.replace(cameras, rotations=rotations)
+
+
 # ============================================================================ simulators
 
 
@@ -165,8 +186,11 @@ class SimulatorContract:
         assert device_of(X) == sim.device
         Xn = to_numpy(X)
         assert Xn.shape == (T, N, 3)
+        assert np.issubdtype(Xn.dtype, np.floating), f"X is {Xn.dtype}, not a float array"
         assert np.all(np.isfinite(Xn))
-        dp = to_numpy(sim.vjp(residuals, self.cotangent(sim, X, np.ones(Xn.shape))))
+        dp = sim.vjp(residuals, self.cotangent(sim, X, np.ones(Xn.shape)))
+        _check_gradient_type(dp, type(sim).framework, sim.device, Xn.dtype, "X")
+        dp = to_numpy(dp)
         assert dp.shape == (C,) and np.all(np.isfinite(dp))
         np.testing.assert_array_equal(to_numpy(sim.simulate(np.array([0.5, 0.0]))), Xn)
 
@@ -317,12 +341,15 @@ class SimulatorContract:
 
     # -- statelessness ----------------------------------------------------------------------
 
-    def test_reentrant(self, make_simulator, scene):
-        """Two forwards in flight (different p shapes), VJPs in either order and repeated:
-        each equals a fresh instance's single forward and VJP."""
+    @pytest.mark.parametrize("shapes", ["different", "same"])
+    def test_reentrant(self, make_simulator, scene, shapes):
+        """Two forwards in flight (p of different shapes, or of one shape, so that a buffer
+        kept per shape and shared by both is seen), VJPs in either order and repeated: each
+        equals a fresh instance's single forward and VJP."""
         rng = np.random.default_rng(4)
         shape = (2, scene.robot.num_nodes, 3)
-        pa, pb = np.array([1.0, 0.5]), np.array([[0.0, 0.3], [2.0, 0.0]])
+        pa = np.array([1.0, 0.5])
+        pb = np.array([[0.0, 0.3], [2.0, 0.0]]) if shapes == "different" else np.array([2.0, 0.1])
         wa, wb = rng.standard_normal(shape), rng.standard_normal(shape)
         sim = make_simulator(scene)
         Xa, ra = sim.forward(pa)
@@ -431,6 +458,13 @@ class RendererContract:
     def assert_matches_ray_caster(self, depth, mask, vertices, faces, cameras) -> None:
         ref, ref_mask, margin = ray_cast_depth(vertices, faces, cameras)
         disputed = margin < 1e-4   # pixels on an edge may go either way
+        # So may pixels whose hit lies on a clip plane: those whose reference changes when the
+        # planes move by a relative 1e-4.
+        for sign in (-1, 1):
+            moved = dataclasses.replace(cameras, near=cameras.near * (1 + sign * 1e-4),
+                                        far=cameras.far * (1 - sign * 1e-4))
+            ref_moved, mask_moved, _ = ray_cast_depth(vertices, faces, moved)
+            disputed |= (mask_moved != ref_mask) | (np.abs(ref_moved - ref) > 1e-6)
         assert np.all((mask == ref_mask) | disputed), "coverage differs from the ray caster"
         both = mask & ref_mask & ~disputed
         assert both.any()
@@ -484,17 +518,65 @@ class RendererContract:
         assert np.all(depth[0] <= R / ray_length * (1 + 1e-5))
         assert np.all(depth[0] >= inner / ray_length * (1 - 1e-5))
 
+    @pytest.mark.parametrize("handedness", ["as-built", "mirrored"])
+    @pytest.mark.parametrize("winding", ["outward", "inward"])
     @pytest.mark.parametrize("view", ["interior", "exterior"])
-    def test_depth_matches_a_ray_caster(self, make_renderer, view):
+    def test_depth_matches_a_ray_caster(self, make_renderer, view, winding, handedness):
+        """From inside and outside a closed mesh, with its faces wound either way, through
+        cameras of either handedness (the cube rig's rotations have det +1, a look_at camera's
+        -1; mirrored flips each): every combination shows the renderer triangles of both
+        screen-space windings, so a renderer that culls either winding fails."""
         v, f = sphere_mesh(0.05, subdivisions=2)
+        if winding == "inward":
+            f = np.ascontiguousarray(f[:, ::-1])
         if view == "interior":
             v = v * np.array([1.0, 0.8, 1.2])
             cams = cube_rig([0.01, -0.005, 0.008], resolution=12)
         else:   # silhouettes and uncovered pixels
             v = v + np.array([0.01, -0.005, 0.3])
             cams = look_at([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], resolution=16, fov=30)
+        if handedness == "mirrored":
+            cams = mirrored(cams)
         depth, mask, _ = self.render(make_renderer(), v[None], f, cams)
         self.assert_matches_ray_caster(depth[0], mask[0], v, f, cams)
+
+    @pytest.mark.parametrize("plane", ["near", "far", "both"])
+    def test_geometry_crossing_the_clip_planes(self, make_renderer, plane):
+        """A sphere (depths 0.25 to 0.35) cut by the near plane (its front cap is clipped, so
+        pixels there see the inside of its back), by the far plane (its rim is beyond it, so
+        pixels there are uncovered), or both: depth and coverage as the ray caster's, which
+        keeps the nearest hit with near <= z <= far."""
+        v, f = sphere_mesh(0.05, center=(0.01, -0.005, 0.3), subdivisions=2)
+        near, far = {"near": (0.27, 10.0), "far": (1e-3, 0.29), "both": (0.27, 0.33)}[plane]
+        cams = look_at([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], resolution=16, fov=30, near=near,
+                       far=far)
+        depth, mask, _ = self.render(make_renderer(), v[None], f, cams)
+        self.assert_matches_ray_caster(depth[0], mask[0], v, f, cams)
+
+    @pytest.mark.parametrize("precision", ["default", "float64"])
+    def test_output_and_gradient_types(self, make_renderer, precision):
+        """Depth and its VJP are arrays of the renderer's framework on its device; the depth
+        is float64 with :attr:`float64_options`; the VJP has the depth's dtype."""
+        if precision == "float64" and not self.float64_options:
+            pytest.skip("no float64_options: a renderer of one precision")
+        v, f = sphere_mesh(0.05, center=(0.01, 0.0, 0.3), subdivisions=1)
+        cams = look_at([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], resolution=12, fov=40)
+        options = self.float64_options if precision == "float64" else {}
+        with self.float64() if options else contextlib.nullcontext():
+            ren = make_renderer(**options)
+            (depth, mask), residuals = ren.forward(_hand_over(v[None], ren), f, cams)
+            framework = _array_framework(type(ren))
+            for name, a in (("depth", depth), ("mask", mask)):
+                assert framework_of(a) == framework, (
+                    f"{name} is a {framework_of(a)} array; the class says {framework}")
+                assert device_of(a) == ren.device, f"{name} is on {device_of(a)}"
+            d = to_numpy(depth)
+            assert np.issubdtype(d.dtype, np.floating), f"depth is {d.dtype}"
+            if options:
+                assert d.dtype == np.float64, (
+                    f"depth is {d.dtype} with float64_options {options}")
+            g = ren.vjp(residuals, _hand_over(np.ones(d.shape, d.dtype), ren))
+            _check_gradient_type(g, framework, ren.device, d.dtype, "the depth")
 
     # -- gradients --------------------------------------------------------------------------
 
@@ -562,15 +644,25 @@ class RendererContract:
 
     # -- statelessness ----------------------------------------------------------------------
 
-    def test_reentrant(self, make_renderer):
-        """Two forwards in flight (different meshes, rigs and image sizes), VJPs in either order
-        and repeated: each equals a fresh instance's single forward and VJP."""
+    @pytest.mark.parametrize("shapes", ["different", "same"])
+    def test_reentrant(self, make_renderer, shapes):
+        """Two forwards in flight, VJPs in either order and repeated: each equals a fresh
+        instance's single forward and VJP. "different": other meshes, rigs and image sizes;
+        "same": two meshes of one shape under two rigs of one shape, so that a buffer kept per
+        shape and shared by both forwards (overwritten by the second, read by the first's VJP
+        or returned as its output) is seen."""
         va, f = sphere_mesh(0.05, subdivisions=1)
-        vb = va * np.array([1.0, 0.8, 1.2]) + np.array([0.0, 0.0, 0.25])
-        cams_a = cube_rig([0.005, 0.0, 0.01], resolution=8)
-        cams_b = look_at([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], resolution=12, fov=40)
         rng = np.random.default_rng(5)
-        wa, wb = rng.normal(size=(1, 6, 8, 8)), rng.normal(size=(1, 1, 12, 12))
+        cams_a = cube_rig([0.005, 0.0, 0.01], resolution=8)
+        wa = rng.normal(size=(1, 6, 8, 8))
+        if shapes == "different":
+            vb = va * np.array([1.0, 0.8, 1.2]) + np.array([0.0, 0.0, 0.25])
+            cams_b = look_at([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], resolution=12, fov=40)
+            wb = rng.normal(size=(1, 1, 12, 12))
+        else:
+            vb = va * np.array([1.2, 0.9, 1.0])
+            cams_b = cube_rig([-0.01, 0.005, 0.0], resolution=8)
+            wb = rng.normal(size=(1, 6, 8, 8))
         ren = make_renderer()
         (da, ma), ra = ren.forward(_hand_over(va[None], ren), f, cams_a)
         (db, mb), rb = ren.forward(_hand_over(vb[None], ren), f, cams_b)
@@ -659,6 +751,18 @@ class ObjectiveContract:
         for name, g in grads.items():
             assert framework_of(g) == framework
             assert to_numpy(g).shape == to_numpy(images[name].robot_depth).shape
+        self.assert_types(obj, images, loss, grads)
+
+    @staticmethod
+    def assert_types(objective: Objective, images, loss: Any, grads: dict[str, Any]) -> None:
+        """The loss and each gradient: arrays of the images' framework, on their device, of
+        the robot depth's dtype."""
+        depth = next(iter(images.values())).robot_depth
+        framework, device, dtype = framework_of(depth), device_of(depth), to_numpy(depth).dtype
+        assert to_numpy(loss).dtype == dtype, (
+            f"the loss is {to_numpy(loss).dtype} for {dtype} images; it keeps their precision")
+        for name, g in grads.items():
+            _check_gradient_type(g, framework, device, dtype, f"{name}.robot_depth")
 
     def test_vjp_matches_finite_differences(self, make_objective):
         images = self.make_images()
@@ -705,8 +809,8 @@ class ObjectiveContract:
         assert float(to_numpy(loss)) == pytest.approx(float(to_numpy(ref_loss)),
                                                       rel=self.framework_rtol)
         assert set(grads) == set(ref_grads)
+        self.assert_types(obj, _images_in(images, framework), loss, grads)
         for n, g in grads.items():
-            assert framework_of(g) == framework
             np.testing.assert_allclose(to_numpy(g), ref_grads[n], rtol=self.framework_rtol)
 
     # -- input checks -----------------------------------------------------------------------
@@ -718,7 +822,8 @@ class ObjectiveContract:
     # -- statelessness ----------------------------------------------------------------------
 
     def test_reentrant(self, make_objective):
-        """Two forwards in flight, VJPs in either order and repeated: each equals a fresh
+        """Two forwards in flight on images of one shape (so that a buffer kept per shape and
+        shared by both is seen), VJPs in either order and repeated: each equals a fresh
         instance's single forward and VJP."""
         images_a, images_b = self.make_images(0), self.make_images(1)
         obj = make_objective()
