@@ -55,6 +55,7 @@ class JaxRasterizer(Renderer):
     extra = "jax"
     devices = ("cpu", "cuda")
     Options = JaxRasterOptions
+    coverages = ("hard", "smooth")
 
     def __init__(self, *, device: str = "cpu", **options: Any):
         super().__init__(device=device, **options)

@@ -72,6 +72,7 @@ class TorchRasterizer(Renderer):
     extra = "torch"
     devices = ("cpu", "cuda")
     Options = TorchRasterOptions
+    coverages = ("hard", "smooth")
 
     def __init__(self, *, device: str = "cpu", **options: Any):
         super().__init__(device=device, **options)

@@ -48,13 +48,15 @@ def gradcheck(scene, *, simulators=None, renderers=None, fd: bool = False, p=Non
     - `p`: the pull ratios to check at (default 0.3 for every cable; ``(C,)`` or ``(K, C)``).
     - `objective`, `device`: as for :class:`cablegrad.Pipeline`.
     - `coverage`: ``"hard"`` or ``"smooth"`` in place of the scene's ``[render] coverage``
-      (None: the scene's).
+      (None: the scene's). Renderers that cannot render it are refused where named and left
+      out (listed under ``"skipped"``) where `renderers` is None.
 
-    **Returns:** ``{"p", "pairs": [{"simulator", "renderer", "loss", "grad"}...], "fd",
-    "reference", "pair_rel_diff", "fd_rel_diff", "max_rel_diff"}``; the relative differences
-    are :func:`relative_difference` against the first pair.
+    **Returns:** ``{"p", "coverage", "pairs": [{"simulator", "renderer", "coverage", "loss",
+    "grad"}...], "skipped": [{"renderer", "why"}...], "fd", "reference", "pair_rel_diff",
+    "fd_rel_diff", "max_rel_diff"}``; each pair's coverage is the one its renderer rendered;
+    the relative differences are :func:`relative_difference` against the first pair.
     """
-    from cablegrad.chain.pipeline import Pipeline
+    from cablegrad.chain.pipeline import Pipeline, check_coverage
     from cablegrad.plugin.registry import framework_available, lookup, registered
 
     def names(kind, given):
@@ -72,6 +74,16 @@ def gradcheck(scene, *, simulators=None, renderers=None, fd: bool = False, p=Non
     if coverage is not None:
         scene = with_coverage(scene, coverage)
     sims, rens = names("simulators", simulators), names("renderers", renderers)
+    skipped = []
+    if not renderers:  # the installed ones: those that cannot render the coverage sit out
+        for r in list(rens):
+            try:
+                check_coverage(lookup("renderers", r), r, scene.render.coverage, {})
+            except InputError as exc:
+                rens.remove(r)
+                skipped.append({"renderer": r, "why": str(exc)})
+        if not rens:
+            raise InputError(skipped[0]["why"])
     if not (np.isfinite(eps) and eps > 0):
         raise InputError(f"finite-difference step must be > 0, got {eps!r}")
     p = np.full(scene.num_cables, 0.3) if p is None else np.asarray(p, dtype=np.float64)
@@ -81,11 +93,13 @@ def gradcheck(scene, *, simulators=None, renderers=None, fd: bool = False, p=Non
             pipe = Pipeline(scene, simulator=s, renderer=r, objective=objective, device=device,
                             **(pipeline_options or {}))
             loss, grad = pipe.value_and_grad(p)
-            pairs.append({"simulator": s, "renderer": r, "loss": loss, "grad": grad.tolist()})
+            pairs.append({"simulator": s, "renderer": r, "coverage": pipe.coverage,
+                          "loss": loss, "grad": grad.tolist()})
             first = first or pipe
     ref = np.asarray(pairs[0]["grad"])
     pair_diff = max([relative_difference(q["grad"], ref) for q in pairs[1:]], default=0.0)
-    out = {"p": p.tolist(), "pairs": pairs, "fd": None,
+    out = {"p": p.tolist(), "coverage": scene.render.coverage, "pairs": pairs,
+           "skipped": skipped, "fd": None,
            "reference": {"simulator": pairs[0]["simulator"], "renderer": pairs[0]["renderer"]},
            "pair_rel_diff": pair_diff, "fd_rel_diff": None}
     if fd:

@@ -186,6 +186,35 @@ def _plugin_options(kind: str, chosen: str, scene_name: str, scene_options: dict
     return dict(scene_options) if resolve_name(kind, scene_name) == chosen else {}
 
 
+def check_coverage(cls: type, name: str, coverage: str, options: dict) -> str:
+    """The coverage renderer `cls` will render for a scene asking for `coverage` (its
+    ``[render] coverage``), given the renderer `options`; an :class:`InputError` where the
+    renderer cannot render it (docs/plugins.md: a renderer declares ``coverages``).
+
+    **Returns:** ``"hard"`` or ``"smooth"``.
+    """
+    from cablegrad.plugin.registry import registered
+
+    declared = tuple(getattr(cls, "coverages", ("hard",)))
+    wanted = options.get("coverage", coverage)
+    if wanted in declared:
+        if wanted != coverage:
+            import warnings
+
+            warnings.warn(f"renderer {name!r} renders {wanted} coverage (its option coverage = "
+                          f"{wanted!r}), though the scene's [render] coverage is {coverage!r}",
+                          stacklevel=3)
+        return wanted
+    capable = sorted(n for n, c in registered("renderers").items()
+                     if wanted in getattr(c, "coverages", ("hard",)))
+    raise InputError(
+        f"the scene asks for {wanted} coverage, but renderer {name!r} renders "
+        f"{' and '.join(declared)} coverage only (its class declares coverages = {declared}); "
+        f"choose a renderer that renders it ({', '.join(capable) or 'none is registered'}) "
+        f"in [backends] renderer or on the command line, or set [render] coverage = "
+        f"\"{declared[0]}\" (--coverage {declared[0]})")
+
+
 def group_rigs(rigs: list[tuple[Any, Cameras]]) -> list[CameraGroup]:
     """Group camera rigs that share a resolution, field of view and clip range, so each group is
     one batched renderer call (rigs keep the scene's order within a group)."""
@@ -282,13 +311,18 @@ class Pipeline:
         if isinstance(renderer, Renderer):
             self.renderer = renderer
             self.renderer_name = type(renderer).__name__
+            self.coverage = check_coverage(type(renderer), self.renderer_name,
+                                           scene.render.coverage, options_dict(renderer.options))
         else:
             self.renderer_name = resolve_name("renderers", renderer or backends.renderer)
             options = _plugin_options("renderers", self.renderer_name, backends.renderer,
                                       backends.renderer_options, renderer_options)
-            # The scene's [render] coverage reaches every renderer that declares the option.
-            if ("coverage" in schema_of(lookup("renderers", self.renderer_name).Options)
-                    and "coverage" not in options):
+            cls = lookup("renderers", self.renderer_name)
+            # A renderer without the scene's coverage is refused, not run in another mode; the
+            # scene's [render] coverage reaches every renderer that declares the option.
+            self.coverage = check_coverage(cls, self.renderer_name, scene.render.coverage,
+                                           options)
+            if "coverage" in schema_of(cls.Options) and "coverage" not in options:
                 options["coverage"] = scene.render.coverage
             self.renderer = make_renderer(self.renderer_name, device=self.device, **options)
         self.rigs = [(obj, obj.cameras()) for obj in scene.objects if obj.rig.enabled]

@@ -43,6 +43,10 @@ def _plugin_errors(scene) -> list[str]:
             check = getattr(cls, "check_scene", None)
             if kind == "simulators" and callable(check):
                 check(scene)
+            if kind == "renderers":  # the coverage the scene asks for, as a run refuses it
+                from cablegrad.chain.pipeline import check_coverage
+
+                check_coverage(cls, resolved, scene.render.coverage, dict(options))
         except CablegradError as exc:
             errors.append(str(exc))
     try:

@@ -171,11 +171,15 @@ def _cmd_gradcheck(args) -> int:
     if args.json:
         print(json.dumps(result, indent=1))
         return 0
-    coverage = args.coverage or scene.render.coverage
-    print(f"dl/dp on {scene.name} at p = {result['p']} ({coverage} coverage)")
+    # The coverage each pair's renderer rendered, not the one asked for.
+    rendered = sorted({q["coverage"] for q in result["pairs"]})
+    print(f"dl/dp on {scene.name} at p = {result['p']} ({' and '.join(rendered)} coverage)")
+    for q in result["skipped"]:
+        print(f"  skipped renderer {q['renderer']}: {q['why']}")
     for q in result["pairs"]:
+        label = f" ({q['coverage']})" if len(rendered) > 1 else ""
         print(f"  {q['simulator']:>12} + {q['renderer']:<12} loss {q['loss']:.8g}  grad "
-              f"{np.array2string(np.asarray(q['grad']), precision=6)}")
+              f"{np.array2string(np.asarray(q['grad']), precision=6)}{label}")
     if result["fd"] is not None:
         print(f"  {'finite differences':>27} grad "
               f"{np.array2string(np.asarray(result['fd']), precision=6)}")

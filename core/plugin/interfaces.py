@@ -264,6 +264,11 @@ class Renderer(abc.ABC):
     devices: ClassVar[tuple[str, ...]] = ("cpu",)
     #: The backend's options (a dataclass declared with :func:`cablegrad.settings.option`).
     Options: ClassVar[type] = NoOptions
+    #: The coverage modes it renders: ``("hard",)``, a boolean mask only; or ``("hard",
+    #: "smooth")``, also fractional coverage (docs/rendering.md), chosen by an option
+    #: ``coverage`` with these choices and default ``"hard"``. A scene asking for a mode the
+    #: renderer lacks is refused (docs/plugins.md, the renderer contract).
+    coverages: ClassVar[tuple[str, ...]] = ("hard",)
 
     def __init__(self, *, device: str = "cpu", **options: Any):
         self.device = check_device(type(self), device)

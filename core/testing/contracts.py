@@ -349,7 +349,8 @@ class SimulatorContract:
         rng = np.random.default_rng(4)
         shape = (2, scene.robot.num_nodes, 3)
         pa = np.array([1.0, 0.5])
-        pb = np.array([[0.0, 0.3], [2.0, 0.0]]) if shapes == "different" else np.array([2.0, 0.1])
+        pb = np.array([[0.0, 0.3], [2.0, 0.0]]) if shapes == "different" else \
+            np.array([2.0, 0.1])
         wa, wb = rng.standard_normal(shape), rng.standard_normal(shape)
         sim = make_simulator(scene)
         Xa, ra = sim.forward(pa)
@@ -477,6 +478,44 @@ class RendererContract:
         ren = make_renderer()
         _check_declarations(ren, Renderer)
         assert ren.device.split(":")[0] in type(ren).devices
+        cls = type(ren)
+        assert cls.coverages in (("hard",), ("hard", "smooth")), (
+            f"coverages = {cls.coverages!r}; expected ('hard',) or ('hard', 'smooth')")
+        declared = schema_of(cls.Options).get("coverage")
+        if "smooth" in cls.coverages:
+            assert declared is not None and set(declared.choices) == set(cls.coverages) \
+                and declared.default == "hard", (
+                    "a renderer with smooth coverage chooses it by an option coverage with "
+                    "choices ('hard', 'smooth') and default 'hard'")
+        else:
+            assert declared is None, (
+                "an option coverage, but coverages = ('hard',): declare ('hard', 'smooth')")
+
+    def test_smooth_coverage_is_a_fraction(self, make_renderer):
+        """With ``coverage="smooth"``: coverage a float array in [0, 1] of the depth's dtype,
+        1 wherever the hard mask covers, fractional along the outline; the VJP takes
+        ``d_coverage``, which changes the gradient."""
+        if "smooth" not in type(make_renderer()).coverages:
+            pytest.skip("coverages = ('hard',)")
+        v, f = sphere_mesh(0.05, center=(0.01, 0.0, 0.3), subdivisions=2)
+        cams = look_at([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], resolution=16, fov=40)
+        hard = make_renderer()
+        _, hard_mask, _ = self.render(hard, v[None], f, cams)
+        ren = make_renderer(coverage="smooth")
+        (depth, coverage), residuals = ren.forward(_hand_over(v[None], ren), f, cams)
+        d, c = to_numpy(depth), to_numpy(coverage)
+        assert framework_of(coverage) == _array_framework(type(ren))
+        assert c.dtype == d.dtype, f"smooth coverage is {c.dtype}; the depth is {d.dtype}"
+        assert np.all((c >= 0) & (c <= 1)), "coverage outside [0, 1]"
+        assert np.all(c[hard_mask] == 1), "a pixel the hard mask covers has coverage < 1"
+        assert np.any((c > 0) & (c < 1)), "no fractional coverage along the outline"
+        w = _hand_over(np.ones(d.shape, d.dtype), ren)
+        g_depth = ren.vjp(residuals, w)
+        g_both = ren.vjp(residuals, w, w)
+        _check_gradient_type(g_both, _array_framework(type(ren)), ren.device, d.dtype,
+                             "the depth")
+        assert not np.allclose(to_numpy(g_both), to_numpy(g_depth)), (
+            "d_coverage does not change the VJP")
 
     def test_shapes_dtypes_and_uncovered_pixels(self, make_renderer):
         v, f = sphere_mesh(0.05, center=(0.01, 0.0, 0.3), subdivisions=1)
@@ -547,7 +586,7 @@ class RendererContract:
         pixels there are uncovered), or both: depth and coverage as the ray caster's, which
         keeps the nearest hit with near <= z <= far."""
         v, f = sphere_mesh(0.05, center=(0.01, -0.005, 0.3), subdivisions=2)
-        near, far = {"near": (0.27, 10.0), "far": (1e-3, 0.29), "both": (0.27, 0.33)}[plane]
+        near, far = {"near": (0.27, 10.0), "far": (1e-3, 0.27), "both": (0.27, 0.33)}[plane]
         cams = look_at([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], resolution=16, fov=30, near=near,
                        far=far)
         depth, mask, _ = self.render(make_renderer(), v[None], f, cams)
@@ -647,33 +686,34 @@ class RendererContract:
     @pytest.mark.parametrize("shapes", ["different", "same"])
     def test_reentrant(self, make_renderer, shapes):
         """Two forwards in flight, VJPs in either order and repeated: each equals a fresh
-        instance's single forward and VJP. "different": other meshes, rigs and image sizes;
-        "same": two meshes of one shape under two rigs of one shape, so that a buffer kept per
-        shape and shared by both forwards (overwritten by the second, read by the first's VJP
-        or returned as its output) is seen."""
-        va, f = sphere_mesh(0.05, subdivisions=1)
+        instance's single forward and VJP. "different": meshes of other vertex and face
+        counts, other rigs and image sizes; "same": two meshes of one shape under two rigs of
+        one shape, so that a buffer kept per shape and shared by both forwards (overwritten by
+        the second, read by the first's VJP or returned as its output) is seen."""
+        va, fa = sphere_mesh(0.05, subdivisions=1)
         rng = np.random.default_rng(5)
         cams_a = cube_rig([0.005, 0.0, 0.01], resolution=8)
         wa = rng.normal(size=(1, 6, 8, 8))
         if shapes == "different":
-            vb = va * np.array([1.0, 0.8, 1.2]) + np.array([0.0, 0.0, 0.25])
+            vb, fb = sphere_mesh(0.05, subdivisions=2)
+            vb = vb * np.array([1.0, 0.8, 1.2]) + np.array([0.0, 0.0, 0.25])
             cams_b = look_at([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], resolution=12, fov=40)
             wb = rng.normal(size=(1, 1, 12, 12))
         else:
-            vb = va * np.array([1.2, 0.9, 1.0])
+            vb, fb = va * np.array([1.2, 0.9, 1.0]), fa
             cams_b = cube_rig([-0.01, 0.005, 0.0], resolution=8)
             wb = rng.normal(size=(1, 6, 8, 8))
         ren = make_renderer()
-        (da, ma), ra = ren.forward(_hand_over(va[None], ren), f, cams_a)
-        (db, mb), rb = ren.forward(_hand_over(vb[None], ren), f, cams_b)
+        (da, ma), ra = ren.forward(_hand_over(va[None], ren), fa, cams_a)
+        (db, mb), rb = ren.forward(_hand_over(vb[None], ren), fb, cams_b)
         dtype = to_numpy(da).dtype
         gb = self.vjp(ren, rb, wb, dtype)
         ga = self.vjp(ren, ra, wa, dtype)
         ga_again = self.vjp(ren, ra, wa, dtype)
         gb_again = self.vjp(ren, rb, wb, dtype)
-        for v, cams, w, depth, mask, gs, name in (
-                (va, cams_a, wa, da, ma, (ga, ga_again), "a"),
-                (vb, cams_b, wb, db, mb, (gb, gb_again), "b")):
+        for v, f, cams, w, depth, mask, gs, name in (
+                (va, fa, cams_a, wa, da, ma, (ga, ga_again), "a"),
+                (vb, fb, cams_b, wb, db, mb, (gb, gb_again), "b")):
             fresh = make_renderer()
             d0, m0, r0 = self.render(fresh, v[None], f, cams)
             g0 = self.vjp(fresh, r0, w, dtype)
