@@ -4,12 +4,12 @@ coverage from a hard-only renderer is refused by the pipeline, ``scene check`` a
 
 from __future__ import annotations
 
-import tomllib
 import warnings
 from pathlib import Path
 
 import numpy as np
 import pytest
+import tomllib
 from pipeline_doubles import RaycastRenderer, register_doubles
 
 import cablegrad as cg
