@@ -24,6 +24,8 @@ def _refused_on_resume(args) -> list[str]:
     given = [f"--{f}" for f in RESUME_REFUSES if getattr(args, f) is not None]
     given += ["--quick"] if args.quick else []
     given += ["--estimate"] if getattr(args, "estimate", False) else []
+    if getattr(args, "snapshot_resolution", None) is not None:  # run.json keeps the run's
+        given.append("--snapshot-resolution")
     if args.out is not None and Path(args.out).absolute() != Path(args.resume).absolute():
         given.append("--out")
     if args.scene:
@@ -109,7 +111,7 @@ def _run_or_resume(args, out):
         result = optimize(pipe, iterations=args.iterations, lr=args.lr, method=args.method,
                           result=args.result, upper=args.upper, starts=args.starts,
                           seed=args.seed, out=out,
-                          progress=progress,
+                          progress=progress, render_resolution=args.snapshot_resolution,
                           artifacts=not args.no_artifacts)
     s = result.summary
     print(f"run folder: {result.out}")
@@ -240,6 +242,30 @@ def _coverage_argument() -> dict:
                     "(default: the scene's [render] coverage)"}
 
 
+def _snapshot_resolution_argument() -> dict:
+    """The ``add_argument`` keywords of ``--snapshot-resolution``, checked against
+    :class:`cablegrad.scene.model.RenderSettings`' declaration (the scene file's key)."""
+    import argparse
+
+    from cablegrad.scene.model import RenderSettings
+    from cablegrad.settings import check_value, schema_of
+
+    key = schema_of(RenderSettings)["snapshot_resolution"]
+
+    def snapshot_resolution(text: str):
+        try:
+            value = int(text)
+        except ValueError:
+            value = text  # the check names what was expected
+        check_value("snapshot_resolution", key, value, error=argparse.ArgumentTypeError)
+        return value
+
+    return {"type": snapshot_resolution, "metavar": "N",
+            "help": f"image side of the end-of-run snapshots and GIF, rendered by the run's "
+                    f"renderer; {key.expected()} (default: the scene's [render] "
+                    f"snapshot_resolution, {key.default})"}
+
+
 def add_run_parsers(sub) -> None:
     """Add ``run`` and ``gradcheck`` to the ``cablegrad`` subparsers `sub`."""
     p = sub.add_parser(
@@ -285,6 +311,7 @@ def add_run_parsers(sub) -> None:
                         "backward) from a few timed steps, and the warm-up time separately")
     p.add_argument("--no-artifacts", action="store_true",
                    help="skip plots, maps, snapshots, GIF and ParaView output")
+    p.add_argument("--snapshot-resolution", **_snapshot_resolution_argument())
     p.set_defaults(func=_cmd_run)
 
     g = sub.add_parser(

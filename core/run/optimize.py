@@ -239,7 +239,7 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
              result: str | None = None, starts: int | None = None, seed: int | None = None,
              snapshot_times=None, progress: bool = True,
              artifacts: bool = True,
-             render_resolution: int = 256, trajectory_frames: int = 24,
+             render_resolution: int | None = None, trajectory_frames: int = 24,
              cable_interval: float = 1e-3, callback=None,
              _resume: tuple | None = None, _run_info: dict | None = None) -> OptimizeResult:
     """Optimise the pull ratios of `pipe`'s scene, writing a run folder.
@@ -260,8 +260,9 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
     - `snapshot_times`: times (s) of the exterior snapshots (default: start, middle, end).
     - `progress`: show a tqdm progress bar.
     - `artifacts`: write the plots, maps, snapshots, GIF and ParaView series at the end.
-    - `render_resolution`, `trajectory_frames`: size of the snapshots and GIF, and the number of
-      frames of the final trajectory (GIF and ParaView series).
+    - `render_resolution`, `trajectory_frames`: size of the snapshots and GIF (default: the
+      scene's ``[render] snapshot_resolution``, 256 unless set; rendered by `pipe`'s renderer),
+      and the number of frames of the final trajectory (GIF and ParaView series).
     - `cable_interval`: spacing (s) of the dense rollout behind ``cables.csv`` and
       ``plots/cables.png`` (the result's cable tension and stroke).
     - `callback`: called after each iteration, once its log line and state are written, with
@@ -296,6 +297,8 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
     result = s.result if result is None else result
     starts = s.starts if starts is None else starts
     seed = s.seed if seed is None else seed
+    if render_resolution is None:
+        render_resolution = pipe.scene.render.snapshot_resolution
     n_cables = pipe.num_cables
     _check_settings(method, lr, iterations, tolerance, upper, keyframes, n_cables, result,
                     starts, seed)

@@ -177,6 +177,11 @@ class RenderSettings:
                            doc="hard: a pixel is covered or not at its centre (the paper's); "
                                "smooth: fractional coverage across the robot's outline, so the "
                                "loss is continuous in p (docs/rendering.md)")
+    snapshot_resolution: int = option(256, kind="posint",
+                                      doc="image side (pixels) of a run's end-of-run snapshots "
+                                          "and GIF frames, rendered by the run's renderer "
+                                          "from an exterior camera (cablegrad run "
+                                          "--snapshot-resolution)")
 
 
 @dataclass(frozen=True)
