@@ -22,7 +22,7 @@ def test_plugins_json_has_the_three_groups():
     out = run("plugins", "--json")
     assert out.returncode == 0, out.stderr
     info = json.loads(out.stdout)
-    assert set(info) == {"simulators", "renderers", "objectives", "plugins"}
+    assert set(info) == {"simulators", "renderers", "objectives", "generators", "plugins"}
     for kind in ("simulators", "renderers", "objectives"):
         for row in info[kind]:
             assert {"name", "framework", "available", "error"} <= set(row)

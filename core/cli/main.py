@@ -18,6 +18,7 @@ import io
 import json
 import os
 import sys
+import textwrap
 
 from cablegrad.errors import CablegradError, SimulationError
 
@@ -43,8 +44,17 @@ def _cmd_plugins(args) -> int:
             else:
                 state = f"unavailable: {r.get('error')}"
             batch = f"batch {r['batch']:<7} " if "batch" in r else ""
+            coverage = f"coverage {'+'.join(r['coverages']):<11} " if "coverages" in r else ""
             print(f"  {r['name']:<12} {r['framework']:<6} devices {','.join(r['devices']):<9} "
-                  f"{batch}{state}")
+                  f"{batch}{coverage}{state}")
+    # Robot generators: a scene file's [robot] generator = NAME, with params = {...}.
+    print("generators:")
+    if not info["generators"]:
+        print("  (none registered)")
+    for g in info["generators"]:
+        params = ", ".join(g["parameters"]) or "none"
+        print(textwrap.fill(f"params {params}", 100, initial_indent=f"  {g['name']:<12} ",
+                            subsequent_indent=" " * 22))
     print("plugins:")
     for p in info["plugins"]:
         state = "loaded" if p["available"] else f"unavailable: {p['error']}"

@@ -374,6 +374,8 @@ def _row(kind: str, name: str, cls: Any) -> dict[str, Any]:
             row["physics"] = str(getattr(cls, "physics", "cablegrad"))
             # Batches: native, or member by member (the pipeline loops, Simulator's default).
             row["batch"] = "native" if getattr(cls, "batched", False) is True else "looped"
+        if kind == "renderers":
+            row["coverages"] = [str(c) for c in getattr(cls, "coverages", ("hard",))]
     except Exception as exc:  # noqa: BLE001 - a class attribute that raises
         row.update(available=False, error=f"its attributes raised {_describe_exception(exc)}")
         row.setdefault("devices", [])
@@ -382,19 +384,40 @@ def _row(kind: str, name: str, cls: Any) -> dict[str, Any]:
     return row
 
 
+def _generator_row(name: str, generator: Any) -> dict[str, Any]:
+    """A robot generator's listing: its callable and the keyword parameters a scene file's
+    ``[robot]`` table may give it."""
+    import inspect
+
+    try:
+        parameters = [p for p in inspect.signature(generator).parameters.values()
+                      if p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)]
+    except (TypeError, ValueError):  # a callable without a signature (a builtin, say)
+        parameters = []
+    doc = (inspect.getdoc(generator) or "").split("\n\n")[0].replace("\n", " ")
+    return {"name": name,
+            "callable": f"{getattr(generator, '__module__', '?')}."
+                        f"{getattr(generator, '__qualname__', type(generator).__name__)}",
+            "parameters": [p.name for p in parameters], "doc": doc}
+
+
 def describe() -> dict[str, list[dict[str, Any]]]:
-    """A JSON-ready listing of every simulator, renderer and objective, and of every plugin.
+    """A JSON-ready listing of every simulator, renderer, objective and robot generator, and of
+    every plugin.
 
     **Returns:** ``{"simulators": [...], "renderers": [...], "objectives": [...],
-    "plugins": [...]}``; each entry of the first three a dict with ``name``, ``framework``,
-    ``available``, ``error`` (why it is unavailable, or None), ``devices``, ``extra`` and
-    ``class``; each plugin a dict with ``name``, ``source``, ``builtin``, ``available``,
-    ``error`` (why it did not load) and ``problems`` (what was wrong with parts of it).
+    "generators": [...], "plugins": [...]}``; each entry of the first three a dict with
+    ``name``, ``framework``, ``available``, ``error`` (why it is unavailable, or None),
+    ``devices``, ``extra`` and ``class`` (a renderer's also ``coverages``); each generator a
+    dict with ``name``, ``callable``, ``parameters`` (its keyword parameters) and ``doc`` (its
+    docstring's first paragraph); each plugin a dict with ``name``, ``source``, ``builtin``,
+    ``available``, ``error`` (why it did not load) and ``problems`` (what was wrong with parts
+    of it).
     """
     out: dict[str, list[dict[str, Any]]] = {}
     for kind in ("simulators", "renderers", "objectives"):
         out[kind] = [_row(kind, name, cls) for name, cls in registered(kind).items()]
-    registered("generators")  # its hooks' problems belong in the plugins' listing too
+    out["generators"] = [_generator_row(name, g) for name, g in registered("generators").items()]
     out["plugins"] = [info.as_dict() for info in sorted(_infos.values(), key=lambda i: i.name)]
     return out
 
