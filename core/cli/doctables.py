@@ -1,4 +1,5 @@
-"""Generate the option tables of ``docs/scene-format.md`` from the declarations.
+"""Generate the option tables of ``docs/scene-format.md`` from the declarations, and the
+``gradcheck`` synopsis and options of ``docs/running.md`` from the command line's parser.
 
 The scene file's keys (:data:`cablegrad.scene.file.SCHEMA`, whose ``[render]``,
 ``[objective]``, ``[optimizer]`` and ``[backends]`` come from the settings dataclasses of
@@ -6,8 +7,8 @@ The scene file's keys (:data:`cablegrad.scene.file.SCHEMA`, whose ``[render]``,
 tables between marker lines (``<!-- generated: NAME-begin -->`` ... ``-end -->``) of the doc,
 so the doc says what the code accepts. Run from the repository root::
 
-    python -m cablegrad.cli.doctables          # rewrite docs/scene-format.md
-    python -m cablegrad.cli.doctables --check  # exit 1 if it is out of date
+    python -m cablegrad.cli.doctables          # rewrite docs/scene-format.md, docs/running.md
+    python -m cablegrad.cli.doctables --check  # exit 1 if one is out of date
 
 ``tests/test_settings.py`` runs the check. Plugins are looked up in the registry, which imports
 their modules but no framework (``Options`` is a class attribute).
@@ -25,6 +26,10 @@ from cablegrad.settings import markdown_table, replace_generated, schema_of
 COMMAND = "python -m cablegrad.cli.doctables"
 #: The doc holding the tables, relative to the repository root.
 DOC = Path("docs") / "scene-format.md"
+#: The doc holding the generated command-line synopses.
+RUNNING_DOC = Path("docs") / "running.md"
+#: The subcommands whose synopsis and options docs/running.md shows generated.
+COMMANDS = ("gradcheck",)
 
 # Plugin kinds in the doc's order, with the scene-file table that takes their options and the
 # built-ins listed first (any other built-in follows, sorted by name).
@@ -89,6 +94,78 @@ def generated(text: str) -> str:
     return replace_generated(text, blocks(), source=str(DOC))
 
 
+def subcommand_parser(name: str) -> argparse.ArgumentParser:
+    """The parser of ``cablegrad NAME``."""
+    from cablegrad.cli.main import build_parser
+
+    for action in build_parser()._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            return action.choices[name]
+    raise KeyError(name)
+
+
+def _metavar(action: argparse.Action) -> str:
+    if action.metavar is not None:
+        return str(action.metavar)
+    if action.choices is not None:
+        return "|".join(str(c) for c in action.choices)
+    return action.dest.upper()
+
+
+def synopsis(name: str, width: int = 100) -> str:
+    """``cablegrad NAME`` and every argument of its parser, wrapped at `width` (continuation
+    lines indented by 14, as the hand-written synopses of docs/running.md)."""
+    tokens = []
+    for action in subcommand_parser(name)._actions:
+        if isinstance(action, argparse._HelpAction):
+            continue
+        if not action.option_strings:
+            token = _metavar(action)
+            tokens.append(f"[{token}]" if action.nargs == "?" else token)
+            continue
+        flag = max(action.option_strings, key=len)
+        tokens.append(f"[{flag}]" if action.nargs == 0 else f"[{flag} {_metavar(action)}]")
+    lines, line = [], f"cablegrad {name}"
+    for token in tokens:
+        if len(line) + 1 + len(token) > width:
+            lines.append(line)
+            line = " " * 14 + token
+        else:
+            line += " " + token
+    return "\n".join(lines + [line])
+
+
+def options_table(name: str) -> str:
+    """A Markdown table of ``cablegrad NAME``'s arguments: the argument, what it does, and its
+    default where argparse holds one."""
+    rows = ["| argument | meaning |", "| --- | --- |"]
+    for action in subcommand_parser(name)._actions:
+        if isinstance(action, argparse._HelpAction):
+            continue
+        shown = ", ".join(f"`{o}`" for o in action.option_strings) or f"`{_metavar(action)}`"
+        if action.option_strings and action.nargs != 0:
+            shown = shown[:-1] + f" {_metavar(action)}`"
+        shown = shown.replace("|", "\\|")  # a table's cell, code span or not
+        meaning = (action.help or "").replace("|", "\\|")
+        if action.default not in (None, False, argparse.SUPPRESS):
+            meaning += f" (default {action.default})"
+        rows.append(f"| {shown} | {meaning} |")
+    return "\n".join(rows)
+
+
+def running_blocks() -> dict[str, str]:
+    """Every generated block of docs/running.md: ``{NAME: Markdown}``."""
+    out = {}
+    for name in COMMANDS:
+        out[f"{name}-synopsis"] = f"```\n{synopsis(name)}\n```"
+        out[f"{name}-options"] = options_table(name)
+    return out
+
+
+#: Each generated doc and what generates its blocks.
+DOCS = {DOC: blocks, RUNNING_DOC: running_blocks}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m cablegrad.cli.doctables",
@@ -99,25 +176,30 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--root", type=Path, default=Path.cwd(),
                         help="the repository root (default: the current folder)")
     args = parser.parse_args(argv)
-    path = args.root / DOC
-    if not path.is_file():
-        print(f"{path} does not exist; run from the repository root or pass --root",
+    if not (args.root / DOC).is_file():
+        print(f"{args.root / DOC} does not exist; run from the repository root or pass --root",
               file=sys.stderr)
         return 2
-    text = path.read_text()
-    new = generated(text)
-    if args.check:
-        if new != text:
-            print(f"{DOC} is out of date; run `{COMMAND}`", file=sys.stderr)
-            return 1
-        print(f"{DOC} is up to date")
-        return 0
-    if new != text:
-        path.write_text(new)
-        print(f"rewrote the generated tables of {DOC}")
-    else:
-        print(f"{DOC} was up to date")
-    return 0
+    stale = 0
+    for doc, make in DOCS.items():
+        path = args.root / doc
+        if not path.is_file():  # a partial tree (the docs checked one by one)
+            print(f"{doc} does not exist here; skipped")
+            continue
+        text = path.read_text()
+        new = replace_generated(text, make(), source=str(doc))
+        if args.check:
+            if new != text:
+                print(f"{doc} is out of date; run `{COMMAND}`", file=sys.stderr)
+                stale = 1
+            else:
+                print(f"{doc} is up to date")
+        elif new != text:
+            path.write_text(new)
+            print(f"rewrote the generated tables of {doc}")
+        else:
+            print(f"{doc} was up to date")
+    return stale
 
 
 if __name__ == "__main__":
