@@ -8,8 +8,8 @@ doubles of a simulator and an objective (tests/conformance/doubles). Each mutant
 contract test that catches it. The unit test runs, per stage, the correct backend and every
 mutant through the tests that are to catch them, in one pytest subprocess, and asserts that the
 correct backend passes each of those tests and every mutant fails its own; the slow test runs
-the whole kit on every mutant and asserts that each fails at least one check, its own among
-them, and that the correct backend passes every check.
+the whole kit on every renderer and objective mutant and asserts that each fails at least one
+check, its own among them, and that the correct backend of every stage passes every check.
 """
 
 from __future__ import annotations
@@ -306,14 +306,23 @@ def test_every_mutant_fails_the_check_meant_to_catch_it(tmp_path, stage):
             f"{outcomes.get(m.name)}")
 
 
+#: The stages whose mutants the slow test runs through the whole kit. A simulator's whole kit
+#: takes about a minute of CPU (rollouts of 100 to 1000 steps), so its mutants run only their own
+#: checks (above) and the whole kit runs on the correct double alone.
+WHOLE_KIT_MUTANTS = ("renderer", "objective")
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("stage", sorted(STAGES))
 def test_the_whole_kit_passes_the_correct_backend_and_fails_every_mutant(tmp_path, stage):
     spec, mutants = STAGES[stage]
     write_suite(tmp_path, spec, mutants)
-    outcomes = run_suite(tmp_path)
+    whole = stage in WHOLE_KIT_MUTANTS
+    outcomes = run_suite(tmp_path, *([] if whole else ["test_suite.py::Test_correct"]))
     correct = outcomes["correct"]
     assert set(correct.values()) == {"PASSED"}, correct
+    if not whole:
+        return
     missed = []
     for m in mutants:
         failed = sorted(t for t, o in outcomes.get(m.name, {}).items() if o != "PASSED")
@@ -327,3 +336,19 @@ def test_mutant_names_are_unique_identifiers():
     for _, mutants in STAGES.values():
         names = [m.name for m in mutants]
         assert len(set(names)) == len(names) and all(n.isidentifier() for n in names)
+
+
+def mutant_table() -> str:
+    """The Markdown table of every mutant that docs/plugins.md holds."""
+    rows = ["| stage | mutant | the bug | caught by |", "| --- | --- | --- | --- |"]
+    for stage in ("renderer", "simulator", "objective"):
+        rows += [f"| {stage} | `{m.name}` | {m.bug} | `{m.caught_by}` |"
+                 for m in STAGES[stage][1]]
+    return "\n".join(rows)
+
+
+def test_docs_list_every_mutant():
+    doc = (ROOT / "docs" / "plugins.md").read_text()
+    assert mutant_table() in doc, (
+        "docs/plugins.md's table of mutants differs from tests/conformance/test_mutants.py; "
+        "the table is:\n" + mutant_table())
