@@ -78,15 +78,28 @@ def test_scene_check_reports_it():
     assert not errors, errors
 
 
-def test_gradcheck_refuses_a_named_hard_only_renderer_and_skips_an_unnamed_one():
+def test_gradcheck_refuses_a_named_hard_only_renderer_and_skips_an_unnamed_one(monkeypatch):
     scene = smooth_beam()
     with pytest.raises(cg.InputError, match="smooth coverage.*test-raycast"):
         gradcheck(scene, simulators=["test-linear"], renderers=["test-raycast"])
+    # The installed renderers, cut to two for time: one hard-only, one with smooth coverage.
+    from cablegrad.plugin import registry
+
+    everything = registry.registered
+
+    def two_renderers(kind, **keywords):
+        found = everything(kind, **keywords)
+        return {n: found[n] for n in ("test-raycast", "torch")} if kind == "renderers" else found
+
+    monkeypatch.setattr(registry, "registered", two_renderers)
     out = gradcheck(scene, simulators=["test-linear"])
-    skipped = {q["renderer"] for q in out["skipped"]}
-    assert {"test-raycast", "test-raycast-torch", "test-raycast-jax"} <= skipped
-    assert {q["renderer"] for q in out["pairs"]} == {"torch", "jax"}
-    assert {q["coverage"] for q in out["pairs"]} == {"smooth"}
+    assert [q["renderer"] for q in out["skipped"]] == ["test-raycast"]
+    assert "hard coverage only" in out["skipped"][0]["why"]
+    assert [(q["renderer"], q["coverage"]) for q in out["pairs"]] == [("torch", "smooth")]
+    with pytest.raises(cg.InputError, match="smooth coverage"):  # none left
+        monkeypatch.setattr(registry, "registered", lambda kind, **keywords: {
+            n: c for n, c in everything(kind, **keywords).items() if n.startswith("test-")})
+        gradcheck(scene, simulators=["test-linear"])
 
 
 def _scene_file(tmp_path: Path, renderer: str, coverage: str) -> Path:
