@@ -14,11 +14,13 @@ pytest then runs every check of the class on that backend::
 The factories are ``make_simulator(scene, **options)``, ``make_renderer(**options)`` and
 ``make_objective(**options)``; each returns a new instance every call. The checks are the ones
 the project's own backends are held to (tests/conformance runs them on every built-in): shapes,
-frameworks and devices of the outputs, finite differences against the VJP, agreement with
-independent references, rejection of bad input and unknown options with
-:class:`cablegrad.InputError`, and re-entrancy (two forwards in flight, their VJPs in either
-order, each equal to a fresh one's). Each class runs in seconds on one backend: tiny scenes and
-low resolutions.
+frameworks, devices and dtypes of the outputs and of the VJPs, finite differences against the
+VJP, agreement with independent references (for renderers: both windings, cameras of either
+handedness, geometry across the near and far planes), rejection of bad input and unknown
+options with :class:`cablegrad.InputError`, and re-entrancy (two forwards in flight, of
+different shapes and of one shape, their VJPs in either order, each equal to a fresh one's).
+Each class runs in seconds on one backend: tiny scenes and low resolutions. The kit is itself
+tested by mutation (tests/conformance/test_mutants.py, docs/plugins.md).
 
 Class attributes set the tolerances and precision options (see each class). A check that does
 not apply to a backend is switched off by setting it to ``None`` in the subclass (``test_x =

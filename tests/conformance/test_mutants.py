@@ -93,14 +93,14 @@ RENDERER_MUTANTS = (
                       "        return (depth.detach(), mask.reshape(shape)), None\n"),
             (_VJP_RESIDUALS, "        v, depth = self._tape\n")),
            "test_reentrant[different]"),
-    Mutant("scratch_per_shape", "the vertices kept in a scratch buffer per shape, shared by "
-                                "forwards of one shape, and re-rendered from it by the VJP",
+    Mutant("scratch_per_shape", "the vertices kept in a scratch buffer per image shape, shared "
+                                "by forwards of one shape, and re-rendered from it by the VJP",
            (("    def forward(self, vertices, faces, cameras):\n",
              "    def forward(self, vertices, faces, cameras, _tape=False):\n"),
             (_RETURN, "        if _tape:\n"
                       "            return (depth.detach(), mask.reshape(shape)), (v, depth)\n"
                       "        buffers = self.__dict__.setdefault('_scratch', {})\n"
-                      "        scratch = buffers.setdefault(tuple(v.shape), torch.empty_like(v))\n"
+                      "        scratch = buffers.setdefault(shape, torch.empty_like(v))\n"
                       "        scratch.copy_(v.detach())\n"
                       "        return (depth.detach(), mask.reshape(shape)), "
                       "(scratch, faces, cameras)\n"),
