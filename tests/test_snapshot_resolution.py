@@ -77,3 +77,16 @@ def test_the_flag(tmp_path, capsys):
     assert "snapshot_resolution must be an integer > 0, got 0" in capsys.readouterr().err
     assert main(["run", "--resume", str(run), "--snapshot-resolution", "32"]) == 3
     assert "--snapshot-resolution" in capsys.readouterr().err
+
+
+def test_cablegrad_simulate_follows_the_scene_key(tmp_path):
+    from cablegrad.cli.simulate import simulate_to_folder
+
+    scene = beam_scene(steps=40, frames=2, resolution=8, cables=1)
+    scene = dataclasses.replace(scene, render=dataclasses.replace(scene.render,
+                                                                  snapshot_resolution=18))
+    pipe = cg.Pipeline(scene, simulator="test-linear", renderer="test-raycast", objective="grip")
+    simulate_to_folder(pipe, [0.2], tmp_path / "a", frames=2)
+    assert _snapshot_sides(tmp_path / "a") == {18}
+    simulate_to_folder(pipe, [0.2], tmp_path / "b", frames=2, resolution=14)
+    assert _snapshot_sides(tmp_path / "b") == {14}

@@ -141,7 +141,7 @@ def _default_out(name: str) -> Path:
 
 
 def simulate_to_folder(pipe, p: np.ndarray, out: Path, *, frames: int = 24,
-                       resolution: int = 256, snapshot_times=None) -> dict:
+                       resolution: int | None = None, snapshot_times=None) -> dict:
     """Simulate `pipe`'s scene at `p` and write the trajectory artifacts to `out`.
 
     **Arguments:**
@@ -150,7 +150,8 @@ def simulate_to_folder(pipe, p: np.ndarray, out: Path, *, frames: int = 24,
     - `p`: pull ratios ``(C,)`` or ``(K, C)``.
     - `out`: a folder that does not exist or is empty.
     - `frames`: frames of the GIF and the ParaView series.
-    - `resolution`: the snapshots' and GIF's image side.
+    - `resolution`: the snapshots' and GIF's image side (default: the scene's ``[render]
+      snapshot_resolution``).
     - `snapshot_times`: times (s) of the snapshots (default: start, middle, end).
 
     **Returns:** the summary written to ``summary.json``.
@@ -168,6 +169,8 @@ def simulate_to_folder(pipe, p: np.ndarray, out: Path, *, frames: int = 24,
     from cablegrad.run.metrics import task_metrics
 
     scene = pipe.scene
+    if resolution is None:
+        resolution = scene.render.snapshot_resolution
     p = pipe.simulator.check_pull_ratios(p)
     out = Path(out)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
@@ -272,8 +275,9 @@ def add_simulate_parser(sub) -> None:
     p.add_argument("--device", help="cpu or cuda:N")
     p.add_argument("--frames", type=positive_int, default=24,
                    help="frames of the GIF and ParaView series (default 24)")
-    p.add_argument("--resolution", type=positive_int, default=256,
-                   help="snapshot image side in pixels (default 256)")
+    p.add_argument("--resolution", type=positive_int,
+                   help="snapshot image side in pixels (default: the scene's [render] "
+                        "snapshot_resolution, 256 unless set)")
     p.add_argument("--out", type=Path, help="output folder (default "
                                             "runs/<scene>-simulate-<date>-<time>)")
     p.add_argument("--json", action="store_true", help="print summary.json's contents as JSON")
