@@ -124,6 +124,9 @@ def test_the_cli_refuses_with_exit_3(tmp_path, capsys):
     assert main(["gradcheck", str(path), "--simulators", "test-linear", "--renderers",
                  "test-raycast", "--coverage", "hard"]) == 0
     assert "(hard coverage)" in capsys.readouterr().out
+    assert main(["run", str(path), "--iterations", "1", "--no-progress", "--out",
+                 str(tmp_path / "run")]) == 3
+    assert "smooth coverage" in capsys.readouterr().err and not (tmp_path / "run").exists()
     assert main(["scene", "check", str(path)]) != 0
     captured = capsys.readouterr()
     assert "smooth coverage" in captured.out + captured.err
