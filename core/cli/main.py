@@ -192,6 +192,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_export_parser(sub)
 
+    from cablegrad.cli.view import add_view_parser
+
+    add_view_parser(sub)
+
     p = sub.add_parser("simcheck", help="compare simulators on a scene (positions and dl/dp)",
                        description="Run the same rollout and gradient on several simulators and "
                                    "report how far their node positions and dl/dp differ.")
