@@ -12,6 +12,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
@@ -100,10 +102,14 @@ def read_paraview_series(pvd: Path, num_nodes: int) -> tuple[np.ndarray, np.ndar
         if Path(name).is_absolute() or ".." in Path(name).parts:
             raise InputError(f"{pvd}: entry {name!r} points outside the series' folder")
         try:
-            mesh = meshio.read(path)
+            # meshio prints and calls sys.exit(1) on a file it cannot parse: keep both here.
+            with contextlib.redirect_stdout(io.StringIO()), \
+                    contextlib.redirect_stderr(io.StringIO()):
+                mesh = meshio.read(path)
             t = float(entry.get("timestep"))
-        except Exception as exc:  # noqa: BLE001 - meshio raises many kinds; name the file
-            raise InputError(f"{path}: cannot be read as a frame of {pvd.name} ({exc})") from None
+        except (Exception, SystemExit) as exc:  # noqa: BLE001 - meshio raises many kinds
+            why = "not a VTU mesh" if isinstance(exc, SystemExit) else str(exc)
+            raise InputError(f"{path}: cannot be read as a frame of {pvd.name} ({why})") from None
         if mesh.points.shape != (num_nodes, 3):
             raise InputError(f"{path}: {mesh.points.shape[0]} nodes, but the run's scene has "
                              f"{num_nodes}; the series is not this run's")

@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import io
+import logging
 import socket
 from dataclasses import dataclass
 from pathlib import Path
@@ -158,6 +159,9 @@ def open_viewer(target: str | Path, *, variant: str | None = None, simulator: st
 
     from cablegrad.view.app import SceneControls, Viewer, show_run
 
+    # A connection that is not HTTP (a port scan, a browser's preconnect) makes websockets log
+    # a traceback; it is not the user's to read.
+    logging.getLogger("websockets").setLevel(logging.CRITICAL)
     # viser prints its own banner whatever `verbose` says; the command prints the address.
     with contextlib.redirect_stdout(io.StringIO()):
         server = viser.ViserServer(host=host, port=port, verbose=False)
