@@ -110,13 +110,13 @@ class Viewer:
                                 opacity=0.55, side="double")
         self.robot = srv.add_mesh_simple(
             "/robot", rest[self.surface_nodes].astype(np.float32), self.surface_triangles,
-            color=ROBOT_RGB, opacity=0.75, side="double")  # see-through: cables inside
+            color=ROBOT_RGB, opacity=0.6, side="double")  # see-through: cables inside
         self.cables = []
         for cable, pts in zip(scene.cables, cable_polylines(scene, rest), strict=True):
             seg = np.stack([pts[:-1], pts[1:]], axis=1).astype(np.float32)
             self.cables.append(srv.add_line_segments(
                 f"/cables/{cable.name}", seg, colors=tension_colors(np.zeros(len(seg)), 1.0)[
-                    :, None].repeat(2, 1), thickness=4.0, thickness_units="screen"))
+                    :, None].repeat(2, 1), thickness=5.0, thickness_units="screen"))
         self.rig_frustums = []
         for obj in scene.objects:
             if not obj.rig.enabled:
@@ -331,14 +331,23 @@ def show_run(viewer: Viewer, run) -> None:
             gui.add_uplot((it, *curves.values()), tuple(series), title="pull ratios",
                           aspect=1.6, scales={"x": {"time": False}})
     if run.starts:
+        st = run.starts  # summary.json's "starts": one list entry per start
+        count = int(st.get("count", len(st.get("p0", []))))
+
+        def at(key, i):
+            values = st.get(key) or []
+            return values[i] if i < len(values) else None
+
         rows = ["| start | p0 | final loss | best loss |", "| --- | --- | --- | --- |"]
-        for i, entry in enumerate(run.starts.get("starts", [])):
+        for i in range(count):
             mark = " **chosen**" if i == start else ""
-            p0 = np.round(np.asarray(entry.get("p0", []), dtype=float), 3).tolist()
-            rows.append(f"| {i}{mark} | {p0} | {_num(entry.get('final_loss'))} | "
-                        f"{_num(entry.get('best_loss'))} |")
+            failed = (st.get("failed") or {}).get(str(i))
+            p0 = np.round(np.asarray(at("p0", i) or [], dtype=float), 3).tolist()
+            rows.append(f"| {i}{mark} | {p0} | "
+                        f"{'failed: ' + failed if failed else _num(at('final_loss', i))} | "
+                        f"{_num(at('best_loss', i))} |")
         with gui.add_folder("Starts"):
-            gui.add_markdown(f"{len(rows) - 2} starts; the result is start {start}'s\n\n"
+            gui.add_markdown(f"{count} starts; the result is start {start}'s\n\n"
                              + "\n".join(rows))
     if run.playback is not None:
         viewer.set_playback(run.playback)
