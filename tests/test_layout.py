@@ -10,7 +10,7 @@ inside a function; imports under ``if TYPE_CHECKING:`` do not run and do not cou
 4. ``backends`` (p -> X), ``renderers`` (X -> I), ``objectives`` (I -> l), ``plugin.builtins``
 5. ``chain`` (the pipeline p -> l and back), ``testing`` (the conformance kit)
 6. ``run``                                        -- optimisation and the run folder
-7. ``cli``, ``__main__``                          -- the command line
+7. ``cli``, ``__main__``, ``view``                -- the command line; its browser viewer
 8. ``cablegrad`` (the package ``__init__``)        -- re-exports only
 """
 
@@ -30,7 +30,7 @@ LAYERS = [
     ("cablegrad.backends", 4), ("cablegrad.renderers", 4), ("cablegrad.objectives", 4),
     ("cablegrad.chain", 5), ("cablegrad.testing", 5),
     ("cablegrad.run", 6),
-    ("cablegrad.cli", 7), ("cablegrad.__main__", 7),
+    ("cablegrad.cli", 7), ("cablegrad.__main__", 7), ("cablegrad.view", 7),
 ]
 
 

@@ -30,10 +30,8 @@ def _port(text: str) -> int:
 
 
 def _cmd_view(args) -> int:
-    from cablegrad.cli.main import _quiet_frameworks
     from cablegrad.view.server import LOCAL_HOSTS, open_viewer
 
-    _quiet_frameworks()  # the address is the line to read, not Warp's banner
 
     if args.quick and args.variant:
         raise InputError("--quick and --variant exclude each other")

@@ -131,6 +131,31 @@ def run_pull_ratios(summary: dict, state: dict) -> np.ndarray | None:
     return None
 
 
+def scene_of_run(folder: Path, info: dict):
+    """The scene a run ran: its ``scene.toml`` (the text exactly as run, with its variant),
+    else the scene source ``run.json`` names.
+
+    **Raises:** :class:`InputError` when the run kept neither; the scene's own errors
+    (:class:`cablegrad.errors.SceneError`) when it no longer loads.
+    """
+    from cablegrad.scene.file import load_scene, parse_scene, tomllib
+
+    text_path = folder / (info.get("scene_file") or "scene.toml")
+    if text_path.is_file():
+        text = text_path.read_text()
+        try:
+            table = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise InputError(f"{text_path}: not valid TOML ({exc}); the run wrote it, so it "
+                             f"was damaged: restore it") from None
+        source = Path(info["scene_source"]) if info.get("scene_source") else text_path
+        return parse_scene(table, source=source, text=text, variant=info.get("variant"))
+    if info.get("scene_source"):
+        return load_scene(info["scene_source"], variant=info.get("variant"))
+    raise InputError(f"{folder}: the run kept no scene file (scene.toml) and run.json names "
+                     f"no scene_source; restore scene.toml")
+
+
 def load_run(folder: Path, *, simulate=None) -> RunView:
     """Read the run folder `folder` for the viewer.
 
@@ -144,7 +169,6 @@ def load_run(folder: Path, *, simulate=None) -> RunView:
     **Raises:** :class:`InputError` when `folder` is not a run folder (no ``run.json``) or a
     file the viewer needs is damaged, naming it.
     """
-    from cablegrad.cli.simulate import _scene_of_run
     from cablegrad.run.folder import read_log
 
     folder = Path(folder)
@@ -158,7 +182,7 @@ def load_run(folder: Path, *, simulate=None) -> RunView:
         if (folder / "summary.json").is_file() else {}
     state = _read_json(folder / "state.json", "the run's state") \
         if (folder / "state.json").is_file() else {}
-    scene = _scene_of_run(folder, info)
+    scene = scene_of_run(folder, info)
     completed = int(state.get("iteration", 0)) if isinstance(state.get("iteration"), int) else 0
     history, _ = read_log(folder / "log.jsonl", completed)
     p = run_pull_ratios(summary, state)
