@@ -7,6 +7,7 @@ per cable on the page and re-simulates as they move. The page is served on 127.0
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 
@@ -49,9 +50,14 @@ def _cmd_view(args) -> int:
         while True:
             time.sleep(3600)
     except KeyboardInterrupt:
-        served.stop()
+        served.stop(wait=False)
         print("cablegrad view: stopped", file=sys.stderr)
-        return 0
+        sys.stdout.flush()
+        sys.stderr.flush()
+        # A slider's rollout may be running in the simulation thread, inside Warp or PyTorch;
+        # an interpreter shutting down under native code aborts (SIGABRT), so leave at once:
+        # the viewer writes no file, so there is nothing to finish.
+        os._exit(0)
 
 
 def add_view_parser(sub) -> None:

@@ -378,6 +378,7 @@ class SceneControls:
         upper = np.broadcast_to(np.asarray(DEFAULT_SLIDER_MAX if upper is None else upper,
                                            dtype=np.float64), (scene.num_cables,))
         self._pending: np.ndarray | None = None
+        self._closed = False
         self._wake = threading.Condition()
         self.state = None
         self.evaluations = 0
@@ -415,11 +416,20 @@ class SceneControls:
             self._pending = self.pull_ratios()
             self._wake.notify()
 
+    def close(self, timeout: float | None = None) -> None:
+        """Stop taking requests and wait (up to `timeout` s) for a rollout in progress."""
+        with self._wake:
+            self._closed = True
+            self._wake.notify()
+        self._worker.join(timeout)
+
     def _work(self) -> None:
         while True:
             with self._wake:
-                while self._pending is None:
+                while self._pending is None and not self._closed:
                     self._wake.wait()
+                if self._closed:
+                    return
                 p, self._pending = self._pending, None
             try:
                 self._simulate(p)

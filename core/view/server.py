@@ -31,8 +31,11 @@ class Served:
     mode: str
     controls: object = None
 
-    def stop(self) -> None:
-        """Stop serving; viser's own goodbye line is swallowed so the caller's is the only one."""
+    def stop(self, wait: bool = True) -> None:
+        """Stop serving; viser's own goodbye line is swallowed so the caller's is the only one.
+        With `wait`, a scene's rollout in progress is waited for (its thread ends)."""
+        if self.controls is not None:
+            self.controls.close(None if wait else 0.0)
         with contextlib.redirect_stdout(io.StringIO()):
             self.server.stop()
 
