@@ -135,6 +135,23 @@ def test_bad_input_is_one_line_and_exit_3(tmp_path, capsys, make, expected):
     assert re.search(expected, err[0], re.IGNORECASE), err[0]
 
 
+def test_a_run_whose_pull_ratios_do_not_fit_its_scene_is_refused(tmp_path, capsys):
+    scene_path = tiny_scene(tmp_path)
+    (tmp_path / "scene.toml").write_text(scene_path.read_text())
+    (tmp_path / "run.json").write_text(json.dumps({"scene_file": "scene.toml"}))
+    (tmp_path / "summary.json").write_text(json.dumps({"final": {"p": [0.1, 0.2, 0.3]}}))
+    assert main(["view", str(tmp_path), "--port", "0"]) == 3
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "shape (3,)" in err[0] and "1 cable(s)" in err[0], err
+
+
+def test_an_address_not_of_this_machine_is_one_line_and_exit_3(capsys):
+    # 192.0.2.1 is TEST-NET-1 (RFC 5737): never a local address.
+    assert main(["view", "example", "--host", "192.0.2.1", "--port", "0"]) == 3
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--host 192.0.2.1" in err[0] and "cannot listen" in err[0], err
+
+
 def test_a_port_in_use_is_refused_with_exit_3(capsys):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -234,10 +251,28 @@ def test_a_dynamic_scene_slider_resimulates_and_plays_the_rollout(tmp_path, serv
              what="playback to end")
     shown = v.robot.vertices
     np.testing.assert_allclose(shown, moved.playback.positions[-1][v.surface_nodes], atol=1e-6)
+    # The cable is coloured by its tension at the frame on screen (red: the trajectory's peak).
+    end = v.cables[0].colors[0, 0].astype(int)
+    np.testing.assert_array_equal(end, data.tension_colors(v.tension[-1, 0], v.peak_tension))
     # The depth images follow the pose on screen.
     before = v.depth_image.image.copy()
     v.time_slider.value = 0
     assert not np.array_equal(before, v.depth_image.image)
+    start = v.cables[0].colors[0, 0].astype(int)
+    np.testing.assert_array_equal(start, data.tension_colors(v.tension[0, 0], v.peak_tension))
+    assert v.tension[0, 0] != v.tension[-1, 0] and not np.array_equal(start, end)
+    # The camera rigs: six frustums at the ball's rig, hidden until asked for, each looking
+    # along its camera's forward axis.
+    cams = c.pipe.scene.objects[0].cameras()
+    assert len(v.rig_frustums) == 6 and not any(f.visible for f in v.rig_frustums)
+    v.show_rigs.value = True
+    assert all(f.visible for f in v.rig_frustums)
+    from scipy.spatial.transform import Rotation
+
+    for f, forward in zip(v.rig_frustums, cams.rotations[:, 2], strict=True):
+        w, x, y, z = f.wxyz
+        np.testing.assert_allclose(Rotation.from_quat([x, y, z, w]).as_matrix()[:, 2], forward,
+                                   atol=1e-9)
 
 
 def test_a_static_simulator_is_the_default_and_shows_the_pose_at_once(tmp_path, served_scene):
@@ -253,14 +288,20 @@ def test_a_static_simulator_is_the_default_and_shows_the_pose_at_once(tmp_path, 
     name = cg.register(Plugin(), name="view-test-static")
     try:
         scene_path = tiny_scene(tmp_path)
+        # Three keyframes and an upper bound: one slider per cable and keyframe, up to it.
+        scene_path.write_text(scene_path.read_text().replace(
+            'method = "gd"', 'method = "gd"\nkeyframes = 3\nupper = 1.5'))
         assert default_simulator(cg.load_scene(scene_path), None) == "static"
         assert default_simulator(cg.load_scene(scene_path), "warp") == "warp"
         s = served_scene(scene_path)
         c, v = s.controls, s.viewer
         assert c.pipe.simulator_name == "static" and c.static
+        assert [x.label for x in c.sliders] == ["cable0 key 0", "cable0 key 1", "cable0 key 2"]
+        assert all(x.max == 1.5 for x in c.sliders)
         wait_for(lambda: c.evaluations >= 1, what="the first pose")
-        c.sliders[0].value = 0.5
-        wait_for(lambda: c.evaluations >= 2, what="the pose at p = 0.5")
+        c.sliders[2].value = 0.5
+        wait_for(lambda: c.evaluations >= 2, what="the pose at the last keyframe's 0.5")
+        assert c.state.playback.p.tolist() == [[0.0], [0.0], [0.5]]
         last = len(c.state.playback.times) - 1
         assert v.frame == last and not v._playing.is_set()  # shown at once, not played
         np.testing.assert_allclose(v.robot.vertices,

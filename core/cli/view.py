@@ -37,13 +37,13 @@ def _cmd_view(args) -> int:
     if args.quick and args.variant:
         raise InputError("--quick and --variant exclude each other")
     variant = "quick" if args.quick else args.variant
-    if args.host not in LOCAL_HOSTS:
-        print(f"cablegrad: warning: --host {args.host}: the viewer is reachable from other "
-              f"machines, with no password; anyone who can reach it can drive the simulation",
-              file=sys.stderr)
     served = open_viewer(args.target, variant=variant, simulator=args.simulator,
                          renderer=args.renderer, device=args.device, host=args.host,
                          port=args.port)
+    if args.host not in LOCAL_HOSTS:  # after the checks, so a refused address is one line
+        print(f"cablegrad: warning: --host {args.host}: the viewer is reachable from other "
+              f"machines, with no password; anyone who can reach it can drive the simulation",
+              file=sys.stderr)
     print(f"cablegrad view: {served.url} ({served.mode} {args.target}; Ctrl-C stops it)",
           flush=True)
     try:

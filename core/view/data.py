@@ -186,6 +186,11 @@ def load_run(folder: Path, *, simulate=None) -> RunView:
     completed = int(state.get("iteration", 0)) if isinstance(state.get("iteration"), int) else 0
     history, _ = read_log(folder / "log.jsonl", completed)
     p = run_pull_ratios(summary, state)
+    if p is not None and not (p.ndim in (1, 2) and p.shape[-1] == scene.num_cables
+                              and np.all(np.isfinite(p))):
+        raise InputError(f"{folder}: the run's pull ratios have shape {p.shape} (or are not "
+                         f"finite), but its scene has {scene.num_cables} cable(s); summary.json "
+                         f"or state.json was changed from outside: restore it")
     playback, source = None, "none"
     pvd = folder / "trajectory" / "trajectory.pvd"
     if pvd.is_file():

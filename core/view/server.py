@@ -60,12 +60,11 @@ def is_static(pipe) -> bool:
 
 def check_port(host: str, port: int) -> None:
     """Refuse an address another program already listens on (viser would silently move to the
-    next port).
+    next port), or a host that is not this machine's (viser would try port after port). Port 0
+    checks the host alone.
 
     **Raises:** :class:`InputError` naming the address and what to do.
     """
-    if port == 0:
-        return
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     with socket.socket(family, socket.SOCK_STREAM) as s:
         s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the server itself does
