@@ -333,6 +333,17 @@ def test_a_run_folder_plays_its_trajectory(tmp_path, served_scene):
     np.testing.assert_allclose(v.robot.vertices, X[1][v.surface_nodes], atol=1e-6)
     v.toggle_play(True)
     wait_for(lambda: v.frame == 4 and not v._playing.is_set(), what="play to the end")
+    from cablegrad.view.server import open_viewer
+
     with pytest.raises(InputError, match="--quick and --variant are for a scene"):
-        from cablegrad.view.server import open_viewer
         open_viewer(run, variant="quick", port=0)
+    # A run without its series yet (still going, or --no-artifacts): its result is rolled out
+    # with the run's simulator.
+    import shutil
+
+    shutil.rmtree(run / "trajectory")
+    s = served_scene(run)
+    v = s.viewer
+    assert v.playback.p.tolist() == [0.3] and len(v.playback.times) == 25
+    np.testing.assert_allclose(v.playback.positions[0], scene.robot.nodes)
+    assert np.abs(v.playback.positions[-1] - scene.robot.nodes).max() > 1e-3
