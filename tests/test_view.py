@@ -152,6 +152,14 @@ def test_an_address_not_of_this_machine_is_one_line_and_exit_3(capsys):
     assert len(err) == 1 and "--host 192.0.2.1" in err[0] and "cannot listen" in err[0], err
 
 
+def test_without_viser_the_command_says_which_extra_to_install(monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "viser", None)        # `import viser` raises ImportError
+    assert main(["view", "example", "--port", "0"]) == 3
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["cablegrad: error: cablegrad view needs viser, which is not installed; "
+                   "pip install 'cablegrad[view]'"]
+
+
 def test_a_port_in_use_is_refused_with_exit_3(capsys):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

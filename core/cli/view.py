@@ -75,8 +75,9 @@ def add_view_parser(sub) -> None:
                    help="a run folder, a scene file, or a shipped scene's name")
     p.add_argument("--quick", action="store_true", help="a scene's quick variant")
     p.add_argument("--variant", help="a scene's [variants.NAME]")
-    p.add_argument("--simulator", help="simulator of the sliders (default: 'static' when "
-                                       "installed, else the scene's)")
+    p.add_argument("--simulator", help="simulator of a scene's sliders (default: 'static' when "
+                                       "installed, else the scene's), or of a run's rollout "
+                                       "when it kept no trajectory (default: the run's)")
     p.add_argument("--renderer", help="renderer of the depth images and the loss (default: "
                                       "the scene's or run's)")
     p.add_argument("--device", help="cpu or cuda:N (default: the scene's or run's)")
