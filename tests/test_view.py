@@ -355,3 +355,24 @@ def test_a_run_folder_plays_its_trajectory(tmp_path, served_scene):
     assert v.playback.p.tolist() == [0.3] and len(v.playback.times) == 25
     np.testing.assert_allclose(v.playback.positions[0], scene.robot.nodes)
     assert np.abs(v.playback.positions[-1] - scene.robot.nodes).max() > 1e-3
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["example", "gradcheck", "reach", "avoid", "cylinder", "egg"])
+def test_every_shipped_scene_opens_with_one_slider_per_cable_and_keyframe(name, served_scene):
+    """The shipped scenes (their quick variants where they have one: a full rollout of reach,
+    avoid or cylinder takes minutes here) open, with the sliders their cables and keyframes
+    ask for, and the first rollout at p = 0 scores and plays."""
+    from cablegrad.scene.file import load_scene
+
+    try:
+        scene = load_scene(name, variant="quick")
+        variant = "quick"
+    except cg.SceneError:
+        scene, variant = load_scene(name), None
+    s = served_scene(name, variant=variant)
+    c = s.controls
+    assert len(c.sliders) == scene.num_cables * scene.optimizer.keyframes
+    wait_for(lambda: c.evaluations >= 1, timeout=300, what=f"{name}'s first rollout")
+    assert np.isfinite(c.state.loss) and set(c.state.metrics) == {o.name for o in scene.objects}
+    assert len(s.viewer.cables) == scene.num_cables

@@ -70,6 +70,7 @@ class Viewer:
         self.peak_tension = 1.0
         self.frame = 0
         self._playing = threading.Event()
+        self._closed = False
         self._lock = threading.RLock()
         self._object_depth: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self.surface_nodes = np.asarray(scene.robot.surface_nodes, dtype=np.int64)
@@ -214,11 +215,24 @@ class Viewer:
             self._playing.clear()
             self.play_button.label = "Play"
 
+    def close(self, timeout: float | None = None) -> None:
+        """Stop playing and wait (up to `timeout` s) for the player thread to end: it may be
+        drawing a frame (the depth images are rendered in native code)."""
+        self._closed = True
+        self._playing.set()  # wake the player so it sees `_closed`
+        self._player.join(timeout)
+
     def _play_loop(self) -> None:
         while True:
-            self._playing.wait()
+            self._playing.wait(0.5)
+            if self._closed:
+                return
+            if not self._playing.is_set():
+                continue
             time.sleep(PLAY_INTERVAL)
             pb = self.playback
+            if self._closed:
+                return
             if not self._playing.is_set() or pb is None:
                 continue
             nxt = self.frame + 1

@@ -36,6 +36,7 @@ class Served:
         With `wait`, a scene's rollout in progress is waited for (its thread ends)."""
         if self.controls is not None:
             self.controls.close(None if wait else 0.0)
+        self.viewer.close(None if wait else 0.0)
         with contextlib.redirect_stdout(io.StringIO()):
             self.server.stop()
 
