@@ -514,7 +514,7 @@ def batch_members(C: int, keyframes: int):
 def test_batch_equals_members(case, keyframes, device):
     """forward_batch / vjp_batch of B = 3 different members (one slack) equal each member's
     forward / vjp over checkpointed segments, with contact and either cable force map; B = 1 is
-    the member's own rollout, bit for bit."""
+    the member's own rollout, bit for bit on the CPU."""
     scene = beam_scene(steps=60, frames=3, contact=case == "contact",
                        mapping="transpose" if case == "transpose" else "pinv")
     sim = make(scene, device=device, checkpoint_every=25)
@@ -535,8 +535,13 @@ def test_batch_equals_members(case, keyframes, device):
     assert np.abs(X[0] - X[1]).max() > 1e-4       # the members really differ
     X1, r1 = sim.forward_batch(P[:1])
     Xm, rm = sim.forward(P[0])
-    assert torch.equal(X1[0], Xm)
-    assert torch.equal(sim.vjp_batch(r1, W[:1])[0], sim.vjp(rm, W[0]))
+    if device == "cpu":
+        assert torch.equal(X1[0], Xm)
+        assert torch.equal(sim.vjp_batch(r1, W[:1])[0], sim.vjp(rm, W[0]))
+    else:  # CUDA's index_add_ sums by atomics, in no fixed order: equal to rounding only
+        torch.testing.assert_close(X1[0], Xm, rtol=1e-6, atol=1e-7)
+        torch.testing.assert_close(sim.vjp_batch(r1, W[:1])[0], sim.vjp(rm, W[0]),
+                                   rtol=1e-5, atol=1e-7)
 
 
 def test_batch_gradient_matches_central_differences():

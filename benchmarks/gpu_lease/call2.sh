@@ -6,7 +6,4 @@ timeout 150 python3 -m pytest -q -p no:cacheprovider tests/test_torch_sim.py -k 
 log torch simulator benchmarks on cuda, eager
 timeout 180 python3 -m pytest -q -p no:cacheprovider benchmarks/bench_torch_sim.py \
     -k "cuda and not compiled" --benchmark-only --benchmark-json="$OUT/gpu-torch-sim.json" 2>&1 | tail -25
-log torch simulator benchmarks on cuda, compiled
-timeout 200 python3 -m pytest -q -p no:cacheprovider benchmarks/bench_torch_sim.py \
-    -k "cuda and compiled" --benchmark-only --benchmark-json="$OUT/gpu-torch-sim-compiled.json" 2>&1 | tail -25
 log done

@@ -194,7 +194,10 @@ class SimulatorContract:
         _check_gradient_type(dp, type(sim).framework, sim.device, Xn.dtype, "X")
         dp = to_numpy(dp)
         assert dp.shape == (C,) and np.all(np.isfinite(dp))
-        np.testing.assert_array_equal(to_numpy(sim.simulate(np.array([0.5, 0.0]))), Xn)
+        # Equal to within repeat_rtol, not bit for bit: scatter-adds by atomics (CUDA) reorder
+        # float sums from one run to the next.
+        _assert_same(sim.simulate(np.array([0.5, 0.0])), Xn, self.repeat_rtol,
+                     "simulate() repeating forward()")
 
     def test_keyframed_pull_ratios(self, make_simulator, scene):
         sim = make_simulator(scene)

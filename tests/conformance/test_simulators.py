@@ -23,6 +23,9 @@ class BuiltinSimulator(SimulatorContract):
 
     name: str
     needs: str = ""
+    # On CUDA, forces are summed by atomics in whatever order threads arrive, so repeated runs
+    # differ in float32's last bits (2.9e-6 relative seen for newton on an H100, 2026-12-21).
+    repeat_rtol = 1e-6 if TEST_DEVICE == "cpu" else 1e-5
 
     @pytest.fixture
     def make_simulator(self):
