@@ -726,3 +726,230 @@ def test_cli_out_that_cannot_be_a_folder_is_one_line(tmp_path, make, fragment, c
     rc = main([*map(str, RUN), "--out", str(target)])
     err = capsys.readouterr().err
     assert rc == EXIT_INPUT and fragment in err and len(err.strip().splitlines()) == 1
+
+
+# ------------------------------------------------- issue 28: links planted in a run folder
+
+
+def folder_bytes(out: Path) -> dict:
+    """Every entry of the folder: a file's bytes, a link's target, a folder's name."""
+    found = {}
+    for p in sorted(out.rglob("*")):
+        key = str(p.relative_to(out))
+        found[key] = ("link", os.readlink(p)) if p.is_symlink() else \
+            p.read_bytes() if p.is_file() else "folder"
+    return found
+
+
+@pytest.fixture(scope="module")
+def complete_run(tmp_path_factory):
+    """A complete run folder of 3 iterations, with artifacts off (copied by each test)."""
+    return run(tmp_path_factory.mktemp("complete") / "run", iterations=3).out
+
+
+@pytest.fixture
+def complete_copy(complete_run, tmp_path):
+    import shutil
+
+    out = tmp_path / "run"
+    shutil.copytree(complete_run, out)
+    return out
+
+
+@pytest.mark.parametrize("name, kind", [
+    ("run.lock", "file"), ("summary.json", "file"), ("state.json.tmp", "file"),
+    ("summary.json.tmp", "file"), ("run.json.tmp", "file"), ("log.jsonl", "file"),
+    ("plots", "folder"), ("trajectory", "folder"), ("snapshots/t0.png", "file"),
+])
+@pytest.mark.parametrize("points", ["outside", "inside"])
+def test_a_link_planted_in_a_run_folder_is_refused_and_never_written_through(
+        complete_copy, tmp_path, name, kind, points, capsys):
+    out = complete_copy
+    victim = tmp_path / "victim"
+    if points == "outside":
+        target = victim
+        if kind == "folder":
+            victim.mkdir()
+        else:
+            victim.write_text("precious")
+    else:
+        target = out / ("plots-real" if kind == "folder" else "notes.txt")
+        target.mkdir() if kind == "folder" else target.write_text("mine")
+    link = out / name
+    link.parent.mkdir(exist_ok=True)
+    if link.exists() or link.is_symlink():
+        link.unlink()
+    link.symlink_to(target)
+    before = folder_bytes(out)
+    outside_before = folder_bytes(tmp_path / "victim") if victim.is_dir() else \
+        (victim.read_bytes() if victim.exists() else None)
+    rc = main(["run", "--resume", str(out), "--iterations", "4", "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == EXIT_INPUT
+    assert f"{link} is a symbolic link" in err and "remove it (nothing was changed)" in err
+    assert len(err.strip().splitlines()) == 1
+    assert folder_bytes(out) == before
+    assert (folder_bytes(victim) if victim.is_dir() else
+            (victim.read_bytes() if victim.exists() else None)) == outside_before
+
+
+def test_export_refuses_a_link_in_the_run_folder_and_writes_nothing_through_it(
+        complete_copy, tmp_path, capsys):
+    victim = tmp_path / "victim.csv"
+    victim.write_text("precious")
+    (complete_copy / "control_100hz.csv").symlink_to(victim)
+    rc = main(["export", str(complete_copy)])
+    err = capsys.readouterr().err
+    assert rc == EXIT_INPUT and "control_100hz.csv is a symbolic link" in err
+    assert victim.read_text() == "precious"
+
+
+def test_export_writes_its_file_inside_the_run_folder_atomically(complete_copy, capsys):
+    rc = main(["export", str(complete_copy), "--rate", "200"])
+    assert rc == 0, capsys.readouterr().err
+    text = (complete_copy / "control_200hz.csv").read_text()
+    assert text.startswith("time_s,right_stroke_m,right_tension_N,left_stroke_m")
+    assert not list(complete_copy.glob("*.tmp"))
+
+
+def test_export_of_a_running_run_is_refused_naming_the_holder(complete_copy, capsys):
+    lock = acquire_lock(complete_copy)
+    try:
+        rc = main(["export", str(complete_copy)])
+    finally:
+        lock.release()
+    err = capsys.readouterr().err
+    assert rc == EXIT_INPUT and "is still running (locked by PID" in err
+    assert not list(complete_copy.glob("control_*"))
+
+
+@pytest.mark.parametrize("relative", ["a", "plots/a.png"])
+def test_inside_refuses_a_link_that_stays_inside_the_folder(tmp_path, relative):
+    (tmp_path / "real").mkdir()
+    first = Path(relative).parts[0]
+    (tmp_path / first).symlink_to(tmp_path / "real")
+    with pytest.raises(RunFolderError, match=f"{tmp_path / first} is a symbolic link .*inside "
+                                             f"the run folder"):
+        inside(tmp_path, relative)
+
+
+@pytest.mark.parametrize("writer", ["write_json", "append_line", "acquire_lock"])
+def test_no_writer_follows_a_link_at_its_own_path(tmp_path, writer):
+    victim = tmp_path / "victim"
+    victim.write_text("precious")
+    target = {"write_json": "s.json.tmp", "append_line": "log.jsonl", "acquire_lock": "run.lock"}
+    (tmp_path / target[writer]).symlink_to(victim)
+    with pytest.raises(RunFolderError, match="is a symbolic link"):
+        if writer == "write_json":
+            folder_mod.write_json(tmp_path / "s.json", {"a": 1})
+        elif writer == "append_line":
+            folder_mod.append_line(tmp_path / "log.jsonl", {"a": 1})
+        else:
+            acquire_lock(tmp_path)
+    assert victim.read_text() == "precious"
+
+
+# ----------------------------------- issue 28: a refused resume leaves the folder as it was
+
+
+def _edit_json(name, change):
+    def edit(out):
+        data = json.loads((out / name).read_text())
+        (out / name).write_text(json.dumps(change(data)))
+    return edit
+
+
+def _edit_log_line(number, key, value):
+    def edit(out):
+        rows = (out / "log.jsonl").read_text().splitlines()
+        row = json.loads(rows[number])
+        row[key] = value
+        rows[number] = json.dumps(row)
+        (out / "log.jsonl").write_text("\n".join(rows) + "\n")
+    return edit
+
+
+def _scene_text(change):
+    def edit(out):
+        (out / "scene.toml").write_text(change((out / "scene.toml").read_text()))
+    return edit
+
+
+@pytest.mark.parametrize("damage, named", [
+    (_edit_json("state.json", lambda s: {**s, "p": [float("nan"), 0.0]}),
+     "state.json: p holds a value that is not finite"),
+    (_edit_json("state.json", lambda s: {**s, "p": [-1.0, 0.0]}),
+     "state.json: p holds a negative pull ratio"),
+    (_edit_json("state.json", lambda s: {**s, "p": [0.1, 0.1, 0.1]}),
+     "state.json: p has shape (3,), but this run's settings give (2,)"),
+    (_edit_json("state.json", lambda s: {**s, "p": "abc"}), "state.json: p must be an array"),
+    (_edit_json("state.json", lambda s: {**s, "p0": [[0.0]]}), "state.json: p0 has shape"),
+    (_edit_json("state.json", lambda s: {k: v for k, v in s.items() if k != "p"}),
+     "state.json lacks 'p'"),
+    (_edit_json("state.json", lambda s: {k: v for k, v in s.items() if k != "iteration"}),
+     "state.json lacks 'iteration'"),
+    (_edit_json("state.json", lambda s: [1, 2]), "state.json must hold a JSON object"),
+    (_edit_json("state.json", lambda s: "text"), "state.json must hold a JSON object"),
+    (_edit_json("state.json", lambda s: {**s, "iteration": -1}),
+     "state.json: iteration must be an integer >= 0, got -1"),
+    (_edit_json("state.json", lambda s: {**s, "iteration": "3"}),
+     "state.json: iteration must be an integer >= 0, got '3'"),
+    (_edit_json("state.json", lambda s: {**s, "stopped": "bored"}),
+     "state.json: stopped must be null"),
+    (_edit_json("state.json", lambda s: {**s, "prev_loss": "low"}),
+     "state.json: prev_loss must be a finite number"),
+    (_edit_json("state.json", lambda s: {**s, "adam": {"t": 1}}),
+     "state.json: adam must hold t"),
+    (_edit_json("run.json", lambda s: [s]), "run.json must hold a JSON object"),
+    (_edit_json("run.json", lambda s: {k: v for k, v in s.items() if k != "optimizer"}),
+     "run.json: 'optimizer' must be a dict, found nothing"),
+    (_edit_json("run.json", lambda s: {**s, "outputs": {**s["outputs"],
+                                                        "render_resolution": 0}}),
+     "run.json: outputs.render_resolution must be an integer > 0, got 0"),
+    (_edit_json("run.json", lambda s: {**s, "optimizer": {**s["optimizer"], "lr": -1}}),
+     "run.json: optimizer settings: lr must be a number > 0"),
+    (_edit_json("run.json", lambda s: {**s, "cables": ["a", "b"]}),
+     "the scene has cables ['right', 'left'], run.json records ['a', 'b']"),
+    (lambda out: (out / "scene.toml").unlink(), "scene.toml is missing"),
+    (lambda out: (out / "scene.toml").write_bytes(b"\xff\xfe\x00binary"),
+     "scene.toml (the run's copy of its scene) is not UTF-8 text"),
+    (_scene_text(lambda t: t + "\n[[[broken"), "scene.toml (the run's copy of its scene) is "
+                                               "not valid TOML"),
+    (_scene_text(lambda t: t.replace("[simulation]", "[material]\nyoungs_modulus = 5e5\n\n"
+                                     "[simulation]", 1)),
+     "scene.toml (the run's copy of its scene) was changed since the run started"),
+    (_edit_log_line(1, "loss", 0.123),
+     "log.jsonl: line 2 (iteration 1) has loss 0.123 but summary.json records"),
+    (_edit_log_line(0, "p", [0.5, 0.5]),
+     "log.jsonl: line 1 (iteration 0) has p [0.5, 0.5] but summary.json records"),
+    (_edit_log_line(2, "grad", [1.0, 1.0]),
+     "log.jsonl: line 3 (iteration 2) has gradient [1.0, 1.0] but summary.json records"),
+])
+@pytest.mark.parametrize("extra", [[], ["--iterations", "5"]])
+def test_a_refused_resume_leaves_the_folder_byte_for_byte(complete_copy, damage, named, extra,
+                                                          capsys):
+    out = complete_copy
+    damage(out)
+    before = folder_bytes(out)
+    rc = main(["run", "--resume", str(out), "--no-progress", *extra])
+    err = capsys.readouterr().err
+    assert rc == EXIT_INPUT, err
+    assert named in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert folder_bytes(out) == before
+    assert json.loads((out / "summary.json").read_text())["final"]["p"] is not None
+
+
+def test_a_resume_that_fails_later_keeps_the_result_it_replaced(complete_copy, monkeypatch):
+    final = json.loads((complete_copy / "summary.json").read_text())["final"]
+    pipe_evaluate = cg.Pipeline.evaluate
+
+    def fail_final(self, p, grad=True, **kw):
+        if not grad:
+            raise cg.SimulationError("the final evaluation broke")
+        return pipe_evaluate(self, p, grad=grad, **kw)
+
+    monkeypatch.setattr(cg.Pipeline, "evaluate", fail_final)
+    with pytest.raises(cg.SimulationError, match="the final evaluation broke"):
+        cg.resume(complete_copy, progress=False, iterations=4)
+    summary = json.loads((complete_copy / "summary.json").read_text())
+    assert summary["status"] == "failed" and summary["previous_result"] == final

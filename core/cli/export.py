@@ -37,14 +37,26 @@ def control_schedule(folder: Path, rate: float = 100.0, *, device: str | None = 
     from cablegrad.frameworks import to_numpy
     from cablegrad.plugin.registry import resolve_name
     from cablegrad.plugin.registry import simulator as make_simulator
+    from cablegrad.run.folder import check_no_links, describe_holder, lock_holder
     from cablegrad.scene.cable_readout import cable_readout, pull_ratios_at
 
     if not (np.isfinite(rate) and rate > 0):
         raise InputError(f"--rate must be a number of samples per second > 0, got {rate}")
     folder = Path(folder)
+    if folder.is_dir():
+        check_no_links(folder)
+        holder = lock_holder(folder)
+        if holder is not False:
+            raise InputError(f"{folder} is still running (locked by {describe_holder(holder)});"
+                             f" export its result once the run has ended")
     p, info = _from_run(folder)
     scene = _scene_of_run(folder, info)
     sim = scene.simulation
+    if rate * sim.dt > 1 + 1e-9:
+        # Samples lie on steps: a rate above one per step only repeats them (and an absurd one
+        # would allocate its sample times before finding that out).
+        raise InputError(f"--rate {rate:g} Hz is above one sample per time step ({1 / sim.dt:g} "
+                         f"Hz for dt = {sim.dt:g} s); give --rate {1 / sim.dt:g} or less")
     steps = np.unique(np.round(np.arange(1, int(np.floor(sim.duration * rate + 1e-9)) + 1)
                                / rate / sim.dt).astype(np.int64))
     steps = steps[(steps >= 1) & (steps <= sim.num_steps)]
@@ -73,23 +85,46 @@ def write_schedule(schedule: dict, path: Path, fmt: str) -> None:
     ``<cable>_stroke_m``, ``<cable>_tension_N`` per cable) or ``json``."""
     if fmt not in FORMATS:
         raise InputError(f"--format must be one of {', '.join(FORMATS)}, got {fmt!r}")
+    from cablegrad.run.folder import write_text
+
     path = Path(path)
     if fmt == "json":
-        path.write_text(json.dumps(schedule, indent=1) + "\n")
+        write_text(path, json.dumps(schedule, indent=1) + "\n")
         return
     names = list(schedule["cables"])
     header = ["time_s"] + [f"{n}_{q}" for n in names for q in ("stroke_m", "tension_N")]
     columns = [schedule["times"]] + [schedule["cables"][n][q] for n in names
                                      for q in ("stroke_m", "tension_N")]
     rows = [",".join(f"{v:.9g}" for v in row) for row in zip(*columns, strict=True)]
-    path.write_text(",".join(header) + "\n" + "\n".join(rows) + "\n")
+    write_text(path, ",".join(header) + "\n" + "\n".join(rows) + "\n")
+
+
+def _check_out(out: Path) -> None:
+    """Refuse an ``--out`` that cannot be written as a file, before simulating."""
+    if out.is_dir():
+        raise InputError(f"--out {out} is a folder; give a file name, e.g. {out / 'control.csv'}")
+    if not out.parent.is_dir():
+        raise InputError(f"--out {out}: the folder {out.parent} does not exist; create it or "
+                         f"give another --out")
 
 
 def _cmd_export(args) -> int:
+    from cablegrad.run.folder import inside
+
+    rate = f"{args.rate:g}".replace(".", "p").replace("+", "")
+    if args.out is not None:
+        out = Path(args.out)
+    elif Path(args.run_folder).is_dir():
+        # Into the run folder: through its inside-the-folder check, as every file a run writes.
+        out = inside(Path(args.run_folder), f"control_{rate}hz.{args.format}")
+    else:
+        out = Path(args.run_folder) / f"control_{rate}hz.{args.format}"
+    _check_out(out)
     schedule = control_schedule(args.run_folder, args.rate, device=args.device)
-    rate = f"{args.rate:g}".replace(".", "p")
-    out = args.out or Path(args.run_folder) / f"control_{rate}hz.{args.format}"
-    write_schedule(schedule, out, args.format)
+    try:
+        write_schedule(schedule, out, args.format)
+    except OSError as exc:
+        raise InputError(f"--out {out}: cannot write it: {exc.strerror}") from None
     print(f"wrote {out}: {len(schedule['times'])} samples at {args.rate:g} Hz of "
           f"{', '.join(schedule['cables'])} (stroke m, tension N)")
     for name, c in schedule["cables"].items():

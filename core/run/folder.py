@@ -61,8 +61,21 @@ class RunFolderNote(UserWarning):
     torn log line dropped)."""
 
 
+def _link_in(out: Path, rel: Path) -> Path | None:
+    """The first component of ``out / rel`` below `out` that is a symbolic link, else None."""
+    current = Path(out)
+    for part in rel.parts:
+        current = current / part
+        if current.is_symlink():
+            return current
+    return None
+
+
 def inside(out: Path, relative: str | Path) -> Path:
     """The path `relative` inside the run folder `out`, checked to stay inside it.
+
+    Every file a run, a sweep or ``cablegrad export`` writes or replaces in a folder goes
+    through here (temporary siblings too, see :func:`write_json`).
 
     **Arguments:**
 
@@ -71,8 +84,9 @@ def inside(out: Path, relative: str | Path) -> Path:
 
     **Returns:** ``out / relative``.
 
-    **Raises:** :class:`RunFolderError` when `relative` is absolute, has a ``..`` component, or
-    resolves outside `out` (a symbolic link already in the folder pointing elsewhere).
+    **Raises:** :class:`RunFolderError` when `relative` is absolute, has a ``..`` component,
+    resolves outside `out`, or passes through a symbolic link inside the folder (wherever it
+    points: a run folder holds no links, so a link there was planted).
     """
     rel = Path(relative)
     if rel.is_absolute() or rel.drive or ".." in rel.parts or str(relative) in ("", "."):
@@ -80,6 +94,13 @@ def inside(out: Path, relative: str | Path) -> Path:
                              f"inside its folder {out}")
     target = Path(out) / rel
     base = Path(out).resolve()
+    link = _link_in(out, rel)
+    if link is not None:
+        real = link.resolve()
+        where = "inside" if real == base or base in real.parents else "outside"
+        raise RunFolderError(f"refusing to write {target}: {link} is a symbolic link (it "
+                             f"resolves to {real}, {where} the run folder {base}); a run "
+                             f"folder holds no links: remove the link")
     real = target.resolve()
     if real != base and base not in real.parents:
         raise RunFolderError(f"refusing to write {target}: it resolves to {real}, outside the "
@@ -94,24 +115,66 @@ def subfolder(out: Path, name: str) -> Path:
     return inside(out, name)  # again: the folder may have been a dangling link
 
 
-def write_json(path: Path, data: Any) -> None:
-    """Write JSON atomically: a reader (or a resumed run) never sees half a file."""
-    tmp = path.with_name(path.name + ".tmp")
+def check_no_links(out: Path) -> None:
+    """Refuse a run folder holding a symbolic link anywhere inside it, naming the link.
+
+    Called before a resume or an export reads or writes anything, so a planted link (a
+    ``run.lock`` pointing at a file elsewhere, say) is found before it is written through.
+    """
+    for root, dirs, files in os.walk(out):
+        for name in sorted(dirs + files):
+            path = Path(root) / name
+            if path.is_symlink():
+                raise RunFolderError(f"{path} is a symbolic link (to {os.readlink(path)}); a "
+                                     f"run folder holds no links, so this one was planted: "
+                                     f"remove it (nothing was changed)")
+
+
+def _open_new(path: Path, flags: int) -> int:
+    """``os.open`` of a file the project writes, never through a symbolic link."""
     try:
-        with open(tmp, "w") as fh:
-            json.dump(data, fh, indent=1)
+        return os.open(path, flags | getattr(os, "O_NOFOLLOW", 0), 0o644)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP or Path(path).is_symlink():
+            raise RunFolderError(f"refusing to write {path}: it is a symbolic link; a run "
+                                 f"folder holds no links: remove it") from None
+        raise
+
+
+def write_bytes(path: Path, data: bytes) -> None:
+    """Write a file atomically (through a ``.tmp`` sibling, never through a link)."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    if tmp.is_symlink():
+        raise RunFolderError(f"refusing to write {tmp}: it is a symbolic link; a run folder "
+                             f"holds no links: remove it")
+    fd = _open_new(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
     except BaseException:
-        tmp.unlink(missing_ok=True)
+        if not tmp.is_symlink():
+            tmp.unlink(missing_ok=True)
         raise
+
+
+def write_text(path: Path, text: str) -> None:
+    """:func:`write_bytes` of UTF-8 text."""
+    write_bytes(path, text.encode())
+
+
+def write_json(path: Path, data: Any) -> None:
+    """Write JSON atomically: a reader (or a resumed run) never sees half a file."""
+    write_text(path, json.dumps(data, indent=1))
 
 
 def append_line(path: Path, row: dict) -> None:
     """Append one JSON line and make it durable before the state counts it."""
     data = (json.dumps(row) + "\n").encode()
-    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    fd = _open_new(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT)
     try:
         view = memoryview(data)
         while view:
@@ -209,7 +272,7 @@ def acquire_lock(folder: Path) -> RunLock:
         return _lock_excl(folder)
     while True:
         try:
-            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+            fd = _open_new(path, os.O_RDWR | os.O_CREAT)
         except OSError as exc:
             raise RunFolderError(f"cannot lock the run folder {folder}: {exc.strerror} "
                                  f"({path}); it must be a folder you can write to") from None
@@ -244,6 +307,31 @@ def acquire_lock(folder: Path) -> RunLock:
         warnings.warn(f"took over the lock of {folder} left by {describe_holder(previous)}, "
                       f"which is no longer running", RunFolderNote, stacklevel=2)
     return lock
+
+
+def lock_holder(folder: Path):
+    """Whether a live process holds the lock of run folder `folder`, without taking it.
+
+    **Returns:** False when nobody does; else the holder's record (None if it wrote none).
+    """
+    path = Path(folder) / LOCK
+    if fcntl is None or not path.is_file() or path.is_symlink():
+        return False
+    try:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
+    except OSError:
+        return False
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return _read_record(fd)
+        except OSError:
+            return False
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return False
+    finally:
+        os.close(fd)
 
 
 def _pid_alive(pid) -> bool:  # pragma: no cover - used where fcntl is missing
@@ -415,9 +503,11 @@ def read_log(path: Path, completed: int) -> tuple[list[dict], bool]:
     return rows, bool(torn)
 
 
-def reconcile(out: Path, state: dict) -> list[dict]:
+def reconcile(out: Path, state: dict, *, write: bool = True):
     """The log rows of the iterations `state` counts, with ``log.jsonl`` rewritten (atomically)
     when it holds a torn last line or the line of the iteration written after the last state.
+
+    With ``write=False`` nothing is rewritten: returns ``(rows, whether a rewrite is due)``.
 
     **Raises:** :class:`RunFolderError` when the state is ahead of the log, the log more than
     one iteration ahead of the state, or the last counted line disagrees with the state.
@@ -446,10 +536,10 @@ def reconcile(out: Path, state: dict) -> list[dict]:
                              f"not match state.json (previous loss {state.get('prev_loss')!r}):"
                              f" the two files are not from the same run; restore them or start "
                              f"a new run (nothing was changed)")
+    if not write:
+        return rows, bool(dropped)
     if dropped:
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text("".join(json.dumps(r) + "\n" for r in rows))
-        os.replace(tmp, path)
+        write_text(path, "".join(json.dumps(r) + "\n" for r in rows))
         warnings.warn(f"{path}: dropped {' and '.join(dropped)}; the run continues from "
                       f"iteration {completed}", RunFolderNote, stacklevel=2)
     return rows

@@ -27,12 +27,14 @@ from cablegrad.run.folder import (
     RunFolderError,
     acquire_lock,
     append_line,
+    check_no_links,
     create_folder,
     inside,
-    read_json,
     reconcile,
     write_json,
+    write_text,
 )
+from cablegrad.run.resumable import scene_digest
 from cablegrad.scene.model import OPTIMIZER_METHODS, OptimizerSettings
 from cablegrad.scene.names import check_distinct, check_name
 from cablegrad.scene.sizes import check_batch
@@ -317,6 +319,8 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
             "scene": scene.name,
             "scene_source": str(scene.source) if scene.source else None,
             "scene_file": "scene.toml" if scene.source_text is not None else None,
+            "scene_sha256": None if scene.source_text is None else scene_digest(
+                scene.source_text),
             "variant": getattr(scene, "variant", None),
             **pipe.names, "device": pipe.device,
             "objective_options": _jsonable(options_dict(pipe.objective.options)),
@@ -347,10 +351,10 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
         def first_state(folder: Path) -> None:
             # Every file the folder starts with, written before it appears under its name.
             if scene.source_text is not None:
-                inside(folder, "scene.toml").write_text(scene.source_text)
+                write_text(inside(folder, "scene.toml"), scene.source_text)
             write_json(inside(folder, "run.json"), info)
             write_json(inside(folder, "state.json"), state)
-            inside(folder, "log.jsonl").write_text("")
+            write_text(inside(folder, "log.jsonl"), "")
 
         for attempt in range(100):
             target = Path(out) if out is not None else default_out(scene.name)
@@ -657,6 +661,8 @@ def _summary(info, history, *, status, stopped=None, error=None) -> dict:
         "best": None if best is None else {"iteration": best, "loss": history[best]["loss"],
                                            "p": history[best]["p"]},
         "metrics": {},
+        **({"previous_result": info["_previous_result"]} if status != "complete" and
+           info.get("_previous_result") is not None else {}),
     }
 
 
@@ -715,7 +721,7 @@ def resume(out: str | Path, *, progress: bool = True, iterations: int | None = N
     in the folder is changed then.
     """
     from cablegrad.chain.pipeline import Pipeline
-    from cablegrad.scene.file import load_scene, parse_scene, tomllib
+    from cablegrad.run.resumable import read_resumable
 
     out = Path(out)
     if not out.is_dir():
@@ -725,17 +731,18 @@ def resume(out: str | Path, *, progress: bool = True, iterations: int | None = N
         if not (out / name).is_file():
             raise RunFolderError(f"{out} is not a run folder (no {name}); give the folder a "
                                  f"`cablegrad run` wrote")
+    # Everything the resume reads is checked before anything is written, the lock included:
+    # a refused folder is left byte for byte as it was (a planted link is never written
+    # through, a finished result never replaced by a failure).
+    check_no_links(out)
+    read_resumable(out)
     lock = acquire_lock(out)
     try:
-        info = read_json(inside(out, "run.json"), "the run's settings")
-        state = read_json(inside(out, "state.json"), "where to resume")
-        try:
-            opt, o = info["optimizer"], info["outputs"]
-            int(state["iteration"])
-        except (KeyError, TypeError, ValueError) as exc:
-            raise RunFolderError(f"{out}: run.json or state.json lacks {exc}; it was not "
-                                 f"written by this version of cablegrad") from None
-        history = reconcile(out, state)
+        # Again under the lock: another process may have changed the folder meanwhile.
+        checked = read_resumable(out)
+        info, state, scene = checked.info, checked.state, checked.scene
+        opt, o = info["optimizer"], info["outputs"]
+        history = checked.history
         changes = {}
         if iterations is not None:
             if iterations < state["iteration"]:
@@ -769,16 +776,7 @@ def resume(out: str | Path, *, progress: bool = True, iterations: int | None = N
                         changes.get("iterations", opt["iterations"]), opt["tolerance"],
                         opt["upper"], opt["keyframes"], len(info.get("cables", [])) or 1,
                         opt.get("result", "last"), opt.get("starts", 1), opt.get("seed", 0))
-        if info.get("scene_file"):
-            text = inside(out, info["scene_file"]).read_text()
-            # Parse the scene as run, with relative paths taken from where it was run.
-            source = Path(info["scene_source"]) if info.get("scene_source") else \
-                out / "scene.toml"
-            scene = parse_scene(tomllib.loads(text), source=source, text=text,
-                                variant=info.get("variant"))
-        elif info.get("scene_source"):
-            scene = load_scene(info["scene_source"], variant=info.get("variant"))
-        else:
+        if scene is None:
             raise InputError(f"{out}: the run's scene was built in Python and not stored as a "
                              f"file; resume it with cablegrad.run.optimize on the same pipeline")
         options = dict(pipeline_options or {})
@@ -787,6 +785,8 @@ def resume(out: str | Path, *, progress: bool = True, iterations: int | None = N
         pipe = Pipeline(scene, simulator=info["simulator"], renderer=info["renderer"],
                         objective=info["objective"], device=info["device"],
                         objective_options=info.get("objective_options"), **options)
+        if checked.log_rewrite:
+            history = reconcile(out, state)
         if changes:
             info.setdefault("settings_history", []).append(
                 {"iteration": int(state["iteration"]), "at": time.strftime("%Y-%m-%dT%H:%M:%S"),
@@ -797,6 +797,9 @@ def resume(out: str | Path, *, progress: bool = True, iterations: int | None = N
             o["artifacts"] = changes.get("artifacts", o.get("artifacts", True))
             write_json(inside(out, "run.json"), info)
             write_json(inside(out, "state.json"), state)
+        if checked.previous_result is not None:
+            # Kept in every summary until the run completes again (not in run.json).
+            info["_previous_result"] = checked.previous_result
         return optimize(pipe, iterations=opt["iterations"], lr=opt["lr"], method=opt["method"],
                         upper=opt["upper"], tolerance=opt["tolerance"],
                         keyframes=opt["keyframes"], result=opt.get("result", "last"),
