@@ -787,3 +787,264 @@ def test_diverging_simulation_exits_1(tmp_path):
     out = cli("simulate", str(path), "--p", "0.5", "--out", str(tmp_path / "o"))
     assert out.returncode == 1, out.stderr
     assert "the rollout became unstable" in out.stderr and "Traceback" not in out.stderr
+
+
+# ------------------------------------------------ issue 28, item 3: no traceback from any input
+import argparse  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import tomllib  # noqa: E402
+
+from cablegrad.cli.main import build_parser, main  # noqa: E402
+from cablegrad.scene.file import SCHEMA  # noqa: E402
+from cablegrad.settings import schema_of  # noqa: E402
+
+#: Wrong values by kind: each of a type (or a value) the kind does not accept.
+WRONG = {
+    "number": ["abc", {}, True, [1.0], float("nan"), float("inf")],
+    "positive": ["abc", {}, True, [1.0], float("nan"), 0.0, -1.0],
+    "nonneg": ["abc", {}, True, float("nan"), -1.0],
+    "fraction": ["abc", True, 2.0, float("nan")],
+    "posint": ["abc", 1.5, True, 0, [1]],
+    "count": ["abc", 1.5, True, -1],
+    "bool": ["yes", 1, {}],
+    "str": [5, True, {}, [1], ""],
+    "vec3": ["abc", [1.0, 2.0], [1.0, "a", 2.0], 5, [1.0, 2.0, float("nan")]],
+    "bounds3": ["abc", [1.0, 2.0], ["a", 0.0, 0.0], [float("nan"), 0.0, 0.0]],
+    "points": ["abc", [[1.0, 2.0]], [5], [[1.0, "a", 2.0]]],
+    "times": ["abc", [], ["a"], 5],
+    "nodes": ["abc", [-1], [1.5], 5],
+    "bound": ["abc", [], ["a"], -1.0, [0.0]],
+    "table": ["abc", 5, [1]],
+    "tables": ["abc", 5, [1]],
+    "list[number]": ["abc", ["a"], 5],
+}
+
+
+def _wrong_values(key):
+    values = list(WRONG[key.kind])[:3]
+    if key.choices is not None:
+        values.append("not-a-choice" if isinstance(key.choices[0], str) else "abc")
+    return values
+
+
+def _section_cases():
+    for section, schema in SCHEMA.items():
+        for name, key in schema.items():
+            for value in _wrong_values(key):
+                yield section, name, value
+
+
+def _set(data, section, name, value):
+    if section == "":
+        data[name] = value
+    elif section in ("cables", "objects"):
+        data[section][0][name] = value
+    elif section.startswith("objects."):
+        data["objects"][0][section.split(".")[1]] = {name: value}
+    else:
+        data.setdefault(section, {})[name] = value
+
+
+def _document():
+    return tomllib.loads(cg.load_scene("gradcheck").source_text)
+
+
+def test_every_scene_file_key_refuses_every_wrong_typed_value_by_name():
+    """Every key of every table (SCHEMA), each with several wrong values: a SceneError naming
+    the key on one line, never another exception."""
+    cases = list(_section_cases())
+    assert len(cases) > 250
+    problems = []
+    for section, name, value in cases:
+        data = _document()
+        _set(data, section, name, value)
+        try:
+            cg.parse_scene(data)
+        except cg.CablegradError as exc:
+            text = str(exc)
+            if name not in text or "\n" in text:
+                problems.append(f"{section}.{name} = {value!r}: {text[:200]}")
+        except Exception as exc:  # noqa: BLE001 - the point: none may escape
+            problems.append(f"{section}.{name} = {value!r}: {type(exc).__name__}: {exc}")
+        else:
+            problems.append(f"{section}.{name} = {value!r}: accepted")
+    assert problems == []
+
+
+def _plugin_option_cases():
+    from cablegrad.plugin.registry import registered
+
+    for kind, table, key in (("simulators", "backends", "simulator"),
+                             ("renderers", "backends", "renderer"),
+                             ("objectives", "objective", "name")):
+        for plugin, cls in registered(kind, qualified=True).items():
+            options = getattr(cls, "Options", None)
+            if options is None:
+                continue
+            for option, decl in schema_of(options).items():
+                for value in _wrong_values(decl)[:3]:
+                    yield kind, table, key, plugin, option, value
+
+
+def test_every_plugin_option_in_a_scene_file_refuses_a_wrong_typed_value():
+    problems = []
+    cases = list(_plugin_option_cases())
+    assert len(cases) > 30
+    for _kind, table, key, plugin, option, value in cases:
+        data = _document()
+        options_key = "options" if table == "objective" else f"{key}_options"
+        data[table] = {key: plugin, options_key: {option: value}}
+        try:
+            cg.parse_scene(data)
+        except cg.CablegradError as exc:
+            if option not in str(exc):
+                problems.append(f"{plugin}.{option} = {value!r}: {exc}")
+        except Exception as exc:  # noqa: BLE001
+            problems.append(f"{plugin}.{option} = {value!r}: {type(exc).__name__}: {exc}")
+        else:
+            problems.append(f"{plugin}.{option} = {value!r}: accepted")
+    assert problems == []
+
+
+def _generators():
+    from cablegrad.plugin.registry import registered
+
+    return sorted(registered("generators", qualified=True))
+
+
+@pytest.mark.parametrize("generator", _generators())
+def test_every_generator_parameter_refuses_a_string_by_name(generator):
+    import inspect
+
+    from cablegrad.plugin.registry import registered
+
+    gen = registered("generators", qualified=True)[generator]
+    problems = []
+    for name, param in inspect.signature(gen).parameters.items():
+        for value in ("abc", [1, "a"], {"x": 1}):
+            if param.default is inspect.Parameter.empty or isinstance(param.default, str) \
+                    and isinstance(value, str):
+                continue
+            data = _document()
+            data["robot"] = {"generator": generator, "params": {name: value}}
+            try:
+                cg.parse_scene(data)
+            except cg.CablegradError as exc:
+                if name not in str(exc) and "do not fit" not in str(exc):
+                    problems.append(f"{name} = {value!r}: {exc}")
+            except Exception as exc:  # noqa: BLE001
+                problems.append(f"{name} = {value!r}: {type(exc).__name__}: {exc}")
+    assert problems == []
+
+
+def _cli_number_options():
+    """``(command path, option string, required arguments)`` of every command-line option
+    whose value is a number (an argparse ``type`` other than a path or a string)."""
+    found = []
+    required = {"run": ["gradcheck"], "gradcheck": ["gradcheck"], "simulate": ["gradcheck"],
+                "export": ["somewhere"], "simcheck": ["gradcheck"], "sweep": ["x.toml"]}
+
+    def walk(parser, path):
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for name, sub in action.choices.items():
+                    walk(sub, path + [name])
+            elif action.option_strings and action.type not in (None, str, Path) and \
+                    action.nargs != 0:
+                found.append((tuple(path), action.option_strings[-1],
+                              required.get(path[-1], [])))
+
+    walk(build_parser(), [])
+    return found
+
+
+def test_the_command_line_has_the_number_options_this_test_covers():
+    names = {(p[-1], o) for p, o, _ in _cli_number_options()}
+    assert {("run", "--lr"), ("run", "--iterations"), ("run", "--upper"), ("run", "--seed"),
+            ("run", "--starts"), ("gradcheck", "--eps"), ("export", "--rate"),
+            ("simulate", "--frames"), ("simulate", "--resolution"),
+            ("sweep", "--max-concurrent"), ("sweep", "--cpus")} <= names
+
+
+@pytest.mark.parametrize("path, option, required", _cli_number_options(),
+                         ids=lambda v: v if isinstance(v, str) else None)
+def test_every_number_option_refuses_wrong_values_as_a_usage_error(path, option, required,
+                                                                   capsys):
+    for value in ("abc", "", "nan", "inf", "-inf", "1e400", "[1]", "true", "0x", "1,,2"):
+        with pytest.raises(SystemExit) as exc:
+            main([*path, *required, f"{option}={value}"])
+        err = capsys.readouterr().err
+        assert exc.value.code == 2, (option, value, err)
+        assert "Traceback" not in err
+        last = err.strip().splitlines()[-1]
+        assert f"error: argument {option}:" in last and "must be" in last, err
+
+
+@pytest.mark.parametrize("args, fragment", [
+    (["gradcheck", "gradcheck", "--p", "abc"], "--p 'abc': 'abc' is not a number"),
+    (["gradcheck", "gradcheck", "--p", "0.1,"], "--p '0.1,': '' is not a number"),
+    (["gradcheck", "gradcheck", "--p", "0.1;0.2,0.3"], "every keyframe needs the same number"),
+    (["simulate", "gradcheck", "--p", "x,1"], "--p 'x,1': 'x' is not a number"),
+])
+def test_pull_ratio_text_options_refuse_what_is_not_numbers(args, fragment, capsys):
+    assert main(args) == 3
+    err = capsys.readouterr().err
+    assert fragment in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("args, fragment", [
+    (["gradcheck", "gradcheck", "--renderers", ""], "--renderers '' names no plugin"),
+    (["gradcheck", "gradcheck", "--simulators", ","], "--simulators ',' names no plugin"),
+    (["gradcheck", "gradcheck", "--renderers", " , "], "--renderers ' , ' names no plugin"),
+    (["simcheck", "gradcheck", "--simulators", ""], "--simulators '' names no simulator"),
+])
+def test_an_empty_plugin_list_is_a_usage_error(args, fragment, capsys):
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert fragment in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("content", [bytes(range(256)), b"\xff\xfe\x00\x01",
+                                     b"name = \"caf\xe9\"\n", b"\x00\x00\x00",
+                                     "name = \"x\"\n".encode("utf-16")])
+@pytest.mark.parametrize("command", [["scene", "check"], ["run"], ["simulate"], ["gradcheck"]])
+def test_a_scene_file_that_is_binary_or_not_utf8_is_one_line(tmp_path, content, command,
+                                                             capsys):
+    path = tmp_path / "scene.toml"
+    path.write_bytes(content)
+    extra = ["--p", "0.1"] if command == ["simulate"] else []
+    rc = main([*command, str(path), *extra])
+    err = capsys.readouterr().err
+    assert rc == 3, err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert "is not UTF-8 text" in err or "is not valid TOML" in err
+
+
+@pytest.mark.parametrize("make, fragment", [
+    (lambda p: p.mkdir(), "is a folder, not a file"),
+    (lambda p: None, "does not exist"),
+])
+@pytest.mark.parametrize("where", ["robot", "object"])
+def test_a_mesh_path_says_what_it_is(tmp_path, make, fragment, where):
+    target = tmp_path / "mesh.msh"
+    make(target)
+    data = _document()
+    if where == "robot":
+        data["robot"] = {"mesh": str(target)}
+    else:
+        data["objects"][0] = {"name": "m", "shape": "mesh", "path": str(target)}
+    with pytest.raises(cg.SceneError, match=fragment):
+        cg.parse_scene(data)
+
+
+def test_a_device_file_as_a_mesh_path_says_it_is_a_device():
+    data = _document()
+    data["robot"] = {"mesh": "/dev/null"}
+    with pytest.raises(cg.SceneError, match="/dev/null is a device, not a file"):
+        cg.parse_scene(data)
+
+
+def test_a_folder_given_as_the_scene_file_says_so(tmp_path, capsys):
+    assert main(["scene", "check", str(tmp_path)]) == 3
+    assert "is a folder, not a file" in capsys.readouterr().err

@@ -953,3 +953,35 @@ def test_a_resume_that_fails_later_keeps_the_result_it_replaced(complete_copy, m
         cg.resume(complete_copy, progress=False, iterations=4)
     summary = json.loads((complete_copy / "summary.json").read_text())
     assert summary["status"] == "failed" and summary["previous_result"] == final
+
+
+@pytest.mark.parametrize("extra, fragment", [
+    (["--rate", "1e300"], "--rate 1e+300 Hz is above one sample per time step (20000 Hz"),
+    (["--rate", "20001"], "--rate 20001 Hz is above one sample per time step"),
+    (["--rate", "0.001"], "gives no sample within the 0.05 s rollout"),
+    (["--out", "{tmp}/missing/x.csv"], "the folder {tmp}/missing does not exist"),
+    (["--out", "{tmp}"], "--out {tmp} is a folder; give a file name"),
+])
+def test_export_refuses_what_it_cannot_do_in_one_line(complete_copy, tmp_path, extra,
+                                                      fragment, capsys):
+    extra = [e.replace("{tmp}", str(tmp_path)) for e in extra]
+    before = folder_bytes(complete_copy)
+    rc = main(["export", str(complete_copy), *extra])
+    err = capsys.readouterr().err
+    assert rc == EXIT_INPUT, err
+    assert fragment.replace("{tmp}", str(tmp_path)) in err
+    assert len(err.strip().splitlines()) == 1
+    assert folder_bytes(complete_copy) == before
+
+
+@pytest.mark.parametrize("damage, fragment", [
+    (lambda out: (out / "scene.toml").write_bytes(b"\xff\x00"), "is not UTF-8 text"),
+    (lambda out: (out / "run.json").write_text("[1]"), "run.json must hold a JSON object"),
+    (lambda out: (out / "summary.json").write_text('{"final": {"p": "x"}}'),
+     "summary.json: final p must be"),
+])
+def test_export_of_a_damaged_run_folder_is_one_line(complete_copy, damage, fragment, capsys):
+    damage(complete_copy)
+    rc = main(["export", str(complete_copy)])
+    err = capsys.readouterr().err
+    assert rc == EXIT_INPUT and fragment in err and len(err.strip().splitlines()) == 1, err

@@ -128,7 +128,13 @@ def _cmd_simcheck(args) -> int:
     from cablegrad.chain.compare import compare_simulators
     from cablegrad.scene.file import load_scene
 
-    names = args.simulators.split(",") if args.simulators else None
+    names = None
+    if args.simulators is not None:
+        names = [n.strip() for n in args.simulators.split(",") if n.strip()]
+        if not names:
+            raise argparse.ArgumentTypeError(f"--simulators {args.simulators!r} names no "
+                                             f"simulator; give comma-separated names or leave "
+                                             f"--simulators out")
     report = compare_simulators(load_scene(args.scene), names, device=args.device)
     if args.json:
         print(json.dumps(report, indent=2))

@@ -8,6 +8,7 @@ import sys
 import warnings
 from pathlib import Path
 
+from cablegrad.cli.arguments import positive_float
 from cablegrad.errors import CablegradError, InputError
 
 #: Exit codes of ``cablegrad run`` besides 0 and the input errors' (2, from main).
@@ -156,15 +157,22 @@ def _parse_list(text):
 
 
 def _cmd_gradcheck(args) -> int:
+    import argparse
+
     import numpy as np
 
     from cablegrad.chain.gradcheck import gradcheck
+    from cablegrad.cli.simulate import parse_pull_ratios
     from cablegrad.scene.file import load_scene
 
-    scene = load_scene(args.scene, variant="quick" if args.quick else None)
+    for flag, names in (("--simulators", args.simulators), ("--renderers", args.renderers)):
+        if names is not None and not _parse_list(names):
+            raise argparse.ArgumentTypeError(f"{flag} {names!r} names no plugin; give "
+                                             f"comma-separated names or leave {flag} out")
     p = None
-    if args.p:
-        p = np.array([float(v) for v in args.p.split(",")])
+    if args.p is not None:
+        p = parse_pull_ratios(args.p)
+    scene = load_scene(args.scene, variant="quick" if args.quick else None)
     result = gradcheck(scene, simulators=_parse_list(args.simulators),
                        renderers=_parse_list(args.renderers), fd=args.fd, p=p, eps=args.eps,
                        device=args.device, coverage=args.coverage)
@@ -294,7 +302,8 @@ def add_run_parsers(sub) -> None:
     g.add_argument("--simulators", help="comma-separated simulator names")
     g.add_argument("--renderers", help="comma-separated renderer names")
     g.add_argument("--fd", action="store_true", help="also central finite differences")
-    g.add_argument("--eps", type=float, default=5e-3, help="finite-difference step in p")
+    g.add_argument("--eps", type=positive_float, default=5e-3,
+                   help="finite-difference step in p (a number > 0)")
     g.add_argument("--p", help="comma-separated pull ratios to check at (default 0.3 each)")
     g.add_argument("--device", help="cpu or cuda:N")
     g.add_argument("--coverage", **_coverage_argument())

@@ -100,32 +100,47 @@ def _from_run(folder: Path) -> tuple[np.ndarray, dict]:
     info_path = folder / "run.json"
     if not info_path.is_file():
         raise InputError(f"--from-run {folder}: not a run folder (no run.json)")
-    try:
-        info = json.loads(info_path.read_text())
-        summary = json.loads((folder / "summary.json").read_text()) \
-            if (folder / "summary.json").is_file() else {}
-        state = json.loads((folder / "state.json").read_text()) \
-            if (folder / "state.json").is_file() else {}
-    except (OSError, json.JSONDecodeError) as exc:
-        raise InputError(f"--from-run {folder}: unreadable ({exc})") from None
+    docs = {}
+    for name in ("run.json", "summary.json", "state.json"):
+        path = folder / name
+        if not path.is_file():
+            docs[name] = {}
+            continue
+        try:
+            docs[name] = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            raise InputError(f"{path} cannot be read as JSON ({exc}); restore it") from None
+    info = docs["run.json"]
+    if not isinstance(info, dict):
+        raise InputError(f"{info_path} must hold a JSON object (a table), got "
+                         f"{type(info).__name__}; restore it")
+    summary, state = docs["summary.json"], docs["state.json"]
     final = summary.get("final") if isinstance(summary, dict) else None
-    if isinstance(final, dict) and "p" in final:
-        return np.asarray(final["p"], dtype=np.float64), info
-    if isinstance(state, dict) and "p" in state:
-        return np.asarray(state["p"], dtype=np.float64), info
+    for name, where, holder in (("summary.json", "final p", final),
+                                ("state.json", "p", state)):
+        if isinstance(holder, dict) and "p" in holder:
+            try:
+                return np.asarray(holder["p"], dtype=np.float64), info
+            except (TypeError, ValueError):
+                raise InputError(f"{folder / name}: {where} must be an array of pull ratios, "
+                                 f"got {str(holder['p'])[:60]}; restore it") from None
     raise InputError(f"--from-run {folder}: neither summary.json nor state.json holds pull "
                      f"ratios")
 
 
 def _scene_of_run(folder: Path, info: dict):
-    from cablegrad.scene.file import load_scene, parse_scene, tomllib
+    from cablegrad.scene.file import load_scene, parse_scene, read_scene_text, tomllib
 
     text_path = folder / (info.get("scene_file") or "scene.toml")
     if text_path.is_file():
-        text = text_path.read_text()
+        text = read_scene_text(text_path)
         source = Path(info["scene_source"]) if info.get("scene_source") else text_path
-        return parse_scene(tomllib.loads(text), source=source, text=text,
-                           variant=info.get("variant"))
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise InputError(f"{text_path} (the run's copy of its scene) is not valid TOML: "
+                             f"{exc}") from None
+        return parse_scene(data, source=source, text=text, variant=info.get("variant"))
     if info.get("scene_source"):
         return load_scene(info["scene_source"], variant=info.get("variant"))
     raise InputError(f"--from-run {folder}: the run kept no scene file; give SCENE")

@@ -241,10 +241,14 @@ def _build_robot(r: dict, base: Path, where: str):
     params = _integer_params(gens[r["generator"]], r["generator"], r["params"], where)
     try:
         gen = gens[r["generator"]](**params)
-    except TypeError as exc:
+        mesh = gen.mesh.transformed(**transform)
+    except SceneError:
+        raise
+    except (TypeError, ValueError, ArithmeticError, IndexError) as exc:
+        # A value of the right type the generator still cannot use (a generator of a plugin
+        # may not check its parameters): its own words, in one line.
         raise SceneError(f"{where}: [robot] params do not fit generator {r['generator']!r}: "
-                         f"{exc}") from exc
-    mesh = gen.mesh.transformed(**transform)
+                         f"{type(exc).__name__}: {' '.join(str(exc).split())}") from None
     R = euler_rotation(r["rotation"])
     t = np.asarray(r["translation"], dtype=np.float64)
     cables = [Cable(c.name, (c.via_points * r["scale"]) @ R.T + t, c.stiffness, c.damping)
@@ -276,6 +280,35 @@ def _integer_params(generator, gname: str, params: dict, where: str) -> dict:
                     if p.default is not inspect.Parameter.empty}
     except (TypeError, ValueError):  # a callable without a signature: nothing to go by
         return dict(params)
+
+    def kind_of(default):
+        if isinstance(default, bool):
+            return "bool"
+        if isinstance(default, int | float):
+            return "number"
+        if isinstance(default, str):
+            return "str"
+        if isinstance(default, list | tuple) and default and \
+                all(isinstance(v, int | float) and not isinstance(v, bool) for v in default):
+            return "numbers"
+        return None
+
+    for name, value in params.items():
+        kind = kind_of(defaults.get(name))
+        ok = {"bool": lambda v: isinstance(v, bool),
+              "number": lambda v: isinstance(v, int | float) and not isinstance(v, bool)
+              and math.isfinite(v),
+              "str": lambda v: isinstance(v, str),
+              "numbers": lambda v, n=name: isinstance(v, list) and len(v) == len(defaults[n])
+              and all(isinstance(x, int | float) and not isinstance(x, bool)
+                      and math.isfinite(x) for x in v),
+              None: lambda v: True}[kind]
+        if not ok(value):
+            what = f"a list of {len(defaults[name])} finite numbers" if kind == "numbers" \
+                else {"bool": "true or false", "number": "a finite number",
+                      "str": "a string"}[kind]
+            raise SceneError(f"{where}: [robot] params {name} must be {what} for generator "
+                             f"{gname!r} (its default is {defaults[name]!r}), got {value!r}")
 
     def whole(value, name):
         if isinstance(value, list):
@@ -396,6 +429,9 @@ def apply_variant(data: dict, variant: str | None, where: str = "scene") -> dict
     if not isinstance(variants, dict) or variant not in variants:
         known = ", ".join(variants) if isinstance(variants, dict) and variants else "(none)"
         raise SceneError(f"{where} has no variant {variant!r}; its variants: {known}")
+    if not isinstance(variants[variant], dict):
+        raise SceneError(f"{where}: [variants.{variant}] must be a table of overrides, got "
+                         f"{type(variants[variant]).__name__} {variants[variant]!r}")
     merged = _merged({k: v for k, v in data.items() if k != "variants"}, variants[variant])
     merged["variants"] = variants
     if "name" in data:
@@ -510,6 +546,20 @@ def shipped_scenes() -> list[str]:
     return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
 
 
+def read_scene_text(path: Path) -> str:
+    """A scene file's text, refusing one that cannot be read or is not UTF-8 text (TOML is)."""
+    try:
+        raw = Path(path).read_bytes()
+    except OSError as exc:
+        raise SceneError(f"scene file {path} cannot be read: {exc.strerror}") from None
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise SceneError(f"scene file {path} is not UTF-8 text ({exc.reason} at byte "
+                         f"{exc.start}): a scene file is TOML, which is UTF-8; save it as "
+                         f"UTF-8") from None
+
+
 def load_scene(name_or_path: str | Path, variant: str | None = None) -> Scene:
     """Load a scene from a TOML file, or a shipped scene by name.
 
@@ -526,10 +576,15 @@ def load_scene(name_or_path: str | Path, variant: str | None = None) -> Scene:
         shipped = shipped_scenes()
         if str(name_or_path) in shipped:
             path = Path(str(resources.files("cablegrad.data.scenes") / f"{name_or_path}.toml"))
+        elif path.exists():
+            from cablegrad.scene.mesh import path_problem
+
+            raise SceneError(f"scene file {path} {path_problem(path)}; give a .toml scene file "
+                             f"or a shipped scene's name ({', '.join(shipped)})")
         else:
             raise SceneError(f"scene {str(name_or_path)!r} is neither a file nor a shipped scene; "
                              f"shipped scenes: {', '.join(shipped)}")
-    text = path.read_text()
+    text = read_scene_text(path)
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

@@ -36,6 +36,25 @@ def rotation_matrix(degrees_xyz) -> np.ndarray:
     return R
 
 
+def path_problem(path: Path) -> str:
+    """Why `path`, which is not a regular file, cannot be read as one (for a message)."""
+    import stat
+
+    try:
+        mode = Path(path).stat().st_mode
+    except FileNotFoundError:
+        return "does not exist"
+    except OSError as exc:
+        return f"cannot be read ({exc.strerror})"
+    if stat.S_ISDIR(mode):
+        return "is a folder, not a file"
+    if stat.S_ISCHR(mode) or stat.S_ISBLK(mode):
+        return "is a device, not a file"
+    if stat.S_ISFIFO(mode) or stat.S_ISSOCK(mode):
+        return "is a pipe or socket, not a file"
+    return "is not a regular file"
+
+
 @dataclass(frozen=True)
 class TetMesh:
     """A linear tetrahedral mesh with positively oriented elements (SI units, metres).
@@ -133,8 +152,9 @@ class TetMesh:
 
         path = Path(path)
         if not path.is_file():
-            raise SceneError(f"mesh file {path} does not exist; check the path in the scene file "
-                             f"(relative paths are taken from the scene file's folder)")
+            raise SceneError(f"mesh file {path} {path_problem(path)}; check the path in the "
+                             f"scene file (relative paths are taken from the scene file's "
+                             f"folder)")
         try:
             # meshio prints and calls sys.exit on some unreadable files; keep both in here.
             with contextlib.redirect_stdout(io.StringIO()), \

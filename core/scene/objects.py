@@ -216,7 +216,10 @@ def _load_object_mesh(path, scale, rotation, center):
 
     p = Path(path)
     if not p.is_file():
-        raise SceneError(f"object mesh file {p} does not exist; check the path in the scene file")
+        from cablegrad.scene.mesh import path_problem
+
+        raise SceneError(f"object mesh file {p} {path_problem(p)}; check the path in the scene "
+                         f"file")
     try:
         m = trimesh.load(p, force="mesh")
     except Exception as exc:
