@@ -1048,3 +1048,49 @@ def test_a_device_file_as_a_mesh_path_says_it_is_a_device():
 def test_a_folder_given_as_the_scene_file_says_so(tmp_path, capsys):
     assert main(["scene", "check", str(tmp_path)]) == 3
     assert "is a folder, not a file" in capsys.readouterr().err
+
+
+# ---------------------------------- issue 28, items 4-5: run and scene check agree, no silence
+
+
+def test_a_run_of_a_scene_with_a_falling_body_warns_as_scene_check_does(tmp_path, capsys):
+    _two_bodies(tmp_path)
+    (tmp_path / "s.toml").write_text(MESH_SCENE)
+    rc = main(["run", str(tmp_path / "s.toml"), "--iterations", "1", "--no-progress",
+               "--no-artifacts", "--out", str(tmp_path / "run")])
+    err = capsys.readouterr().err
+    assert rc == 0, err
+    assert [line for line in err.splitlines() if "falls freely" in line][0].startswith(
+        "cablegrad: warning: a body of")
+
+
+@pytest.mark.parametrize("extra, fragment", [
+    ('[backends]\ndevice = "foo"', "not on 'foo'"),
+    ('[backends]\ndevice = "cuda:x"', "device 'cuda:x': the part after ':' must be a device"),
+    ('[backends]\ndevice = "tpu:0"', "not on 'tpu:0'"),
+    ("[optimizer]\nstarts = 3", "starts = 3 draws starting points inside [0, upper], but upper "
+                                "is not set"),
+    ("[optimizer]\nstarts = 2\nkeyframes = 3", "but upper is not set"),
+])
+def test_check_refuses_what_run_refuses(tmp_path, extra, fragment, capsys):
+    text = cg.load_scene("gradcheck").source_text + "\n" + extra + "\n"
+    (tmp_path / "s.toml").write_text(text)
+    assert main(["scene", "check", str(tmp_path / "s.toml")]) == 3
+    err = capsys.readouterr().err
+    assert fragment in err, err
+    rc = main(["run", str(tmp_path / "s.toml"), "--iterations", "1", "--no-progress",
+               "--no-artifacts", "--out", str(tmp_path / "run")])
+    assert rc == 3 and fragment in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("value", ["3", '"fast"', "[1, 2]", "true"])
+def test_a_variant_that_is_not_a_table_is_one_error_in_check_and_run(tmp_path, value, capsys):
+    (tmp_path / "s.toml").write_text(cg.load_scene("gradcheck").source_text +
+                                     f"\n[variants]\nquick = {value}\n")
+    assert main(["scene", "check", str(tmp_path / "s.toml")]) == 3
+    err = capsys.readouterr().err
+    assert "[variants.quick] must be a table of overrides" in err and "Traceback" not in err
+    assert main(["run", str(tmp_path / "s.toml"), "--quick", "--out",
+                 str(tmp_path / "run")]) == 3
+    assert "[variants.quick] must be a table" in capsys.readouterr().err

@@ -985,3 +985,90 @@ def test_export_of_a_damaged_run_folder_is_one_line(complete_copy, damage, fragm
     rc = main(["export", str(complete_copy)])
     err = capsys.readouterr().err
     assert rc == EXIT_INPUT and fragment in err and len(err.strip().splitlines()) == 1, err
+
+
+# ------------------------------------------- issue 28, item 4: nothing silently wrong in a run
+
+
+def overflowing(pipe, monkeypatch, *, final, penalty=False):
+    """Make `pipe.evaluate` return an infinite loss (or penalty) at the final evaluation, or
+    at the second evaluation of the loop."""
+    calls = []
+
+    def evaluate(p, grad=True, **kw):
+        calls.append(grad)
+        ev = type(pipe).evaluate(pipe, p, grad=grad, **kw)
+        if (final and not grad) or (not final and len(calls) == 2):
+            ev = dataclasses.replace(ev, loss=float("inf"),
+                                     penalty=float("inf") if penalty else ev.penalty)
+        return ev
+
+    monkeypatch.setattr(pipe, "evaluate", evaluate)
+
+
+@pytest.mark.parametrize("final, penalty", [(True, False), (True, True), (False, False),
+                                            (False, True)])
+def test_a_loss_that_overflows_ends_the_run_failed_never_complete(tmp_path, monkeypatch,
+                                                                  final, penalty):
+    out, pipe = tmp_path / "run", pipeline()
+    overflowing(pipe, monkeypatch, final=final, penalty=penalty)
+    with pytest.raises(cg.SimulationError, match="not finite|non-finite"):
+        run(out, pipe)
+    s = json.loads((out / "summary.json").read_text())
+    assert s["status"] == "failed" and ("not finite" in s["error"] or
+                                        "non-finite" in s["error"])
+    assert "final" not in s
+
+
+def _run_warnings(tmp_path, capsys, scene_text, *extra):
+    path = tmp_path / "scene.toml"
+    path.write_text(scene_text)
+    rc = main(["run", str(path), "--simulator", SIM, "--renderer", REN, "--iterations", "1",
+               "--no-progress", "--no-artifacts", "--out", str(tmp_path / "run"), *extra])
+    err = capsys.readouterr().err
+    assert rc == 0, err
+    return [line for line in err.splitlines() if line.startswith("cablegrad: warning: ")]
+
+
+def _gradcheck_text(old="", new=""):
+    text = cg.load_scene("gradcheck").source_text
+    assert old in text
+    return text.replace(old, new, 1)
+
+
+@pytest.mark.parametrize("change, extra, fragment", [
+    (("[objective]", "[optimizer]\nkeyframes = 5000\n\n[objective]"), [],
+     "keyframes = 5000 is more than the 1000 time steps"),
+    (("box_min = [-0.02, -0.005, -0.02]", "box_min = [-0.02, -1, -0.02]"), [],
+     "every node of the robot"),
+    (("[objective]", "[optimizer]\nkeyframes = 1001\n\n[objective]"), [],
+     "keyframes = 1001 is more than the 1000 time steps"),
+    (("", ""), ["--method", "lbfgs"], "method = \"lbfgs\" with hard coverage"),
+    (("[objective]", "[optimizer]\nmethod = \"lbfgs\"\n\n[objective]"), [],
+     "method = \"lbfgs\" with hard coverage"),
+])
+def test_a_run_warns_what_scene_check_warns(tmp_path, capsys, change, extra, fragment):
+    from cablegrad.cli.check import check_scene_file
+
+    text = _gradcheck_text(*change)
+    found = _run_warnings(tmp_path, capsys, text, *extra)
+    assert any(fragment in line for line in found), found
+    if not extra:
+        report = check_scene_file(tmp_path / "scene.toml")
+        assert any(fragment in w for w in report["warnings"]), report["warnings"]
+
+
+def test_lbfgs_with_smooth_coverage_does_not_warn(tmp_path, capsys):
+    found = _run_warnings(tmp_path, capsys, _gradcheck_text(), "--method", "lbfgs",
+                          "--coverage", "smooth")
+    assert found == []
+
+
+@pytest.mark.parametrize("args", [["--quick", "--variant", "nope"],
+                                  ["--variant", "quick", "--quick"]])
+def test_quick_and_variant_together_are_a_usage_error_for_run_as_for_check(args, capsys,
+                                                                           tmp_path):
+    rc = main(["run", "reach", *args, "--out", str(tmp_path / "run")])
+    assert rc == 2 and "--quick and --variant exclude each other" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
+    assert main(["scene", "check", "reach", *args]) == 2

@@ -29,6 +29,7 @@ else:  # pragma: no cover
 def _plugin_errors(scene) -> list[str]:
     """The errors building the scene's simulator, renderer and objective would give, found
     without building the simulator or renderer (no framework is imported)."""
+    from cablegrad.plugin.interfaces import check_device
     from cablegrad.plugin.registry import lookup, resolve_name
     from cablegrad.settings import parse_options, schema_of
 
@@ -40,6 +41,8 @@ def _plugin_errors(scene) -> list[str]:
             resolved = resolve_name(kind, name)
             cls = lookup(kind, resolved)
             parse_options(cls.Options, options, f"the {resolved} {kind[:-1]}'s options")
+            # The device the run would build it on (Pipeline checks the same).
+            check_device(cls, b.device)
             check = getattr(cls, "check_scene", None)
             if kind == "simulators" and callable(check):
                 check(scene)
@@ -57,6 +60,21 @@ def _plugin_errors(scene) -> list[str]:
             objective.forward(_empty_images(scene))
     except CablegradError as exc:
         errors.append(str(exc))
+    return errors
+
+
+def _settings_errors(scene) -> list[str]:
+    """What ``cablegrad run`` refuses in the scene's ``[optimizer]`` before it simulates (the
+    same check, :func:`cablegrad.run.optimize._check_settings`)."""
+    from cablegrad.run.optimize import _check_settings
+
+    errors = []
+    o = scene.optimizer
+    try:
+        _check_settings(o.method, o.lr, o.iterations, o.tolerance, o.upper, o.keyframes,
+                        len(scene.cables), o.result, o.starts, o.seed)
+    except CablegradError as exc:
+        errors.append(f"scene {scene.name!r} [optimizer]: {exc}")
     return errors
 
 
@@ -105,7 +123,11 @@ def check_scene(scene) -> tuple[list[str], list[str]]:
                           f"objective can see the robot; add an [[objects]] entry (role = "
                           f"\"target\") with its camera enabled")
         errors += _plugin_errors(scene)
-        found = scene.model_warnings()
+        errors += _settings_errors(scene)
+        from cablegrad.run.optimize import setting_warnings
+
+        found = scene.model_warnings() + setting_warnings(
+            scene, keyframes=scene.optimizer.keyframes, method=scene.optimizer.method)
     return errors, [str(w.message) for w in caught] + found
 
 

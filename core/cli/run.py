@@ -33,8 +33,12 @@ def _refused_on_resume(args) -> list[str]:
 
 
 def _note(message, category, filename, lineno, file=None, line=None):
-    # Warnings of a run (a stale lock taken over, a torn log line dropped) as one line each.
-    print(f"cablegrad: note: {message}", file=sys.stderr)
+    # Warnings of a run (a stale lock taken over, a torn log line dropped, the scene's model
+    # warnings) as one line each.
+    from cablegrad.errors import SceneWarning
+
+    kind = "warning" if issubclass(category, SceneWarning) else "note"
+    print(f"cablegrad: {kind}: {' '.join(str(message).split())}", file=sys.stderr)
 
 
 def _cmd_run(args) -> int:
@@ -89,6 +93,10 @@ def _run_or_resume(args, out):
         if not args.scene:
             raise InputError("cablegrad run needs a SCENE (a scene file or a shipped scene's "
                              "name, e.g. 'example') or --resume DIR")
+        if args.quick and args.variant:
+            import argparse
+
+            raise argparse.ArgumentTypeError("--quick and --variant exclude each other")
         variant = "quick" if args.quick else args.variant
         scene = load_scene(args.scene, variant=variant)
         if args.coverage is not None:

@@ -58,7 +58,10 @@ def check_device(cls: type, device: str) -> str:
     """
     if not isinstance(device, str) or not device:
         raise InputError(f"device must be a string such as 'cpu' or 'cuda:0', got {device!r}")
-    kind = device.split(":")[0]
+    kind, _, index = device.partition(":")
+    if _ and not index.isdigit():
+        raise InputError(f"device {device!r}: the part after ':' must be a device number, as "
+                         f"in 'cuda:0'")
     if kind not in cls.devices:
         raise InputError(
             f"{cls.__name__} runs on {', '.join(cls.devices)}, not on {device!r}; "

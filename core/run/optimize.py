@@ -91,6 +91,26 @@ def _check_settings(method, lr, iterations, tolerance, upper, keyframes, n_cable
                          f"or one per cable: the largest pull ratio worth trying), or starts = 1")
 
 
+def setting_warnings(scene, *, keyframes: int, method: str) -> list[str]:
+    """What in a run's settings works but is probably not what was meant (``cablegrad run``
+    warns, ``cablegrad scene check`` lists them with the scene's own warnings).
+
+    **Returns:** one message per finding: more keyframes than time steps (keyframes closer
+    than a step apart cannot act); L-BFGS on the hard-coverage loss, which jumps where a
+    silhouette pixel flips, so its line search stalls (smooth coverage is continuous).
+    """
+    out = []
+    steps = scene.simulation.num_steps
+    if keyframes > steps:
+        out.append(f"keyframes = {keyframes} is more than the {steps} time steps of the rollout: "
+                   f"keyframes closer than one step apart cannot act; use keyframes <= {steps}")
+    if method == "lbfgs" and scene.render.coverage == "hard":
+        out.append("method = \"lbfgs\" with hard coverage: the loss jumps where a silhouette "
+                   "pixel flips, and L-BFGS's line search needs a continuous loss; use "
+                   "--coverage smooth ([render] coverage = \"smooth\") or method gd/adam")
+    return out
+
+
 def draw_starts(shape: tuple, starts: int, upper, seed: int) -> np.ndarray:
     """The starting points of a multi-start run: p = 0 (the paper's start) and ``starts - 1``
     points of a seeded Latin hypercube in ``[0, upper]`` (every pull ratio's range cut into
@@ -303,6 +323,13 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
                     starts, seed)
     if starts > 1:
         check_batch(pipe.scene, starts)   # before the run folder, not at iteration 0
+    if _resume is None:
+        # What `cablegrad scene check` warns about, a run does not pass in silence.
+        from cablegrad.errors import SceneWarning
+
+        for message in pipe.scene.model_warnings() + setting_warnings(
+                pipe.scene, keyframes=keyframes, method=method):
+            warnings.warn(message, SceneWarning, stacklevel=2)
     if snapshot_times is None:
         duration = pipe.scene.simulation.duration
         snapshot_times = [0.0, duration / 2, duration]
@@ -538,6 +565,11 @@ def _run(pipe, out: Path, info: dict, state: dict, history: list[dict], *, itera
                 p = np.asarray(summary["best"]["p"], dtype=np.float64)
             final = pipe.evaluate(p, grad=False)
         final_loss = final.loss
+        if not (np.isfinite(final_loss) and np.isfinite(float(final.penalty))):
+            raise SimulationError(
+                f"the loss of the result is not finite (loss {final_loss}, cable-limit penalty "
+                f"{float(final.penalty)}, p = {_short(p)}): a term overflowed, so the run has "
+                f"no usable result; bound p with [optimizer] upper or lower the learning rate")
         # The loss includes the cable-limit penalty (0 without limits): recorded apart.
         summary["final"] = {"p": p.tolist(), "loss": final_loss, "result": result,
                             "penalty": float(final.penalty)}
