@@ -1094,3 +1094,83 @@ def test_a_variant_that_is_not_a_table_is_one_error_in_check_and_run(tmp_path, v
     assert main(["run", str(tmp_path / "s.toml"), "--quick", "--out",
                  str(tmp_path / "run")]) == 3
     assert "[variants.quick] must be a table" in capsys.readouterr().err
+
+
+def _with_vias(count, mapping=None, first=-0.012, last=-0.076):
+    data = _document()
+    ys = np.linspace(first, last, count)
+    data["cables"][0]["via_points"] = [[0.006, float(y), 0.0002] for y in ys]
+    if mapping:
+        data["simulation"]["cable_mapping"] = mapping
+    return data
+
+
+@pytest.mark.parametrize("count", [1500, 5000, 12000])
+def test_thousands_of_via_points_in_few_elements_are_refused_at_once(count):
+    # Today's code formed and eigen-decomposed a count x count Gram matrix, then searched every
+    # pair of via points: minutes at 5,000.
+    with pytest.raises(cg.SceneError, match=f"its {count} via points lie in elements of only "
+                                            r"\d+ nodes, so their rows of W are dependent"):
+        cg.parse_scene(_with_vias(count))
+
+
+def test_thousands_of_via_points_with_the_transpose_mapping_are_checked_without_hanging():
+    from cablegrad.cli.check import check_scene
+
+    scene = cg.parse_scene(_with_vias(5000, "transpose"))
+    errors, _ = check_scene(scene)
+    assert errors == []
+
+
+def test_the_pinv_mapping_refuses_a_cable_above_its_size_bound(monkeypatch):
+    import cablegrad.scene.cables as cables
+
+    monkeypatch.setattr(cables, "MAX_PINV_VIA_POINTS", 4)
+    with pytest.raises(cg.SceneError, match="cable 'right' has 5 via points: the pinv mapping "
+                                            "inverts a 5 x 5 matrix per cable, refused above 4"):
+        cg.parse_scene(_document())
+
+
+@pytest.mark.parametrize("i, j", [(0, 4), (1, 3), (2, 3)])
+def test_coincident_via_points_are_named_by_the_sorting_search(i, j):
+    data = _document()
+    data["cables"][0]["via_points"][j] = list(data["cables"][0]["via_points"][i])
+    with pytest.raises(cg.SceneError, match=f"via points {i} and {j} coincide"):
+        cg.parse_scene(data)
+
+
+@pytest.mark.parametrize("simulation, fragment", [
+    ({"dt": 0.04, "duration": 0.05, "frames": 2},
+     "frames = 2 is more than the 1 time step(s) of the rollout"),
+    ({"dt": 1e-3, "duration": 0.01, "frames": 11}, "frames = 11 is more than the 10 time step"),
+    ({"dt": 0.03, "duration": 0.05}, "duration = 0.05 s is not a whole number of time steps of "
+                                     "dt = 0.03 s"),
+    ({"dt": 0.3, "duration": 0.2}, "duration = 0.2 s is not a whole number of time steps"),
+])
+def test_frame_time_problems_name_the_keys_the_file_set(simulation, fragment):
+    data = _document()
+    data["simulation"] = simulation
+    with pytest.raises(cg.SceneError) as exc:
+        cg.parse_scene(data)
+    assert fragment in str(exc.value) and "frame times" not in str(exc.value)
+
+
+@pytest.mark.parametrize("material", [{"youngs_modulus": 1e300}, {"density": 1e-300},
+                                      {"damping": 1e300}])
+def test_an_absurd_material_says_what_to_change_not_use_dt_0(material, capsys, tmp_path):
+    text = cg.load_scene("gradcheck").source_text + "\n[material]\n" + "".join(
+        f"{k} = {v:g}\n" for k, v in material.items())
+    (tmp_path / "s.toml").write_text(text)
+    assert main(["scene", "check", str(tmp_path / "s.toml")]) == 3
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "use dt <= 0 s" not in err
+    assert "check [material] youngs_modulus and density" in err
+
+
+def test_a_tiny_stiffness_keeps_an_accurate_estimate():
+    from cablegrad.scene.stability import explicit_dt_limit
+
+    # dt^2 lk + 2 dt lc = 4 at the estimate, also where lk << lc^2 (no cancellation).
+    for lk, lc in ((1e8, 0.0), (1e8, 1e3), (1e-290, 1e6), (1e6, 1e-3)):
+        dt = explicit_dt_limit(lk, lc)
+        assert dt * dt * lk + 2 * dt * lc == pytest.approx(4.0, rel=1e-12)

@@ -158,6 +158,11 @@ class CableModel:
         return self.force_map() @ self.via_forces(x, v, p)
 
 
+#: Most via points of one cable the pinv mapping takes (it inverts their Gram matrix: about a
+#: second at this size on a laptop core, cubic beyond).
+MAX_PINV_VIA_POINTS = 1000
+
+
 def build_cable_model(mesh: TetMesh, cables, mapping: str = "pinv", *,
                       rank_tol: float = 1e-8) -> CableModel:
     """Embed cables in the rest mesh and build the force map.
@@ -212,6 +217,17 @@ def build_cable_model(mesh: TetMesh, cables, mapping: str = "pinv", *,
         Wc = np.zeros((hi - lo, len(nodes)))
         np.add.at(Wc, (np.repeat(np.arange(hi - lo), 4), local.ravel()), bary[lo:hi].ravel())
         if mapping == "pinv":
+            if hi - lo > len(nodes):
+                # W (H x n) has rank <= n < H: W W^T is singular, found without forming it.
+                raise SceneError(_rank_message(cable, Wc, f"its {hi - lo} via points lie in "
+                                               f"elements of only {len(nodes)} nodes, so "
+                                               f"their rows of W are dependent"))
+            if hi - lo > MAX_PINV_VIA_POINTS:
+                raise SceneError(f"cable {cable.name!r} has {hi - lo} via points: the pinv "
+                                 f"mapping inverts a {hi - lo} x {hi - lo} matrix per cable, "
+                                 f"refused above {MAX_PINV_VIA_POINTS} via points (minutes of "
+                                 f"work); use fewer via points (a cable is straight between "
+                                 f"them) or cable_mapping = \"transpose\"")
             gram = Wc @ Wc.T
             eig = np.linalg.eigvalsh(gram)
             if eig[0] <= rank_tol * eig[-1]:
@@ -243,14 +259,28 @@ def build_cable_model(mesh: TetMesh, cables, mapping: str = "pinv", *,
     )
 
 
-def _rank_message(cable: Cable, Wc: np.ndarray) -> str:
+def _first_repeat(rows: np.ndarray, decimals: int) -> tuple[int, int] | None:
+    """The first pair ``(i, j)``, i < j, of rows of `rows` equal after rounding, else None
+    (sorting, not a pairwise search: a cable may have thousands of via points)."""
+    if len(rows) < 2:
+        return None
+    key = np.round(np.asarray(rows, np.float64), decimals) + 0.0   # -0.0 as 0.0
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    inverse = np.ravel(inverse)
+    repeated = np.flatnonzero(first[inverse] != np.arange(len(rows)))
+    if repeated.size == 0:
+        return None
+    j = int(repeated.min())
+    return int(first[inverse[j]]), j
+
+
+def _rank_message(cable: Cable, Wc: np.ndarray, why: str | None = None) -> str:
     pts = cable.via_points
-    close = [(i, j) for i in range(len(pts)) for j in range(i + 1, len(pts))
-             if np.linalg.norm(pts[i] - pts[j]) < 1e-9 or np.allclose(Wc[i], Wc[j], atol=1e-9)]
-    if close:
-        i, j = close[0]
+    pair = _first_repeat(pts, 9) or _first_repeat(Wc, 9)
+    if pair is not None:
+        i, j = pair
         why = f"via points {i} and {j} coincide (at {pts[i].round(6).tolist()})"
-    else:
+    elif why is None:
         why = "more than four via points share one tetrahedron, so their rows of W are dependent"
     return (f"cable {cable.name!r}: the barycentric matrix W is rank-deficient ({why}), so W^+ "
             f"is undefined; remove or move the repeated via points, or use "

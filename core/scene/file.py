@@ -509,6 +509,18 @@ def parse_scene(data: dict, *, source: Path | None = None, text: str | None = No
         frame_times = np.asarray(s["frame_times"], float)
     else:
         steps = int(round(duration / dt))
+        # The frame times are made here from frames, dt and duration: a problem with them is
+        # told in the keys the file set.
+        if steps < 1 or steps * dt > duration * (1 + 1e-9):
+            raise SceneError(f"{where} [simulation]: duration = {duration:g} s is not a whole "
+                             f"number of time steps of dt = {dt:g} s ({duration / dt:.4g} "
+                             f"steps), so the last frame would fall after it; set duration to "
+                             f"a multiple of dt (e.g. {max(1, int(duration // dt)) * dt:g} s) or "
+                             f"a smaller dt")
+        if s["frames"] > steps:
+            raise SceneError(f"{where} [simulation]: frames = {s['frames']} is more than the "
+                             f"{steps} time step(s) of the rollout (duration {duration:g} s / dt "
+                             f"{dt:g} s); use frames <= {steps} or a smaller dt")
         frame_times = np.round(np.linspace(0, steps, s["frames"] + 1)[1:]) * dt
     sim = SimulationSettings(dt, duration, frame_times, np.asarray(s["gravity"], float),
                              s["cable_mapping"], s["enforce_stable_dt"], s["memory_budget_gb"])

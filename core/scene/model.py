@@ -497,6 +497,12 @@ def time_step_message(name: str, dt: float, est: dict) -> str:
     """The message of a time step above the stable estimate `est` (``stable_dt_estimates``)."""
     how = ("largest eigenvalue of M^-1 K at rest" if est["method"] == "eigenvalue"
            else "smallest element height over the wave speed")
+    if not (np.isfinite(est["dt"]) and est["dt"] >= 1e-12):
+        # No time step would do: say what makes the stiffness over the mass unbounded.
+        return (f"scene {name!r}: the largest stable time step is estimated at {est['dt']:.3g} "
+                f"s ({how}): the stiffness over the mass of some node is unbounded; check "
+                f"[material] youngs_modulus and density (E / rho sets the wave speed) and the "
+                f"mesh for degenerate (flat) tetrahedra")
     return (f"scene {name!r}: [simulation] dt = {dt:g} s exceeds the largest stable time step, "
             f"estimated at {est['dt']:.3g} s ({how}; the element-height bound is "
             f"{est['element_height']:.3g} s); use dt <= {est['dt']:.3g} s, or set "

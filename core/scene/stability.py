@@ -78,13 +78,16 @@ def largest_eigenvalue(A: sp.spmatrix, mass: np.ndarray, free: np.ndarray) -> fl
     Computed as that of the symmetric ``M^-1/2 A M^-1/2`` by Lanczos (``eigsh``); its Ritz value
     approaches the eigenvalue from below, so it is raised by the residual tolerance.
     """
-    from scipy.sparse.linalg import ArpackNoConvergence, eigsh
+    from scipy.sparse.linalg import ArpackError, ArpackNoConvergence, eigsh
 
     idx = np.flatnonzero(free)
     if idx.size == 0:
         return 0.0
-    scale = 1.0 / np.sqrt(mass[idx])
-    S = sp.diags(scale) @ A.tocsr()[idx][:, idx] @ sp.diags(scale)
+    with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
+        scale = 1.0 / np.sqrt(mass[idx])
+        S = sp.diags(scale) @ A.tocsr()[idx][:, idx] @ sp.diags(scale)
+    if not np.all(np.isfinite(S.data)):
+        return float("inf")  # an absurd material (a density of 1e-300): no step is stable
     if idx.size <= 3:
         return float(np.linalg.eigvalsh(S.toarray()).max())
     tol = 1e-6
@@ -96,14 +99,25 @@ def largest_eigenvalue(A: sp.spmatrix, mass: np.ndarray, free: np.ndarray) -> fl
             # Gershgorin: every eigenvalue lies below the largest absolute row sum.
             return float(np.abs(S).sum(axis=1).max())
         value = exc.eigenvalues.max()
+    except ArpackError:
+        return float(np.abs(S).sum(axis=1).max())  # Gershgorin, as above
     return float(value) * (1 + 10 * tol)
 
 
 def explicit_dt_limit(lambda_K: float, lambda_C: float = 0.0) -> float:
     """The largest dt with ``dt^2 lambda_K + 2 dt lambda_C <= 4`` (inf without stiffness)."""
+    if not (np.isfinite(lambda_K) and np.isfinite(lambda_C)):
+        return 0.0  # unbounded stiffness or damping over the mass: no step is stable
     if lambda_K <= 0:
         return float("inf") if lambda_C <= 0 else 2.0 / lambda_C
-    return float((np.sqrt(lambda_C**2 + 4 * lambda_K) - lambda_C) / lambda_K)
+    # The root 4 / (sqrt(lc^2 + 4 lk) + lc) (the same as (sqrt(lc^2 + 4 lk) - lc) / lk, without
+    # its cancellation when lk << lc^2), in numpy floats: lc^2 of an absurd damping overflows
+    # to inf, not an error.
+    lk, lc = np.float64(lambda_K), np.float64(lambda_C)
+    with np.errstate(over="ignore"):
+        if not np.isfinite(lc * lc + 4 * lk):
+            return float(1.0 / lc) if lc * lc >= 4 * lk else float(2.0 / np.sqrt(lk))
+        return float(4.0 / (np.sqrt(lc * lc + 4 * lk) + lc))
 
 
 def eigenvalue_dt(nodes: np.ndarray, tets: np.ndarray, masses: np.ndarray, fixed: np.ndarray,
