@@ -4,12 +4,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import newton
-import numpy as np
-import warp as wp
+from cablegrad.frameworks._warp import quiet_warp
 
-from cablegrad.errors import InputError, SceneError, SimulationError
-from cablegrad.frameworks import framework_of, to_framework, to_numpy
+wp = quiet_warp()  # before newton defines its kernels: Warp's banner stays out of the output
+
+import newton  # noqa: E402
+import numpy as np  # noqa: E402
+
+from cablegrad.errors import InputError, SceneError, SimulationError  # noqa: E402
+from cablegrad.frameworks import framework_of, to_framework, to_numpy  # noqa: E402
 
 
 @wp.func

@@ -27,12 +27,13 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-import warp as wp
 
-from cablegrad.backends import _warp_fem_kernels as K
-from cablegrad.errors import InputError, SimulationError
+from cablegrad.frameworks._warp import quiet_warp
 
-wp.config.quiet = True
+wp = quiet_warp()  # before any kernel is defined: Warp's banner stays out of normal output
+
+from cablegrad.backends import _warp_fem_kernels as K  # noqa: E402
+from cablegrad.errors import InputError, SimulationError  # noqa: E402
 
 SHAPE_CODES = {"sphere": K.SPHERE, "cylinder": K.CYLINDER, "box": K.BOX, "capsule": K.CAPSULE,
                "ellipsoid": K.ELLIPSOID, "mesh": K.GRID}

@@ -74,7 +74,9 @@ class WarpSimulator(Simulator):
     def __init__(self, scene, *, device: str = "cpu", **options: Any):
         super().__init__(scene, device=device, **options)
         try:
-            import warp  # noqa: F401
+            from cablegrad.frameworks._warp import quiet_warp
+
+            quiet_warp()
         except ImportError as exc:
             raise MissingFrameworkError(
                 "the warp simulator needs NVIDIA Warp; install it with "

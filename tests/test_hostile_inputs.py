@@ -1174,3 +1174,41 @@ def test_a_tiny_stiffness_keeps_an_accurate_estimate():
     for lk, lc in ((1e8, 0.0), (1e8, 1e3), (1e-290, 1e6), (1e6, 1e-3)):
         dt = explicit_dt_limit(lk, lc)
         assert dt * dt * lk + 2 * dt * lc == pytest.approx(4.0, rel=1e-12)
+
+
+@pytest.mark.parametrize("verbose", [False, True])
+def test_warp_initialised_by_cablegrad_is_silent_unless_verbose(verbose):
+    code = (f"import cablegrad.frameworks._warp as w; w.VERBOSE = {verbose!r}; "
+            f"wp = w.quiet_warp(); wp.zeros(3); print('done')")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    both = proc.stdout + proc.stderr
+    if verbose:
+        assert "Warp 1." in both and "initialized:" in both
+    else:
+        assert both == "done\n"
+
+
+@pytest.mark.parametrize("where", [0, -1])
+def test_verbose_is_taken_before_or_after_the_command(monkeypatch, where):
+    import cablegrad.frameworks._warp as w
+
+    monkeypatch.setattr(w, "VERBOSE", False)
+    args = ["plugins", "--json"]
+    args.insert(len(args) if where == -1 else 0, "--verbose")
+    assert main(args) == 0
+    assert w.VERBOSE is True
+    assert main(["plugins", "--json"]) == 0 and w.VERBOSE is False
+
+
+@pytest.mark.slow
+def test_warp_prints_its_banner_and_driver_warning_only_with_verbose(tmp_path):
+    args = ["gradcheck", "gradcheck", "--simulators", "warp", "--renderers", "torch"]
+    quiet = cli(*args)
+    assert quiet.returncode == 0, quiet.stderr
+    both = quiet.stdout + quiet.stderr
+    assert "Warp 1." not in both and "initialized:" not in both
+    assert "CUDA warning" not in both and "Module " not in both
+    assert quiet.stdout.startswith("dl/dp on gradcheck")
+    loud = cli(*args, "--verbose")
+    assert loud.returncode == 0 and "Warp 1." in loud.stdout + loud.stderr

@@ -1072,3 +1072,25 @@ def test_quick_and_variant_together_are_a_usage_error_for_run_as_for_check(args,
     assert rc == 2 and "--quick and --variant exclude each other" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
     assert main(["scene", "check", "reach", *args]) == 2
+
+
+# ------------------------------------------------ issue 28, item 6: quiet, tidy output
+
+
+@pytest.mark.parametrize("optimizer, shown", [
+    ("keyframes = 8", "p=8x2 in ["),
+    ("keyframes = 40\nstarts = 3\nupper = 0.5", "p=40x2 in ["),
+    ("", "p=["),
+])
+def test_the_progress_bar_stays_one_short_line(tmp_path, capsys, optimizer, shown):
+    text = _gradcheck_text("[objective]", f"[optimizer]\n{optimizer}\n\n[objective]")
+    (tmp_path / "s.toml").write_text(text)
+    rc = main(["run", str(tmp_path / "s.toml"), "--simulator", SIM, "--renderer", REN,
+               "--iterations", "3", "--no-artifacts", "--out", str(tmp_path / "run")])
+    err = capsys.readouterr().err
+    assert rc == 0, err
+    refreshes = [part for part in err.split("\r") if "optimising" in part]
+    assert refreshes and any(shown in r for r in refreshes), refreshes
+    for refresh in refreshes:
+        line = refresh.rstrip("\n")
+        assert "\n" not in line and len(line) < 160, line

@@ -156,6 +156,10 @@ def build_parser() -> argparse.ArgumentParser:
                     "Exit codes: 0 ok, 1 failed run, 2 usage error, 3 input error "
                     "(docs/cli.md).")
     parser.add_argument("--version", action="version", version=f"cablegrad {_version()}")
+    parser.add_argument("--verbose", action="store_true",
+                        help="let frameworks print what they print when they start (Warp's "
+                             "banner and module loads, its CUDA-driver warning on a machine "
+                             "without a GPU); also accepted after the command")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("plugins", help="list registered simulators, renderers and objectives",
@@ -265,24 +269,13 @@ def _json_stdout():
             real.flush()
 
 
-def _quiet_frameworks() -> None:
-    """Ask Warp not to print its banner and module-load lines (stdout stays clean anyway)."""
-    if "warp" in sys.modules or _importable("warp"):
-        try:
-            import warp
-
-            warp.config.quiet = True
-        except Exception:  # noqa: BLE001 - a broken Warp is the simulator's to report
-            pass
-
-
-def _importable(name: str) -> bool:
-    import importlib.util
-
-    try:
-        return importlib.util.find_spec(name) is not None
-    except (ImportError, ValueError):
-        return False
+def _verbose(argv: list[str]) -> tuple[list[str], bool]:
+    """``(argv without --verbose, whether it was given)``: the flag is taken wherever it
+    stands before a ``--``, so ``cablegrad run reach --verbose`` works as ``cablegrad
+    --verbose run reach`` does."""
+    end = argv.index("--") if "--" in argv else len(argv)
+    kept = [a for a in argv[:end] if a != "--verbose"] + argv[end:]
+    return kept, len(kept) != len(argv)
 
 
 def _failed_run(exc: BaseException) -> bool:
@@ -296,13 +289,16 @@ def _failed_run(exc: BaseException) -> bool:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the command line; returns the exit code (docs/cli.md)."""
+    argv, verbose = _verbose(list(sys.argv[1:] if argv is None else argv))
     args = build_parser().parse_args(argv)
+    from cablegrad.frameworks import _warp
+
+    # Warp's banner and CUDA-driver warning only when asked (cablegrad.frameworks._warp).
+    _warp.VERBOSE = verbose or args.verbose
     as_json = bool(getattr(args, "json", False))
     guard = _json_stdout() if as_json else contextlib.nullcontext()
     try:
         with guard:
-            if as_json:
-                _quiet_frameworks()
             return args.func(args)
     except SimulationError as exc:
         print(f"cablegrad: error: {exc}", file=sys.stderr)

@@ -416,6 +416,16 @@ def _short(values) -> str:
                            max_line_width=10**6).replace("\n", "") + f" (shape {a.shape})"
 
 
+def _bar_summary(p) -> str:
+    """Pull ratios for the progress bar's one line: up to four values, else their shape and
+    range (a keyframed or multi-start run has dozens to thousands)."""
+    a = np.asarray(p, dtype=np.float64)
+    if a.size <= 4:
+        return "[" + " ".join(f"{v:.3g}" for v in a.ravel()) + "]"
+    shape = "x".join(str(n) for n in a.shape)
+    return f"{shape} in [{np.nanmin(a):.3g}, {np.nanmax(a):.3g}]"
+
+
 def _evaluate(pipe, p: np.ndarray, starts: int, failed: dict):
     """One iteration's evaluation: ``(loss, grad, row fields)`` of a single start, or of every
     start in one batched evaluation (the top-level loss, p and gradient then the lowest start's,
@@ -547,8 +557,7 @@ def _run(pipe, out: Path, info: dict, state: dict, history: list[dict], *, itera
             write_json(inside(out, "state.json"), state)
             write_json(inside(out, "summary.json"), _summary(info, history, status="running"))
             bar.update(1)
-            bar.set_postfix(loss=f"{row['loss']:.4g}",
-                            p=np.array2string(np.asarray(row["p"]), precision=3))
+            bar.set_postfix(loss=f"{row['loss']:.4g}", p=_bar_summary(row["p"]))
             if callback is not None:
                 callback(row)
 
