@@ -102,6 +102,14 @@ KINDS: dict[str, tuple[Callable[[Any], bool], str]] = {
     "bound": (lambda v: (_is_num(v) and v > 0) or (isinstance(v, list) and len(v) > 0 and
                                                    all(_is_num(x) and x > 0 for x in v)),
               "a number > 0 or a list of numbers > 0, one per cable"),
+    "scale": (lambda v: (_is_num(v) and v > 0) or (isinstance(v, list) and len(v) == 3 and
+                                                   all(_is_num(x) and x > 0 for x in v)),
+              "a number > 0 or three numbers > 0 [sx, sy, sz]"),
+    "rotation": (lambda v: _vec3(v) or (isinstance(v, dict) and set(v) == {"axis", "angle"}
+                                        and _vec3(v["axis"]) and any(v["axis"])
+                                        and _is_num(v["angle"])),
+                 "three Euler angles [x, y, z] in degrees, or { axis = [x, y, z], angle = "
+                 "degrees }"),
     "table": (lambda v: isinstance(v, dict), "a table"),
     "tables": (lambda v: isinstance(v, list) and all(isinstance(x, dict) for x in v),
                "an array of tables"),

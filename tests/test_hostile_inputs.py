@@ -815,6 +815,9 @@ WRONG = {
     "times": ["abc", [], ["a"], 5],
     "nodes": ["abc", [-1], [1.5], 5],
     "bound": ["abc", [], ["a"], -1.0, [0.0]],
+    "scale": ["abc", 0.0, [1.0, 2.0], [1.0, -1.0, 1.0]],
+    "rotation": ["abc", [1.0, 2.0], {"axis": [0.0, 0.0, 0.0], "angle": 1.0},
+                 {"axis": [0.0, 0.0, 1.0]}, {"axis": [0.0, 0.0, 1.0], "angle": "x"}],
     "table": ["abc", 5, [1]],
     "tables": ["abc", 5, [1]],
     "list[number]": ["abc", ["a"], 5],
@@ -1212,3 +1215,155 @@ def test_warp_prints_its_banner_and_driver_warning_only_with_verbose(tmp_path):
     assert quiet.stdout.startswith("dl/dp on gradcheck")
     loud = cli(*args, "--verbose")
     assert loud.returncode == 0 and "Warp 1." in loud.stdout + loud.stderr
+
+
+# ------------------------------------ issue 28, item 8: per-axis scale, axis-angle rotations
+
+
+def test_a_per_axis_robot_scale_scales_the_mesh_and_its_mesh_frame_via_points(tmp_path):
+    _mesh_file(tmp_path)
+    text = FRAME_SCENE.format(cable='frame = "mesh"\nvia_points = [[5.0, 5.0, 5.001], '
+                                    '[5.0, 35.0, 5.001]]')
+    (tmp_path / "m.toml").write_text(text.replace("scale = 0.001", "scale = [0.001, 0.002, "
+                                                                   "0.0005]"))
+    scene = cg.load_scene(tmp_path / "m.toml")
+    R = cg.scene.mesh.rotation_matrix([0, 0, 90])
+    s = np.array([0.001, 0.002, 0.0005])
+    mm = cg.scene.generators.box_tet_mesh([0, 0, 0], [10.0, 40.0, 10.0], (1, 4, 1))
+    assert np.allclose(scene.robot.nodes, (mm.nodes * s) @ R.T + [0.1, 0, 0])
+    expected = (np.array([[5.0, 5.0, 5.001], [5.0, 35.0, 5.001]]) * s) @ R.T + [0.1, 0, 0]
+    assert np.allclose(scene.cables[0].via_points, expected)
+    assert scene.robot.rest_volumes.min() > 0   # a positive scale keeps every element upright
+
+
+@pytest.mark.parametrize("scale", ["[1.0, 1.0, 1.0]", "[1, 1, 1]", "1.0"])
+def test_a_uniform_per_axis_scale_equals_the_number(tmp_path, scale):
+    data = _document()
+    data["robot"]["scale"] = tomllib.loads(f"s = {scale}")["s"]
+    assert np.array_equal(cg.parse_scene(data).robot.nodes,
+                          cg.parse_scene(_document()).robot.nodes)
+
+
+def test_a_generator_robot_takes_a_per_axis_scale_with_its_cables():
+    def generated(scale):
+        data = {k: v for k, v in _document().items() if k not in ("cables", "fixed")}
+        data["robot"]["scale"] = scale   # the generator's own cables and fixed region
+        return cg.parse_scene(data)
+
+    plain, stretched = generated(1.0), generated([1.0, 2.0, 1.0])
+    assert np.allclose(stretched.robot.nodes, plain.robot.nodes * [1, 2, 1])
+    for a, b in zip(stretched.cables, plain.cables, strict=True):
+        assert np.allclose(a.via_points, b.via_points * [1, 2, 1])
+    assert np.array_equal(stretched.fixed_mask, plain.fixed_mask)
+
+
+@pytest.mark.parametrize("rotation, euler", [
+    ({"axis": [0, 0, 1], "angle": 90}, [0, 0, 90]),
+    ({"axis": [0, 0, 5], "angle": 90}, [0, 0, 90]),     # the axis is normalised
+    ({"axis": [1, 0, 0], "angle": -30}, [-30, 0, 0]),
+    ({"axis": [0, 1, 0], "angle": 0}, [0, 0, 0]),
+    ({"axis": [1, 1, 1], "angle": 120}, [0, 0, 0]),     # x -> y -> z -> x
+])
+def test_an_axis_angle_rotation_is_the_rotation_it_names(rotation, euler):
+    from scipy.spatial.transform import Rotation
+
+    from cablegrad.scene.mesh import rotation_matrix
+
+    axis = np.asarray(rotation["axis"], float)
+    expected = Rotation.from_rotvec(rotation["angle"] * axis / np.linalg.norm(axis),
+                                    degrees=True).as_matrix()
+    assert np.allclose(rotation_matrix(rotation), expected, atol=1e-12)
+    if rotation["axis"] != [1, 1, 1]:
+        assert np.allclose(rotation_matrix(rotation), rotation_matrix(euler), atol=1e-12)
+    else:
+        assert np.allclose(rotation_matrix(rotation) @ [1, 0, 0], [0, 1, 0])
+
+
+@pytest.mark.parametrize("where", ["robot", "object"])
+def test_axis_angle_and_euler_rotations_give_the_same_scene(where):
+    a, b = _document(), _document()
+    if where == "robot":
+        a["robot"]["rotation"] = {"axis": [0, 1, 0], "angle": 90}
+        b["robot"]["rotation"] = [0, 90, 0]
+        for d in (a, b):
+            d.pop("cables")
+            d.pop("fixed")
+        sa, sb = cg.parse_scene(a), cg.parse_scene(b)
+        assert np.allclose(sa.robot.nodes, sb.robot.nodes)
+        assert np.allclose(sa.cables[0].via_points, sb.cables[0].via_points)
+    else:
+        a["objects"][0].update(shape="box", extents=[0.01, 0.02, 0.03],
+                               rotation={"axis": [0, 0, 1], "angle": 45})
+        b["objects"][0].update(shape="box", extents=[0.01, 0.02, 0.03], rotation=[0, 0, 45])
+        ra, rb = (cg.parse_scene(d).objects[0].shape.rotation for d in (a, b))
+        assert np.allclose(ra, rb)
+
+
+def test_a_mesh_object_takes_a_per_axis_scale_and_an_axis_angle_rotation(tmp_path):
+    import trimesh
+
+    trimesh.creation.box(extents=[10.0, 10.0, 10.0]).export(tmp_path / "cube_mm.stl")
+    data = _document()
+    data["objects"][0] = {"name": "cube", "shape": "mesh", "path": str(tmp_path / "cube_mm.stl"),
+                          "scale": [0.001, 0.002, 0.003], "center": [0.1, 0.0, 0.0],
+                          "rotation": {"axis": [0, 0, 1], "angle": 90}}
+    m = cg.parse_scene(data).objects[0].mesh()
+    # x_world = R (s * x) + c: the file's x (10 mm -> 10 mm) runs along world y, its y
+    # (10 mm -> 20 mm) along world -x, its z (-> 30 mm) along world z.
+    assert np.allclose(m.extents, [0.02, 0.01, 0.03])
+    assert np.allclose(m.bounds.mean(0), [0.1, 0.0, 0.0])
+    assert m.is_watertight and m.volume > 0
+
+
+@pytest.mark.parametrize("value, fragment", [
+    ({"axis": [0, 0, 0], "angle": 30}, "rotation must be three Euler angles"),
+    ({"axis": [0, 0, 1]}, "rotation must be three Euler angles"),
+    ({"axis": [0, 0, 1], "angle": 30, "order": "xyz"}, "rotation must be three Euler angles"),
+    ({"axis": [0, 1], "angle": 30}, "rotation must be three Euler angles"),
+])
+@pytest.mark.parametrize("where", ["robot", "objects"])
+def test_a_malformed_axis_angle_rotation_is_refused_naming_both_forms(value, fragment, where):
+    data = _document()
+    (data["robot"] if where == "robot" else data["objects"][0])["rotation"] = value
+    with pytest.raises(cg.SceneError, match=fragment) as exc:
+        cg.parse_scene(data)
+    assert "{ axis = [x, y, z], angle = degrees }" in str(exc.value)
+
+
+# ---------------------------- issue 28, item 8: the closest approach over the whole rollout
+
+
+def _passing_robot(role="target"):
+    """The gradcheck beam (x in [-10, 10] mm) and a ball 15 mm beyond its +x side; a
+    trajectory that swings the beam 13 mm towards the ball and back, closest at t = 0.3 s."""
+    data = _document()
+    data["objects"][0].update(center=[0.03, -0.06, 0.0], radius=0.005, role=role)
+    scene = cg.parse_scene(data)
+    times = np.linspace(0.0, 1.0, 101)
+    shift = 0.013 * np.exp(-(((times - 0.3) / 0.05) ** 2))
+    X = scene.robot.nodes[None] + shift[:, None, None] * np.array([1.0, 0.0, 0.0])
+    return scene, times, X
+
+
+@pytest.mark.parametrize("role", ["target", "obstacle"])
+def test_the_closest_approach_is_found_where_it_happens_not_at_the_last_frame(role):
+    from cablegrad.run.metrics import closest_approach, task_metrics
+
+    scene, times, X = _passing_robot(role)
+    d, t = closest_approach(scene, times, X, scene.objects[0])
+    assert d == pytest.approx(0.002, abs=1e-6) and t == pytest.approx(0.3)
+    metrics = task_metrics(scene, X[-1], X, {}, {}, (times, X))["ball"]
+    assert metrics["closest_approach"] == pytest.approx(0.002, abs=1e-6)
+    assert metrics["closest_approach_time"] == pytest.approx(0.3)
+    if role == "target":
+        assert metrics["target_distance"] == pytest.approx(0.015, abs=1e-6)
+    assert "closest_approach" not in task_metrics(scene, X[-1], X, {}, {})["ball"]
+
+
+def test_a_closest_approach_that_touches_is_zero_at_the_first_touch():
+    from cablegrad.run.metrics import closest_approach
+
+    scene, times, X = _passing_robot()
+    X = scene.robot.nodes[None] + (2 * (X - scene.robot.nodes[None]))   # 26 mm: it overlaps
+    d, t = closest_approach(scene, times, X, scene.objects[0])
+    assert d == 0.0 and 0.2 < t < 0.3

@@ -173,10 +173,14 @@ def test_eigenvalue_estimate_matches_a_dense_eigensolve():
     lam_K, lam_C = np.linalg.eigvalsh(Kf).max(), mat.damping * np.linalg.eigvalsh(L).max()
     est = scene.stable_dt_estimates()
     assert est["method"] == "eigenvalue"
-    assert est["lambda_K"] == pytest.approx(lam_K, rel=1e-4)
-    assert est["lambda_C"] == pytest.approx(lam_C, rel=1e-4)
-    assert est["dt"] == pytest.approx((np.sqrt(lam_C**2 + 4 * lam_K) - lam_C) / lam_K,
-                                      rel=1e-4)
+    # The elastic model at rest alone, and with the cables' terms added (issue 28).
+    assert est["elastic"] == pytest.approx((np.sqrt(lam_C**2 + 4 * lam_K) - lam_C) / lam_K,
+                                           rel=1e-4)
+    load = est["load"]
+    assert est["lambda_K"] == pytest.approx(lam_K + load["cables_K"], rel=1e-4)
+    assert est["lambda_C"] == pytest.approx(lam_C + load["cables_C"], rel=1e-4)
+    lk, lc = est["lambda_K"], est["lambda_C"]
+    assert est["dt"] == pytest.approx((np.sqrt(lc**2 + 4 * lk) - lc) / lk, rel=1e-4)
 
 
 def test_stiffness_is_the_neo_hookean_linearised_at_rest():
@@ -219,3 +223,153 @@ def test_scene_without_fixed_nodes_is_an_error():
     with pytest.raises(cg.SceneError, match="fixed region holds no node"):
         cg.Scene(robot=scene.robot, fixed=cg.FixedRegion(nodes=np.zeros(0, int)),
                  cables=scene.cables)
+
+
+# ------------------------------------------ issue 28, item 7: the stable time step under load
+
+
+def _dense_system(scene, p_bound, contact_stiffness=0.0):
+    """``M^-1 (K + K_cables + K_contact)`` over the free degrees of freedom, dense."""
+    import scipy.sparse as sp
+
+    from cablegrad.scene.stability import linear_stiffness
+
+    mat, mesh, m = scene.material, scene.robot, scene.cable_model
+    masses = scene.node_masses()
+    free = np.flatnonzero(~scene.fixed_mask & (masses > 0))
+    K = linear_stiffness(mesh.nodes, mesh.tets, 0.75 * mat.mu, mat.lam - 0.625 * mat.mu)
+    rows = np.repeat(np.arange(len(m.interval_a)), 2)
+    D = sp.csr_matrix((np.tile([1.0, -1.0], len(m.interval_a)),
+                       (rows, np.stack([m.interval_b, m.interval_a], 1).ravel())),
+                      shape=(len(m.interval_a), m.num_vias))
+    k = np.asarray(p_bound)[m.interval_cable] * m.stiffness[m.interval_cable]
+    Kc = sp.kron(m.force_map() @ (D.T @ sp.diags(k) @ D) @ m.W(), sp.eye(3))
+    touch = np.zeros(mesh.num_nodes)
+    touch[mesh.surface_nodes] = contact_stiffness
+    dof = (3 * free[:, None] + np.arange(3)).ravel()
+    A = (K + Kc + sp.diags(np.repeat(touch, 3))).tocsr()[dof][:, dof].toarray()
+    return A / np.repeat(masses, 3)[dof][:, None]
+
+
+@pytest.mark.parametrize("mapping", ["pinv", "transpose"])
+@pytest.mark.parametrize("upper", [None, 0.4, 3.0])
+def test_the_estimate_bounds_the_eigenvalues_with_the_cables_at_their_bound(mapping, upper):
+    import dataclasses
+
+    from cablegrad.testing import beam_scene
+
+    scene = beam_scene(cells=(1, 3, 1), size=(0.01, 0.03, 0.01))
+    scene = dataclasses.replace(
+        scene, simulation=dataclasses.replace(scene.simulation, cable_mapping=mapping),
+        optimizer=dataclasses.replace(scene.optimizer, upper=upper))
+    # Stiff cables, so that their term matters: 50 times the shipped 100 N/m.
+    scene = dataclasses.replace(scene, cables=[dataclasses.replace(c, stiffness=5e3)
+                                               for c in scene.cables])
+    est = scene.stable_dt_estimates()
+    bound = scene.pull_ratio_bound()
+    assert bound.tolist() == [1.0 if upper is None else upper] * len(scene.cables)
+    true = np.abs(np.linalg.eigvals(_dense_system(scene, bound))).max()
+    elastic = np.abs(np.linalg.eigvals(_dense_system(scene, 0 * bound))).max()
+    assert true > 1.05 * elastic                       # the cables matter here
+    assert true <= est["lambda_K"] * (1 + 1e-6)        # and the estimate covers them
+    if mapping == "transpose":                         # symmetric: the bound is nearly tight
+        assert est["lambda_K"] <= 1.3 * true
+
+
+def test_contact_stiffness_on_every_surface_node_is_in_the_estimate():
+    import dataclasses
+
+    from cablegrad.testing import beam_scene
+
+    scene = beam_scene(cells=(1, 3, 1), size=(0.01, 0.03, 0.01), contact=True)
+    k = max(o.contact.stiffness for o in scene.objects if o.contact.enabled)
+    est = scene.stable_dt_estimates()
+    dense = np.abs(np.linalg.eigvals(_dense_system(scene, scene.pull_ratio_bound() * 0, k))).max()
+    assert est["lambda_K"] - est["load"]["cables_K"] == pytest.approx(dense, rel=1e-4)
+    no_contact = dataclasses.replace(scene, objects=[
+        dataclasses.replace(o, contact=dataclasses.replace(o.contact, enabled=False))
+        for o in scene.objects])
+    assert no_contact.stable_dt() > est["dt"]
+
+
+def _stiff_cable_scene():
+    """The gradcheck beam with one cable of 64 via points 1 mm apart along its axis, each
+    interval 30 kN/m at p = 1 (the bound): springs as stiff as the elastic model's stiffest
+    mode, with little tension (30 N at rest), so the robot is hardly deformed."""
+    import tomllib
+
+    data = tomllib.loads(cg.load_scene("gradcheck").source_text)
+    data["cables"] = [{"name": "stiff", "stiffness": 3e4, "damping": 0.0, "via_points": [
+        [0.0005, float(y), 0.0002] for y in np.arange(-0.012, -0.076, -0.001)]}]
+    data["simulation"] = {"dt": 1e-5, "duration": 0.02, "frames": 1,
+                          "cable_mapping": "transpose", "enforce_stable_dt": False}
+    data["optimizer"] = {"upper": 1.0}
+    return cg.parse_scene(data)
+
+
+def _rollout(scene, dt, p):
+    import dataclasses
+
+    steps = int(round(scene.simulation.duration / dt))
+    sim = dataclasses.replace(scene.simulation, dt=scene.simulation.duration / steps,
+                              frame_times=np.array([scene.simulation.duration]))
+    return np.asarray(cg.simulator("torch", dataclasses.replace(scene, simulation=sim),
+                                   dtype="float64").simulate(np.array([p])))
+
+
+@pytest.mark.parametrize("factor", [0.9, 0.97])
+def test_a_rollout_near_the_loaded_estimate_with_the_cables_at_their_bound_runs(factor):
+    pytest.importorskip("torch")
+    scene = _stiff_cable_scene()
+    est = scene.stable_dt_estimates()
+    X = _rollout(scene, factor * est["dt"], 1.0)
+    assert np.isfinite(X).all() and np.abs(X[-1] - scene.robot.nodes).max() < 0.02
+
+
+def test_the_elastic_estimate_alone_lets_that_rollout_diverge():
+    # What today's estimate (the elastic model at rest) allowed: 0.9 times it blows up.
+    pytest.importorskip("torch")
+    scene = _stiff_cable_scene()
+    est = scene.stable_dt_estimates()
+    assert est["dt"] < 0.9 * est["elastic"]
+    with pytest.raises(cg.SimulationError, match="the rollout became unstable"):
+        _rollout(scene, 0.9 * est["elastic"], 1.0)
+
+
+def test_a_time_step_close_to_the_loaded_estimate_is_warned_about():
+    import dataclasses
+
+    scene = _stiff_cable_scene()
+    dt = 0.9 * scene.stable_dt_estimates()["dt"]
+    near = dataclasses.replace(scene, simulation=dataclasses.replace(
+        scene.simulation, dt=dt, duration=100 * dt, frame_times=np.array([100 * dt])))
+    found = [w for w in near.model_warnings() if "of the largest stable time step estimated "
+                                                  "under load" in w]
+    assert len(found) == 1 and "is 90% of" in found[0] and "use dt <= " in found[0]
+    far = dataclasses.replace(near, simulation=dataclasses.replace(
+        near.simulation, dt=dt / 2, duration=100 * dt, frame_times=np.array([100 * dt])))
+    assert not [w for w in far.model_warnings() if "under load" in w]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("factor, diverges", [(0.75, False), (0.8, True)])
+def test_the_reach_trunk_at_full_pull_needs_the_warned_margin(factor, diverges):
+    """The measurement behind stability.LOAD_WARNING (docs/scene-format.md): the shipped Reach
+    trunk (2,716 nodes), every cable at p = 1, on the warp simulator, runs 0.5 s at 0.75 times
+    the elastic estimate and diverges at 0.8 times it (the loaded estimate is 0.976 times it)."""
+    import dataclasses
+
+    pytest.importorskip("warp")
+    scene = cg.load_scene("reach")
+    elastic = scene.stable_dt_estimates()["elastic"]
+    dur = 0.5   # of the scene's 2 s: the diverging rollout blows up by 0.22 s
+    steps = int(round(dur / (factor * elastic)))
+    sim = dataclasses.replace(scene.simulation, dt=dur / steps, frame_times=np.array([dur]),
+                              enforce_stable_dt=False)
+    simulator = cg.simulator("warp", dataclasses.replace(scene, simulation=sim))
+    p = np.ones(len(scene.cables))
+    if diverges:
+        with pytest.raises(cg.SimulationError, match="the rollout became unstable"):
+            simulator.simulate(p)
+    else:
+        assert np.isfinite(np.asarray(simulator.simulate(p))).all()

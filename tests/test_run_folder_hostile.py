@@ -1094,3 +1094,46 @@ def test_the_progress_bar_stays_one_short_line(tmp_path, capsys, optimizer, show
     for refresh in refreshes:
         line = refresh.rstrip("\n")
         assert "\n" not in line and len(line) < 160, line
+
+
+# ------------------------------------- issue 28, item 7: a failed simulate leaves no folder
+
+
+@pytest.mark.parametrize("existing", [False, True])
+def test_a_failed_simulate_leaves_no_folder_behind(tmp_path, existing):
+    from cablegrad.cli.simulate import simulate_to_folder
+
+    out = tmp_path / "sim"
+    if existing:
+        out.mkdir()  # an empty folder given as --out stays as it was: empty
+    pipe = pipeline(nan_above=0.5)
+    with pytest.raises(cg.SimulationError):
+        simulate_to_folder(pipe, np.array([1.0, 1.0]), out, frames=2, resolution=8)
+    assert sorted(p.name for p in tmp_path.iterdir()) == (["sim"] if existing else [])
+    if existing:
+        assert list(out.iterdir()) == []
+
+
+def test_a_simulate_whose_writer_fails_leaves_no_folder_behind(tmp_path, monkeypatch):
+    import cablegrad.run.artifacts as artifacts
+    from cablegrad.cli.simulate import simulate_to_folder
+
+    def full_disk(*a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(artifacts, "write_paraview_series", full_disk)
+    with pytest.raises(OSError, match="No space left"):
+        simulate_to_folder(pipeline(), np.array([0.1, 0.1]), tmp_path / "sim", frames=2,
+                           resolution=8)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_simulate_reports_the_closest_approach_of_every_object(tmp_path):
+    from cablegrad.cli.simulate import simulate_to_folder
+
+    pipe = pipeline()
+    summary = simulate_to_folder(pipe, np.array([0.5, 0.0]), tmp_path / "sim", frames=2,
+                                 resolution=8)
+    for m in (summary["metrics"]["ball"],):
+        assert 0 <= m["closest_approach"] <= m["target_distance"]
+        assert 0 <= m["closest_approach_time"] <= pipe.scene.simulation.duration

@@ -84,6 +84,10 @@ def _print_scene(summary: dict) -> None:
     print(f"             stable dt estimate {sec(s['stable_dt_estimate'])} (eigenvalue of "
           f"M^-1 K: {eig}; element-height bound: {sec(est['element_height'])})"
           + ("" if s["enforce_stable_dt"] else "; not enforced"))
+    if est.get("elastic") is not None:
+        # Under load: the cables at their pull-ratio bound and contact (docs/scene-format.md).
+        print(f"             with the cables at p <= {max(est['pull_bound'], default=1):g} and "
+              f"contact; the elastic model at rest alone: {sec(est['elastic'])}")
     if "sizes" in summary:
         z = summary["sizes"]
         parts = ", ".join(f"{k} {v:.3g}" for k, v in z["parts_gb"].items())

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import time
 from pathlib import Path
 
@@ -169,13 +170,46 @@ def simulate_to_folder(pipe, p: np.ndarray, out: Path, *, frames: int = 24,
     - `snapshot_times`: times (s) of the snapshots (default: start, middle, end).
 
     **Returns:** the summary written to ``summary.json``.
+
+    **Raises:** what the simulation raises; `out` is then not created.
     """
+    p = pipe.simulator.check_pull_ratios(p)
+    out = Path(out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise InputError(f"--out {out} exists and is not an empty folder; give a new folder")
+    # Written in a hidden sibling and renamed into place at the end (as a run folder is), so a
+    # simulation or a writer that fails leaves no folder behind.
+    import shutil
+    import tempfile
+
+    from cablegrad.run.folder import NEW_PREFIX
+
+    try:
+        out.absolute().parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=NEW_PREFIX, dir=out.absolute().parent))
+    except OSError as exc:
+        raise InputError(f"--out {out}: cannot create it: {exc.strerror}; choose an --out you "
+                         f"can write to") from None
+    try:
+        summary = _simulate_into(pipe, p, tmp, frames, resolution, snapshot_times)
+        try:
+            os.rename(tmp, out)  # over an empty folder too (POSIX)
+        except OSError as exc:
+            raise InputError(f"--out {out}: cannot create it: {exc.strerror}") from None
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return summary
+
+
+def _simulate_into(pipe, p, out: Path, frames, resolution, snapshot_times) -> dict:
     import imageio
     import imageio.v3 as iio
 
     from cablegrad.run.artifacts import (
         dense_rollout,
         exterior_camera,
+        penetration_rollout,
         shaded_frames,
         write_paraview_series,
     )
@@ -183,17 +217,14 @@ def simulate_to_folder(pipe, p: np.ndarray, out: Path, *, frames: int = 24,
     from cablegrad.run.metrics import task_metrics
 
     scene = pipe.scene
-    p = pipe.simulator.check_pull_ratios(p)
-    out = Path(out)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise InputError(f"--out {out} exists and is not an empty folder; give a new folder")
-    out.mkdir(parents=True, exist_ok=True)
     started = time.time()
     ev = pipe.evaluate(p, grad=False)
     rest = pipe.evaluate(np.zeros_like(p), grad=False)
     times, traj = dense_rollout(pipe, p, frames)
-    metrics = task_metrics(scene, ev.positions()[-1], np.concatenate([traj, ev.positions()]),
-                           rest.images_as("numpy"), ev.images_as("numpy"))
+    approach = penetration_rollout(pipe, p, with_times=True)
+    metrics = task_metrics(scene, ev.positions()[-1],
+                           np.concatenate([traj, ev.positions(), approach[1]]),
+                           rest.images_as("numpy"), ev.images_as("numpy"), approach)
     camera = exterior_camera(scene, traj, resolution)
     rgb = shaded_frames(pipe, traj, camera)
     files = []

@@ -227,13 +227,15 @@ def dense_rollout(pipe, p: np.ndarray, frames: int) -> tuple[np.ndarray, np.ndar
 PENETRATION_CHECK_INTERVAL = 1e-3
 
 
-def penetration_rollout(pipe, p: np.ndarray) -> np.ndarray:
+def penetration_rollout(pipe, p: np.ndarray, with_times: bool = False):
     """Node positions ``(F, N, 3)`` at every step, or every ``PENETRATION_CHECK_INTERVAL``
-    seconds if steps are shorter, for checking obstacle penetration along the whole trajectory
-    (not only at the rendered frames)."""
+    seconds if steps are shorter, for checking obstacle penetration and each object's closest
+    approach along the whole trajectory (not only at the rendered frames); with `with_times`,
+    ``(times (F,), positions)``."""
     sim = pipe.scene.simulation
     frames = min(sim.num_steps, int(np.ceil(sim.duration / PENETRATION_CHECK_INTERVAL)))
-    return dense_rollout(pipe, p, frames)[1]
+    times, X = dense_rollout(pipe, p, frames)
+    return (times, X) if with_times else X
 
 
 #: Default spacing (s) of the dense rollout behind ``cables.csv`` and ``plots/cables.png``.
@@ -335,10 +337,9 @@ def write_artifacts(pipe, out: Path, history: list[dict], p0: np.ndarray, final,
     files += write_distance_maps(out, before, after)
 
     times, traj = dense_rollout(pipe, p, outputs["trajectory_frames"])
-    all_frames = np.concatenate([traj, final.positions()])
-    if any(obj.role == "obstacle" for obj in scene.objects):
-        all_frames = np.concatenate([all_frames, penetration_rollout(pipe, p)])
-    metrics = task_metrics(scene, last, all_frames, before, after)
+    approach = penetration_rollout(pipe, p, with_times=True)
+    all_frames = np.concatenate([traj, final.positions(), approach[1]])
+    metrics = task_metrics(scene, last, all_frames, before, after, approach)
 
     camera = exterior_camera(scene, traj, outputs["render_resolution"])
     rgb = shaded_frames(pipe, traj, camera)

@@ -17,6 +17,11 @@
   reaches at the last frame, in degrees: the angular span, about the axis, of the robot's
   surface nodes within 3 mm of the target's surface (inside included) and within its length,
   i.e. 360 minus the largest angular gap between them (0 with fewer than two such nodes).
+- ``closest_approach``, ``closest_approach_time`` (every object, when the run's end gives a
+  dense rollout: a frame every millisecond, or every step if steps are longer): the smallest
+  robot-to-object surface distance (m) over the whole rollout, measured as
+  ``target_distance`` is (0 when touching or overlapping), and the time (s) it happens. A pass
+  close by the object that the last frame no longer shows is seen here.
 - ``part_distance`` (targets, when the robot has named parts, e.g. the starfish's fingers):
   ``{part: distance}``, the smallest distance (m) from each part's surface nodes to the
   target's surface at the last frame (0 when touching or inside).
@@ -84,6 +89,27 @@ def wrap_angle(surface_vertices: np.ndarray, obj, gap: float = WRAP_GAP) -> floa
     return float(np.degrees(2 * np.pi - gaps.max()))
 
 
+def closest_approach(scene, times: np.ndarray, positions: np.ndarray, obj,
+                     refine: int = 3) -> tuple[float, float]:
+    """``(distance (m), time (s))`` of the closest approach of the robot's surface to `obj`'s
+    over ``positions (F, N, 3)`` at ``times (F,)``.
+
+    The frames are ranked by the object's signed distance at the robot's surface vertices
+    (exact for primitives, cheap for every frame); the `refine` closest are measured as
+    :func:`target_distance` measures (object vertices to robot triangles too), and the
+    smallest is returned.
+    """
+    surf = np.asarray(positions)[:, scene.robot.surface_nodes]
+    F = surf.shape[0]
+    sd = np.asarray(obj.sdf(surf.reshape(-1, 3))).reshape(F, -1).min(axis=1)
+    best = (float("inf"), 0.0)
+    for k in np.argsort(sd, kind="stable")[:max(1, refine)]:
+        d = target_distance(scene, surf[k], obj)
+        if d < best[0]:
+            best = (d, float(times[k]))
+    return best
+
+
 def part_distance(scene, last_positions: np.ndarray, obj) -> dict[str, float]:
     """``{part: smallest distance (m)}`` from each of ``scene.parts``' surface nodes to `obj`'s
     surface at ``last_positions (N, 3)``; 0 when touching or inside."""
@@ -99,7 +125,7 @@ def part_distance(scene, last_positions: np.ndarray, obj) -> dict[str, float]:
 
 
 def task_metrics(scene, last_positions: np.ndarray, trajectory: np.ndarray, images_before,
-                 images_after) -> dict:
+                 images_after, approach: tuple | None = None) -> dict:
     """Every metric of every object, keyed by object name.
 
     **Arguments:**
@@ -109,6 +135,8 @@ def task_metrics(scene, last_positions: np.ndarray, trajectory: np.ndarray, imag
     - `trajectory`: ``(F, N, 3)`` node positions at every frame to check for penetration.
     - `images_before`, `images_after`: ``{name: ObjectImages}`` (numpy) at the initial and the
       final pull ratios.
+    - `approach`: ``(times (F,), positions (F, N, 3))`` of a dense rollout, for each object's
+      closest approach over the whole rollout (None: not reported).
     """
     surface = np.asarray(last_positions)[scene.robot.surface_nodes]
     out: dict[str, dict] = {}
@@ -127,5 +155,11 @@ def task_metrics(scene, last_positions: np.ndarray, trajectory: np.ndarray, imag
                                          "after": contact_fraction(images_after[obj.name])}
         else:
             m["obstacle_penetration"] = obstacle_penetration(trajectory, obj)
+        if approach is not None:
+            d, t = closest_approach(scene, *approach, obj)
+            if obj.role == "target" and m["target_distance"] <= d:
+                # The last frame itself (it may lie between the dense rollout's frames).
+                d, t = m["target_distance"], float(scene.simulation.frame_times[-1])
+            m["closest_approach"], m["closest_approach_time"] = d, t
         out[obj.name] = m
     return out

@@ -31,7 +31,7 @@ else:  # pragma: no cover
 
 from cablegrad.errors import SceneError
 from cablegrad.scene.cables import MAPPINGS, Cable
-from cablegrad.scene.mesh import TetMesh
+from cablegrad.scene.mesh import TetMesh, scale_vector
 from cablegrad.scene.model import (
     BackendSettings,
     FixedRegion,
@@ -90,9 +90,11 @@ SCHEMA: dict[str, dict[str, Key]] = {
                     "relative to the scene file"),
         "generator": Key("str", None, "name of a registered robot generator (instead of mesh)"),
         "params": Key("table", {}, "keyword parameters of the generator"),
-        "scale": Key("positive", 1.0, "factor from the mesh's units to metres (0.001 for mm)"),
-        "rotation": Key("vec3", [0.0, 0.0, 0.0], "X, Y, Z Euler angles in degrees about the "
-                        "fixed world axes, X first (R = Rz Ry Rx), after scale"),
+        "scale": Key("scale", 1.0, "factor from the mesh's units to metres (0.001 for mm), or "
+                     "one per axis [sx, sy, sz]"),
+        "rotation": Key("rotation", [0.0, 0.0, 0.0], "X, Y, Z Euler angles in degrees about "
+                        "the fixed world axes, X first (R = Rz Ry Rx), or an axis and an angle "
+                        "in degrees (right-handed), after scale"),
         "translation": Key("vec3", [0.0, 0.0, 0.0], "metres, applied last"),
     },
     "material": {
@@ -135,8 +137,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "role": Key("str", "target", "target (to reach or grip) or obstacle (to avoid)",
                     choices=tuple(ROLES)),
         "center": Key("vec3", [0.0, 0.0, 0.0], "translation (m); the centre of a primitive"),
-        "rotation": Key("vec3", [0.0, 0.0, 0.0], "X, Y, Z Euler angles in degrees about the "
-                        "fixed world axes, X first (R = Rz Ry Rx)"),
+        "rotation": Key("rotation", [0.0, 0.0, 0.0], "X, Y, Z Euler angles in degrees about "
+                        "the fixed world axes, X first (R = Rz Ry Rx), or an axis and an angle "
+                        "in degrees (right-handed)"),
         "axis": Key("vec3", None, "cylinder or capsule axis (overrides rotation)"),
         "radius": Key("positive", None, "sphere, cylinder, capsule radius; egg: half its "
                       "breadth (m)"),
@@ -147,7 +150,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "radii": Key("vec3", None, "ellipsoid semi-axes (m)"),
         "path": Key("str", None, "mesh file read by trimesh (.stl, .obj, .ply), relative to the "
                     "scene file"),
-        "scale": Key("positive", 1.0, "mesh file's factor to metres"),
+        "scale": Key("scale", 1.0, "mesh file's factor to metres, or one per axis of the file "
+                     "[sx, sy, sz] (applied before rotation)"),
         "contact": Key("table", {}, "the [objects.contact] sub-table"),
         "camera": Key("table", {}, "the [objects.camera] sub-table"),
     },
@@ -251,11 +255,12 @@ def _build_robot(r: dict, base: Path, where: str):
                          f"{type(exc).__name__}: {' '.join(str(exc).split())}") from None
     R = euler_rotation(r["rotation"])
     t = np.asarray(r["translation"], dtype=np.float64)
-    cables = [Cable(c.name, (c.via_points * r["scale"]) @ R.T + t, c.stiffness, c.damping)
+    factors = scale_vector(r["scale"])
+    cables = [Cable(c.name, (c.via_points * factors) @ R.T + t, c.stiffness, c.damping)
               for c in gen.cables]
     fixed = None
     if gen.fixed is not None:
-        if gen.fixed.box_min is not None and (np.any(R != np.eye(3)) or r["scale"] != 1):
+        if gen.fixed.box_min is not None and (np.any(R != np.eye(3)) or np.any(factors != 1)):
             # A box does not survive rotation; fix by node indices, which do.
             fixed = FixedRegion(nodes=np.flatnonzero(gen.fixed.mask(gen.mesh)))
         elif gen.fixed.box_min is not None:
@@ -327,7 +332,7 @@ def _integer_params(generator, gname: str, params: dict, where: str) -> dict:
 
 def _robot_transform(r: dict):
     """``(scale, R, t)`` of the [robot] table: x_world = scale x_mesh @ R.T + t."""
-    return (r["scale"], euler_rotation(r["rotation"]),
+    return (scale_vector(r["scale"]), euler_rotation(r["rotation"]),
             np.asarray(r["translation"], dtype=np.float64))
 
 

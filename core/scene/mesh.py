@@ -17,6 +17,36 @@ from cablegrad.errors import SceneError, SceneWarning
 _TET_FACES = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
 
 
+def axis_angle_matrix(axis, degrees) -> np.ndarray:
+    """The rotation by `degrees` about `axis` (right-handed; Rodrigues' formula).
+
+    **Raises:** :class:`SceneError` for a zero or non-finite axis.
+    """
+    a = np.asarray(axis, dtype=np.float64)
+    n = float(np.linalg.norm(a)) if a.shape == (3,) else 0.0
+    if not (np.isfinite(n) and n > 0):
+        raise SceneError(f"rotation axis must be a non-zero [x, y, z], got {axis!r}")
+    x, y, z = a / n
+    t = np.radians(float(degrees))
+    c, s_ = np.cos(t), np.sin(t)
+    K = np.array([[0, -z, y], [z, 0, -x], [-y, x, 0]])
+    R = np.eye(3) + s_ * K + (1 - c) * K @ K
+    R[np.abs(R) < 1e-15] = 0.0
+    return R
+
+
+def scale_vector(scale) -> np.ndarray:
+    """``(3,)`` per-axis factors of a scale given as one number or ``[sx, sy, sz]``.
+
+    **Raises:** :class:`SceneError` unless every factor is finite and > 0.
+    """
+    s = np.asarray(scale, dtype=np.float64)
+    if s.shape not in ((), (3,)) or not (np.all(np.isfinite(s)) and np.all(s > 0)):
+        raise SceneError(f"mesh scale must be a number > 0 or three numbers > 0 [sx, sy, sz], "
+                         f"got {scale!r}")
+    return np.broadcast_to(s, (3,)).copy()
+
+
 def signed_volumes(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
     """Signed volumes ``((b - a) x (c - a)) . (d - a) / 6`` of tetrahedra ``(M, 4)``."""
     a, b, c, d = (nodes[tets[:, i]] for i in range(4))
@@ -24,7 +54,13 @@ def signed_volumes(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
 
 
 def rotation_matrix(degrees_xyz) -> np.ndarray:
-    """The rotation by X, then Y, then Z Euler angles in degrees (extrinsic axes)."""
+    """The rotation by X, then Y, then Z Euler angles in degrees (extrinsic axes); also a
+    rotation written as ``{"axis": [x, y, z], "angle": degrees}`` (right-handed about the
+    axis), or a 3 x 3 matrix, returned as it is."""
+    if isinstance(degrees_xyz, dict):
+        return axis_angle_matrix(degrees_xyz["axis"], degrees_xyz["angle"])
+    if np.shape(degrees_xyz) == (3, 3):
+        return np.asarray(degrees_xyz, dtype=np.float64)
     rx, ry, rz = np.radians(np.asarray(degrees_xyz, dtype=np.float64))
     cx, sx, cy, sy, cz, sz = np.cos(rx), np.sin(rx), np.cos(ry), np.sin(ry), np.cos(rz), np.sin(rz)
     Rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
@@ -173,16 +209,18 @@ class TetMesh:
         mesh = cls.from_arrays(m.points[:, :3], np.concatenate(blocks), str(path))
         return mesh.transformed(scale=scale, rotation=rotation, translation=translation)
 
-    def transformed(self, *, scale: float = 1.0, rotation=(0.0, 0.0, 0.0),
+    def transformed(self, *, scale=1.0, rotation=(0.0, 0.0, 0.0),
                     translation=(0.0, 0.0, 0.0)) -> TetMesh:
-        """The mesh scaled, then rotated (degrees XYZ), then translated."""
-        if not scale > 0:
-            raise SceneError(f"mesh scale must be > 0, got {scale}")
+        """The mesh scaled (one factor, or one per axis), then rotated (degrees XYZ, or an
+        axis and angle: :func:`rotation_matrix`), then translated."""
+        factors = scale_vector(scale)
         R = rotation_matrix(rotation)
-        nodes = (self.nodes * scale) @ R.T + np.asarray(translation, dtype=np.float64)
+        nodes = (self.nodes * factors) @ R.T + np.asarray(translation, dtype=np.float64)
         notes = list(self.notes)
-        if scale != 1.0:
-            notes.append(f"scaled by {scale:g} to metres")
+        if np.any(factors != 1.0):
+            shown = f"{factors[0]:g}" if np.all(factors == factors[0]) else \
+                "[" + ", ".join(f"{f:g}" for f in factors) + "]"
+            notes.append(f"scaled by {shown} to metres")
         return TetMesh(nodes, self.tets, self.source, tuple(notes))
 
     @property

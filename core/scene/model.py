@@ -349,28 +349,73 @@ class Scene:
         element height (:meth:`TetMesh.min_height`) over the dilatational wave speed."""
         return self.robot.min_height() / self.material.wave_speed()
 
+    def pull_ratio_bound(self) -> np.ndarray:
+        """``(C,)`` the largest pull ratio of each cable the stable time step is estimated for:
+        ``[optimizer] upper`` where it is set, else 1 (the pull ratio at which a cable's
+        intervals have their declared stiffness k)."""
+        upper = self.optimizer.upper
+        return np.broadcast_to(np.asarray(1.0 if upper is None else upper, np.float64),
+                               (len(self.cables),)).copy()
+
     def stable_dt_estimates(self) -> dict:
-        """Both estimates of the largest stable time step.
+        """Both estimates of the largest stable time step, under load.
+
+        The elastic stiffness at rest, plus the cables' interval springs at the pull-ratio
+        bound (:meth:`pull_ratio_bound`) and their via-point damping, plus the contact
+        objects' penalty stiffness and damping on every surface node
+        (:func:`cablegrad.scene.stability.load_terms`, :func:`~cablegrad.scene.stability.
+        eigenvalue_dt`). The stiffening of the shape the cables deform is not in it: a time
+        step above :data:`~cablegrad.scene.stability.LOAD_WARNING` times it gets a warning
+        (:meth:`model_warnings`).
 
         **Returns:** ``{"dt": the one enforced, "method": "eigenvalue" or "element height",
-        "eigenvalue": dt from M^-1 K (None for too large a mesh), "element_height": the quick
-        bound, "lambda_K", "lambda_C": the largest eigenvalues (1/s^2, 1/s)}``.
+        "eigenvalue": dt from M^-1 K under load (None for too large a mesh), "element_height":
+        the quick bound under load, "elastic": the eigenvalue estimate of the elastic model at
+        rest alone (no cables, contact or margin), "lambda_K", "lambda_C": the largest
+        eigenvalues (1/s^2, 1/s), "load": the cables' and contact's terms, "pull_bound"}``.
         """
-        from cablegrad.scene.stability import MAX_TETS_FOR_EIGENVALUES, eigenvalue_dt
+        from cablegrad.scene.stability import (
+            MAX_TETS_FOR_EIGENVALUES,
+            eigenvalue_dt,
+            explicit_dt_limit,
+            load_terms,
+        )
 
         mat, mesh = self.material, self.robot
+        contact = [o.contact for o in self.objects if o.contact.enabled]
+        k_contact = max((c.stiffness for c in contact), default=0.0)
+        b_contact = max((c.damping for c in contact), default=0.0)
+        bound = self.pull_ratio_bound()
         # Kept on the mesh (shared by the copies dataclasses.replace makes of a scene).
         key = ("stable_dt", mat.youngs_modulus, mat.poisson_ratio, mat.density, mat.damping,
-               self.fixed_mask.tobytes())
+               self.fixed_mask.tobytes(), k_contact, b_contact, bound.tobytes(),
+               self.simulation.cable_mapping,
+               tuple((c.stiffness, c.damping, c.via_points.tobytes()) for c in self.cables))
         if key not in mesh._cache:
-            bound = self.stable_dt_bound()
-            out = {"dt": bound, "method": "element height", "eigenvalue": None,
-                   "element_height": bound, "lambda_K": None, "lambda_C": None}
+            masses = self.node_masses()
+            load = load_terms(self.cable_model, masses, self.fixed_mask, bound, k_contact,
+                              b_contact)
+            with np.errstate(over="ignore", divide="ignore"):
+                h = np.float64(self.stable_dt_bound())
+                lam_h = float((2.0 / h) ** 2) if h > 0 else float("inf")
+            loaded_h = explicit_dt_limit(
+                lam_h + load["cables_K"] + load["contact_K"],
+                load["cables_C"] + load["contact_C"])
+            out = {"dt": loaded_h, "method": "element height", "eigenvalue": None,
+                   "element_height": loaded_h, "elastic": None, "lambda_K": None,
+                   "lambda_C": None, "load": load, "pull_bound": bound.tolist()}
             if mesh.num_tets <= MAX_TETS_FOR_EIGENVALUES:
-                eig = eigenvalue_dt(mesh.nodes, mesh.tets, self.node_masses(), self.fixed_mask,
-                                    mat.mu, mat.lam, mat.damping)
-                out.update(dt=eig["dt"], method="eigenvalue", eigenvalue=eig["dt"],
-                           lambda_K=eig["lambda_K"], lambda_C=eig["lambda_C"])
+                elastic = eigenvalue_dt(mesh.nodes, mesh.tets, masses, self.fixed_mask,
+                                        mat.mu, mat.lam, mat.damping)
+                touched = eigenvalue_dt(mesh.nodes, mesh.tets, masses, self.fixed_mask,
+                                        mat.mu, mat.lam, mat.damping,
+                                        contact_nodes=mesh.surface_nodes,
+                                        contact_stiffness=k_contact) if contact else elastic
+                lam_K = touched["lambda_K"] + load["cables_K"]
+                lam_C = touched["lambda_C"] + load["cables_C"]
+                dt = explicit_dt_limit(lam_K, lam_C)
+                out.update(dt=dt, method="eigenvalue", eigenvalue=dt, elastic=elastic["dt"],
+                           lambda_K=lam_K, lambda_C=lam_C)
             mesh._cache[key] = out
         return dict(mesh._cache[key])
 
@@ -433,6 +478,16 @@ class Scene:
                            f"around its via points is fixed), so pulling it moves nothing; "
                            f"move its via points out of the fixed region")
         est = self.stable_dt_estimates()
+        from cablegrad.scene.stability import LOAD_WARNING
+
+        if LOAD_WARNING * est["dt"] < self.simulation.dt <= est["dt"]:
+            out.append(f"[simulation] dt = {self.simulation.dt:g} s is "
+                       f"{self.simulation.dt / est['dt']:.0%} of the largest stable time step "
+                       f"estimated under load ({est['dt']:.3g} s, with the cables at pull ratios "
+                       f"up to {max(est['pull_bound'], default=1):g}): the estimate is linear "
+                       f"at rest and a robot deformed by its cables is stiffer, so a rollout "
+                       f"this close to it can diverge; use dt <= "
+                       f"{LOAD_WARNING * est['dt']:.3g} s for a margin")
         if self.simulation.dt > est["dt"] and not self.simulation.enforce_stable_dt:
             out.append(time_step_message(self.name, self.simulation.dt, est).split("; use")[0]
                        + "; enforce_stable_dt = false lets it run, and the blow-up guard "

@@ -54,7 +54,8 @@ class Shape:
       `length` is its long axis, `radius` its largest cross-section's radius.
     - `shift`: the egg's Hugelschaffer parameter w (m): its widest section lies at local
       z = -shift, so the blunt end points to -z for shift > 0 (0 gives a spheroid).
-    - `path`, `scale`: a mesh file (.stl, .obj, .ply) and its factor to metres.
+    - `path`, `scale`: a mesh file (.stl, .obj, .ply) and its factor to metres (one number, or
+      one per axis of the file ``[sx, sy, sz]``, applied before `rotation`).
     """
 
     kind: str
@@ -65,7 +66,7 @@ class Shape:
     extents: np.ndarray = field(default_factory=lambda: np.zeros(3))
     radii: np.ndarray = field(default_factory=lambda: np.zeros(3))
     path: str | None = None
-    scale: float = 1.0
+    scale: float | tuple = 1.0
     shift: float = 0.0
 
     def __post_init__(self):
@@ -227,9 +228,10 @@ def _load_object_mesh(path, scale, rotation, center):
                          f"({type(exc).__name__}: {exc}); expected .stl, .obj or .ply") from exc
     if len(m.faces) == 0:
         raise SceneError(f"object mesh file {p} holds no triangles")
-    m.apply_scale(scale)
+    from cablegrad.scene.mesh import scale_vector
+
     T = np.eye(4)
-    T[:3, :3] = rotation
+    T[:3, :3] = np.asarray(rotation) @ np.diag(scale_vector(scale))  # per-axis scale first
     T[:3, 3] = center
     m.apply_transform(T)
     return m
