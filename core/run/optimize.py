@@ -737,6 +737,23 @@ def _fail(out: Path, info, history, message: str, cls=RunFailed,
     return exc
 
 
+def _read_resumable(out: Path):
+    """:func:`cablegrad.run.resumable.read_resumable`, and run.json's optimizer settings
+    checked as a run checks them (naming run.json); writes nothing."""
+    from cablegrad.run.resumable import UNCHANGED, read_resumable
+
+    def settings(info):
+        opt = info["optimizer"]
+        try:
+            _check_settings(opt["method"], opt["lr"], opt["iterations"], opt["tolerance"],
+                            opt.get("upper"), opt["keyframes"], len(info["cables"]) or 1,
+                            opt.get("result", "last"), opt.get("starts", 1), opt.get("seed", 0))
+        except InputError as exc:
+            raise RunFolderError(f"{out / 'run.json'}: {exc}; {UNCHANGED}") from None
+
+    return read_resumable(out, settings)
+
+
 def resume(out: str | Path, *, progress: bool = True, iterations: int | None = None,
            lr: float | None = None, artifacts: bool | None = None,
            pipeline_options: dict | None = None, callback=None) -> OptimizeResult:
@@ -762,7 +779,6 @@ def resume(out: str | Path, *, progress: bool = True, iterations: int | None = N
     in the folder is changed then.
     """
     from cablegrad.chain.pipeline import Pipeline
-    from cablegrad.run.resumable import read_resumable
 
     out = Path(out)
     if not out.is_dir():
@@ -776,11 +792,11 @@ def resume(out: str | Path, *, progress: bool = True, iterations: int | None = N
     # a refused folder is left byte for byte as it was (a planted link is never written
     # through, a finished result never replaced by a failure).
     check_no_links(out)
-    read_resumable(out)
+    _read_resumable(out)
     lock = acquire_lock(out)
     try:
         # Again under the lock: another process may have changed the folder meanwhile.
-        checked = read_resumable(out)
+        checked = _read_resumable(out)
         info, state, scene = checked.info, checked.state, checked.scene
         opt, o = info["optimizer"], info["outputs"]
         history = checked.history

@@ -89,16 +89,6 @@ def check_info(out: Path, info: Any) -> None:
     for key in ("method", "lr", "iterations", "tolerance", "keyframes"):
         if key not in info["optimizer"]:
             raise RunFolderError(f"{where}: optimizer lacks {key!r}; {UNCHANGED}")
-    from cablegrad.errors import InputError
-    from cablegrad.run.optimize import _check_settings
-
-    opt = info["optimizer"]
-    try:
-        _check_settings(opt["method"], opt["lr"], opt["iterations"], opt["tolerance"],
-                        opt.get("upper"), opt["keyframes"], len(info["cables"]) or 1,
-                        opt.get("result", "last"), opt.get("starts", 1), opt.get("seed", 0))
-    except InputError as exc:
-        raise RunFolderError(f"{where}: {exc}; {UNCHANGED}") from None
     o = info["outputs"]
     times = o.get("snapshot_times")
     if not (isinstance(times, list) and all(_finite(t) and t >= 0 for t in times)):
@@ -248,13 +238,22 @@ def read_scene_copy(out: Path, info: dict):
     return scene
 
 
-def read_resumable(out: Path) -> Resumable:
+def read_resumable(out: Path, check_settings=None) -> Resumable:
     """Read and check every file a resume of `out` reads; writes nothing.
+
+    **Arguments:**
+
+    - `out`: the run folder.
+    - `check_settings`: called with ``run.json``'s contents once its shape is checked, before
+      the state is read against its settings (the optimizer's own checks, which live with the
+      optimizer); raises :class:`RunFolderError`.
 
     **Raises:** :class:`RunFolderError` naming the file and the key or line that is wrong.
     """
     info = read_json(inside(out, "run.json"), "the run's settings")
     check_info(out, info)
+    if check_settings is not None:
+        check_settings(info)
     state = read_json(inside(out, "state.json"), "where to resume")
     check_state(out, state, info)
     history, rewrite = reconcile(out, state, write=False)
