@@ -158,8 +158,8 @@ class CableModel:
         return self.force_map() @ self.via_forces(x, v, p)
 
 
-#: Most via points of one cable the pinv mapping takes (it inverts their Gram matrix: about a
-#: second at this size on a laptop core, cubic beyond).
+#: Most via points of one cable the pinv mapping takes (it eigen-decomposes and inverts their
+#: dense Gram matrix, work cubic in the count; the shipped scenes' cables have at most dozens).
 MAX_PINV_VIA_POINTS = 1000
 
 
