@@ -787,3 +787,583 @@ def test_diverging_simulation_exits_1(tmp_path):
     out = cli("simulate", str(path), "--p", "0.5", "--out", str(tmp_path / "o"))
     assert out.returncode == 1, out.stderr
     assert "the rollout became unstable" in out.stderr and "Traceback" not in out.stderr
+
+
+# ------------------------------------------------ issue 28, item 3: no traceback from any input
+import argparse  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import tomllib  # noqa: E402
+
+from cablegrad.cli.main import build_parser, main  # noqa: E402
+from cablegrad.scene.file import SCHEMA  # noqa: E402
+from cablegrad.settings import schema_of  # noqa: E402
+
+#: Wrong values by kind: each of a type (or a value) the kind does not accept.
+WRONG = {
+    "number": ["abc", {}, True, [1.0], float("nan"), float("inf")],
+    "positive": ["abc", {}, True, [1.0], float("nan"), 0.0, -1.0],
+    "nonneg": ["abc", {}, True, float("nan"), -1.0],
+    "fraction": ["abc", True, 2.0, float("nan")],
+    "posint": ["abc", 1.5, True, 0, [1]],
+    "count": ["abc", 1.5, True, -1],
+    "bool": ["yes", 1, {}],
+    "str": [5, True, {}, [1], ""],
+    "vec3": ["abc", [1.0, 2.0], [1.0, "a", 2.0], 5, [1.0, 2.0, float("nan")]],
+    "bounds3": ["abc", [1.0, 2.0], ["a", 0.0, 0.0], [float("nan"), 0.0, 0.0]],
+    "points": ["abc", [[1.0, 2.0]], [5], [[1.0, "a", 2.0]]],
+    "times": ["abc", [], ["a"], 5],
+    "nodes": ["abc", [-1], [1.5], 5],
+    "bound": ["abc", [], ["a"], -1.0, [0.0]],
+    "scale": ["abc", 0.0, [1.0, 2.0], [1.0, -1.0, 1.0]],
+    "rotation": ["abc", [1.0, 2.0], {"axis": [0.0, 0.0, 0.0], "angle": 1.0},
+                 {"axis": [0.0, 0.0, 1.0]}, {"axis": [0.0, 0.0, 1.0], "angle": "x"}],
+    "table": ["abc", 5, [1]],
+    "tables": ["abc", 5, [1]],
+    "list[number]": ["abc", ["a"], 5],
+}
+
+
+def _wrong_values(key):
+    values = list(WRONG[key.kind])[:3]
+    if key.choices is not None:
+        values.append("not-a-choice" if isinstance(key.choices[0], str) else "abc")
+    return values
+
+
+def _section_cases():
+    for section, schema in SCHEMA.items():
+        for name, key in schema.items():
+            for value in _wrong_values(key):
+                yield section, name, value
+
+
+def _set(data, section, name, value):
+    if section == "":
+        data[name] = value
+    elif section in ("cables", "objects"):
+        data[section][0][name] = value
+    elif section.startswith("objects."):
+        data["objects"][0][section.split(".")[1]] = {name: value}
+    else:
+        data.setdefault(section, {})[name] = value
+
+
+def _document():
+    return tomllib.loads(cg.load_scene("gradcheck").source_text)
+
+
+def test_every_scene_file_key_refuses_every_wrong_typed_value_by_name():
+    """Every key of every table (SCHEMA), each with several wrong values: a SceneError naming
+    the key on one line, never another exception."""
+    cases = list(_section_cases())
+    assert len(cases) > 250
+    problems = []
+    for section, name, value in cases:
+        data = _document()
+        _set(data, section, name, value)
+        try:
+            cg.parse_scene(data)
+        except cg.CablegradError as exc:
+            text = str(exc)
+            if name not in text or "\n" in text:
+                problems.append(f"{section}.{name} = {value!r}: {text[:200]}")
+        except Exception as exc:  # noqa: BLE001 - the point: none may escape
+            problems.append(f"{section}.{name} = {value!r}: {type(exc).__name__}: {exc}")
+        else:
+            problems.append(f"{section}.{name} = {value!r}: accepted")
+    assert problems == []
+
+
+def _plugin_option_cases():
+    from cablegrad.plugin.registry import registered
+
+    for kind, table, key in (("simulators", "backends", "simulator"),
+                             ("renderers", "backends", "renderer"),
+                             ("objectives", "objective", "name")):
+        for plugin, cls in registered(kind, qualified=True).items():
+            options = getattr(cls, "Options", None)
+            if options is None:
+                continue
+            for option, decl in schema_of(options).items():
+                for value in _wrong_values(decl)[:3]:
+                    yield kind, table, key, plugin, option, value
+
+
+def test_every_plugin_option_in_a_scene_file_refuses_a_wrong_typed_value():
+    problems = []
+    cases = list(_plugin_option_cases())
+    assert len(cases) > 30
+    for _kind, table, key, plugin, option, value in cases:
+        data = _document()
+        options_key = "options" if table == "objective" else f"{key}_options"
+        data[table] = {key: plugin, options_key: {option: value}}
+        try:
+            cg.parse_scene(data)
+        except cg.CablegradError as exc:
+            if option not in str(exc):
+                problems.append(f"{plugin}.{option} = {value!r}: {exc}")
+        except Exception as exc:  # noqa: BLE001
+            problems.append(f"{plugin}.{option} = {value!r}: {type(exc).__name__}: {exc}")
+        else:
+            problems.append(f"{plugin}.{option} = {value!r}: accepted")
+    assert problems == []
+
+
+def _generators():
+    from cablegrad.plugin.registry import registered
+
+    return sorted(registered("generators", qualified=True))
+
+
+@pytest.mark.parametrize("generator", _generators())
+def test_every_generator_parameter_refuses_a_string_by_name(generator):
+    import inspect
+
+    from cablegrad.plugin.registry import registered
+
+    gen = registered("generators", qualified=True)[generator]
+    problems = []
+    for name, param in inspect.signature(gen).parameters.items():
+        for value in ("abc", [1, "a"], {"x": 1}):
+            if param.default is inspect.Parameter.empty or isinstance(param.default, str) \
+                    and isinstance(value, str):
+                continue
+            data = _document()
+            data["robot"] = {"generator": generator, "params": {name: value}}
+            try:
+                cg.parse_scene(data)
+            except cg.CablegradError as exc:
+                if name not in str(exc) and "do not fit" not in str(exc):
+                    problems.append(f"{name} = {value!r}: {exc}")
+            except Exception as exc:  # noqa: BLE001
+                problems.append(f"{name} = {value!r}: {type(exc).__name__}: {exc}")
+    assert problems == []
+
+
+def _cli_number_options():
+    """``(command path, option string, required arguments)`` of every command-line option
+    whose value is a number (an argparse ``type`` other than a path or a string)."""
+    found = []
+    required = {"run": ["gradcheck"], "gradcheck": ["gradcheck"], "simulate": ["gradcheck"],
+                "export": ["somewhere"], "simcheck": ["gradcheck"], "sweep": ["x.toml"]}
+
+    def walk(parser, path):
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for name, sub in action.choices.items():
+                    walk(sub, path + [name])
+            elif action.option_strings and action.type not in (None, str, Path) and \
+                    action.nargs != 0:
+                found.append((tuple(path), action.option_strings[-1],
+                              required.get(path[-1], [])))
+
+    walk(build_parser(), [])
+    return found
+
+
+def test_the_command_line_has_the_number_options_this_test_covers():
+    names = {(p[-1], o) for p, o, _ in _cli_number_options()}
+    assert {("run", "--lr"), ("run", "--iterations"), ("run", "--upper"), ("run", "--seed"),
+            ("run", "--starts"), ("gradcheck", "--eps"), ("export", "--rate"),
+            ("simulate", "--frames"), ("simulate", "--resolution"),
+            ("sweep", "--max-concurrent"), ("sweep", "--cpus")} <= names
+
+
+@pytest.mark.parametrize("path, option, required", _cli_number_options(),
+                         ids=lambda v: v if isinstance(v, str) else None)
+def test_every_number_option_refuses_wrong_values_as_a_usage_error(path, option, required,
+                                                                   capsys):
+    for value in ("abc", "", "nan", "inf", "-inf", "1e400", "[1]", "true", "0x", "1,,2"):
+        with pytest.raises(SystemExit) as exc:
+            main([*path, *required, f"{option}={value}"])
+        err = capsys.readouterr().err
+        assert exc.value.code == 2, (option, value, err)
+        assert "Traceback" not in err
+        last = err.strip().splitlines()[-1]
+        assert f"error: argument {option}:" in last and "must be" in last, err
+
+
+@pytest.mark.parametrize("args, fragment", [
+    (["gradcheck", "gradcheck", "--p", "abc"], "--p 'abc': 'abc' is not a number"),
+    (["gradcheck", "gradcheck", "--p", "0.1,"], "--p '0.1,': '' is not a number"),
+    (["gradcheck", "gradcheck", "--p", "0.1;0.2,0.3"], "every keyframe needs the same number"),
+    (["simulate", "gradcheck", "--p", "x,1"], "--p 'x,1': 'x' is not a number"),
+])
+def test_pull_ratio_text_options_refuse_what_is_not_numbers(args, fragment, capsys):
+    assert main(args) == 3
+    err = capsys.readouterr().err
+    assert fragment in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("args, fragment", [
+    (["gradcheck", "gradcheck", "--renderers", ""], "--renderers '' names no plugin"),
+    (["gradcheck", "gradcheck", "--simulators", ","], "--simulators ',' names no plugin"),
+    (["gradcheck", "gradcheck", "--renderers", " , "], "--renderers ' , ' names no plugin"),
+    (["simcheck", "gradcheck", "--simulators", ""], "--simulators '' names no simulator"),
+])
+def test_an_empty_plugin_list_is_a_usage_error(args, fragment, capsys):
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert fragment in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("content", [bytes(range(256)), b"\xff\xfe\x00\x01",
+                                     b"name = \"caf\xe9\"\n", b"\x00\x00\x00",
+                                     "name = \"x\"\n".encode("utf-16")])
+@pytest.mark.parametrize("command", [["scene", "check"], ["run"], ["simulate"], ["gradcheck"]])
+def test_a_scene_file_that_is_binary_or_not_utf8_is_one_line(tmp_path, content, command,
+                                                             capsys):
+    path = tmp_path / "scene.toml"
+    path.write_bytes(content)
+    extra = ["--p", "0.1"] if command == ["simulate"] else []
+    rc = main([*command, str(path), *extra])
+    err = capsys.readouterr().err
+    assert rc == 3, err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert "is not UTF-8 text" in err or "is not valid TOML" in err
+
+
+@pytest.mark.parametrize("make, fragment", [
+    (lambda p: p.mkdir(), "is a folder, not a file"),
+    (lambda p: None, "does not exist"),
+])
+@pytest.mark.parametrize("where", ["robot", "object"])
+def test_a_mesh_path_says_what_it_is(tmp_path, make, fragment, where):
+    target = tmp_path / "mesh.msh"
+    make(target)
+    data = _document()
+    if where == "robot":
+        data["robot"] = {"mesh": str(target)}
+    else:
+        data["objects"][0] = {"name": "m", "shape": "mesh", "path": str(target)}
+    with pytest.raises(cg.SceneError, match=fragment):
+        cg.parse_scene(data)
+
+
+def test_a_device_file_as_a_mesh_path_says_it_is_a_device():
+    data = _document()
+    data["robot"] = {"mesh": "/dev/null"}
+    with pytest.raises(cg.SceneError, match="/dev/null is a device, not a file"):
+        cg.parse_scene(data)
+
+
+def test_a_folder_given_as_the_scene_file_says_so(tmp_path, capsys):
+    assert main(["scene", "check", str(tmp_path)]) == 3
+    assert "is a folder, not a file" in capsys.readouterr().err
+
+
+# ---------------------------------- issue 28, items 4-5: run and scene check agree, no silence
+
+
+def test_a_run_of_a_scene_with_a_falling_body_warns_as_scene_check_does(tmp_path, capsys):
+    _two_bodies(tmp_path)
+    (tmp_path / "s.toml").write_text(MESH_SCENE)
+    rc = main(["run", str(tmp_path / "s.toml"), "--iterations", "1", "--no-progress",
+               "--no-artifacts", "--out", str(tmp_path / "run")])
+    err = capsys.readouterr().err
+    assert rc == 0, err
+    assert [line for line in err.splitlines() if "falls freely" in line][0].startswith(
+        "cablegrad: warning: a body of")
+
+
+@pytest.mark.parametrize("extra, fragment", [
+    ('[backends]\ndevice = "foo"', "not on 'foo'"),
+    ('[backends]\ndevice = "cuda:x"', "device 'cuda:x': the part after ':' must be a device"),
+    ('[backends]\ndevice = "tpu:0"', "not on 'tpu:0'"),
+    ("[optimizer]\nstarts = 3", "starts = 3 draws starting points inside [0, upper], but upper "
+                                "is not set"),
+    ("[optimizer]\nstarts = 2\nkeyframes = 3", "but upper is not set"),
+])
+def test_check_refuses_what_run_refuses(tmp_path, extra, fragment, capsys):
+    text = cg.load_scene("gradcheck").source_text + "\n" + extra + "\n"
+    (tmp_path / "s.toml").write_text(text)
+    assert main(["scene", "check", str(tmp_path / "s.toml")]) == 3
+    err = capsys.readouterr().err
+    assert fragment in err, err
+    rc = main(["run", str(tmp_path / "s.toml"), "--iterations", "1", "--no-progress",
+               "--no-artifacts", "--out", str(tmp_path / "run")])
+    assert rc == 3 and fragment in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("value", ["3", '"fast"', "[1, 2]", "true"])
+def test_a_variant_that_is_not_a_table_is_one_error_in_check_and_run(tmp_path, value, capsys):
+    (tmp_path / "s.toml").write_text(cg.load_scene("gradcheck").source_text +
+                                     f"\n[variants]\nquick = {value}\n")
+    assert main(["scene", "check", str(tmp_path / "s.toml")]) == 3
+    err = capsys.readouterr().err
+    assert "[variants.quick] must be a table of overrides" in err and "Traceback" not in err
+    assert main(["run", str(tmp_path / "s.toml"), "--quick", "--out",
+                 str(tmp_path / "run")]) == 3
+    assert "[variants.quick] must be a table" in capsys.readouterr().err
+
+
+def _with_vias(count, mapping=None, first=-0.012, last=-0.076):
+    data = _document()
+    ys = np.linspace(first, last, count)
+    data["cables"][0]["via_points"] = [[0.006, float(y), 0.0002] for y in ys]
+    if mapping:
+        data["simulation"]["cable_mapping"] = mapping
+    return data
+
+
+@pytest.mark.parametrize("count", [1500, 5000, 12000])
+def test_thousands_of_via_points_in_few_elements_are_refused_at_once(count):
+    # Today's code formed and eigen-decomposed a count x count Gram matrix, then searched every
+    # pair of via points: minutes at 5,000.
+    with pytest.raises(cg.SceneError, match=f"its {count} via points lie in elements of only "
+                                            r"\d+ nodes, so their rows of W are dependent"):
+        cg.parse_scene(_with_vias(count))
+
+
+def test_thousands_of_via_points_with_the_transpose_mapping_are_checked_without_hanging():
+    from cablegrad.cli.check import check_scene
+
+    scene = cg.parse_scene(_with_vias(5000, "transpose"))
+    errors, _ = check_scene(scene)
+    assert errors == []
+
+
+def test_the_pinv_mapping_refuses_a_cable_above_its_size_bound(monkeypatch):
+    import cablegrad.scene.cables as cables
+
+    monkeypatch.setattr(cables, "MAX_PINV_VIA_POINTS", 4)
+    with pytest.raises(cg.SceneError, match="cable 'right' has 5 via points: the pinv mapping "
+                                            "inverts a 5 x 5 matrix per cable, refused above 4"):
+        cg.parse_scene(_document())
+
+
+@pytest.mark.parametrize("i, j", [(0, 4), (1, 3), (2, 3)])
+def test_coincident_via_points_are_named_by_the_sorting_search(i, j):
+    data = _document()
+    data["cables"][0]["via_points"][j] = list(data["cables"][0]["via_points"][i])
+    with pytest.raises(cg.SceneError, match=f"via points {i} and {j} coincide"):
+        cg.parse_scene(data)
+
+
+@pytest.mark.parametrize("simulation, fragment", [
+    ({"dt": 0.04, "duration": 0.05, "frames": 2},
+     "frames = 2 is more than the 1 time step(s) of the rollout"),
+    ({"dt": 1e-3, "duration": 0.01, "frames": 11}, "frames = 11 is more than the 10 time step"),
+    ({"dt": 0.03, "duration": 0.05}, "duration = 0.05 s is not a whole number of time steps of "
+                                     "dt = 0.03 s"),
+    ({"dt": 0.3, "duration": 0.2}, "duration = 0.2 s is not a whole number of time steps"),
+])
+def test_frame_time_problems_name_the_keys_the_file_set(simulation, fragment):
+    data = _document()
+    data["simulation"] = simulation
+    with pytest.raises(cg.SceneError) as exc:
+        cg.parse_scene(data)
+    assert fragment in str(exc.value) and "frame times" not in str(exc.value)
+
+
+@pytest.mark.parametrize("material", [{"youngs_modulus": 1e300}, {"density": 1e-300},
+                                      {"damping": 1e300}])
+def test_an_absurd_material_says_what_to_change_not_use_dt_0(material, capsys, tmp_path):
+    text = cg.load_scene("gradcheck").source_text + "\n[material]\n" + "".join(
+        f"{k} = {v:g}\n" for k, v in material.items())
+    (tmp_path / "s.toml").write_text(text)
+    assert main(["scene", "check", str(tmp_path / "s.toml")]) == 3
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "use dt <= 0 s" not in err
+    assert "check [material] youngs_modulus and density" in err
+
+
+def test_a_tiny_stiffness_keeps_an_accurate_estimate():
+    from cablegrad.scene.stability import explicit_dt_limit
+
+    # dt^2 lk + 2 dt lc = 4 at the estimate, also where lk << lc^2 (no cancellation).
+    for lk, lc in ((1e8, 0.0), (1e8, 1e3), (1e-290, 1e6), (1e6, 1e-3)):
+        dt = explicit_dt_limit(lk, lc)
+        assert dt * dt * lk + 2 * dt * lc == pytest.approx(4.0, rel=1e-12)
+
+
+@pytest.mark.parametrize("verbose", [False, True])
+def test_warp_initialised_by_cablegrad_is_silent_unless_verbose(verbose):
+    code = (f"import cablegrad.frameworks._warp as w; w.VERBOSE = {verbose!r}; "
+            f"wp = w.quiet_warp(); wp.zeros(3); print('done')")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    both = proc.stdout + proc.stderr
+    if verbose:
+        assert "Warp 1." in both and "initialized:" in both
+    else:
+        assert both == "done\n"
+
+
+@pytest.mark.parametrize("where", [0, -1])
+def test_verbose_is_taken_before_or_after_the_command(monkeypatch, where):
+    import cablegrad.frameworks._warp as w
+
+    monkeypatch.setattr(w, "VERBOSE", False)
+    args = ["plugins", "--json"]
+    args.insert(len(args) if where == -1 else 0, "--verbose")
+    assert main(args) == 0
+    assert w.VERBOSE is True
+    assert main(["plugins", "--json"]) == 0 and w.VERBOSE is False
+
+
+@pytest.mark.slow
+def test_warp_prints_its_banner_and_driver_warning_only_with_verbose(tmp_path):
+    args = ["gradcheck", "gradcheck", "--simulators", "warp", "--renderers", "torch"]
+    quiet = cli(*args)
+    assert quiet.returncode == 0, quiet.stderr
+    both = quiet.stdout + quiet.stderr
+    assert "Warp 1." not in both and "initialized:" not in both
+    assert "CUDA warning" not in both and "Module " not in both
+    assert quiet.stdout.startswith("dl/dp on gradcheck")
+    loud = cli(*args, "--verbose")
+    assert loud.returncode == 0 and "Warp 1." in loud.stdout + loud.stderr
+
+
+# ------------------------------------ issue 28, item 8: per-axis scale, axis-angle rotations
+
+
+def test_a_per_axis_robot_scale_scales_the_mesh_and_its_mesh_frame_via_points(tmp_path):
+    _mesh_file(tmp_path)
+    text = FRAME_SCENE.format(cable='frame = "mesh"\nvia_points = [[5.0, 5.0, 5.001], '
+                                    '[5.0, 35.0, 5.001]]')
+    (tmp_path / "m.toml").write_text(text.replace("scale = 0.001", "scale = [0.001, 0.002, "
+                                                                   "0.0005]"))
+    scene = cg.load_scene(tmp_path / "m.toml")
+    R = cg.scene.mesh.rotation_matrix([0, 0, 90])
+    s = np.array([0.001, 0.002, 0.0005])
+    mm = cg.scene.generators.box_tet_mesh([0, 0, 0], [10.0, 40.0, 10.0], (1, 4, 1))
+    assert np.allclose(scene.robot.nodes, (mm.nodes * s) @ R.T + [0.1, 0, 0])
+    expected = (np.array([[5.0, 5.0, 5.001], [5.0, 35.0, 5.001]]) * s) @ R.T + [0.1, 0, 0]
+    assert np.allclose(scene.cables[0].via_points, expected)
+    assert scene.robot.rest_volumes.min() > 0   # a positive scale keeps every element upright
+
+
+@pytest.mark.parametrize("scale", ["[1.0, 1.0, 1.0]", "[1, 1, 1]", "1.0"])
+def test_a_uniform_per_axis_scale_equals_the_number(tmp_path, scale):
+    data = _document()
+    data["robot"]["scale"] = tomllib.loads(f"s = {scale}")["s"]
+    assert np.array_equal(cg.parse_scene(data).robot.nodes,
+                          cg.parse_scene(_document()).robot.nodes)
+
+
+def test_a_generator_robot_takes_a_per_axis_scale_with_its_cables():
+    def generated(scale):
+        data = {k: v for k, v in _document().items() if k not in ("cables", "fixed")}
+        data["robot"]["scale"] = scale   # the generator's own cables and fixed region
+        return cg.parse_scene(data)
+
+    plain, stretched = generated(1.0), generated([1.0, 2.0, 1.0])
+    assert np.allclose(stretched.robot.nodes, plain.robot.nodes * [1, 2, 1])
+    for a, b in zip(stretched.cables, plain.cables, strict=True):
+        assert np.allclose(a.via_points, b.via_points * [1, 2, 1])
+    assert np.array_equal(stretched.fixed_mask, plain.fixed_mask)
+
+
+@pytest.mark.parametrize("rotation, euler", [
+    ({"axis": [0, 0, 1], "angle": 90}, [0, 0, 90]),
+    ({"axis": [0, 0, 5], "angle": 90}, [0, 0, 90]),     # the axis is normalised
+    ({"axis": [1, 0, 0], "angle": -30}, [-30, 0, 0]),
+    ({"axis": [0, 1, 0], "angle": 0}, [0, 0, 0]),
+    ({"axis": [1, 1, 1], "angle": 120}, [0, 0, 0]),     # x -> y -> z -> x
+])
+def test_an_axis_angle_rotation_is_the_rotation_it_names(rotation, euler):
+    from scipy.spatial.transform import Rotation
+
+    from cablegrad.scene.mesh import rotation_matrix
+
+    axis = np.asarray(rotation["axis"], float)
+    expected = Rotation.from_rotvec(rotation["angle"] * axis / np.linalg.norm(axis),
+                                    degrees=True).as_matrix()
+    assert np.allclose(rotation_matrix(rotation), expected, atol=1e-12)
+    if rotation["axis"] != [1, 1, 1]:
+        assert np.allclose(rotation_matrix(rotation), rotation_matrix(euler), atol=1e-12)
+    else:
+        assert np.allclose(rotation_matrix(rotation) @ [1, 0, 0], [0, 1, 0])
+
+
+@pytest.mark.parametrize("where", ["robot", "object"])
+def test_axis_angle_and_euler_rotations_give_the_same_scene(where):
+    a, b = _document(), _document()
+    if where == "robot":
+        a["robot"]["rotation"] = {"axis": [0, 1, 0], "angle": 90}
+        b["robot"]["rotation"] = [0, 90, 0]
+        for d in (a, b):
+            d.pop("cables")
+            d.pop("fixed")
+        sa, sb = cg.parse_scene(a), cg.parse_scene(b)
+        assert np.allclose(sa.robot.nodes, sb.robot.nodes)
+        assert np.allclose(sa.cables[0].via_points, sb.cables[0].via_points)
+    else:
+        a["objects"][0].update(shape="box", extents=[0.01, 0.02, 0.03],
+                               rotation={"axis": [0, 0, 1], "angle": 45})
+        b["objects"][0].update(shape="box", extents=[0.01, 0.02, 0.03], rotation=[0, 0, 45])
+        ra, rb = (cg.parse_scene(d).objects[0].shape.rotation for d in (a, b))
+        assert np.allclose(ra, rb)
+
+
+def test_a_mesh_object_takes_a_per_axis_scale_and_an_axis_angle_rotation(tmp_path):
+    import trimesh
+
+    trimesh.creation.box(extents=[10.0, 10.0, 10.0]).export(tmp_path / "cube_mm.stl")
+    data = _document()
+    data["objects"][0] = {"name": "cube", "shape": "mesh", "path": str(tmp_path / "cube_mm.stl"),
+                          "scale": [0.001, 0.002, 0.003], "center": [0.1, 0.0, 0.0],
+                          "rotation": {"axis": [0, 0, 1], "angle": 90}}
+    m = cg.parse_scene(data).objects[0].mesh()
+    # x_world = R (s * x) + c: the file's x (10 mm -> 10 mm) runs along world y, its y
+    # (10 mm -> 20 mm) along world -x, its z (-> 30 mm) along world z.
+    assert np.allclose(m.extents, [0.02, 0.01, 0.03])
+    assert np.allclose(m.bounds.mean(0), [0.1, 0.0, 0.0])
+    assert m.is_watertight and m.volume > 0
+
+
+@pytest.mark.parametrize("value, fragment", [
+    ({"axis": [0, 0, 0], "angle": 30}, "rotation must be three Euler angles"),
+    ({"axis": [0, 0, 1]}, "rotation must be three Euler angles"),
+    ({"axis": [0, 0, 1], "angle": 30, "order": "xyz"}, "rotation must be three Euler angles"),
+    ({"axis": [0, 1], "angle": 30}, "rotation must be three Euler angles"),
+])
+@pytest.mark.parametrize("where", ["robot", "objects"])
+def test_a_malformed_axis_angle_rotation_is_refused_naming_both_forms(value, fragment, where):
+    data = _document()
+    (data["robot"] if where == "robot" else data["objects"][0])["rotation"] = value
+    with pytest.raises(cg.SceneError, match=fragment) as exc:
+        cg.parse_scene(data)
+    assert "{ axis = [x, y, z], angle = degrees }" in str(exc.value)
+
+
+# ---------------------------- issue 28, item 8: the closest approach over the whole rollout
+
+
+def _passing_robot(role="target"):
+    """The gradcheck beam (x in [-10, 10] mm) and a ball 15 mm beyond its +x side; a
+    trajectory that swings the beam 13 mm towards the ball and back, closest at t = 0.3 s."""
+    data = _document()
+    data["objects"][0].update(center=[0.03, -0.06, 0.0], radius=0.005, role=role)
+    scene = cg.parse_scene(data)
+    times = np.linspace(0.0, 1.0, 101)
+    shift = 0.013 * np.exp(-(((times - 0.3) / 0.05) ** 2))
+    X = scene.robot.nodes[None] + shift[:, None, None] * np.array([1.0, 0.0, 0.0])
+    return scene, times, X
+
+
+@pytest.mark.parametrize("role", ["target", "obstacle"])
+def test_the_closest_approach_is_found_where_it_happens_not_at_the_last_frame(role):
+    from cablegrad.run.metrics import closest_approach, task_metrics
+
+    scene, times, X = _passing_robot(role)
+    d, t = closest_approach(scene, times, X, scene.objects[0])
+    assert d == pytest.approx(0.002, abs=1e-6) and t == pytest.approx(0.3)
+    metrics = task_metrics(scene, X[-1], X, {}, {}, (times, X))["ball"]
+    assert metrics["closest_approach"] == pytest.approx(0.002, abs=1e-6)
+    assert metrics["closest_approach_time"] == pytest.approx(0.3)
+    if role == "target":
+        assert metrics["target_distance"] == pytest.approx(0.015, abs=1e-6)
+    assert "closest_approach" not in task_metrics(scene, X[-1], X, {}, {})["ball"]
+
+
+def test_a_closest_approach_that_touches_is_zero_at_the_first_touch():
+    from cablegrad.run.metrics import closest_approach
+
+    scene, times, X = _passing_robot()
+    X = scene.robot.nodes[None] + (2 * (X - scene.robot.nodes[None]))   # 26 mm: it overlaps
+    d, t = closest_approach(scene, times, X, scene.objects[0])
+    assert d == 0.0 and 0.2 < t < 0.3

@@ -8,6 +8,7 @@ import sys
 import warnings
 from pathlib import Path
 
+from cablegrad.cli.arguments import positive_float
 from cablegrad.errors import CablegradError, InputError
 
 #: Exit codes of ``cablegrad run`` besides 0 and the input errors' (2, from main).
@@ -34,8 +35,12 @@ def _refused_on_resume(args) -> list[str]:
 
 
 def _note(message, category, filename, lineno, file=None, line=None):
-    # Warnings of a run (a stale lock taken over, a torn log line dropped) as one line each.
-    print(f"cablegrad: note: {message}", file=sys.stderr)
+    # Warnings of a run (a stale lock taken over, a torn log line dropped, the scene's model
+    # warnings) as one line each.
+    from cablegrad.errors import SceneWarning
+
+    kind = "warning" if issubclass(category, SceneWarning) else "note"
+    print(f"cablegrad: {kind}: {' '.join(str(message).split())}", file=sys.stderr)
 
 
 def _cmd_run(args) -> int:
@@ -90,6 +95,10 @@ def _run_or_resume(args, out):
         if not args.scene:
             raise InputError("cablegrad run needs a SCENE (a scene file or a shipped scene's "
                              "name, e.g. 'example') or --resume DIR")
+        if args.quick and args.variant:
+            import argparse
+
+            raise argparse.ArgumentTypeError("--quick and --variant exclude each other")
         variant = "quick" if args.quick else args.variant
         scene = load_scene(args.scene, variant=variant)
         if args.coverage is not None:
@@ -158,15 +167,22 @@ def _parse_list(text):
 
 
 def _cmd_gradcheck(args) -> int:
+    import argparse
+
     import numpy as np
 
     from cablegrad.chain.gradcheck import gradcheck
+    from cablegrad.cli.simulate import parse_pull_ratios
     from cablegrad.scene.file import load_scene
 
-    scene = load_scene(args.scene, variant="quick" if args.quick else None)
+    for flag, names in (("--simulators", args.simulators), ("--renderers", args.renderers)):
+        if names is not None and not _parse_list(names):
+            raise argparse.ArgumentTypeError(f"{flag} {names!r} names no plugin; give "
+                                             f"comma-separated names or leave {flag} out")
     p = None
-    if args.p:
-        p = np.array([float(v) for v in args.p.split(",")])
+    if args.p is not None:
+        p = parse_pull_ratios(args.p)
+    scene = load_scene(args.scene, variant="quick" if args.quick else None)
     result = gradcheck(scene, simulators=_parse_list(args.simulators),
                        renderers=_parse_list(args.renderers), fd=args.fd, p=p, eps=args.eps,
                        device=args.device, coverage=args.coverage)
@@ -325,7 +341,8 @@ def add_run_parsers(sub) -> None:
     g.add_argument("--simulators", help="comma-separated simulator names")
     g.add_argument("--renderers", help="comma-separated renderer names")
     g.add_argument("--fd", action="store_true", help="also central finite differences")
-    g.add_argument("--eps", type=float, default=5e-3, help="finite-difference step in p")
+    g.add_argument("--eps", type=positive_float, default=5e-3,
+                   help="finite-difference step in p (a number > 0)")
     g.add_argument("--p", help="comma-separated pull ratios to check at (default 0.3 each)")
     g.add_argument("--device", help="cpu or cuda:N")
     g.add_argument("--coverage", **_coverage_argument())

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import time
 from pathlib import Path
 
@@ -100,32 +101,47 @@ def _from_run(folder: Path) -> tuple[np.ndarray, dict]:
     info_path = folder / "run.json"
     if not info_path.is_file():
         raise InputError(f"--from-run {folder}: not a run folder (no run.json)")
-    try:
-        info = json.loads(info_path.read_text())
-        summary = json.loads((folder / "summary.json").read_text()) \
-            if (folder / "summary.json").is_file() else {}
-        state = json.loads((folder / "state.json").read_text()) \
-            if (folder / "state.json").is_file() else {}
-    except (OSError, json.JSONDecodeError) as exc:
-        raise InputError(f"--from-run {folder}: unreadable ({exc})") from None
+    docs = {}
+    for name in ("run.json", "summary.json", "state.json"):
+        path = folder / name
+        if not path.is_file():
+            docs[name] = {}
+            continue
+        try:
+            docs[name] = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            raise InputError(f"{path} cannot be read as JSON ({exc}); restore it") from None
+    info = docs["run.json"]
+    if not isinstance(info, dict):
+        raise InputError(f"{info_path} must hold a JSON object (a table), got "
+                         f"{type(info).__name__}; restore it")
+    summary, state = docs["summary.json"], docs["state.json"]
     final = summary.get("final") if isinstance(summary, dict) else None
-    if isinstance(final, dict) and "p" in final:
-        return np.asarray(final["p"], dtype=np.float64), info
-    if isinstance(state, dict) and "p" in state:
-        return np.asarray(state["p"], dtype=np.float64), info
+    for name, where, holder in (("summary.json", "final p", final),
+                                ("state.json", "p", state)):
+        if isinstance(holder, dict) and "p" in holder:
+            try:
+                return np.asarray(holder["p"], dtype=np.float64), info
+            except (TypeError, ValueError):
+                raise InputError(f"{folder / name}: {where} must be an array of pull ratios, "
+                                 f"got {str(holder['p'])[:60]}; restore it") from None
     raise InputError(f"--from-run {folder}: neither summary.json nor state.json holds pull "
                      f"ratios")
 
 
 def _scene_of_run(folder: Path, info: dict):
-    from cablegrad.scene.file import load_scene, parse_scene, tomllib
+    from cablegrad.scene.file import load_scene, parse_scene, read_scene_text, tomllib
 
     text_path = folder / (info.get("scene_file") or "scene.toml")
     if text_path.is_file():
-        text = text_path.read_text()
+        text = read_scene_text(text_path)
         source = Path(info["scene_source"]) if info.get("scene_source") else text_path
-        return parse_scene(tomllib.loads(text), source=source, text=text,
-                           variant=info.get("variant"))
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise InputError(f"{text_path} (the run's copy of its scene) is not valid TOML: "
+                             f"{exc}") from None
+        return parse_scene(data, source=source, text=text, variant=info.get("variant"))
     if info.get("scene_source"):
         return load_scene(info["scene_source"], variant=info.get("variant"))
     raise InputError(f"--from-run {folder}: the run kept no scene file; give SCENE")
@@ -155,13 +171,46 @@ def simulate_to_folder(pipe, p: np.ndarray, out: Path, *, frames: int = 24,
     - `snapshot_times`: times (s) of the snapshots (default: start, middle, end).
 
     **Returns:** the summary written to ``summary.json``.
+
+    **Raises:** what the simulation raises; `out` is then not created.
     """
+    p = pipe.simulator.check_pull_ratios(p)
+    out = Path(out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise InputError(f"--out {out} exists and is not an empty folder; give a new folder")
+    # Written in a hidden sibling and renamed into place at the end (as a run folder is), so a
+    # simulation or a writer that fails leaves no folder behind.
+    import shutil
+    import tempfile
+
+    from cablegrad.run.folder import NEW_PREFIX
+
+    try:
+        out.absolute().parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=NEW_PREFIX, dir=out.absolute().parent))
+    except OSError as exc:
+        raise InputError(f"--out {out}: cannot create it: {exc.strerror}; choose an --out you "
+                         f"can write to") from None
+    try:
+        summary = _simulate_into(pipe, p, tmp, frames, resolution, snapshot_times)
+        try:
+            os.rename(tmp, out)  # over an empty folder too (POSIX)
+        except OSError as exc:
+            raise InputError(f"--out {out}: cannot create it: {exc.strerror}") from None
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return summary
+
+
+def _simulate_into(pipe, p, out: Path, frames, resolution, snapshot_times) -> dict:
     import imageio
     import imageio.v3 as iio
 
     from cablegrad.run.artifacts import (
         dense_rollout,
         exterior_camera,
+        penetration_rollout,
         shaded_frames,
         write_paraview_series,
     )
@@ -171,17 +220,14 @@ def simulate_to_folder(pipe, p: np.ndarray, out: Path, *, frames: int = 24,
     scene = pipe.scene
     if resolution is None:
         resolution = scene.render.snapshot_resolution
-    p = pipe.simulator.check_pull_ratios(p)
-    out = Path(out)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise InputError(f"--out {out} exists and is not an empty folder; give a new folder")
-    out.mkdir(parents=True, exist_ok=True)
     started = time.time()
     ev = pipe.evaluate(p, grad=False)
     rest = pipe.evaluate(np.zeros_like(p), grad=False)
     times, traj = dense_rollout(pipe, p, frames)
-    metrics = task_metrics(scene, ev.positions()[-1], np.concatenate([traj, ev.positions()]),
-                           rest.images_as("numpy"), ev.images_as("numpy"))
+    approach = penetration_rollout(pipe, p, with_times=True)
+    metrics = task_metrics(scene, ev.positions()[-1],
+                           np.concatenate([traj, ev.positions(), approach[1]]),
+                           rest.images_as("numpy"), ev.images_as("numpy"), approach)
     camera = exterior_camera(scene, traj, resolution)
     rgb = shaded_frames(pipe, traj, camera)
     files = []

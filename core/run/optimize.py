@@ -27,12 +27,14 @@ from cablegrad.run.folder import (
     RunFolderError,
     acquire_lock,
     append_line,
+    check_no_links,
     create_folder,
     inside,
-    read_json,
     reconcile,
     write_json,
+    write_text,
 )
+from cablegrad.run.resumable import scene_digest
 from cablegrad.scene.model import OPTIMIZER_METHODS, OptimizerSettings
 from cablegrad.scene.names import check_distinct, check_name
 from cablegrad.scene.sizes import check_batch
@@ -87,6 +89,26 @@ def _check_settings(method, lr, iterations, tolerance, upper, keyframes, n_cable
         raise InputError(f"optimizer settings: starts = {starts} draws starting points inside "
                          f"[0, upper], but upper is not set; set [optimizer] upper (one number "
                          f"or one per cable: the largest pull ratio worth trying), or starts = 1")
+
+
+def setting_warnings(scene, *, keyframes: int, method: str) -> list[str]:
+    """What in a run's settings works but is probably not what was meant (``cablegrad run``
+    warns, ``cablegrad scene check`` lists them with the scene's own warnings).
+
+    **Returns:** one message per finding: more keyframes than time steps (keyframes closer
+    than a step apart cannot act); L-BFGS on the hard-coverage loss, which jumps where a
+    silhouette pixel flips, so its line search stalls (smooth coverage is continuous).
+    """
+    out = []
+    steps = scene.simulation.num_steps
+    if keyframes > steps:
+        out.append(f"keyframes = {keyframes} is more than the {steps} time steps of the rollout: "
+                   f"keyframes closer than one step apart cannot act; use keyframes <= {steps}")
+    if method == "lbfgs" and scene.render.coverage == "hard":
+        out.append("method = \"lbfgs\" with hard coverage: the loss jumps where a silhouette "
+                   "pixel flips, and L-BFGS's line search needs a continuous loss; use "
+                   "--coverage smooth ([render] coverage = \"smooth\") or method gd/adam")
+    return out
 
 
 def draw_starts(shape: tuple, starts: int, upper, seed: int) -> np.ndarray:
@@ -304,6 +326,13 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
                     starts, seed)
     if starts > 1:
         check_batch(pipe.scene, starts)   # before the run folder, not at iteration 0
+    if _resume is None:
+        # What `cablegrad scene check` warns about, a run does not pass in silence.
+        from cablegrad.errors import SceneWarning
+
+        for message in pipe.scene.model_warnings() + setting_warnings(
+                pipe.scene, keyframes=keyframes, method=method):
+            warnings.warn(message, SceneWarning, stacklevel=2)
     if snapshot_times is None:
         duration = pipe.scene.simulation.duration
         snapshot_times = [0.0, duration / 2, duration]
@@ -320,6 +349,8 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
             "scene": scene.name,
             "scene_source": str(scene.source) if scene.source else None,
             "scene_file": "scene.toml" if scene.source_text is not None else None,
+            "scene_sha256": None if scene.source_text is None else scene_digest(
+                scene.source_text),
             "variant": getattr(scene, "variant", None),
             **pipe.names, "device": pipe.device,
             "objective_options": _jsonable(options_dict(pipe.objective.options)),
@@ -350,10 +381,10 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
         def first_state(folder: Path) -> None:
             # Every file the folder starts with, written before it appears under its name.
             if scene.source_text is not None:
-                inside(folder, "scene.toml").write_text(scene.source_text)
+                write_text(inside(folder, "scene.toml"), scene.source_text)
             write_json(inside(folder, "run.json"), info)
             write_json(inside(folder, "state.json"), state)
-            inside(folder, "log.jsonl").write_text("")
+            write_text(inside(folder, "log.jsonl"), "")
 
         for attempt in range(100):
             target = Path(out) if out is not None else default_out(scene.name)
@@ -386,6 +417,16 @@ def _short(values) -> str:
         return str(a.tolist())
     return np.array2string(a, threshold=30, edgeitems=3, separator=", ",
                            max_line_width=10**6).replace("\n", "") + f" (shape {a.shape})"
+
+
+def _bar_summary(p) -> str:
+    """Pull ratios for the progress bar's one line: up to four values, else their shape and
+    range (a keyframed or multi-start run has dozens to thousands)."""
+    a = np.asarray(p, dtype=np.float64)
+    if a.size <= 4:
+        return "[" + " ".join(f"{v:.3g}" for v in a.ravel()) + "]"
+    shape = "x".join(str(n) for n in a.shape)
+    return f"{shape} in [{np.nanmin(a):.3g}, {np.nanmax(a):.3g}]"
 
 
 def _evaluate(pipe, p: np.ndarray, starts: int, failed: dict):
@@ -519,8 +560,7 @@ def _run(pipe, out: Path, info: dict, state: dict, history: list[dict], *, itera
             write_json(inside(out, "state.json"), state)
             write_json(inside(out, "summary.json"), _summary(info, history, status="running"))
             bar.update(1)
-            bar.set_postfix(loss=f"{row['loss']:.4g}",
-                            p=np.array2string(np.asarray(row["p"]), precision=3))
+            bar.set_postfix(loss=f"{row['loss']:.4g}", p=_bar_summary(row["p"]))
             if callback is not None:
                 callback(row)
 
@@ -537,6 +577,11 @@ def _run(pipe, out: Path, info: dict, state: dict, history: list[dict], *, itera
                 p = np.asarray(summary["best"]["p"], dtype=np.float64)
             final = pipe.evaluate(p, grad=False)
         final_loss = final.loss
+        if not (np.isfinite(final_loss) and np.isfinite(float(final.penalty))):
+            raise SimulationError(
+                f"the loss of the result is not finite (loss {final_loss}, cable-limit penalty "
+                f"{float(final.penalty)}, p = {_short(p)}): a term overflowed, so the run has "
+                f"no usable result; bound p with [optimizer] upper or lower the learning rate")
         # The loss includes the cable-limit penalty (0 without limits): recorded apart.
         summary["final"] = {"p": p.tolist(), "loss": final_loss, "result": result,
                             "penalty": float(final.penalty)}
@@ -660,6 +705,8 @@ def _summary(info, history, *, status, stopped=None, error=None) -> dict:
         "best": None if best is None else {"iteration": best, "loss": history[best]["loss"],
                                            "p": history[best]["p"]},
         "metrics": {},
+        **({"previous_result": info["_previous_result"]} if status != "complete" and
+           info.get("_previous_result") is not None else {}),
     }
 
 
@@ -693,6 +740,23 @@ def _fail(out: Path, info, history, message: str, cls=RunFailed,
     return exc
 
 
+def _read_resumable(out: Path):
+    """:func:`cablegrad.run.resumable.read_resumable`, and run.json's optimizer settings
+    checked as a run checks them (naming run.json); writes nothing."""
+    from cablegrad.run.resumable import UNCHANGED, read_resumable
+
+    def settings(info):
+        opt = info["optimizer"]
+        try:
+            _check_settings(opt["method"], opt["lr"], opt["iterations"], opt["tolerance"],
+                            opt.get("upper"), opt["keyframes"], len(info["cables"]) or 1,
+                            opt.get("result", "last"), opt.get("starts", 1), opt.get("seed", 0))
+        except InputError as exc:
+            raise RunFolderError(f"{out / 'run.json'}: {exc}; {UNCHANGED}") from None
+
+    return read_resumable(out, settings)
+
+
 def resume(out: str | Path, *, progress: bool = True, iterations: int | None = None,
            lr: float | None = None, artifacts: bool | None = None,
            pipeline_options: dict | None = None, callback=None) -> OptimizeResult:
@@ -718,7 +782,6 @@ def resume(out: str | Path, *, progress: bool = True, iterations: int | None = N
     in the folder is changed then.
     """
     from cablegrad.chain.pipeline import Pipeline
-    from cablegrad.scene.file import load_scene, parse_scene, tomllib
 
     out = Path(out)
     if not out.is_dir():
@@ -728,17 +791,18 @@ def resume(out: str | Path, *, progress: bool = True, iterations: int | None = N
         if not (out / name).is_file():
             raise RunFolderError(f"{out} is not a run folder (no {name}); give the folder a "
                                  f"`cablegrad run` wrote")
+    # Everything the resume reads is checked before anything is written, the lock included:
+    # a refused folder is left byte for byte as it was (a planted link is never written
+    # through, a finished result never replaced by a failure).
+    check_no_links(out)
+    _read_resumable(out)
     lock = acquire_lock(out)
     try:
-        info = read_json(inside(out, "run.json"), "the run's settings")
-        state = read_json(inside(out, "state.json"), "where to resume")
-        try:
-            opt, o = info["optimizer"], info["outputs"]
-            int(state["iteration"])
-        except (KeyError, TypeError, ValueError) as exc:
-            raise RunFolderError(f"{out}: run.json or state.json lacks {exc}; it was not "
-                                 f"written by this version of cablegrad") from None
-        history = reconcile(out, state)
+        # Again under the lock: another process may have changed the folder meanwhile.
+        checked = _read_resumable(out)
+        info, state, scene = checked.info, checked.state, checked.scene
+        opt, o = info["optimizer"], info["outputs"]
+        history = checked.history
         changes = {}
         if iterations is not None:
             if iterations < state["iteration"]:
@@ -772,16 +836,7 @@ def resume(out: str | Path, *, progress: bool = True, iterations: int | None = N
                         changes.get("iterations", opt["iterations"]), opt["tolerance"],
                         opt["upper"], opt["keyframes"], len(info.get("cables", [])) or 1,
                         opt.get("result", "last"), opt.get("starts", 1), opt.get("seed", 0))
-        if info.get("scene_file"):
-            text = inside(out, info["scene_file"]).read_text()
-            # Parse the scene as run, with relative paths taken from where it was run.
-            source = Path(info["scene_source"]) if info.get("scene_source") else \
-                out / "scene.toml"
-            scene = parse_scene(tomllib.loads(text), source=source, text=text,
-                                variant=info.get("variant"))
-        elif info.get("scene_source"):
-            scene = load_scene(info["scene_source"], variant=info.get("variant"))
-        else:
+        if scene is None:
             raise InputError(f"{out}: the run's scene was built in Python and not stored as a "
                              f"file; resume it with cablegrad.run.optimize on the same pipeline")
         options = dict(pipeline_options or {})
@@ -790,6 +845,8 @@ def resume(out: str | Path, *, progress: bool = True, iterations: int | None = N
         pipe = Pipeline(scene, simulator=info["simulator"], renderer=info["renderer"],
                         objective=info["objective"], device=info["device"],
                         objective_options=info.get("objective_options"), **options)
+        if checked.log_rewrite:
+            history = reconcile(out, state)
         if changes:
             info.setdefault("settings_history", []).append(
                 {"iteration": int(state["iteration"]), "at": time.strftime("%Y-%m-%dT%H:%M:%S"),
@@ -800,6 +857,9 @@ def resume(out: str | Path, *, progress: bool = True, iterations: int | None = N
             o["artifacts"] = changes.get("artifacts", o.get("artifacts", True))
             write_json(inside(out, "run.json"), info)
             write_json(inside(out, "state.json"), state)
+        if checked.previous_result is not None:
+            # Kept in every summary until the run completes again (not in run.json).
+            info["_previous_result"] = checked.previous_result
         return optimize(pipe, iterations=opt["iterations"], lr=opt["lr"], method=opt["method"],
                         upper=opt["upper"], tolerance=opt["tolerance"],
                         keyframes=opt["keyframes"], result=opt.get("result", "last"),

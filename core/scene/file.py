@@ -31,7 +31,7 @@ else:  # pragma: no cover
 
 from cablegrad.errors import SceneError
 from cablegrad.scene.cables import MAPPINGS, Cable
-from cablegrad.scene.mesh import TetMesh
+from cablegrad.scene.mesh import TetMesh, scale_vector
 from cablegrad.scene.model import (
     BackendSettings,
     FixedRegion,
@@ -90,9 +90,11 @@ SCHEMA: dict[str, dict[str, Key]] = {
                     "relative to the scene file"),
         "generator": Key("str", None, "name of a registered robot generator (instead of mesh)"),
         "params": Key("table", {}, "keyword parameters of the generator"),
-        "scale": Key("positive", 1.0, "factor from the mesh's units to metres (0.001 for mm)"),
-        "rotation": Key("vec3", [0.0, 0.0, 0.0], "X, Y, Z Euler angles in degrees about the "
-                        "fixed world axes, X first (R = Rz Ry Rx), after scale"),
+        "scale": Key("scale", 1.0, "factor from the mesh's units to metres (0.001 for mm), or "
+                     "one per axis [sx, sy, sz]"),
+        "rotation": Key("rotation", [0.0, 0.0, 0.0], "X, Y, Z Euler angles in degrees about "
+                        "the fixed world axes, X first (R = Rz Ry Rx), or an axis and an angle "
+                        "in degrees (right-handed), after scale"),
         "translation": Key("vec3", [0.0, 0.0, 0.0], "metres, applied last"),
     },
     "material": {
@@ -135,8 +137,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "role": Key("str", "target", "target (to reach or grip) or obstacle (to avoid)",
                     choices=tuple(ROLES)),
         "center": Key("vec3", [0.0, 0.0, 0.0], "translation (m); the centre of a primitive"),
-        "rotation": Key("vec3", [0.0, 0.0, 0.0], "X, Y, Z Euler angles in degrees about the "
-                        "fixed world axes, X first (R = Rz Ry Rx)"),
+        "rotation": Key("rotation", [0.0, 0.0, 0.0], "X, Y, Z Euler angles in degrees about "
+                        "the fixed world axes, X first (R = Rz Ry Rx), or an axis and an angle "
+                        "in degrees (right-handed)"),
         "axis": Key("vec3", None, "cylinder or capsule axis (overrides rotation)"),
         "radius": Key("positive", None, "sphere, cylinder, capsule radius; egg: half its "
                       "breadth (m)"),
@@ -147,7 +150,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "radii": Key("vec3", None, "ellipsoid semi-axes (m)"),
         "path": Key("str", None, "mesh file read by trimesh (.stl, .obj, .ply), relative to the "
                     "scene file"),
-        "scale": Key("positive", 1.0, "mesh file's factor to metres"),
+        "scale": Key("scale", 1.0, "mesh file's factor to metres, or one per axis of the file "
+                     "[sx, sy, sz] (applied before rotation)"),
         "contact": Key("table", {}, "the [objects.contact] sub-table"),
         "camera": Key("table", {}, "the [objects.camera] sub-table"),
     },
@@ -241,17 +245,22 @@ def _build_robot(r: dict, base: Path, where: str):
     params = _integer_params(gens[r["generator"]], r["generator"], r["params"], where)
     try:
         gen = gens[r["generator"]](**params)
-    except TypeError as exc:
+        mesh = gen.mesh.transformed(**transform)
+    except SceneError:
+        raise
+    except (TypeError, ValueError, ArithmeticError, IndexError) as exc:
+        # A value of the right type the generator still cannot use (a generator of a plugin
+        # may not check its parameters): its own words, in one line.
         raise SceneError(f"{where}: [robot] params do not fit generator {r['generator']!r}: "
-                         f"{exc}") from exc
-    mesh = gen.mesh.transformed(**transform)
+                         f"{type(exc).__name__}: {' '.join(str(exc).split())}") from None
     R = euler_rotation(r["rotation"])
     t = np.asarray(r["translation"], dtype=np.float64)
-    cables = [Cable(c.name, (c.via_points * r["scale"]) @ R.T + t, c.stiffness, c.damping)
+    factors = scale_vector(r["scale"])
+    cables = [Cable(c.name, (c.via_points * factors) @ R.T + t, c.stiffness, c.damping)
               for c in gen.cables]
     fixed = None
     if gen.fixed is not None:
-        if gen.fixed.box_min is not None and (np.any(R != np.eye(3)) or r["scale"] != 1):
+        if gen.fixed.box_min is not None and (np.any(R != np.eye(3)) or np.any(factors != 1)):
             # A box does not survive rotation; fix by node indices, which do.
             fixed = FixedRegion(nodes=np.flatnonzero(gen.fixed.mask(gen.mesh)))
         elif gen.fixed.box_min is not None:
@@ -277,6 +286,35 @@ def _integer_params(generator, gname: str, params: dict, where: str) -> dict:
     except (TypeError, ValueError):  # a callable without a signature: nothing to go by
         return dict(params)
 
+    def kind_of(default):
+        if isinstance(default, bool):
+            return "bool"
+        if isinstance(default, int | float):
+            return "number"
+        if isinstance(default, str):
+            return "str"
+        if isinstance(default, list | tuple) and default and \
+                all(isinstance(v, int | float) and not isinstance(v, bool) for v in default):
+            return "numbers"
+        return None
+
+    for name, value in params.items():
+        kind = kind_of(defaults.get(name))
+        ok = {"bool": lambda v: isinstance(v, bool),
+              "number": lambda v: isinstance(v, int | float) and not isinstance(v, bool)
+              and math.isfinite(v),
+              "str": lambda v: isinstance(v, str),
+              "numbers": lambda v, n=name: isinstance(v, list) and len(v) == len(defaults[n])
+              and all(isinstance(x, int | float) and not isinstance(x, bool)
+                      and math.isfinite(x) for x in v),
+              None: lambda v: True}[kind]
+        if not ok(value):
+            what = f"a list of {len(defaults[name])} finite numbers" if kind == "numbers" \
+                else {"bool": "true or false", "number": "a finite number",
+                      "str": "a string"}[kind]
+            raise SceneError(f"{where}: [robot] params {name} must be {what} for generator "
+                             f"{gname!r} (its default is {defaults[name]!r}), got {value!r}")
+
     def whole(value, name):
         if isinstance(value, list):
             return [whole(v, name) for v in value]
@@ -294,7 +332,7 @@ def _integer_params(generator, gname: str, params: dict, where: str) -> dict:
 
 def _robot_transform(r: dict):
     """``(scale, R, t)`` of the [robot] table: x_world = scale x_mesh @ R.T + t."""
-    return (r["scale"], euler_rotation(r["rotation"]),
+    return (scale_vector(r["scale"]), euler_rotation(r["rotation"]),
             np.asarray(r["translation"], dtype=np.float64))
 
 
@@ -396,6 +434,9 @@ def apply_variant(data: dict, variant: str | None, where: str = "scene") -> dict
     if not isinstance(variants, dict) or variant not in variants:
         known = ", ".join(variants) if isinstance(variants, dict) and variants else "(none)"
         raise SceneError(f"{where} has no variant {variant!r}; its variants: {known}")
+    if not isinstance(variants[variant], dict):
+        raise SceneError(f"{where}: [variants.{variant}] must be a table of overrides, got "
+                         f"{type(variants[variant]).__name__} {variants[variant]!r}")
     merged = _merged({k: v for k, v in data.items() if k != "variants"}, variants[variant])
     merged["variants"] = variants
     if "name" in data:
@@ -473,6 +514,18 @@ def parse_scene(data: dict, *, source: Path | None = None, text: str | None = No
         frame_times = np.asarray(s["frame_times"], float)
     else:
         steps = int(round(duration / dt))
+        # The frame times are made here from frames, dt and duration: a problem with them is
+        # told in the keys the file set.
+        if steps < 1 or steps * dt > duration * (1 + 1e-9):
+            raise SceneError(f"{where} [simulation]: duration = {duration:g} s is not a whole "
+                             f"number of time steps of dt = {dt:g} s ({duration / dt:.4g} "
+                             f"steps), so the last frame would fall after it; set duration to "
+                             f"a multiple of dt (e.g. {max(1, int(duration // dt)) * dt:g} s) or "
+                             f"a smaller dt")
+        if s["frames"] > steps:
+            raise SceneError(f"{where} [simulation]: frames = {s['frames']} is more than the "
+                             f"{steps} time step(s) of the rollout (duration {duration:g} s / dt "
+                             f"{dt:g} s); use frames <= {steps} or a smaller dt")
         frame_times = np.round(np.linspace(0, steps, s["frames"] + 1)[1:]) * dt
     sim = SimulationSettings(dt, duration, frame_times, np.asarray(s["gravity"], float),
                              s["cable_mapping"], s["enforce_stable_dt"], s["memory_budget_gb"])
@@ -510,6 +563,20 @@ def shipped_scenes() -> list[str]:
     return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
 
 
+def read_scene_text(path: Path) -> str:
+    """A scene file's text, refusing one that cannot be read or is not UTF-8 text (TOML is)."""
+    try:
+        raw = Path(path).read_bytes()
+    except OSError as exc:
+        raise SceneError(f"scene file {path} cannot be read: {exc.strerror}") from None
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise SceneError(f"scene file {path} is not UTF-8 text ({exc.reason} at byte "
+                         f"{exc.start}): a scene file is TOML, which is UTF-8; save it as "
+                         f"UTF-8") from None
+
+
 def load_scene(name_or_path: str | Path, variant: str | None = None) -> Scene:
     """Load a scene from a TOML file, or a shipped scene by name.
 
@@ -526,10 +593,15 @@ def load_scene(name_or_path: str | Path, variant: str | None = None) -> Scene:
         shipped = shipped_scenes()
         if str(name_or_path) in shipped:
             path = Path(str(resources.files("cablegrad.data.scenes") / f"{name_or_path}.toml"))
+        elif path.exists():
+            from cablegrad.scene.mesh import path_problem
+
+            raise SceneError(f"scene file {path} {path_problem(path)}; give a .toml scene file "
+                             f"or a shipped scene's name ({', '.join(shipped)})")
         else:
             raise SceneError(f"scene {str(name_or_path)!r} is neither a file nor a shipped scene; "
                              f"shipped scenes: {', '.join(shipped)}")
-    text = path.read_text()
+    text = read_scene_text(path)
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
