@@ -24,6 +24,25 @@ inside is pushed out (equation 4 gives no gradient there; not in the paper eithe
 frames (where the robot should have arrived) while the obstacle terms keep every frame (where it
 must never be).
 
+**Unseen gap (not in the paper; issue 29).** Equation 4 counts a pixel only where both the
+robot and the object are seen, so a robot seen in fewer of the target's pixels scores lower and
+a robot out of view scores 0: leaving the view lowers the loss. With ``unseen_gap = D`` (metres;
+``grip``, ``reach`` and ``combined``) every pixel where the target is seen costs, instead of
+``Delta``,
+
+    D Delta / (D + Delta)   where the robot is seen too,   D   where it is not,
+
+so no pixel costs more than an unseen one, a robot out of the target's view (or past the far
+clip) scores the most, ``D``, and a robot touching the target (``Delta = 0``) the least; small
+gaps cost about ``Delta``, as in the paper. With fractional coverage a pixel costs
+``c_s (c_r D Delta / (D + Delta) + (1 - c_r) D)``, whose derivative in the robot's coverage,
+``c_s (D Delta / (D + Delta) - D) <= 0``, is the gradient towards covering more of the target.
+With hard coverage the unseen pixels carry no gradient (the mask does not), but the loss,
+which multi-start and ``result = "best"`` compare, still ranks them. ``target_frames`` (also an
+option of ``grip`` and ``reach``) restricts the target term to the last loss frames, where the
+tasks are checked. Obstacle terms are unchanged. docs/experiments.md ("Objectives whose minimum
+is the task") gives the measurements behind the form and the alternatives tried.
+
 The paper has one target; with several targets, the target term is their mean. ``combined``
 with no obstacle is ``alpha grip`` (the paper's sum over an empty Q is taken as 0), and
 ``avoid`` alone averages over every obstacle.
@@ -60,6 +79,23 @@ _MARGIN_DOC = ("distance in metres within which an obstacle's gap enters as a hi
                "costing nothing beyond it; leave it out for the paper's unbounded term")
 _PUSH_OUT_DOC = ("sign each obstacle's gap, so that a robot seen inside an obstacle is pushed "
                  "out; equation 4 gives no gradient there")
+_UNSEEN_GAP_DOC = ("gap D (m) that a target pixel costs where the robot is not seen; seen "
+                   "pixels cost their gap saturated at D, D gap / (D + gap), so leaving the "
+                   "target's view never lowers the loss; leave it out for the paper's equation "
+                   "4 (unseen pixels cost 0)")
+
+_TARGET_FRAMES_DOC = ("how many of the last loss frames the grip term averages, where the robot "
+                      "should have arrived; leave it out to use every frame")
+
+
+@dataclass(frozen=True)
+class GripOptions:
+    """The options of the ``grip`` and ``reach`` objectives (module docstring)."""
+
+    unseen_gap: float | None = option(None, kind="positive", optional=True,
+                                      doc=_UNSEEN_GAP_DOC)
+    target_frames: int | None = option(None, kind="posint", optional=True,
+                                       doc=_TARGET_FRAMES_DOC)
 
 
 @dataclass(frozen=True)
@@ -79,10 +115,10 @@ class CombinedOptions:
                               "weighs the mean avoid term")
     margin: float | None = option(None, kind="positive", optional=True, doc=_MARGIN_DOC)
     push_out: bool = option(False, kind="bool", doc=_PUSH_OUT_DOC)
-    target_frames: int | None = option(
-        None, kind="posint", optional=True,
-        doc="how many of the last loss frames the grip term averages, where the robot should "
-            "have arrived; leave it out to use every frame")
+    target_frames: int | None = option(None, kind="posint", optional=True,
+                                       doc=_TARGET_FRAMES_DOC)
+    unseen_gap: float | None = option(None, kind="positive", optional=True,
+                                      doc=_UNSEEN_GAP_DOC)
 
 
 @dataclass(frozen=True)
@@ -124,6 +160,11 @@ class _DepthGapObjective(Objective):
 
     def last_frames(self, image: ObjectImages) -> int | None:
         """How many of the last loss frames this object's term averages (None: all)."""
+        return None
+
+    def unseen(self, image: ObjectImages) -> float | None:
+        """The gap ``D`` a pixel of this object costs where the robot is not seen, at which
+        seen gaps saturate (None: the paper's term, unseen pixels cost 0)."""
         return None
 
     @staticmethod
@@ -226,12 +267,22 @@ class _DepthGapObjective(Objective):
                 positive = xp.logical_and(positive, within)
             count = _count(delta)
             n_last, T = self.last_frames(images[name]), delta.shape[0]
+            keep = None
             if n_last is not None and n_last < T:
                 keep = xp.asarray(np.arange(T).reshape(T, 1, 1, 1) >= T - n_last,
                                   device=array_api_compat.device(delta))
                 delta = xp.where(keep, delta, xp.zeros_like(delta))
                 positive = xp.logical_and(positive, keep)
                 count = count // T * n_last
+            unseen = self.unseen(images[name])
+            if unseen is not None:
+                term, residual = self._unseen_term(images[name], delta, positive, keep, unseen,
+                                                   w / count)
+                loss = term if loss is None else loss + term
+                terms[name], cov = residual
+                if cov is not None:
+                    coverage[name] = cov
+                continue
             if fractional:
                 # Equation 4 with coverage fractions: each pixel's gap weighs c_r c_s.
                 im = images[name]
@@ -243,6 +294,31 @@ class _DepthGapObjective(Objective):
             loss = term if loss is None else loss + term
             terms[name] = (positive, w / count, delta.dtype)
         return loss, _GapResiduals(terms, coverage or None)
+
+    def _unseen_term(self, im: ObjectImages, delta, positive, keep, unseen: float,
+                     scale: float):
+        """One object's term with an unseen gap ``D``: per pixel ``c_s (c_r s + (1 - c_r) D)``
+        with ``s = D Delta / (D + Delta)`` (hard coverage: ``c`` in {0, 1}), times `scale`;
+        with its residuals ``((depth factor, scale, dtype), coverage residuals or None)``."""
+        xp = _namespace(delta)
+        dtype = delta.dtype
+        object_cover = xp.astype(im.object_mask, dtype)[None, ...]
+        if self.fractional(im):
+            both = self.coverage_weight(im)
+        else:
+            both = xp.astype(xp.logical_and(im.robot_mask, im.object_mask[None, ...]), dtype)
+        frames = (xp.ones_like(delta) if keep is None else xp.astype(keep, dtype)
+                  * xp.ones_like(delta))
+        saturated = delta * (unseen / (unseen + delta))
+        missing = (object_cover - both) * frames
+        term = (xp.sum(both * saturated) + unseen * xp.sum(missing)) * scale
+        # d s / d Delta = D^2 / (D + Delta)^2 where Delta > 0 (Delta is 0 outside the kept
+        # frames and the covered pixels, where `positive` is false).
+        slope = xp.astype(positive, dtype) * (unseen / (unseen + delta)) ** 2
+        if not self.fractional(im):
+            return term, ((slope, scale, dtype), None)
+        # The derivative in c_r: c_s (s - D) on the kept frames.
+        return term, ((slope, scale, dtype), (both, object_cover * (saturated - unseen) * frames))
 
     def vjp(self, residuals: _GapResiduals, g: Any = 1.0) -> dict[str, Any]:
         """The gradient of ``g * loss`` with respect to each contributing object's robot depth,
@@ -307,10 +383,23 @@ def _count(a) -> int:
 class Grip(_DepthGapObjective):
     """Grip the target: the mean gap between the robot and each target (equation 5).
 
-    **Arguments:** none. Several targets enter with equal weight (their mean).
+    **Arguments:**
+
+    - `unseen_gap`: optional; the gap ``D`` (m) a target pixel costs where the robot is not
+      seen, seen gaps saturating at it (module docstring); leave it out for equation 5.
+    - `target_frames`: optional; the term averages only the last this many loss frames.
+
+    Several targets enter with equal weight (their mean).
     """
 
     name = "grip"
+    Options = GripOptions
+
+    def last_frames(self, image):
+        return self.options.target_frames if image.role == "target" else None
+
+    def unseen(self, image):
+        return self.options.unseen_gap if image.role == "target" else None
 
     def weights(self, images):
         targets = self._need(images, "target", self.name)
@@ -318,7 +407,8 @@ class Grip(_DepthGapObjective):
 
 
 class Reach(Grip):
-    """Reach the target: grip on the target ball (the paper's Reach task, equation 5)."""
+    """Reach the target: grip on the target ball (the paper's Reach task, equation 5), with
+    grip's options."""
 
     name = "reach"
 
@@ -362,6 +452,8 @@ class Combined(_ObstacleMargin, _DepthGapObjective):
       see the module docstring.
     - `push_out`: sign each obstacle's gap, so a robot seen inside is pushed out (docstring).
     - `target_frames`: optional; the grip term averages only the last this many loss frames.
+    - `unseen_gap`: optional; the grip term's cost ``D`` (m) of a target pixel where the robot
+      is not seen, seen gaps saturating at it (module docstring).
     """
 
     name = "combined"
@@ -369,6 +461,9 @@ class Combined(_ObstacleMargin, _DepthGapObjective):
 
     def last_frames(self, image):
         return self.options.target_frames if image.role == "target" else None
+
+    def unseen(self, image):
+        return self.options.unseen_gap if image.role == "target" else None
 
     def weights(self, images):
         targets = self._need(images, "target", self.name)

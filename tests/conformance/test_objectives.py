@@ -37,6 +37,30 @@ class TestCombined(BuiltinObjective):
     name = "combined"
 
 
+class WithUnseenGap(ObjectiveContract):
+    """The kit on the registered objective `name` with the ``unseen_gap`` option (issue 29)
+    on, its other options as the kit sets them."""
+
+    name: str
+
+    @pytest.fixture
+    def make_objective(self):
+        cls = registry.lookup("objectives", self.name)
+        return lambda **options: cls(**{"unseen_gap": 0.01, **options})
+
+
+class TestGripUnseenGap(WithUnseenGap):
+    name = "grip"
+
+
+class TestReachUnseenGap(WithUnseenGap):
+    name = "reach"
+
+
+class TestCombinedUnseenGap(WithUnseenGap):
+    name = "combined"
+
+
 def test_every_builtin_objective_is_checked():
     checked = {cls.name for cls in BuiltinObjective.__subclasses__()}
     builtin = {name for name, cls in registry.registered("objectives").items()

@@ -1,0 +1,321 @@
+"""Does the loss measure the task? Alignment of each shipped scene's quick-variant loss with its
+task metric (issue 29; the table in docs/results.md, "Loss against task").
+
+For each scene, a sample of pull ratios:
+
+- ``start i``: the eight points ``cablegrad run NAME --quick --starts 8`` starts from
+  (:func:`cablegrad.run.optimize.draw_starts` with the scene's ``upper`` and ``seed``; start 0 is
+  p = 0);
+- ``scan t``: ``t p_good`` for pull ratios ``p_good`` known to achieve (or nearly achieve) the
+  task, from docs/results/*.md (``GOOD`` below), t in ``SCAN``;
+- ``random i``: pull ratios drawn uniformly in ``[0, upper]`` (seeded, ``--random`` of them)
+  and as many in ``[0, upper / 3]``, where the shipped runs' results lie.
+
+Each sample is one forward rollout (the samples of a scene go through
+:meth:`cablegrad.Pipeline.evaluate_batch` in chunks); its depth images are scored by each
+objective of ``objectives(scene)``: ``before``, the scene file's objective without the options
+of issue 29 (``unseen_gap``), and ``shipped``, the scene file's objective as it is. A sample's
+task metric (``deficit``, lower is better) and whether it achieves the task are those of the
+slow tests' quick-variant checks (``TASKS`` below), computed with
+:mod:`cablegrad.run.metrics` at the last frame; penetration is checked on the loss frames, and
+for every sample that passes the other checks again on the frames ``summary.json`` checks (a
+target: 24 frames over the rollout and the loss frames; an obstacle: a frame every 1 ms).
+
+Per scene and objective the script prints the Spearman rank correlation of loss and deficit,
+the task result of the lowest-loss sample, and how many samples achieve the task, as the
+markdown rows of docs/results.md; ``--json`` keeps every sample's numbers.
+
+    python docs/results/alignment.py [--scenes reach avoid cylinder egg] [--random 6]
+        [--json PATH] [--progress PATH]
+
+About 2 to 6 minutes per scene on an idle 2-core CPU (warp simulator, torch renderer).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+import cablegrad as cg
+from cablegrad.run import metrics as M
+
+#: Options added by issue 29; ``before`` leaves them out.
+NEW_OPTIONS = ("unseen_gap",)
+
+#: Pull ratios from docs/results/*.md that achieve (or, Cylinder's second, nearly achieve) each
+#: quick task.
+GOOD = {
+    # reach.md, quick variant: the run's final pull ratios (touches the ball).
+    "reach": [[[0.0, 1.2053, 0.3532], [1.2832, 0.0, 0.1875], [0.6641, 0.0, 0.3588],
+               [0.0, 1.1837, 0.2344], [0.0, 0.3411, 0.0]]],
+    # avoid.md, quick variant: the run's final pull ratios (touches, never inside).
+    "avoid": [[[0.3194, 0.0, 0.3742], [0.0677, 0.4788, 0.0281], [0.8962, 0.7468, 0.0],
+               [0.92, 0.0, 0.1206], [1.7831, 0.0538, 1.3227], [0.2052, 0.1421, 1.0572],
+               [0.0, 0.6901, 0.8076], [0.1581, 1.5307, 0.8696], [0.0, 0.2942, 0.0]]],
+    # cylinder.md: the 201-degree wrap of 2026-12-16, and [0, 4, 0, 0, 4] (178 degrees).
+    "cylinder": [[0.0, 3.134, 0.0, 0.189, 4.579], [0.0, 4.0, 0.0, 0.0, 4.0]],
+    # egg.md, quick variant: the best iterate (every finger on the egg).
+    "egg": [[1.13, 1.14, 1.13, 1.17, 1.18]],
+}
+SCAN = (0.5, 0.8, 0.9, 1.0, 1.1)
+CHUNK = 6
+
+
+def _target(scene):
+    return next(o for o in scene.objects if o.role == "target")
+
+
+def _deficit_reach(scene, m):
+    d = m["ball"]["target_distance"]
+    return d, d <= 3e-3
+
+
+def _deficit_avoid(scene, m):
+    d = m["ball"]["target_distance"]
+    inside = sum(m[o.name]["obstacle_penetration"] for o in scene.objects
+                 if o.role == "obstacle")
+    return d + inside, d <= 5e-3 and inside == 0.0
+
+
+def _deficit_cylinder(scene, m):
+    c = m["cylinder"]
+    # Distance while apart; once touching, minus the arc length wrapped round the shaft.
+    deficit = c["target_distance"] - np.radians(c["wrap_angle"]) * _target(scene).shape.radius
+    ok = (c["wrap_angle"] >= 180.0 and c["contact_fraction"] > 0
+          and c["target_penetration"] < 1e-3)
+    return deficit, ok
+
+
+def _deficit_egg(scene, m):
+    e = m["egg"]
+    worst = max(e["part_distance"].values())
+    return worst, worst <= 2e-3 and e["target_penetration"] < 1e-3
+
+
+#: scene -> (task check as text, deficit as text, function (scene, metrics) -> (deficit, ok)),
+#: the slow tests' checks (tests/test_experiment_*.py).
+TASKS = {
+    "reach": ("target_distance <= 3 mm", "target_distance", _deficit_reach),
+    "avoid": ("target_distance <= 5 mm, no obstacle penetration",
+              "target_distance + obstacle penetration", _deficit_avoid),
+    "cylinder": ("wrap >= 180 deg, contact > 0, penetration < 1 mm",
+                 "target_distance - radius x wrap (rad)", _deficit_cylinder),
+    "egg": ("every finger <= 2 mm, penetration < 1 mm", "farthest finger's distance",
+            _deficit_egg),
+}
+
+
+def objectives(scene) -> dict:
+    """``{"before": objective, "shipped": objective}`` of the scene file's objective setting."""
+    s = scene.objective
+    options = dict(s.options)
+    if s.name == "combined":
+        options["alpha"] = s.alpha
+    before = {k: v for k, v in options.items() if k not in NEW_OPTIONS}
+    return {"before": cg.objective(s.name, **before), "shipped": cg.objective(s.name, **options)}
+
+
+def samples(name: str, scene, n_random: int) -> tuple[list[str], np.ndarray]:
+    from cablegrad.run.optimize import draw_starts
+
+    opt = scene.optimizer
+    shape = (len(scene.cables),) if opt.keyframes == 1 else (opt.keyframes, len(scene.cables))
+    upper = np.broadcast_to(np.asarray(opt.upper, float), shape)
+    labels, P = [], []
+    for i, p in enumerate(draw_starts(shape, 8, opt.upper, opt.seed)):
+        labels.append(f"start {i}")
+        P.append(p)
+    for g, good in enumerate(GOOD[name]):
+        for t in SCAN:
+            labels.append(f"scan {g}: {t:g} p_good")
+            P.append(np.minimum(t * np.asarray(good, float), upper))
+    rng = np.random.default_rng(29)
+    for box in (1.0, 1.0 / 3.0):
+        for i in range(n_random):
+            labels.append(f"random {i} in [0, {box:.2g} upper]")
+            P.append(rng.uniform(0.0, box, shape) * upper)
+    return labels, np.asarray(P, float)
+
+
+def task_metrics(scene, X: np.ndarray, images: dict, X_obstacles: np.ndarray | None = None
+                 ) -> dict:
+    """The metrics the task checks read: distances, wrap and contact at the last frame of `X`,
+    penetration over its frames (obstacles: over `X_obstacles` where given)."""
+    surface = X[-1][scene.robot.surface_nodes]
+    out = {}
+    for obj in scene.objects:
+        if obj.role == "obstacle":
+            out[obj.name] = {"obstacle_penetration": M.obstacle_penetration(
+                X if X_obstacles is None else X_obstacles, obj)}
+            continue
+        m = {"target_distance": M.target_distance(scene, surface, obj),
+             "target_penetration": M.obstacle_penetration(X, obj),
+             "contact_fraction": M.contact_fraction(images[obj.name])}
+        if obj.shape.kind in ("cylinder", "capsule"):
+            m["wrap_angle"] = M.wrap_angle(surface, obj)
+        if scene.parts:
+            m["part_distance"] = M.part_distance(scene, X[-1], obj)
+        out[obj.name] = m
+    return out
+
+
+def evaluate_scene(name: str, n_random: int, log, cache: Path | None = None) -> dict:
+    from cablegrad.run.artifacts import dense_rollout, penetration_rollout
+
+    if cache is not None and (cache / f"{name}.json").exists():
+        return rescore(name, cache)
+
+    scene = cg.load_scene(name, "quick")
+    pipe = cg.Pipeline(scene, simulator="warp", renderer="torch")
+    objs = objectives(scene)
+    labels, P = samples(name, scene, n_random)
+    check = TASKS[name][2]
+    rows, stored = [], {}
+    t0 = time.perf_counter()
+    for start in range(0, len(P), CHUNK):
+        try:
+            ev = pipe.evaluate_batch(P[start:start + CHUNK], grad=False)
+            members = [ev.member(b) for b in range(len(ev.losses))]
+        except cg.SimulationError:   # a member blew up: evaluate one by one, skip that one
+            members = []
+            for p in P[start:start + CHUNK]:
+                try:
+                    members.append(pipe.evaluate(p, grad=False))
+                except cg.SimulationError:
+                    members.append(None)
+        for b, ev_b in enumerate(members):
+            i = start + b
+            if ev_b is None:
+                rows.append({"label": labels[i], "p": P[i].tolist(), "unstable": True})
+                continue
+            images = ev_b.images_as("numpy")
+            X = ev_b.positions().astype(np.float64)
+            m = task_metrics(scene, X, images)
+            deficit, ok = check(scene, m)
+            if ok:   # confirm the penetration on the frames summary.json checks
+                m = task_metrics(scene, np.concatenate([dense_rollout(pipe, P[i], 24)[1], X]),
+                                 images, np.concatenate([penetration_rollout(pipe, P[i]), X])
+                                 if any(o.role == "obstacle" for o in scene.objects) else None)
+                deficit, ok = check(scene, m)
+            rows.append({"label": labels[i], "p": P[i].tolist(), "metrics": m,
+                         "deficit": float(deficit), "achieved": bool(ok),
+                         "loss": {k: float(o.loss(images)) for k, o in objs.items()}})
+            if cache is not None:
+                for obj, im in images.items():
+                    stored.setdefault(obj, []).append(np.stack(
+                        [im.robot_depth, np.asarray(im.robot_mask, np.float32)]))
+                    stored.setdefault(f"{obj}.object", [np.stack(
+                        [im.object_depth, np.asarray(im.object_mask, np.float32)])])
+        log(f"{name}: {min(start + CHUNK, len(P))}/{len(P)} samples, "
+            f"{time.perf_counter() - t0:.0f} s")
+    result = {"scene": name, "objective": dataclasses.asdict(scene.objective), "samples": rows,
+            "objectives": list(objs)}
+    if cache is not None:
+        cache.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(cache / f"{name}.npz", **{k: np.stack(v) for k, v in stored.items()})
+        (cache / f"{name}.json").write_text(json.dumps(result))
+    return result
+
+
+def cached_images(name: str, cache: Path) -> list[dict]:
+    """The stored images of each stable sample, as ``{object: ObjectImages}`` (numpy)."""
+    scene = cg.load_scene(name, "quick")
+    data = np.load(cache / f"{name}.npz")
+    roles = {o.name: o.role for o in scene.objects}
+    out = []
+    for b in range(len(data[next(iter(roles))])):
+        ims = {}
+        for obj, role in roles.items():
+            rd, rm = data[obj][b]
+            od, om = data[f"{obj}.object"][0]
+            ims[obj] = cg.ObjectImages(obj, role, rd, rm >= 0.5, od, om >= 0.5)
+        out.append(ims)
+    return out
+
+
+def rescore(name: str, cache: Path) -> dict:
+    """A cached scene's samples (same rollouts and metrics) scored by today's objectives."""
+    scene = cg.load_scene(name, "quick")
+    objs = objectives(scene)
+    result = json.loads((cache / f"{name}.json").read_text())
+    stable = [r for r in result["samples"] if not r.get("unstable")]
+    for r, images in zip(stable, cached_images(name, cache), strict=True):
+        r["loss"] = {k: float(o.loss(images)) for k, o in objs.items()}
+    result["objective"] = dataclasses.asdict(scene.objective)
+    result["objectives"] = list(objs)
+    return result
+
+
+def summarize(result: dict) -> dict:
+    """Per objective: Spearman rho, the lowest-loss sample and whether it achieves the task."""
+    from scipy.stats import spearmanr
+
+    rows = [r for r in result["samples"] if not r.get("unstable")]
+    deficit = np.array([r["deficit"] for r in rows])
+    achieved = np.array([r["achieved"] for r in rows])
+    out = {}
+    for key in result["objectives"]:
+        loss = np.array([r["loss"][key] for r in rows])
+        best = int(np.argmin(loss))
+        out[key] = {"rho": float(spearmanr(loss, deficit).statistic),
+                    "best": rows[best]["label"], "best_loss": float(loss[best]),
+                    "best_deficit": float(deficit[best]),
+                    "best_achieved": bool(achieved[best]),
+                    "any_achieved": int(achieved.sum()), "samples": len(rows),
+                    "unstable": len(result["samples"]) - len(rows)}
+    return out
+
+
+def table(results: list[dict]) -> str:
+    lines = ["| scene | task (deficit) | objective | samples (achieving) | Spearman rho, loss "
+             "vs deficit | lowest-loss sample | its deficit (mm) | achieves the task? |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for res in results:
+        task, deficit_text, _ = TASKS[res["scene"]]
+        s = summarize(res)
+        objective = res["objective"]
+        for key, v in s.items():
+            opts = objective["options"] if key == "shipped" else {
+                k: x for k, x in objective["options"].items() if k not in NEW_OPTIONS}
+            lines.append(
+                f"| {res['scene']} | {task} ({deficit_text}) | {key}: `{objective['name']}` "
+                f"{opts or ''} | {v['samples']} ({v['any_achieved']}) | {v['rho']:.2f} | "
+                f"{v['best']} | {1e3 * v['best_deficit']:.1f} | "
+                f"{'yes' if v['best_achieved'] else 'no'} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--scenes", nargs="+", default=list(TASKS), choices=list(TASKS))
+    ap.add_argument("--random", type=int, default=6,
+                    help="random samples per box (two boxes; default 6)")
+    ap.add_argument("--json", type=Path, default=None, help="write every sample's numbers here")
+    ap.add_argument("--progress", type=Path, default=None, help="append progress lines here")
+    ap.add_argument("--cache", type=Path, default=None,
+                    help="keep each scene's images and metrics here, and where they are already "
+                         "kept, score those instead of simulating again (hard coverage)")
+    args = ap.parse_args(argv)
+
+    def log(line):
+        print(line, file=sys.stderr, flush=True)
+        if args.progress:
+            with open(args.progress, "a") as f:
+                f.write(line + "\n")
+
+    results = []
+    for name in args.scenes:
+        results.append(evaluate_scene(name, args.random, log, args.cache))
+        if args.json:
+            args.json.write_text(json.dumps(results, indent=1))
+    print(table(results))
+
+
+if __name__ == "__main__":
+    main()
