@@ -13,8 +13,8 @@ For each scene, a sample of pull ratios:
 
 Each sample is one forward rollout (the samples of a scene go through
 :meth:`cablegrad.Pipeline.evaluate_batch` in chunks); its depth images are scored by each
-objective of ``objectives(scene)``: ``before``, the scene file's objective without the options
-of issue 29 (``unseen_gap``), and ``shipped``, the scene file's objective as it is. A sample's
+objective of :func:`objectives`: ``before``, the scene file's objective before issue 29
+(``BEFORE``), and ``shipped``, the scene file's objective as it is. A sample's
 task metric (``deficit``, lower is better) and whether it achieves the task are those of the
 slow tests' quick-variant checks (``TASKS`` below), computed with
 :mod:`cablegrad.run.metrics` at the last frame; penetration is checked on the loss frames, and
@@ -26,7 +26,12 @@ the task result of the lowest-loss sample, and how many samples achieve the task
 markdown rows of docs/results.md; ``--json`` keeps every sample's numbers.
 
     python docs/results/alignment.py [--scenes reach avoid cylinder egg] [--random 6]
-        [--json PATH] [--progress PATH]
+        [--json PATH] [--progress PATH] [--cache DIR [--alternatives]]
+
+``--alternatives`` also scores the cached samples with the alternative target terms of
+docs/experiments.md ("Objectives whose minimum is the task"): the paper's, the saturated gap
+(the shipped ``unseen_gap``), a gap clipped at D, and the paper's plus D per pixel not in
+contact; over all loss frames and over the last one.
 
 About 2 to 6 minutes per scene on an idle 2-core CPU (warp simulator, torch renderer).
 """
@@ -44,9 +49,6 @@ import numpy as np
 
 import cablegrad as cg
 from cablegrad.run import metrics as M
-
-#: Options added by issue 29; ``before`` leaves them out.
-NEW_OPTIONS = ("unseen_gap",)
 
 #: Pull ratios from docs/results/*.md that achieve (or, Cylinder's second, nearly achieve) each
 #: quick task.
@@ -85,8 +87,10 @@ def _deficit_avoid(scene, m):
 
 def _deficit_cylinder(scene, m):
     c = m["cylinder"]
-    # Distance while apart; once touching, minus the arc length wrapped round the shaft.
-    deficit = c["target_distance"] - np.radians(c["wrap_angle"]) * _target(scene).shape.radius
+    # Distance while apart; once touching, minus the arc length wrapped round the shaft; plus
+    # any penetration past the 1 mm the check allows.
+    deficit = (c["target_distance"] - np.radians(c["wrap_angle"]) * _target(scene).shape.radius
+               + max(0.0, c["target_penetration"] - 1e-3))
     ok = (c["wrap_angle"] >= 180.0 and c["contact_fraction"] > 0
           and c["target_penetration"] < 1e-3)
     return deficit, ok
@@ -95,7 +99,8 @@ def _deficit_cylinder(scene, m):
 def _deficit_egg(scene, m):
     e = m["egg"]
     worst = max(e["part_distance"].values())
-    return worst, worst <= 2e-3 and e["target_penetration"] < 1e-3
+    return (worst + max(0.0, e["target_penetration"] - 1e-3),
+            worst <= 2e-3 and e["target_penetration"] < 1e-3)
 
 
 #: scene -> (task check as text, deficit as text, function (scene, metrics) -> (deficit, ok)),
@@ -105,20 +110,28 @@ TASKS = {
     "avoid": ("target_distance <= 5 mm, no obstacle penetration",
               "target_distance + obstacle penetration", _deficit_avoid),
     "cylinder": ("wrap >= 180 deg, contact > 0, penetration < 1 mm",
-                 "target_distance - radius x wrap (rad)", _deficit_cylinder),
-    "egg": ("every finger <= 2 mm, penetration < 1 mm", "farthest finger's distance",
-            _deficit_egg),
+                 "target_distance - radius x wrap (rad) + penetration past 1 mm",
+                 _deficit_cylinder),
+    "egg": ("every finger <= 2 mm, penetration < 1 mm",
+            "farthest finger's distance + penetration past 1 mm", _deficit_egg),
 }
 
 
-def objectives(scene) -> dict:
-    """``{"before": objective, "shipped": objective}`` of the scene file's objective setting."""
+#: Each scene file's [objective] before issue 29 (commit 3f33648): name and options.
+BEFORE = {"reach": ("reach", {}), "cylinder": ("grip", {}), "egg": ("grip", {}),
+          "avoid": ("combined", {"alpha": 0.025, "margin": 0.01, "push_out": True,
+                                 "target_frames": 1})}
+
+
+def objectives(name: str, scene) -> dict:
+    """``{"before": objective, "shipped": objective}``: the scene file's objective before
+    issue 29 and as it is now."""
     s = scene.objective
     options = dict(s.options)
     if s.name == "combined":
         options["alpha"] = s.alpha
-    before = {k: v for k, v in options.items() if k not in NEW_OPTIONS}
-    return {"before": cg.objective(s.name, **before), "shipped": cg.objective(s.name, **options)}
+    return {"before": cg.objective(BEFORE[name][0], **BEFORE[name][1]),
+            "shipped": cg.objective(s.name, **options)}
 
 
 def samples(name: str, scene, n_random: int) -> tuple[list[str], np.ndarray]:
@@ -173,7 +186,7 @@ def evaluate_scene(name: str, n_random: int, log, cache: Path | None = None) -> 
 
     scene = cg.load_scene(name, "quick")
     pipe = cg.Pipeline(scene, simulator="warp", renderer="torch")
-    objs = objectives(scene)
+    objs = objectives(name, scene)
     labels, P = samples(name, scene, n_random)
     check = TASKS[name][2]
     rows, stored = [], {}
@@ -223,6 +236,36 @@ def evaluate_scene(name: str, n_random: int, log, cache: Path | None = None) -> 
     return result
 
 
+def recheck(name: str, cache: Path) -> None:
+    """Redo the penetration check of every cached sample that passes the other checks (each
+    one's penetration as summary.json checks it), keeping the cache's other numbers."""
+    from cablegrad.run.artifacts import dense_rollout, penetration_rollout
+
+    scene = cg.load_scene(name, "quick")
+    pipe = cg.Pipeline(scene, simulator="warp", renderer="torch")
+    check = TASKS[name][2]
+    path = cache / f"{name}.json"
+    result = json.loads(path.read_text())
+    stable = [r for r in result["samples"] if not r.get("unstable")]
+    for r, images in zip(stable, cached_images(name, cache), strict=True):
+        m = json.loads(json.dumps(r["metrics"]))
+        for obj in m.values():   # would it pass without penetration?
+            for key in ("target_penetration", "obstacle_penetration"):
+                if key in obj:
+                    obj[key] = 0.0
+        if not check(scene, m)[1]:
+            continue
+        p = np.asarray(r["p"])
+        X = pipe.evaluate(p, grad=False).positions().astype(np.float64)
+        r["metrics"] = task_metrics(
+            scene, np.concatenate([dense_rollout(pipe, p, 24)[1], X]), images,
+            np.concatenate([penetration_rollout(pipe, p), X])
+            if any(o.role == "obstacle" for o in scene.objects) else None)
+        deficit, ok = check(scene, r["metrics"])
+        r["deficit"], r["achieved"] = float(deficit), bool(ok)
+    path.write_text(json.dumps(result))
+
+
 def cached_images(name: str, cache: Path) -> list[dict]:
     """The stored images of each stable sample, as ``{object: ObjectImages}`` (numpy)."""
     scene = cg.load_scene(name, "quick")
@@ -242,7 +285,7 @@ def cached_images(name: str, cache: Path) -> list[dict]:
 def rescore(name: str, cache: Path) -> dict:
     """A cached scene's samples (same rollouts and metrics) scored by today's objectives."""
     scene = cg.load_scene(name, "quick")
-    objs = objectives(scene)
+    objs = objectives(name, scene)
     result = json.loads((cache / f"{name}.json").read_text())
     stable = [r for r in result["samples"] if not r.get("unstable")]
     for r, images in zip(stable, cached_images(name, cache), strict=True):
@@ -281,14 +324,69 @@ def table(results: list[dict]) -> str:
         s = summarize(res)
         objective = res["objective"]
         for key, v in s.items():
-            opts = objective["options"] if key == "shipped" else {
-                k: x for k, x in objective["options"].items() if k not in NEW_OPTIONS}
+            name, opts = ((objective["name"], objective["options"]) if key == "shipped" else
+                          BEFORE[res["scene"]])
+            opts = ", ".join(f"{k} = {x}" for k, x in opts.items())
             lines.append(
-                f"| {res['scene']} | {task} ({deficit_text}) | {key}: `{objective['name']}` "
-                f"{opts or ''} | {v['samples']} ({v['any_achieved']}) | {v['rho']:.2f} | "
+                f"| {res['scene']} | {task} ({deficit_text}) | {key}: `{name}` "
+                f"{opts} | {v['samples']} ({v['any_achieved']}) | {v['rho']:.2f} | "
                 f"{v['best']} | {1e3 * v['best_deficit']:.1f} | "
                 f"{'yes' if v['best_achieved'] else 'no'} |")
     return "\n".join(lines)
+
+
+def _target_term(im, form: str, D: float | None, frames: int | None) -> float:
+    """One target's mean cost per pixel under an alternative form (hard coverage, numpy)."""
+    both = im.robot_mask & im.object_mask[None]
+    unseen = im.object_mask[None] & ~im.robot_mask
+    gap = np.where(both, np.maximum(im.robot_depth - im.object_depth[None], 0.0), 0.0)
+    if form == "paper":          # equation 4: unseen pixels cost 0
+        cost = gap
+    elif form == "saturated":    # the shipped option: D gap / (D + gap), unseen D
+        cost = np.where(both, D * gap / (D + gap), 0.0) + unseen * D
+    elif form == "clipped":      # min(gap, D), unseen D (D = 10 m: the far clip)
+        cost = np.where(both, np.minimum(gap, D), 0.0) + unseen * D
+    elif form == "contact":      # the paper's term plus D per pixel not within 2 mm
+        cost = gap + D * ~(both & (gap <= M.CONTACT_GAP))
+    return float(cost[-frames:].mean() if frames else cost.mean())
+
+
+ALTERNATIVES = ([("paper", None)] + [("saturated", D) for D in (0.005, 0.02, 0.05, 0.1)]
+                + [("clipped", D) for D in (0.02, 0.05, 0.1, 10.0)]
+                + [("contact", D) for D in (0.001, 0.01)])
+
+
+def alternatives(name: str, cache: Path) -> list[str]:
+    """Markdown rows: each alternative target term on the cached samples (all loss frames and
+    the last one), its Spearman rho and whether its lowest-loss sample achieves the task. The
+    obstacle terms of `combined` are the scene file's, as is alpha."""
+    from scipy.stats import spearmanr
+
+    scene = cg.load_scene(name, "quick")
+    result = json.loads((cache / f"{name}.json").read_text())
+    rows = [r for r in result["samples"] if not r.get("unstable")]
+    images = cached_images(name, cache)
+    deficit = np.array([r["deficit"] for r in rows])
+    s = scene.objective
+    if s.name == "combined":
+        obstacles = cg.objective("avoid", margin=s.options.get("margin"),
+                                 push_out=s.options.get("push_out", False))
+    lines = []
+    for frames in (None, 1):
+        for form, D in ALTERNATIVES:
+            loss = []
+            for ims in images:
+                targets = [im for im in ims.values() if im.role == "target"]
+                value = np.mean([_target_term(im, form, D, frames) for im in targets])
+                if s.name == "combined":
+                    value = s.alpha * value + (1 - s.alpha) * float(obstacles.loss(ims))
+                loss.append(value)
+            best = int(np.argmin(loss))
+            lines.append(f"| {name} | {form} | {D if D is not None else ''} | "
+                         f"{'last' if frames else 'all'} | "
+                         f"{spearmanr(loss, deficit).statistic:.2f} | {rows[best]['label']} | "
+                         f"{'yes' if rows[best]['achieved'] else 'no'} |")
+    return lines
 
 
 def main(argv=None) -> None:
@@ -301,6 +399,8 @@ def main(argv=None) -> None:
     ap.add_argument("--cache", type=Path, default=None,
                     help="keep each scene's images and metrics here, and where they are already "
                          "kept, score those instead of simulating again (hard coverage)")
+    ap.add_argument("--alternatives", action="store_true",
+                    help="with --cache: also print the alternative target terms' rows")
     args = ap.parse_args(argv)
 
     def log(line):
@@ -315,6 +415,11 @@ def main(argv=None) -> None:
         if args.json:
             args.json.write_text(json.dumps(results, indent=1))
     print(table(results))
+    if args.alternatives and args.cache:
+        print("\n| scene | target term | D (m) | loss frames | Spearman rho | lowest-loss sample "
+              "| achieves? |\n| --- | --- | --- | --- | --- | --- | --- |")
+        for name in args.scenes:
+            print("\n".join(alternatives(name, args.cache)))
 
 
 if __name__ == "__main__":
