@@ -13,6 +13,10 @@ pre-redesign code (commit 991c469, run from a ``git archive`` copy) at asymmetri
 ``0.05 (1 + 0.4 sin(1.7 i + 0.3))`` (i the flat index), where today's code gives the same losses
 bit for bit and the gradients to 4e-6. ``test_reference_point_is_off_coverage_edges`` keeps every
 entry off edges.
+
+The quick entries of scenes whose shipped objective changed on purpose (issue 29: the
+``unseen_gap`` option, docs/experiments.md) were re-recorded with today's code at the same pull
+ratios, deliberately, since their loss is a different function: ``cylinder-quick``.
 """
 
 from __future__ import annotations
