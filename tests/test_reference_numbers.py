@@ -16,7 +16,8 @@ entry off edges.
 
 The quick entries of scenes whose shipped objective changed on purpose (issue 29: the
 ``unseen_gap`` option, docs/experiments.md) were re-recorded with today's code at the same pull
-ratios, deliberately, since their loss is a different function: ``cylinder-quick``.
+ratios, deliberately, since their loss is a different function: ``cylinder-quick`` and
+``reach-quick``.
 """
 
 from __future__ import annotations
