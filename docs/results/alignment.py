@@ -326,6 +326,8 @@ def table(results: list[dict]) -> str:
         for key, v in s.items():
             name, opts = ((objective["name"], objective["options"]) if key == "shipped" else
                           BEFORE[res["scene"]])
+            if key == "shipped" and name == "combined":
+                opts = {"alpha": objective["alpha"], **opts}
             opts = ", ".join(f"{k} = {x}" for k, x in opts.items())
             lines.append(
                 f"| {res['scene']} | {task} ({deficit_text}) | {key}: `{name}` "
