@@ -250,3 +250,20 @@ def test_smooth_coverage_gradient_points_towards_covering_more():
         numeric = (pipe.loss(p + [h, 0]) - pipe.loss(p - [h, 0])) / (2 * h)
         assert ev.grad[0] > 0 and numeric > 0   # moving away raises the loss
         assert ev.grad[0] == pytest.approx(numeric, rel=0.05)
+
+
+@needs_torch
+@pytest.mark.parametrize("coverage", ["hard", "smooth"])
+def test_fused_path_agrees_with_the_explicit_vjps(coverage):
+    """The fused PyTorch path differentiates the new term by autograd; the generic path uses
+    its explicit VJPs: they agree (torch simulator and renderer, the test beam)."""
+    scene = beam_scene(cells=(2, 6, 2), steps=100, frames=2, resolution=16)
+    pipe = cg.Pipeline(scene, simulator="torch", renderer=cg.renderer("torch", coverage=coverage),
+                       objective=cg.objective("grip", unseen_gap=GAP, target_frames=1))
+    p = np.array([0.4, 0.1])
+    fused, generic = pipe.evaluate(p, path="fused"), pipe.evaluate(p, path="generic")
+    assert fused.path == "fused" and generic.path == "generic"
+    assert fused.loss == pytest.approx(generic.loss, rel=1e-6)
+    np.testing.assert_allclose(fused.grad, generic.grad, rtol=1e-4,
+                               atol=1e-6 * np.abs(generic.grad).max())
+    assert np.all(generic.grad != 0)
