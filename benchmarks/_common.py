@@ -2,29 +2,15 @@
 
 from __future__ import annotations
 
-import importlib.util
-
 import numpy as np
 import pytest
 
+from cablegrad.frameworks import cuda_available
 from cablegrad.plugin.registry import framework_available, registered
 from cablegrad.scene.generators import trunk
 from cablegrad.scene.model import Scene, SimulationSettings
 
 DT = 5e-5
-
-
-def cuda_available() -> bool:
-    if importlib.util.find_spec("torch") is not None:
-        import torch
-
-        if torch.cuda.is_available():
-            return True
-    if importlib.util.find_spec("warp") is not None:
-        import warp as wp
-
-        return wp.is_cuda_available()
-    return False
 
 
 DEVICES = ["cpu", pytest.param("cuda:0", marks=pytest.mark.skipif(

@@ -9,7 +9,6 @@ tests/conformance``.
 
 from __future__ import annotations
 
-import importlib.util
 import itertools
 
 import numpy as np
@@ -17,22 +16,11 @@ import pytest
 
 import cablegrad as cg
 from cablegrad.chain.gradcheck import gradcheck, relative_difference
+from cablegrad.frameworks import cuda_available
 from cablegrad.plugin.registry import framework_available, registered
 
-
-def _cuda_available() -> bool:
-    if importlib.util.find_spec("torch") is not None:
-        import torch
-        if torch.cuda.is_available():
-            return True
-    if importlib.util.find_spec("warp") is not None:
-        import warp as wp
-        return wp.is_cuda_available()
-    return False
-
-
 pytestmark = [pytest.mark.gpu,
-              pytest.mark.skipif(not _cuda_available(), reason="needs a CUDA device")]
+              pytest.mark.skipif(not cuda_available(), reason="needs a CUDA device")]
 
 
 def real(kind):

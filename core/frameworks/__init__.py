@@ -73,6 +73,21 @@ def framework_available(framework: str) -> bool:
     return importlib.util.find_spec(module) is not None
 
 
+def cuda_available() -> bool:
+    """Whether a CUDA device can be used here, asked of PyTorch, else of Warp (this imports
+    whichever of them is installed, unlike :func:`framework_available`)."""
+    if importlib.util.find_spec("torch") is not None:
+        import torch
+
+        if torch.cuda.is_available():
+            return True
+    if importlib.util.find_spec("warp") is not None:
+        from cablegrad.frameworks._warp import quiet_warp
+
+        return quiet_warp().is_cuda_available()
+    return False
+
+
 def framework_of(x: Any) -> str:
     """The framework an array belongs to: ``"numpy"``, ``"torch"``, ``"jax"``, ``"warp"`` (or
     ``"other"`` for another array with ``__array__``/``__dlpack__``)."""
@@ -152,5 +167,5 @@ def astype_like(x: Any, like: Any) -> Any:
 
 
 __all__ = ["ADAPTERS", "FRAMEWORKS", "FrameworkAdapter", "adapter", "adapter_of", "all_finite",
-           "astype_like", "device_of", "framework_available", "framework_of", "scatter_rows",
-           "stack", "synchronize", "take_rows", "to_framework", "to_numpy"]
+           "astype_like", "cuda_available", "device_of", "framework_available", "framework_of",
+           "scatter_rows", "stack", "synchronize", "take_rows", "to_framework", "to_numpy"]
