@@ -55,7 +55,9 @@ def test_scene_check_checks_every_variant_and_reports_both_time_step_estimates(c
     assert main(["scene", "check", "reach"]) == 0
     out = capsys.readouterr().out
     assert "variant quick: ok" in out
-    assert "eigenvalue of M^-1 K: 8.95e-05 s; element-height bound: 5.27e-05 s" in out
+    # With the cables at the scene's pull-ratio bound ([optimizer] upper = 6) in the estimate.
+    assert "eigenvalue of M^-1 K: 8.34e-05 s; element-height bound: 5.14e-05 s" in out
+    assert "with the cables at p <= 6" in out
     assert "the elastic model at rest alone: 9.17e-05 s" in out
     assert main(["scene", "check", "reach", "--quick", "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
