@@ -12,10 +12,11 @@ from cablegrad.plugin.hookspecs import hookimpl
 
 @hookimpl
 def cablegrad_simulators():
+    from cablegrad.backends.static_fem import StaticSimulator
     from cablegrad.backends.torch_fem import TorchSimulator
     from cablegrad.backends.warp_fem import WarpSimulator
 
-    return {"warp": WarpSimulator, "torch": TorchSimulator}
+    return {"warp": WarpSimulator, "torch": TorchSimulator, "static": StaticSimulator}
 
 
 @hookimpl

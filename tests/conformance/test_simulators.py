@@ -53,3 +53,12 @@ def test_every_builtin_simulator_is_checked():
                if cls.__module__.startswith("cablegrad.")}
     assert builtin <= checked, f"built-in simulators without a conformance class: " \
                                f"{sorted(builtin - checked)}"
+
+
+class TestStaticSimulator(BuiltinSimulator):
+    # Equilibria, not rollouts: a loose tetrahedron has no resting pose, and damping acts on
+    # velocities only, so the two mass-damping checks do not apply (tests/test_static_sim.py
+    # checks that damping leaves the equilibrium alone).
+    name = "static"
+    test_mass_damping_matches_the_exact_damped_fall = None
+    test_mass_damping_gradient_matches_finite_differences = None

@@ -1,0 +1,440 @@
+"""The numerics of the ``static`` simulator (imported when a StaticSimulator is constructed).
+
+Unknowns are the positions of the free nodes, flattened as ``3 node + axis`` (float64). The
+forces are docs/physics.md's at zero velocity (every damping term and the regularised friction
+vanish there):
+
+    r(x, p) = f_el(x) + f_g + f_contact(x) - A_p x,    A_p = sum_c p_c A_c,
+    A_c = k_c M L_c W  (kron I_3),
+
+with ``L_c`` the graph Laplacian of cable c's intervals, ``W`` the barycentric via-point matrix
+and ``M`` the force map (``W^+`` or ``W^T``). Elasticity, gravity and (for analytic SDFs)
+contact derive from an energy ``E``; ``A_p`` is symmetric only for the transpose map, so for the
+paper's pseudo-inverse map the cable force is a linear non-conservative load. The line search
+therefore uses the merit ``E(x + a d) - E(x) + a d.A_p x + a^2 / 2 d.A_p d``: the energy change
+plus the cables' exact work along the search line, which is the total potential energy
+whenever one exists (docs/physics.md "Static equilibrium").
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from cablegrad.errors import MissingFrameworkError, SimulationError
+
+# Levi-Civita symbol, for d cof(F) / dF.
+_EPS = np.zeros((3, 3, 3))
+for _i, _j, _k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+    _EPS[_i, _j, _k], _EPS[_i, _k, _j] = 1.0, -1.0
+
+
+def neo_hookean(F: np.ndarray, mu: float, lam: float, alpha: float, hessian: bool,
+                project: bool):
+    """Energy density, first Piola stress and (optionally) dP/dF of the rest-stable
+    Neo-Hookean model (Smith et al. 2018, docs/physics.md) for deformation gradients `F`
+    ``(M, 3, 3)``.
+
+    ``Psi = mu/2 (I_C - 3) - mu/2 log(I_C + 1) + lam/2 (J - alpha)^2``, whose derivative is
+    docs/physics.md's ``P = mu (1 - 1/(I_C + 1)) F + lam (J - alpha) cof F``.
+
+    **Returns:** ``(psi (M,), P (M, 3, 3), dPdF (M, 9, 9) or None, clipped)``: dP/dF in
+    row-major ``3 k + l`` indexing; with `project`, each element's dP/dF with its negative
+    eigenvalues set to zero (projected Newton), and `clipped` the number of elements changed.
+    """
+    Ic = np.einsum("mij,mij->m", F, F)
+    cof = np.empty_like(F)
+    cof[:, 0] = np.cross(F[:, 1], F[:, 2])
+    cof[:, 1] = np.cross(F[:, 2], F[:, 0])
+    cof[:, 2] = np.cross(F[:, 0], F[:, 1])
+    J = np.einsum("mij,mij->m", F, cof) / 3.0
+    psi = 0.5 * mu * (Ic - 3.0) - 0.5 * mu * np.log1p(Ic) + 0.5 * lam * (J - alpha) ** 2
+    a = mu * (1.0 - 1.0 / (Ic + 1.0))
+    b = lam * (J - alpha)
+    P = a[:, None, None] * F + b[:, None, None] * cof
+    if not hessian:
+        return psi, P, None, 0
+    M = len(F)
+    f, g = F.reshape(M, 9), cof.reshape(M, 9)
+    # d cof_kl / dF_KL = eps_kKb eps_lLd F_bd.
+    HJ = np.einsum("kKb,lLd,mbd->mklKL", _EPS, _EPS, F, optimize=True).reshape(M, 9, 9)
+    D = (b[:, None, None] * HJ + (2.0 * mu / (Ic + 1.0) ** 2)[:, None, None] * f[:, :, None]
+         * f[:, None, :] + lam * g[:, :, None] * g[:, None, :])
+    D[:, np.arange(9), np.arange(9)] += a[:, None]
+    clipped = 0
+    if project:
+        w, Q = np.linalg.eigh(D)
+        neg = w[:, 0] < 0
+        clipped = int(neg.sum())
+        if clipped:
+            wq = np.clip(w[neg], 0.0, None)
+            D[neg] = np.einsum("mij,mj,mkj->mik", Q[neg], wq, Q[neg])
+    return psi, P, D, clipped
+
+
+@dataclass
+class Solution:
+    """One equilibrium: the free unknowns and the load it holds, with the solve's report."""
+
+    x: np.ndarray                 # (N, 3) positions
+    p: np.ndarray                 # (C,) pull ratios
+    iterations: int
+    load_steps: int
+    residual: float               # ||r|| / reference load
+    cache: dict = field(default_factory=dict, repr=False)
+
+
+class StaticFEM:
+    """Every constant of a scene's static problem, and the solver.
+
+    **Arguments:** the scene and the options of
+    :class:`cablegrad.backends.static_fem.StaticOptions`.
+
+    Holds nothing about an evaluation: :meth:`solve` returns a :class:`Solution`, and the
+    adjoint works on what it is given.
+    """
+
+    def __init__(self, scene, options):
+        self.scene = scene
+        self.options = options
+        mesh, mat = scene.robot, scene.material
+        X0, tets = mesh.nodes.astype(np.float64), mesh.tets.astype(np.int64)
+        self.X0, self.tets = X0, tets
+        self.N, self.M = len(X0), len(tets)
+        Dm = np.transpose(X0[tets[:, 1:]] - X0[tets[:, :1]], (0, 2, 1))
+        Dminv = np.linalg.inv(Dm)
+        self.B = np.concatenate([-Dminv.sum(1, keepdims=True), Dminv], 1)     # (M, 4, 3)
+        self.V = np.asarray(mesh.rest_volumes, dtype=np.float64)
+        self.mu, self.lam = float(mat.mu), float(mat.lam)
+        self.alpha = 1.0 + self.mu / self.lam - self.mu / (4.0 * self.lam)
+        free = ~np.asarray(scene.fixed_mask, bool)
+        self.free_nodes = free
+        self.free_dofs = np.repeat(free, 3)
+        self.nfree = int(self.free_dofs.sum())
+        dof_to_free = np.full(3 * self.N, -1, np.int64)
+        dof_to_free[self.free_dofs] = np.arange(self.nfree)
+        self.dof_to_free = dof_to_free
+        g = np.asarray(scene.simulation.gravity, dtype=np.float64)
+        m = scene.node_masses()
+        self.f_gravity = (m[:, None] * g[None, :] * free[:, None]).reshape(-1)[self.free_dofs]
+        # The force a unit strain of a mean element makes, times sqrt(unknowns): the scale of
+        # rounding errors in the residual.
+        self.force_scale = self.mu * float(np.mean(self.V)) ** (2 / 3) * math.sqrt(self.nfree)
+        self._build_assembly()
+        self._build_cables(scene)
+        self.contacts = [o for o in scene.objects if o.contact.enabled]
+        self._torch_contacts = None
+
+    # --- constants -----------------------------------------------------------------------
+    def _build_assembly(self):
+        """The element-to-matrix scatter of the free-dof Hessian, computed once: each of the
+        144 entries per element lands on one CSR slot (or none, for fixed dofs)."""
+        edofs = (3 * self.tets[:, :, None] + np.arange(3)).reshape(self.M, 12)
+        fe = self.dof_to_free[edofs]                                          # (M, 12)
+        rows = np.repeat(fe, 12, axis=1).reshape(-1)
+        cols = np.tile(fe, (1, 12)).reshape(-1)
+        keep = (rows >= 0) & (cols >= 0)
+        key = rows[keep] * self.nfree + cols[keep]
+        uniq, inverse = np.unique(key, return_inverse=True)
+        self._keep, self._slot = keep, inverse
+        r, c = np.divmod(uniq, self.nfree)
+        self._pattern = (r, c)
+        self._nnz = len(uniq)
+
+    def _build_cables(self, scene):
+        cm = scene.cable_model
+        self.num_cables = scene.num_cables
+        W, Mmap = cm.W(), cm.force_map()
+        H = cm.num_vias
+        I3 = sp.identity(3, format="csr")
+        self.A_full, self.A_ff = [], []
+        for c in range(self.num_cables):
+            sel = cm.interval_cable == c
+            ia, ib = cm.interval_a[sel], cm.interval_b[sel]
+            ones = np.ones(len(ia))
+            D = sp.csr_matrix((np.concatenate([-ones, ones]),
+                               (np.concatenate([np.arange(len(ia))] * 2),
+                                np.concatenate([ia, ib]))), shape=(len(ia), H))
+            L = (D.T @ D) * float(cm.stiffness[c])
+            A = sp.kron(sp.csr_matrix(Mmap @ L @ W), I3, format="csr")        # (3N, 3N)
+            A_rows = A[self.free_dofs]
+            self.A_full.append(A_rows.tocsr())                                # (nfree, 3N)
+            self.A_ff.append(A_rows[:, self.free_dofs].tocsr())               # (nfree, nfree)
+
+    def cable_matrix(self, p):
+        """``A_p`` restricted to the free dofs, rows and columns."""
+        out = sp.csr_matrix((self.nfree, self.nfree))
+        for c, pc in enumerate(p):
+            if pc:
+                out = out + float(pc) * self.A_ff[c]
+        return out
+
+    def cable_force_columns(self, x):
+        """``(nfree, C)``: column c is ``A_c x`` on the free rows (so ``-A_p x = -cols @ p``)."""
+        xf = x.reshape(-1)
+        if not self.num_cables:
+            return np.zeros((self.nfree, 0))
+        return np.stack([A @ xf for A in self.A_full], 1)
+
+    # --- contact -------------------------------------------------------------------------
+    def _contact_objects(self):
+        if self._torch_contacts is None:
+            try:
+                import torch
+
+                from cablegrad.backends._torch_fem_impl import ContactObject
+            except ImportError as exc:
+                raise MissingFrameworkError(
+                    f"the static simulator evaluates contact with the torch simulator's SDFs, "
+                    f"which need PyTorch ({exc}); install it with `pip install "
+                    f"'cablegrad[torch]'`") from exc
+            self._torch_contacts = [ContactObject(o, torch.float64, torch.device("cpu"))
+                                    for o in self.contacts]
+        return self._torch_contacts
+
+    def contact(self, x, jacobian: bool):
+        """Contact energy (``k pen^2 / 2`` summed), forces ``(N, 3)`` and, with `jacobian`,
+        the nodes in contact and their ``(n, 3, 3)`` force Jacobians ``d f_i / d x_i``."""
+        if not self.contacts:
+            return 0.0, None, None
+        import torch
+
+        objs = self._contact_objects()
+        xt = torch.as_tensor(x, dtype=torch.float64)
+        energy, force = 0.0, np.zeros_like(x)
+        nodes, jac = [], []
+        for obj in objs:
+            with torch.no_grad():
+                sdf, _ = obj.sdf(xt)
+                phi = (sdf - obj.margin).numpy()
+            hit = np.flatnonzero((phi < 0) & self.free_nodes)
+            if not len(hit):
+                continue
+            energy += 0.5 * obj.stiffness * float(np.sum(phi[hit] ** 2))
+            xh = xt[hit].clone().requires_grad_(jacobian)
+            with torch.enable_grad():
+                fh = obj.force(xh, torch.zeros_like(xh))
+                if jacobian:
+                    rows = [torch.autograd.grad(fh[:, k].sum(), xh, retain_graph=k < 2)[0]
+                            for k in range(3)]
+                    jac.append(torch.stack(rows, 1).numpy())                 # [i, k, l]
+                    nodes.append(hit)
+            np.add.at(force, hit, fh.detach().numpy())
+        if jacobian and nodes:
+            return energy, force, (np.concatenate(nodes), np.concatenate(jac))
+        return energy, force, (np.zeros(0, np.int64), np.zeros((0, 3, 3))) if jacobian else None
+
+    # --- energy, forces, Hessian ---------------------------------------------------------
+    def deformation_gradients(self, x):
+        return np.einsum("mak,mal->mkl", x[self.tets] - self.X0[self.tets], self.B) + np.eye(3)
+
+    def conservative_energy(self, x) -> float:
+        """Elastic + gravity + contact energy (J) at positions `x` ``(N, 3)``."""
+        psi, _, _, _ = neo_hookean(self.deformation_gradients(x), self.mu, self.lam,
+                                   self.alpha, False, False)
+        e = float(self.V @ psi) - float(self.f_gravity @ x.reshape(-1)[self.free_dofs])
+        if self.contacts:
+            e += self.contact(x, False)[0]
+        return e
+
+    def residual(self, x, p, load: float = 1.0):
+        """Free-dof forces ``r`` (N): elastic + `load` (gravity - cables) + contact."""
+        F = self.deformation_gradients(x)
+        _, P, _, _ = neo_hookean(F, self.mu, self.lam, self.alpha, False, False)
+        return self._forces(x, P, p, load)
+
+    def _forces(self, x, P, p, load):
+        fe = -self.V[:, None, None] * np.einsum("mkl,mal->mak", P, self.B)   # (M, 4, 3)
+        f = np.stack([np.bincount(self.tets.reshape(-1), weights=fe[:, :, k].reshape(-1),
+                                  minlength=self.N) for k in range(3)], 1)
+        if self.contacts:
+            f = f + self.contact(x, False)[1]
+        r = f.reshape(-1)[self.free_dofs] + load * self.f_gravity
+        if self.num_cables:
+            r = r - load * (self.cable_force_columns(x) @ p)
+        return r
+
+    def stiffness(self, x, p, load: float = 1.0, project: bool = False):
+        """``(r, K)``: the free-dof forces and ``K = -dr/dx`` (CSC), element (and contact)
+        blocks projected to PSD with `project`; with `project` False, the exact Jacobian."""
+        F = self.deformation_gradients(x)
+        _, P, D, clipped = neo_hookean(F, self.mu, self.lam, self.alpha, True, project)
+        r = self._forces(x, P, p, load)
+        B, V = self.B, self.V
+        D4 = D.reshape(-1, 3, 3, 3, 3)                                         # [m, k, l, K, L]
+        T = np.einsum("mklKL,mbL->mklbK", D4, B, optimize=True)
+        He = V[:, None, None, None, None] * np.einsum("mal,mklbK->makbK", B, T, optimize=True)
+        data = np.bincount(self._slot, weights=He.reshape(-1)[self._keep], minlength=self._nnz)
+        K = sp.csr_matrix((data, self._pattern), shape=(self.nfree, self.nfree))
+        if self.num_cables:
+            K = K + load * self.cable_matrix(p)
+        if self.contacts:
+            _, _, (nodes, jac) = self.contact(x, True)
+            if len(nodes):
+                blocks = -jac
+                if project:
+                    sym = 0.5 * (blocks + np.transpose(blocks, (0, 2, 1)))
+                    w, Q = np.linalg.eigh(sym)
+                    blocks = np.einsum("nij,nj,nkj->nik", Q, np.clip(w, 0.0, None), Q)
+                dofs = self.dof_to_free[3 * nodes[:, None] + np.arange(3)]       # (n, 3)
+                rr = np.repeat(dofs, 3, axis=1).reshape(-1)
+                cc = np.tile(dofs, (1, 3)).reshape(-1)
+                K = K + sp.csr_matrix((blocks.reshape(-1), (rr, cc)),
+                                      shape=(self.nfree, self.nfree))
+        return r, K.tocsc(), clipped
+
+    def factorize(self, K):
+        """A factorisation of `K` with ``solve(b, trans)``, by the configured solver."""
+        if self.options.solver == "superlu-symmetric":
+            # SuperLU in symmetric mode: minimum degree on A^T + A and diagonal pivots, the
+            # fast path for (nearly) symmetric positive definite matrices.
+            return spla.splu(K, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                             options={"SymmetricMode": True})
+        return spla.splu(K, permc_spec="COLAMD")
+
+    # --- Newton --------------------------------------------------------------------------
+    def reference_force(self, p) -> float:
+        """The load the residual is measured against: the gravity load's norm, or the initial
+        residual at the rest shape where that is larger (gravity off, cables pulling)."""
+        r0 = self.residual(self.X0, p)
+        return max(float(np.linalg.norm(self.f_gravity)), float(np.linalg.norm(r0)))
+
+    def newton(self, x, p, load: float, tol: float, ref: float):
+        """Newton with a backtracking line search from `x` for the load (`load` gravity, pull
+        ratios `p`, already scaled): element and contact Hessians projected to PSD (projected
+        Newton) while ``|r| > exact_below ref``, the exact Jacobian below that; a step whose
+        exact direction is not a descent direction, or finds no acceptable step, is redone
+        projected.
+
+        **Returns:** ``(x, converged, iterations, residual norm)``.
+        """
+        opts = self.options
+        p = np.asarray(p, dtype=np.float64)
+        x = x.copy()
+        r = self.residual(x, p, load)
+        rn = float(np.linalg.norm(r))
+        E = self.conservative_energy(x)
+        for it in range(opts.max_iterations):
+            if rn <= tol:
+                return x, True, it, rn
+            step = None
+            for project in ((False, True) if rn <= opts.exact_below * ref else (True,)):
+                step = self._line_search(x, r, rn, E, p, load, project)
+                if step is not None:
+                    break
+            if step is None:
+                return x, False, it + 1, rn
+            x, r, rn, E = step
+        return x, rn <= tol, opts.max_iterations, rn
+
+    def _line_search(self, x, r, rn, E, p, load, project):
+        """One Newton direction (projected or exact) and a backtracking (Armijo) search on the
+        merit of the module docstring. **Returns:** ``(x, r, |r|, E)`` after the accepted step,
+        or None (no descent direction, or no acceptable step)."""
+        _, K, _ = self.stiffness(x, p, load, project=project)
+        try:
+            d = self.factorize(K).solve(r)
+        except RuntimeError:            # singular
+            return None
+        slope = float(r @ d)            # -phi'(0)
+        if not (slope > 0 and np.all(np.isfinite(d))):
+            return None
+        xf = x.reshape(-1)
+        lin = quad = 0.0
+        if self.num_cables:
+            lin = float(d @ (load * (self.cable_force_columns(x) @ p)))
+            quad = float(d @ (self.cable_matrix(p) @ d)) * load
+        a = 1.0
+        for _ in range(40):
+            xn = xf.copy()
+            xn[self.free_dofs] += a * d
+            xn = xn.reshape(-1, 3)
+            En = self.conservative_energy(xn)
+            merit = En - E + a * lin + 0.5 * a * a * quad
+            rn_new = rnew = None
+            accepted = merit <= -1e-4 * a * slope
+            if not accepted and abs(merit) <= 1e-12 * (abs(E) + abs(En) + 1e-30):
+                # At rounding level the energy cannot rank the steps: the residual does.
+                rnew = self.residual(xn, p, load)
+                rn_new = float(np.linalg.norm(rnew))
+                accepted = rn_new < rn
+            if accepted:
+                if rnew is None:
+                    rnew = self.residual(xn, p, load)
+                    rn_new = float(np.linalg.norm(rnew))
+                return xn, rnew, rn_new, En
+            a *= 0.5
+        return None
+
+    def solve(self, p, start: Solution | None, frame: int, time: float) -> Solution:
+        """The equilibrium under pull ratios `p` by load continuation from `start` (the last
+        frame's equilibrium) or from the rest shape.
+
+        **Raises:** :class:`SimulationError` naming the frame and the residual when Newton
+        does not converge even in the smallest load step allowed.
+        """
+        opts = self.options
+        p = np.asarray(p, dtype=np.float64)
+        ref = self.reference_force(p)
+        # A floor at rounding level for a scene with no load at all (gravity off, p = 0).
+        tol = max(opts.rtol * ref, 1e-12 * self.force_scale)
+        loose = max(tol, opts.step_rtol * ref)
+        if start is None:
+            x0, p0, s0 = self.X0, np.zeros_like(p), 0.0    # rest shape: zero load
+        else:
+            x0, p0, s0 = start.x, start.p, 1.0
+
+        def load_at(s):  # (gravity factor, pull ratios) at continuation parameter s in [0, 1]
+            if start is None:
+                return s, p
+            return 1.0, p0 + s * (p - p0)
+
+        x, s, ds = x0, 0.0, 1.0 / opts.load_steps
+        total_it, steps, last = 0, 0, math.inf
+        min_ds = 1.0 / (opts.load_steps * 2 ** opts.max_bisections)
+        while s < 1.0:
+            s_try = min(1.0, s + ds)
+            g, pt = load_at(s_try)
+            final = s_try >= 1.0
+            xn, ok, it, rn = self.newton(x, pt, g, tol if final else loose, ref)
+            total_it += it
+            last = rn
+            if ok:
+                x, s, steps = xn, s_try, steps + 1
+                ds = min(2 * ds, 1.0)
+                continue
+            ds *= 0.5
+            if ds < min_ds:
+                raise SimulationError(
+                    f"the static simulator found no equilibrium for frame {frame} (t = "
+                    f"{time:.6g} s, p = {np.round(p, 6).tolist()}): Newton stopped at "
+                    f"|residual| = {rn:.3g} N = {rn / ref:.3g} of the load (asked: "
+                    f"{opts.rtol:g}) at load step {s:.4g} -> {s_try:.4g} after {total_it} "
+                    f"iterations in {steps} load steps. The pose may be unstable (buckling) or "
+                    f"contact too stiff; raise max_iterations or max_bisections, or lower the "
+                    f"pull ratios")
+        del s0
+        return Solution(x=x, p=p, iterations=total_it, load_steps=steps,
+                        residual=last / ref if ref else 0.0)
+
+    # --- adjoint -------------------------------------------------------------------------
+    def adjoint(self, sol: Solution, G: np.ndarray) -> np.ndarray:
+        """``dl/dp`` ``(R, C)`` of the equilibrium `sol` for R cotangents `G` ``(R, N, 3)``:
+        ``K^T lambda = g``, ``dl/dp_c = -lambda . A_c x`` with the exact (unprojected)
+        Jacobian ``K = -dr/dx`` at the equilibrium (factorised once per solution, kept in its
+        cache)."""
+        lu = sol.cache.get("lu")
+        if lu is None:
+            _, K, _ = self.stiffness(sol.x, sol.p, 1.0, project=False)
+            lu = spla.splu(K, permc_spec="COLAMD")
+            sol.cache["lu"] = lu
+        g = G.reshape(len(G), -1)[:, self.free_dofs].T                       # (nfree, R)
+        lam_ = lu.solve(np.ascontiguousarray(g), trans="T")
+        if lam_.ndim == 1:
+            lam_ = lam_[:, None]
+        cols = self.cable_force_columns(sol.x)                               # (nfree, C)
+        return -(lam_.T @ cols)

@@ -1,0 +1,193 @@
+"""The quasi-static simulator (``static``): the equilibrium of docs/physics.md's forces at every
+loss frame, by projected Newton, with its gradient by the implicit function theorem.
+
+This module imports no framework; numpy and scipy (dependencies of cablegrad) do the work, and
+PyTorch is imported only for scenes with contact (the SDFs are the torch simulator's). The
+numerics live in :mod:`cablegrad.backends._static_fem_impl`; docs/physics.md "Static
+equilibrium" is the formulation and its adjoint.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from cablegrad.errors import InputError
+from cablegrad.plugin.interfaces import Simulator
+from cablegrad.settings import option
+
+SOLVERS = ("superlu", "superlu-symmetric")
+
+
+@dataclass(frozen=True)
+class StaticOptions:
+    """The options of the ``static`` simulator."""
+
+    rtol: float = option(1e-8, kind="positive",
+                         doc="converged when |residual force| <= rtol x |gravity load| (2-norms)")
+    step_rtol: float = option(1e-4, kind="positive",
+                              doc="the same test for the intermediate load steps")
+    max_iterations: int = option(60, kind="posint",
+                                 doc="Newton iterations per load step before it is halved")
+    exact_below: float = option(1e-2, kind="nonneg",
+                                doc="use the exact Hessian once |residual| <= exact_below x "
+                                    "|gravity load| (projected above; 0: always projected)")
+    load_steps: int = option(1, kind="posint",
+                             doc="load steps tried first (halved on failure, doubled on success)")
+    max_bisections: int = option(8, kind="count",
+                                 doc="how many times a failing load step may be halved")
+    solver: str = option("superlu", kind="str", choices=SOLVERS,
+                         doc="sparse factorisation of the Newton systems: SuperLU with COLAMD "
+                             "(superlu) or in symmetric mode (superlu-symmetric)")
+
+
+class StaticResiduals(NamedTuple):
+    """What :meth:`StaticSimulator.vjp` needs of one forward pass.
+
+    **Fields:**
+
+    - `solutions`: the distinct equilibria (one per distinct frame pull ratio), each with a
+      cache for its factorised Jacobian.
+    - `frame_solution`: ``(T,)`` the solution of each frame.
+    - `weights`: ``(T, K)`` each frame's keyframe weights (``(T, 1)`` of ones for constant p).
+    - `p_shape`: the shape of the pull ratios given to forward.
+    """
+
+    solutions: list
+    frame_solution: np.ndarray
+    weights: np.ndarray
+    p_shape: tuple
+
+
+class StaticSimulator(Simulator):
+    """The scene's robot at rest: for every loss frame, the node positions where the elastic,
+    gravity, cable and contact forces of docs/physics.md sum to zero.
+
+    Constant pull ratios give one equilibrium, returned for every frame. Keyframed pull ratios
+    give a quasi-static path: frame k is the equilibrium under ``p(t_k)`` (the keyframe rule of
+    docs/physics.md at the frame time), solved from frame k-1's equilibrium. Velocities are zero
+    at rest, so every damping term (``material.damping``, ``mass_damping``, cable and contact
+    damping) and the regularised friction, which is viscous below ``friction_velocity``, exert
+    no force: the equilibrium is the state in which the dynamic simulators come to rest. The time
+    step is not used; the duration only places keyframes.
+
+    **Arguments:**
+
+    - `scene`: the :class:`cablegrad.Scene`.
+    - `device`: ``"cpu"``.
+    - `rtol`: convergence: ``|r| <= rtol max(|f_gravity|, |r(X0)|)`` (default 1e-8).
+    - `step_rtol`: the same test for intermediate load steps (default 1e-4).
+    - `max_iterations`: Newton iterations per load step (default 60).
+    - `load_steps`: first number of load steps (default 1: the whole load at once).
+    - `max_bisections`: halvings of a failing load step before giving up (default 8).
+    - `solver`: ``"superlu"`` (default) or ``"superlu-symmetric"``.
+
+    **Raises:** :class:`cablegrad.SimulationError` from :meth:`forward` naming the frame, its
+    pull ratios and the residual when no equilibrium is found.
+
+    :meth:`forward` returns float64 numpy ``(T, N, 3)``; :meth:`vjp` solves ``K^T lambda =
+    dl/dX`` with the exact Jacobian at each equilibrium (docs/physics.md). A frame's gradient
+    depends only on its own equilibrium, not on the warm start that found it.
+    """
+
+    framework = "numpy"
+    extra = None
+    devices = ("cpu",)
+    #: The forces of docs/physics.md, but equilibria instead of rollouts: no agreement with the
+    #: dynamic simulators frame by frame (tests/test_static_sim.py checks them at rest).
+    physics = "cablegrad-static"
+    Options = StaticOptions
+    batched = False
+
+    def __init__(self, scene, *, device: str = "cpu", **options: Any):
+        super().__init__(scene, device=device, **options)
+        from cablegrad.backends._static_fem_impl import StaticFEM
+
+        self.model = StaticFEM(scene, self.options)
+
+    @classmethod
+    def check_scene(cls, scene) -> None:
+        """What ``cablegrad scene check`` reports for a scene run with ``static``: a warning
+        naming the scene's settings this simulator does not use."""
+        unused = [f"[simulation] dt = {scene.simulation.dt:g} s"]
+        mat = scene.material
+        if mat.damping:
+            unused.append(f"material damping = {mat.damping:g} Pa s")
+        if mat.mass_damping:
+            unused.append(f"mass_damping = {mat.mass_damping:g} 1/s")
+        if any(c.damping for c in scene.cables):
+            unused.append("the cables' damping")
+        contact = [o for o in scene.objects if o.contact.enabled]
+        if any(o.contact.damping for o in contact):
+            unused.append("contact damping")
+        if any(o.contact.friction for o in contact):
+            unused.append("contact friction (zero at rest: it is viscous below "
+                          "friction_velocity)")
+        warnings.warn(
+            f"the static simulator computes resting poses: {', '.join(unused)} are not used "
+            f"(they act on velocities, which are zero at rest), and [simulation] duration = "
+            f"{scene.simulation.duration:g} s only places keyframes of keyframed pull ratios",
+            stacklevel=2)
+
+    def frame_pull_ratios(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(P_frames (T, C), weights (T, K))``: the pull ratios at each frame time by the
+        keyframe rule of docs/physics.md (K keyframes at ``k duration / (K - 1)``)."""
+        times = np.asarray(self.scene.simulation.frame_times, dtype=np.float64)
+        if p.ndim == 1:
+            return np.broadcast_to(p, (len(times), len(p))).copy(), np.ones((len(times), 1))
+        K = p.shape[0]
+        pos = np.clip(times / self.scene.simulation.duration, 0.0, 1.0) * (K - 1)
+        k = np.minimum(np.floor(pos).astype(np.int64), K - 2)
+        frac = pos - k
+        w = np.zeros((len(times), K))
+        w[np.arange(len(times)), k] = 1.0 - frac
+        w[np.arange(len(times)), k + 1] += frac
+        return w @ p, w
+
+    def forward(self, p: Any) -> tuple[np.ndarray, StaticResiduals]:
+        """The equilibria under pull ratios `p` ``(C,)`` or ``(K, C)`` at the frame times.
+
+        **Returns:** ``(X, residuals)``: float64 numpy ``(T, N, 3)`` and the residuals for
+        :meth:`vjp`.
+        """
+        p = self.check_pull_ratios(p)
+        P, w = self.frame_pull_ratios(p)
+        times = self.scene.simulation.frame_times
+        solutions, frame_solution, last = [], [], None
+        for k, pk in enumerate(P):
+            if last is None or not np.array_equal(pk, last.p):
+                last = self.model.solve(pk, last, k, float(times[k]))
+                solutions.append(last)
+            frame_solution.append(len(solutions) - 1)
+        frame_solution = np.asarray(frame_solution)
+        X = np.stack([solutions[j].x for j in frame_solution])
+        return X, StaticResiduals(solutions, frame_solution, w, tuple(p.shape))
+
+    def vjp(self, residuals: StaticResiduals, dX: Any) -> np.ndarray:
+        """``dl/dp`` for ``dl/dX`` = `dX` ``(T, N, 3)`` of the forward that returned
+        `residuals`.
+
+        **Returns:** float64 numpy shaped like that forward's `p`.
+        """
+        from cablegrad.frameworks import to_numpy
+
+        if not isinstance(residuals, StaticResiduals):
+            raise InputError(f"residuals must be what forward(p) returned beside X, got "
+                             f"{type(residuals).__name__}")
+        try:
+            G = np.asarray(to_numpy(dX), dtype=np.float64)
+        except TypeError as exc:
+            raise InputError(f"dX must be an array (numpy, torch or DLPack), got "
+                             f"{type(dX).__name__}") from exc
+        T, N = len(residuals.frame_solution), self.scene.robot.num_nodes
+        if G.shape != (T, N, 3):
+            raise InputError(f"dX has shape {G.shape}; expected {(T, N, 3)} (frames, nodes, "
+                             f"3), the shape the forward returned")
+        dp_frames = np.zeros((T, self.scene.num_cables))
+        for j, sol in enumerate(residuals.solutions):
+            frames = np.flatnonzero(residuals.frame_solution == j)
+            dp_frames[frames] = self.model.adjoint(sol, G[frames])
+        return (residuals.weights.T @ dp_frames).reshape(residuals.p_shape)
