@@ -31,6 +31,11 @@ from cablegrad.errors import MissingFrameworkError, SimulationError
 _EPS = np.zeros((3, 3, 3))
 for _i, _j, _k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
     _EPS[_i, _j, _k], _EPS[_i, _k, _j] = 1.0, -1.0
+_DIAG = np.arange(9)
+# The 36 nonzero terms of d cof_kl / dF_KL = eps_kKb eps_lLd F_bd: (3k+l, 3K+L, sign, b, d).
+_HJ_TERMS = [(3 * k + l, 3 * K + L, _EPS[k, K, b] * _EPS[l, L, d], b, d)
+             for k in range(3) for K in range(3) for b in range(3) if _EPS[k, K, b]
+             for l in range(3) for L in range(3) for d in range(3) if _EPS[l, L, d]]
 
 
 def neo_hookean(F: np.ndarray, mu: float, lam: float, alpha: float, hessian: bool,
@@ -61,19 +66,34 @@ def neo_hookean(F: np.ndarray, mu: float, lam: float, alpha: float, hessian: boo
     M = len(F)
     f, g = F.reshape(M, 9), cof.reshape(M, 9)
     # d cof_kl / dF_KL = eps_kKb eps_lLd F_bd.
-    HJ = np.einsum("kKb,lLd,mbd->mklKL", _EPS, _EPS, F, optimize=True).reshape(M, 9, 9)
-    D = (b[:, None, None] * HJ + (2.0 * mu / (Ic + 1.0) ** 2)[:, None, None] * f[:, :, None]
-         * f[:, None, :] + lam * g[:, :, None] * g[:, None, :])
-    D[:, np.arange(9), np.arange(9)] += a[:, None]
+    c2 = np.sqrt(2.0 * mu) / (Ic + 1.0)
+    fg = np.stack([c2[:, None] * f, math.sqrt(lam) * g], 2)                   # (M, 9, 2)
+    D = np.matmul(fg, fg.transpose(0, 2, 1))
+    D[:, _DIAG, _DIAG] += a[:, None]
+    for row, col, sign, b_, d_ in _HJ_TERMS:
+        D[:, row, col] += sign * b * F[:, b_, d_]
     clipped = 0
     if project:
-        w, Q = np.linalg.eigh(D)
-        neg = w[:, 0] < 0
+        neg = _not_positive_definite(D, 1e-8 * mu)
         clipped = int(neg.sum())
         if clipped:
-            wq = np.clip(w[neg], 0.0, None)
-            D[neg] = np.einsum("mij,mj,mkj->mik", Q[neg], wq, Q[neg])
+            w, Q = np.linalg.eigh(D[neg])
+            D[neg] = np.einsum("mij,mj,mkj->mik", Q, np.clip(w, 0.0, None), Q)
     return psi, P, D, clipped
+
+
+def _not_positive_definite(D: np.ndarray, shift: float) -> np.ndarray:
+    """``(M,)`` True where ``D + shift I`` has no Cholesky factor: the elements worth an
+    eigendecomposition. An element at a rigid rotation has exact zero eigenvalues that rounding
+    makes about -1e-12 mu; `shift` leaves those alone (clipping them would change nothing). Uses
+    PyTorch's per-matrix ``cholesky_ex`` (six times faster than eigendecomposing every element)
+    where PyTorch is installed, else numpy's eigenvalues."""
+    try:
+        import torch
+    except ImportError:
+        return np.linalg.eigvalsh(D)[:, 0] < -shift
+    shifted = torch.from_numpy(D + shift * np.eye(9))
+    return torch.linalg.cholesky_ex(shifted)[1].numpy() > 0
 
 
 @dataclass
@@ -232,11 +252,11 @@ class StaticFEM:
     def deformation_gradients(self, x):
         return np.einsum("mak,mal->mkl", x[self.tets] - self.X0[self.tets], self.B) + np.eye(3)
 
-    def conservative_energy(self, x) -> float:
-        """Elastic + gravity + contact energy (J) at positions `x` ``(N, 3)``."""
+    def conservative_energy(self, x, load: float = 1.0) -> float:
+        """Elastic + `load` x gravity + contact energy (J) at positions `x` ``(N, 3)``."""
         psi, _, _, _ = neo_hookean(self.deformation_gradients(x), self.mu, self.lam,
                                    self.alpha, False, False)
-        e = float(self.V @ psi) - float(self.f_gravity @ x.reshape(-1)[self.free_dofs])
+        e = float(self.V @ psi) - load * float(self.f_gravity @ x.reshape(-1)[self.free_dofs])
         if self.contacts:
             e += self.contact(x, False)[0]
         return e
@@ -265,9 +285,11 @@ class StaticFEM:
         _, P, D, clipped = neo_hookean(F, self.mu, self.lam, self.alpha, True, project)
         r = self._forces(x, P, p, load)
         B, V = self.B, self.V
-        D4 = D.reshape(-1, 3, 3, 3, 3)                                         # [m, k, l, K, L]
-        T = np.einsum("mklKL,mbL->mklbK", D4, B, optimize=True)
-        He = V[:, None, None, None, None] * np.einsum("mal,mklbK->makbK", B, T, optimize=True)
+        # He[a, k, b, K] = V sum_lL B[a, l] D[k, l, K, L] B[b, L], as 3 x 3 blocks per (k, K).
+        Dt = (V[:, None, None] * D).reshape(-1, 3, 3, 3, 3).transpose(0, 1, 3, 2, 4)
+        Bb = B[:, None, None]
+        He = np.matmul(np.matmul(Bb, Dt), Bb.transpose(0, 1, 2, 4, 3))        # [m, k, K, a, b]
+        He = He.transpose(0, 3, 1, 4, 2)                                        # [m, a, k, b, K]
         data = np.bincount(self._slot, weights=He.reshape(-1)[self._keep], minlength=self._nnz)
         K = sp.csr_matrix((data, self._pattern), shape=(self.nfree, self.nfree))
         if self.num_cables:
@@ -298,17 +320,18 @@ class StaticFEM:
 
     # --- Newton --------------------------------------------------------------------------
     def reference_force(self, p) -> float:
-        """The load the residual is measured against: the gravity load's norm, or the initial
-        residual at the rest shape where that is larger (gravity off, cables pulling)."""
-        r0 = self.residual(self.X0, p)
-        return max(float(np.linalg.norm(self.f_gravity)), float(np.linalg.norm(r0)))
+        """The load the residual is measured against: the gravity load's norm (with gravity
+        off, the residual at the rest shape)."""
+        g = float(np.linalg.norm(self.f_gravity))
+        return g if g > 0 else float(np.linalg.norm(self.residual(self.X0, p)))
 
-    def newton(self, x, p, load: float, tol: float, ref: float):
+    def newton(self, x, p, load: float, tol: float):
         """Newton with a backtracking line search from `x` for the load (`load` gravity, pull
-        ratios `p`, already scaled): element and contact Hessians projected to PSD (projected
-        Newton) while ``|r| > exact_below ref``, the exact Jacobian below that; a step whose
-        exact direction is not a descent direction, or finds no acceptable step, is redone
-        projected.
+        ratios `load p`). Option ``projection = "fallback"``: each iteration tries the exact
+        Jacobian and, where its direction does not descend the merit or no step along it is
+        acceptable, redoes the iteration with element and contact Hessians projected to PSD
+        (projected Newton); ``"always"``: projected throughout (linear convergence wherever
+        the projection is active at the equilibrium).
 
         **Returns:** ``(x, converged, iterations, residual norm)``.
         """
@@ -317,12 +340,12 @@ class StaticFEM:
         x = x.copy()
         r = self.residual(x, p, load)
         rn = float(np.linalg.norm(r))
-        E = self.conservative_energy(x)
+        E = self.conservative_energy(x, load)
         for it in range(opts.max_iterations):
             if rn <= tol:
                 return x, True, it, rn
             step = None
-            for project in ((False, True) if rn <= opts.exact_below * ref else (True,)):
+            for project in ((True,) if opts.projection == "always" else (False, True)):
                 step = self._line_search(x, r, rn, E, p, load, project)
                 if step is not None:
                     break
@@ -344,6 +367,13 @@ class StaticFEM:
         if not (slope > 0 and np.all(np.isfinite(d))):
             return None
         xf = x.reshape(-1)
+        if self.contacts:
+            # A Newton step may jump through a thin object and settle on its far side; no node
+            # moves more than contact_step in one step (the direction keeps its descent).
+            longest = float(np.sqrt((d.reshape(-1, 3) ** 2).sum(1).max())) if len(d) else 0.0
+            if longest > self.options.contact_step:
+                d = d * (self.options.contact_step / longest)
+                slope = float(r @ d)
         lin = quad = 0.0
         if self.num_cables:
             lin = float(d @ (load * (self.cable_force_columns(x) @ p)))
@@ -353,7 +383,7 @@ class StaticFEM:
             xn = xf.copy()
             xn[self.free_dofs] += a * d
             xn = xn.reshape(-1, 3)
-            En = self.conservative_energy(xn)
+            En = self.conservative_energy(xn, load)
             merit = En - E + a * lin + 0.5 * a * a * quad
             rn_new = rnew = None
             accepted = merit <= -1e-4 * a * slope
@@ -400,7 +430,7 @@ class StaticFEM:
             s_try = min(1.0, s + ds)
             g, pt = load_at(s_try)
             final = s_try >= 1.0
-            xn, ok, it, rn = self.newton(x, pt, g, tol if final else loose, ref)
+            xn, ok, it, rn = self.newton(x, pt, g, tol if final else loose)
             total_it += it
             last = rn
             if ok:

@@ -32,13 +32,16 @@ class StaticOptions:
                               doc="the same test for the intermediate load steps")
     max_iterations: int = option(60, kind="posint",
                                  doc="Newton iterations per load step before it is halved")
-    exact_below: float = option(1e-2, kind="nonneg",
-                                doc="use the exact Hessian once |residual| <= exact_below x "
-                                    "|gravity load| (projected above; 0: always projected)")
+    projection: str = option("fallback", kind="str", choices=("fallback", "always"),
+                             doc="PSD projection of the element Hessians: where the exact "
+                                 "Newton direction fails (fallback) or in every iteration")
     load_steps: int = option(1, kind="posint",
                              doc="load steps tried first (halved on failure, doubled on success)")
     max_bisections: int = option(8, kind="count",
                                  doc="how many times a failing load step may be halved")
+    contact_step: float = option(2e-3, kind="positive",
+                                 doc="with contact: the largest node displacement of one Newton "
+                                     "step (m), so that no step jumps through an object")
     solver: str = option("superlu", kind="str", choices=SOLVERS,
                          doc="sparse factorisation of the Newton systems: SuperLU with COLAMD "
                              "(superlu) or in symmetric mode (superlu-symmetric)")
@@ -78,11 +81,18 @@ class StaticSimulator(Simulator):
 
     - `scene`: the :class:`cablegrad.Scene`.
     - `device`: ``"cpu"``.
-    - `rtol`: convergence: ``|r| <= rtol max(|f_gravity|, |r(X0)|)`` (default 1e-8).
+    - `rtol`: convergence: ``|r| <= rtol |f_gravity|`` (2-norms over the free nodes; with
+      gravity off, relative to the residual at the rest shape; default 1e-8).
     - `step_rtol`: the same test for intermediate load steps (default 1e-4).
     - `max_iterations`: Newton iterations per load step (default 60).
+    - `projection`: ``"fallback"`` (default: the exact Hessian, projected to PSD element by
+      element in an iteration where the exact direction fails) or ``"always"`` (projected
+      Newton throughout).
     - `load_steps`: first number of load steps (default 1: the whole load at once).
     - `max_bisections`: halvings of a failing load step before giving up (default 8).
+    - `contact_step`: in scenes with contact, the longest node displacement of one Newton step
+      (m, default 2e-3): a longer step could carry nodes through an object thinner than it to
+      an equilibrium on its far side that no motion reaches.
     - `solver`: ``"superlu"`` (default) or ``"superlu-symmetric"``.
 
     **Raises:** :class:`cablegrad.SimulationError` from :meth:`forward` naming the frame, its

@@ -1,0 +1,233 @@
+"""The ``static`` simulator: its derivatives, its equilibria, its gradient, and agreement with the
+dynamic simulators brought to rest by heavy mass damping (docs/physics.md "Static
+equilibrium")."""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+
+import numpy as np
+import pytest
+
+from cablegrad.backends.static_fem import StaticSimulator
+from cablegrad.errors import InputError, SimulationError
+from cablegrad.testing import beam_scene
+
+
+def _perturbed(scene, scale=1e-3, seed=0):
+    rng = np.random.default_rng(seed)
+    x = scene.robot.nodes + scale * rng.standard_normal(scene.robot.nodes.shape)
+    x[scene.fixed_mask] = scene.robot.nodes[scene.fixed_mask]
+    return x
+
+
+@pytest.mark.parametrize("contact", [False, True], ids=["free", "contact"])
+@pytest.mark.parametrize("mapping", ["pinv", "transpose"])
+def test_jacobian_and_energy_match_finite_differences(contact, mapping):
+    scene = beam_scene(contact=contact, mapping=mapping)
+    model = StaticSimulator(scene).model
+    x = _perturbed(scene)
+    if contact:  # push the tip into the wall so contact forces act
+        x[:, 0] += 2e-3 * (scene.robot.nodes[:, 1] < -0.06)
+    p = np.array([1.0, 0.5])
+    r, K, _ = model.stiffness(x, p, project=False)
+    d = np.random.default_rng(1).standard_normal(model.nfree)
+    h = 1e-7
+
+    def moved(s):
+        xf = x.reshape(-1).copy()
+        xf[model.free_dofs] += s * d
+        return xf.reshape(-1, 3)
+
+    fd = -(model.residual(moved(h), p) - model.residual(moved(-h), p)) / (2 * h)
+    assert np.abs(K @ d - fd).max() <= 1e-6 * np.abs(fd).max()
+    # The conservative part (p = 0) is minus the energy's gradient.
+    r0 = model.residual(x, np.zeros(2))
+    dE = (model.conservative_energy(moved(h)) - model.conservative_energy(moved(-h))) / (2 * h)
+    assert abs(dE + r0 @ d) <= 1e-6 * abs(r0 @ d)
+    # The projected Hessian is the exact one wherever the exact one is already PSD.
+    _, Kp, clipped = model.stiffness(x, p, project=True)
+    assert clipped < model.M and np.isfinite(Kp.data).all()
+
+
+# projection = "always" with the pinv map converges only linearly (the projection stays active
+# at the equilibrium) and stalls on this beam: not a combination to offer as working.
+@pytest.mark.parametrize("mapping, projection", [("pinv", "fallback"), ("transpose", "fallback"),
+                                                 ("transpose", "always")])
+def test_equilibrium_balances_the_forces(mapping, projection):
+    scene = beam_scene(mapping=mapping)
+    sim = StaticSimulator(scene, projection=projection)
+    p = np.array([2.0, 0.5])
+    X, res = sim.forward(p)
+    sol = res.solutions[0]
+    r = sim.model.residual(sol.x, p)
+    gravity = np.linalg.norm(sim.model.f_gravity)
+    assert np.linalg.norm(r) <= 1e-8 * gravity
+    assert sol.residual <= 1e-8
+    # Every frame is the one equilibrium of constant p; the stronger +x cable bends it to +x.
+    assert np.array_equal(X[0], X[-1]) and len(res.solutions) == 1
+    tip = scene.robot.nodes[:, 1].argmin()
+    assert X[-1, tip, 0] > scene.robot.nodes[tip, 0] + 1e-3
+    # With no cable pull it sags under gravity alone.
+    hanging = sim.simulate(np.zeros(2))[-1]
+    free = ~scene.fixed_mask
+    assert (hanging[free, 1] < scene.robot.nodes[free, 1]).all()
+
+
+def test_damping_and_friction_do_not_move_the_equilibrium():
+    base = beam_scene(contact=True)
+    p = np.array([3.0, 0.0])
+    X0 = StaticSimulator(base).simulate(p)
+    wall = base.objects[1]
+    soft = dataclasses.replace(wall, contact=dataclasses.replace(wall.contact, friction=0.0,
+                                                                  damping=0.0))
+    other = dataclasses.replace(
+        base, material=dataclasses.replace(base.material, damping=0.0, mass_damping=50.0),
+        objects=[base.objects[0], soft])
+    X1 = StaticSimulator(other).simulate(p)
+    np.testing.assert_allclose(X1, X0, rtol=0, atol=1e-12)
+
+
+def test_contact_holds_the_tip_out_of_the_wall():
+    scene = beam_scene(contact=True)
+    p = np.array([4.0, 0.0])
+    X_contact = StaticSimulator(scene).simulate(p)[-1]
+    X_free = StaticSimulator(beam_scene()).simulate(p)[-1]
+    wall_face = scene.objects[1].shape.center[0] - scene.objects[1].shape.extents[0] / 2
+    tip = scene.robot.nodes[:, 1] < -0.07
+    assert X_free[tip, 0].max() > wall_face + 1e-3, "the free beam would pass the wall"
+    # Penalty contact: the tip stops within the penetration its stiffness allows.
+    assert X_contact[tip, 0].max() < wall_face + 1e-3
+    assert X_contact[tip, 0].max() < X_free[tip, 0].max() - 1e-3
+
+
+def _fd_gradient(sim, p, w, directions, h):
+    def loss(q):
+        return float(np.sum(w * sim.simulate(q)))
+
+    return np.array([(loss(p + h * u) - loss(p - h * u)) / (2 * h) for u in directions])
+
+
+@pytest.mark.parametrize("case", ["constant", "keyframed", "contact"])
+def test_gradient_matches_central_differences_to_1e_5(case):
+    scene = beam_scene(contact=case == "contact", frames=3)
+    sim = StaticSimulator(scene, rtol=1e-12)
+    rng = np.random.default_rng(5)
+    p = {"constant": np.array([1.0, 0.5]), "contact": np.array([3.0, 0.2]),
+         "keyframed": np.array([[0.3, 0.6], [1.2, 0.4], [0.8, 0.9]])}[case]
+    w = rng.standard_normal((3, scene.robot.num_nodes, 3))
+    X, res = sim.forward(p)
+    g = sim.vjp(res, w)
+    assert g.shape == p.shape
+    directions = [rng.uniform(-1, 1, p.shape) for _ in range(2)]
+    fd = _fd_gradient(sim, p, w, directions, 1e-3)
+    analytic = np.array([np.sum(g * u) for u in directions])
+    np.testing.assert_allclose(analytic, fd, rtol=1e-5, atol=1e-5 * np.abs(fd).max())
+
+
+def test_keyframed_path_frames_are_the_equilibria_of_their_pull_ratios():
+    # Each frame of a quasi-static path is warm-started from the last, yet equals the
+    # equilibrium solved from rest: the equilibrium is unique here, so neither X nor the
+    # gradient depends on the warm-start chain.
+    scene = beam_scene(frames=3)
+    sim = StaticSimulator(scene, rtol=1e-12)
+    p = np.array([[0.0, 0.0], [2.0, 0.5], [1.0, 1.5]])
+    X, res = sim.forward(p)
+    P, weights = sim.frame_pull_ratios(p)
+    w = np.random.default_rng(0).standard_normal(X.shape)
+    g = sim.vjp(res, w)
+    g_frames = []
+    for k, pk in enumerate(P):
+        Xk, rk = sim.forward(pk)
+        np.testing.assert_allclose(X[k], Xk[0], rtol=0, atol=1e-11)
+        only_k = np.zeros_like(w)
+        only_k[0] = w[k]          # the loss of frame k alone, on this constant-p forward
+        g_frames.append(sim.vjp(rk, only_k))
+    np.testing.assert_allclose(g, weights.T @ np.array(g_frames), rtol=1e-9, atol=1e-12)
+
+
+def test_no_equilibrium_is_a_clear_error():
+    # One Newton iteration and no halving cannot reach 1e-8 from the rest shape.
+    sim = StaticSimulator(beam_scene(), max_iterations=1, max_bisections=0)
+    with pytest.raises(SimulationError, match=r"no equilibrium for frame 0 .* p = \[2\.0, "
+                                              r"0\.0\].*residual"):
+        sim.forward(np.array([2.0, 0.0]))
+
+
+@pytest.mark.parametrize("options, match", [({"rtol": 0.0}, "rtol"),
+                                            ({"solver": "cholmod"}, "solver"),
+                                            ({"projection": "never"}, "projection")])
+def test_rejects_bad_options(options, match):
+    with pytest.raises(InputError, match=match):
+        StaticSimulator(beam_scene(), **options)
+
+
+def test_scene_check_names_the_unused_settings():
+    scene = beam_scene(contact=True, mass_damping=5.0)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        StaticSimulator.check_scene(scene)
+    text = " ".join(str(w.message) for w in caught)
+    for word in ("dt = ", "material damping", "mass_damping", "contact friction",
+                 "duration", "not used"):
+        assert word in text, (word, text)
+
+
+def _settled(scene, p, backend, seconds, alpha):
+    """The dynamic simulator's last frame after `seconds` with mass damping `alpha` (1/s),
+    chosen near twice the slowest mode's angular frequency: every mode then decays at a rate
+    of about alpha / 2 or more."""
+    from cablegrad.plugin import registry
+
+    sim = scene.simulation
+    steps = int(round(seconds / sim.dt))
+    settled = dataclasses.replace(
+        scene, material=dataclasses.replace(scene.material, mass_damping=alpha),
+        simulation=dataclasses.replace(sim, duration=steps * sim.dt,
+                                       frame_times=np.array([steps * sim.dt])))
+    cls = registry.lookup("simulators", backend)
+    X = cls(settled, device="cpu", dtype="float64").simulate(p)
+    from cablegrad.frameworks import to_numpy
+
+    return np.asarray(to_numpy(X), np.float64)[-1], settled
+
+
+def _frictionless(scene):
+    # Friction exerts no force at rest, but its viscous regime (below friction_velocity) makes
+    # the dynamic robot creep along the wall for seconds (measured: warp 3 mm off after 1.5 s
+    # with the test beam's friction 0.3); the equilibrium is the same without it.
+    objects = [dataclasses.replace(o, contact=dataclasses.replace(o.contact, friction=0.0))
+               if o.contact.enabled else o for o in scene.objects]
+    return dataclasses.replace(scene, objects=objects)
+
+
+@pytest.mark.parametrize("backend, contact", [("torch", False), ("warp", False),
+                                              ("warp", True)],
+                         ids=["torch-free", "warp-free", "warp-contact"])
+def test_dynamic_simulators_settle_on_the_static_beam(backend, contact):
+    pytest.importorskip(backend)
+    scene = _frictionless(beam_scene(contact=contact))
+    p = np.array([3.0, 0.5])
+    # The beam's first bending mode: about 37 rad/s (Euler-Bernoulli, 8 cm, E = 149 kPa).
+    X_dyn, settled = _settled(scene, p, backend, 1.5, 60.0)
+    X_static = StaticSimulator(settled).simulate(p)[-1]
+    gap = np.abs(X_dyn - X_static).max()
+    assert gap <= 1e-4, f"{backend} at rest is {gap * 1e3:.3g} mm from the static equilibrium"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name, p", [("reach", [1.0, 0.3, 0.0]), ("egg", [0.5, 1.0, 0.0, 0.3,
+                                                                         0.8])],
+                         ids=["short-trunk", "starfish-egg-contact"])
+def test_dynamic_warp_settles_on_the_static_robot(name, p):
+    pytest.importorskip("warp")
+    from cablegrad.scene.file import load_scene
+
+    scene = _frictionless(load_scene(name, variant="quick"))
+    p = np.asarray(p)
+    # The trunk's swing: about 7 rad/s (docs/physics.md "Damping models").
+    X_dyn, settled = _settled(scene, p, "warp", 3.0, 14.0)
+    X_static = StaticSimulator(settled).simulate(p)[-1]
+    gap = np.abs(X_dyn - X_static).max()
+    assert gap <= 1e-4, f"warp at rest is {gap * 1e3:.3g} mm from the static equilibrium"
