@@ -193,24 +193,17 @@ def _settled(scene, p, backend, seconds, alpha):
     return np.asarray(to_numpy(X), np.float64)[-1], settled
 
 
-def _frictionless(scene):
-    # Friction exerts no force at rest, but its viscous regime (below friction_velocity) makes
-    # the dynamic robot creep along the wall for seconds (measured: warp 3 mm off after 1.5 s
-    # with the test beam's friction 0.3); the equilibrium is the same without it.
-    objects = [dataclasses.replace(o, contact=dataclasses.replace(o.contact, friction=0.0))
-               if o.contact.enabled else o for o in scene.objects]
-    return dataclasses.replace(scene, objects=objects)
-
-
-@pytest.mark.parametrize("backend, contact", [("torch", False), ("warp", False),
-                                              ("warp", True)],
-                         ids=["torch-free", "warp-free", "warp-contact"])
+@pytest.mark.parametrize("backend, contact", [
+    pytest.param("torch", False, marks=pytest.mark.slow), ("warp", False), ("warp", True),
+    pytest.param("torch", True, marks=pytest.mark.slow)],
+    ids=["torch-free", "warp-free", "warp-contact", "torch-contact"])
 def test_dynamic_simulators_settle_on_the_static_beam(backend, contact):
     pytest.importorskip(backend)
-    scene = _frictionless(beam_scene(contact=contact))
+    scene = beam_scene(contact=contact)       # contact with friction 0.3: none at rest
     p = np.array([3.0, 0.5])
-    # The beam's first bending mode: about 37 rad/s (Euler-Bernoulli, 8 cm, E = 149 kPa).
-    X_dyn, settled = _settled(scene, p, backend, 1.5, 60.0)
+    # The beam's first bending mode: about 37 rad/s (Euler-Bernoulli, 8 cm, E = 149 kPa), so
+    # alpha = 60 1/s decays every mode at 30 1/s or faster: e^-18 in 0.6 s.
+    X_dyn, settled = _settled(scene, p, backend, 0.6, 60.0)
     X_static = StaticSimulator(settled).simulate(p)[-1]
     gap = np.abs(X_dyn - X_static).max()
     assert gap <= 1e-4, f"{backend} at rest is {gap * 1e3:.3g} mm from the static equilibrium"
@@ -224,7 +217,7 @@ def test_dynamic_warp_settles_on_the_static_robot(name, p):
     pytest.importorskip("warp")
     from cablegrad.scene.file import load_scene
 
-    scene = _frictionless(load_scene(name, variant="quick"))
+    scene = load_scene(name, variant="quick")
     p = np.asarray(p)
     # The trunk's swing: about 7 rad/s (docs/physics.md "Damping models").
     X_dyn, settled = _settled(scene, p, "warp", 3.0, 14.0)
