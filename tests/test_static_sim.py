@@ -193,8 +193,9 @@ def _settled(scene, p, backend, seconds, alpha):
     return np.asarray(to_numpy(X), np.float64)[-1], settled
 
 
+# The torch beam against the wall took 10 to 80 s (eager float64 contact, 12,000 steps): slow.
 @pytest.mark.parametrize("backend, contact", [
-    pytest.param("torch", False, marks=pytest.mark.slow), ("warp", False), ("warp", True),
+    ("torch", False), ("warp", False), ("warp", True),
     pytest.param("torch", True, marks=pytest.mark.slow)],
     ids=["torch-free", "warp-free", "warp-contact", "torch-contact"])
 def test_dynamic_simulators_settle_on_the_static_beam(backend, contact):
