@@ -225,3 +225,19 @@ def test_dynamic_warp_settles_on_the_static_robot(name, p):
     X_static = StaticSimulator(settled).simulate(p)[-1]
     gap = np.abs(X_dyn - X_static).max()
     assert gap <= 1e-4, f"warp at rest is {gap * 1e3:.3g} mm from the static equilibrium"
+
+
+def test_simulate_cli_prints_and_writes_the_resting_pose(tmp_path, capsys):
+    import json
+
+    from cablegrad.cli.main import main
+
+    out = tmp_path / "sim"
+    assert main(["simulate", "example", "--simulator", "static", "--p", "1.5", "--out",
+                 str(out)]) == 0
+    printed = capsys.readouterr().out
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["simulator"] == "static" and summary["p"] == [1.5]
+    distance = summary["metrics"]["ball"]["target_distance"]
+    assert f"target_distance {distance}" in printed
+    assert list((out / "snapshots").glob("*.png"))
