@@ -32,9 +32,12 @@ DEVICES = ["cpu", pytest.param("cuda:0", marks=pytest.mark.skipif(
 
 
 def available(kind: str) -> list[str]:
-    """Installed plugins of `kind`; Newton first: the other simulators are timed against it."""
+    """Installed plugins of `kind`; Newton first: the other simulators are timed against it.
+    Simulators without time steps (``static``: resting poses) have their own benchmark,
+    bench_static.py, and are left out of the per-step rows."""
     names = [n for n, c in registered(kind).items()
-             if framework_available(getattr(c, "framework", "numpy"))]
+             if framework_available(getattr(c, "framework", "numpy"))
+             and getattr(c, "physics", "") != "cablegrad-static"]
     return sorted(names, key=lambda n: (n != "newton", n))
 
 
