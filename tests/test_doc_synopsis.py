@@ -30,7 +30,7 @@ def test_the_synopsis_and_table_name_every_argument_of_the_parser():
         for flag in action.option_strings:
             assert f"[{flag}" in synopsis and f"`{flag}" in table, flag
     assert "[--coverage hard|smooth]" in synopsis and "[--fd]" in synopsis
-    assert "`--eps EPS` | finite-difference step in p (default 0.005)" in table
+    assert "`--eps EPS` | finite-difference step in p (a number > 0) (default 0.005)" in table
 
 
 def test_the_check_reports_a_stale_synopsis(tmp_path, capsys):
