@@ -255,7 +255,8 @@ class SimulatorContract:
     def test_agrees_with_the_reference_physics(self, make_simulator, scene, case):
         physics = type(make_simulator(scene)).physics
         if physics != "cablegrad":
-            pytest.skip(f"physics {physics!r}: the engine's own model, not docs/physics.md")
+            pytest.skip(f"physics {physics!r}: not the dynamic rollout of docs/physics.md "
+                        f"(the class's `physics` label), so no rollout to compare")
         scene = beam_scene(steps=200, frames=4, contact=case == "contact")
         sim = make_simulator(scene)
         if importlib.util.find_spec("torch") is None:
