@@ -240,7 +240,8 @@ def served_scene(tmp_path):
 
 
 def test_a_dynamic_scene_slider_resimulates_and_plays_the_rollout(tmp_path, served_scene):
-    s = served_scene(tiny_scene(tmp_path))
+    # The scene's own dynamic simulator, named: the default is "static" where it is registered.
+    s = served_scene(tiny_scene(tmp_path), simulator="warp")
     c, v = s.controls, s.viewer
     assert s.mode == "scene" and not c.static and s.url.startswith("http://127.0.0.1:")
     wait_for(lambda: c.evaluations >= 1, what="the first rollout")
@@ -284,38 +285,28 @@ def test_a_dynamic_scene_slider_resimulates_and_plays_the_rollout(tmp_path, serv
 
 
 def test_a_static_simulator_is_the_default_and_shows_the_pose_at_once(tmp_path, served_scene):
-    import pipeline_doubles
-
+    """The registered `static` simulator (resting poses) drives the sliders by default."""
     from cablegrad.view.server import default_simulator
 
-    class Plugin:
-        @cg.hookimpl
-        def cablegrad_simulators(self):
-            return {"static": pipeline_doubles.LinearSimulator}
-
-    name = cg.register(Plugin(), name="view-test-static")
-    try:
-        scene_path = tiny_scene(tmp_path)
-        # Three keyframes and an upper bound: one slider per cable and keyframe, up to it.
-        scene_path.write_text(scene_path.read_text().replace(
-            'method = "gd"', 'method = "gd"\nkeyframes = 3\nupper = 1.5'))
-        assert default_simulator(cg.load_scene(scene_path), None) == "static"
-        assert default_simulator(cg.load_scene(scene_path), "warp") == "warp"
-        s = served_scene(scene_path)
-        c, v = s.controls, s.viewer
-        assert c.pipe.simulator_name == "static" and c.static
-        assert [x.label for x in c.sliders] == ["cable0 key 0", "cable0 key 1", "cable0 key 2"]
-        assert all(x.max == 1.5 for x in c.sliders)
-        wait_for(lambda: c.evaluations >= 1, what="the first pose")
-        c.sliders[2].value = 0.5
-        wait_for(lambda: c.evaluations >= 2, what="the pose at the last keyframe's 0.5")
-        assert c.state.playback.p.tolist() == [[0.0], [0.0], [0.5]]
-        last = len(c.state.playback.times) - 1
-        assert v.frame == last and not v._playing.is_set()  # shown at once, not played
-        np.testing.assert_allclose(v.robot.vertices,
-                                   c.state.playback.positions[last][v.surface_nodes], atol=1e-6)
-    finally:
-        cg.unregister(name)
+    scene_path = tiny_scene(tmp_path)
+    # Three keyframes and an upper bound: one slider per cable and keyframe, up to it.
+    scene_path.write_text(scene_path.read_text().replace(
+        'method = "gd"', 'method = "gd"\nkeyframes = 3\nupper = 1.5'))
+    assert default_simulator(cg.load_scene(scene_path), None) == "static"
+    assert default_simulator(cg.load_scene(scene_path), "warp") == "warp"
+    s = served_scene(scene_path)
+    c, v = s.controls, s.viewer
+    assert c.pipe.simulator_name == "static" and c.static
+    assert [x.label for x in c.sliders] == ["cable0 key 0", "cable0 key 1", "cable0 key 2"]
+    assert all(x.max == 1.5 for x in c.sliders)
+    wait_for(lambda: c.evaluations >= 1, what="the first pose")
+    c.sliders[2].value = 0.5
+    wait_for(lambda: c.evaluations >= 2, what="the pose at the last keyframe's 0.5")
+    assert c.state.playback.p.tolist() == [[0.0], [0.0], [0.5]]
+    last = len(c.state.playback.times) - 1
+    assert v.frame == last and not v._playing.is_set()  # shown at once, not played
+    np.testing.assert_allclose(v.robot.vertices,
+                               c.state.playback.positions[last][v.surface_nodes], atol=1e-6)
 
 
 def test_a_run_folder_plays_its_trajectory(tmp_path, served_scene):

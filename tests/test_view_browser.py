@@ -208,8 +208,10 @@ def test_run_page_draws_the_robot_and_the_time_slider_moves_it(browser, run_fold
 def test_scene_page_cable_slider_changes_the_pose(browser, tiny, tmp_path):
     from cablegrad.view.server import open_viewer
 
-    served = open_viewer(tiny, port=0)
-    assert not served.controls.static     # the scene's own (dynamic) simulator: no 'static'
+    # The scene's own dynamic simulator, named (the default is the built-in "static"): the
+    # slider then re-simulates and plays a rollout, the longer path through the page.
+    served = open_viewer(tiny, port=0, simulator="warp")
+    assert not served.controls.static
     try:
         page, external = open_page(browser, served.url)
         wait_until_text(page, r"p = \[0\.0\]: loss")

@@ -19,14 +19,14 @@ DEFAULT_PORT = 8080
 def _port(text: str) -> int:
     import argparse
 
+    # The words of the project's other number arguments (cablegrad.cli.arguments).
+    expected = "a whole number from 0 to 65535 (0 picks a free port)"
     try:
         value = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--port {text!r}: expected a whole number from 0 to "
-                                         f"65535") from None
+        value = -1
     if not 0 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"--port {value}: expected a whole number from 0 to "
-                                         f"65535 (0 picks a free port)")
+        raise argparse.ArgumentTypeError(f"must be {expected}, got {text!r}")
     return value
 
 
