@@ -1059,8 +1059,10 @@ def test_a_run_warns_what_scene_check_warns(tmp_path, capsys, change, extra, fra
 
 
 def test_lbfgs_with_smooth_coverage_does_not_warn(tmp_path, capsys):
+    # A renderer that renders smooth coverage (the test double renders hard only, which is
+    # refused for a smooth scene).
     found = _run_warnings(tmp_path, capsys, _gradcheck_text(), "--method", "lbfgs",
-                          "--coverage", "smooth")
+                          "--coverage", "smooth", "--renderer", "torch")
     assert found == []
 
 
