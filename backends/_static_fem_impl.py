@@ -267,12 +267,14 @@ class StaticFEM:
         _, P, _, _ = neo_hookean(F, self.mu, self.lam, self.alpha, False, False)
         return self._forces(x, P, p, load)
 
-    def _forces(self, x, P, p, load):
+    def _forces(self, x, P, p, load, contact_force=None):
+        """The free-dof forces from first Piola stresses `P`; `contact_force` ``(N, 3)`` where
+        the caller has it already (None: evaluated here)."""
         fe = -self.V[:, None, None] * np.einsum("mkl,mal->mak", P, self.B)   # (M, 4, 3)
         f = np.stack([np.bincount(self.tets.reshape(-1), weights=fe[:, :, k].reshape(-1),
                                   minlength=self.N) for k in range(3)], 1)
         if self.contacts:
-            f = f + self.contact(x, False)[1]
+            f = f + (self.contact(x, False)[1] if contact_force is None else contact_force)
         r = f.reshape(-1)[self.free_dofs] + load * self.f_gravity
         if self.num_cables:
             r = r - load * (self.cable_force_columns(x) @ p)
@@ -283,7 +285,10 @@ class StaticFEM:
         blocks projected to PSD with `project`; with `project` False, the exact Jacobian."""
         F = self.deformation_gradients(x)
         _, P, D, clipped = neo_hookean(F, self.mu, self.lam, self.alpha, True, project)
-        r = self._forces(x, P, p, load)
+        # Contact once per call: its forces enter r, its Jacobians K.
+        contact_force, (nodes, jac) = self.contact(x, True)[1:] if self.contacts else \
+            (None, (None, None))
+        r = self._forces(x, P, p, load, contact_force)
         B, V = self.B, self.V
         # He[a, k, b, K] = V sum_lL B[a, l] D[k, l, K, L] B[b, L], as 3 x 3 blocks per (k, K).
         Dt = (V[:, None, None] * D).reshape(-1, 3, 3, 3, 3).transpose(0, 1, 3, 2, 4)
@@ -295,7 +300,6 @@ class StaticFEM:
         if self.num_cables:
             K = K + load * self.cable_matrix(p)
         if self.contacts:
-            _, _, (nodes, jac) = self.contact(x, True)
             if len(nodes):
                 blocks = -jac
                 if project:
