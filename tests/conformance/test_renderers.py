@@ -29,6 +29,8 @@ class BuiltinRenderer(RendererContract):
             cls = registry.lookup("renderers", self.name)
         except MissingFrameworkError as err:
             pytest.skip(str(err))
+        if TEST_DEVICE.split(":")[0] not in cls.devices:
+            pytest.skip(f"the {self.name!r} renderer runs on {', '.join(cls.devices)} only")
         return lambda **options: cls(device=TEST_DEVICE, **options)
 
     def test_runs_on_the_cpu(self):

@@ -35,6 +35,9 @@ class BuiltinSimulator(SimulatorContract):
             cls = registry.lookup("simulators", self.name)
         except MissingFrameworkError as err:
             pytest.skip(str(err))
+        if TEST_DEVICE.split(":")[0] not in cls.devices:
+            # A CPU-only backend (the static simulator) has no CUDA contract to hold.
+            pytest.skip(f"the {self.name!r} simulator runs on {', '.join(cls.devices)} only")
         return lambda scene, **options: cls(scene, device=TEST_DEVICE, **options)
 
     def test_runs_on_the_cpu(self):
