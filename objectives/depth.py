@@ -43,6 +43,13 @@ option of ``grip`` and ``reach``) restricts the target term to the last loss fra
 tasks are checked. Obstacle terms are unchanged. docs/experiments.md ("Objectives whose minimum
 is the task") gives the measurements behind the form and the alternatives tried.
 
+With ``seen_gap = "clipped"`` a seen pixel costs ``min(Delta, D)`` instead (unseen pixels
+still ``D``): the paper's gap and depth derivative (1) up to ``D``, nothing beyond. Where every
+seen gap is below ``D`` (``D`` at least the cameras' far clip, for example) the hard-coverage
+gradient is then exactly the paper's and only the loss's value changes: an unseen pixel counts
+as if the robot were at distance ``D``. The coverage derivative is ``c_s (min(Delta, D) - D)
+<= 0``, as for the saturated form.
+
 The paper has one target; with several targets, the target term is their mean. ``combined``
 with no obstacle is ``alpha grip`` (the paper's sum over an empty Q is taken as 0), and
 ``avoid`` alone averages over every obstacle.
@@ -84,6 +91,10 @@ _UNSEEN_GAP_DOC = ("gap D (m) that a target pixel costs where the robot is not s
                    "target's view never lowers the loss; leave it out for the paper's equation "
                    "4 (unseen pixels cost 0)")
 
+_SEEN_GAP_DOC = ("with unseen_gap D: how a seen target pixel's gap is limited at D, 'saturated' "
+                 "(D gap / (D + gap), smooth, weighing far pixels less) or 'clipped' (min(gap, "
+                 "D): the paper's gap and gradient up to D, nothing beyond)")
+
 _TARGET_FRAMES_DOC = ("how many of the last loss frames the grip term averages, where the robot "
                       "should have arrived; leave it out to use every frame")
 
@@ -96,6 +107,8 @@ class GripOptions:
                                       doc=_UNSEEN_GAP_DOC)
     target_frames: int | None = option(None, kind="posint", optional=True,
                                        doc=_TARGET_FRAMES_DOC)
+    seen_gap: str = option("saturated", kind="str", choices=("saturated", "clipped"),
+                           doc=_SEEN_GAP_DOC)
 
 
 @dataclass(frozen=True)
@@ -119,6 +132,8 @@ class CombinedOptions:
                                        doc=_TARGET_FRAMES_DOC)
     unseen_gap: float | None = option(None, kind="positive", optional=True,
                                       doc=_UNSEEN_GAP_DOC)
+    seen_gap: str = option("saturated", kind="str", choices=("saturated", "clipped"),
+                           doc=_SEEN_GAP_DOC)
 
 
 @dataclass(frozen=True)
@@ -167,6 +182,11 @@ class _DepthGapObjective(Objective):
         seen gaps saturate (None: the paper's term, unseen pixels cost 0)."""
         return None
 
+    def seen_limit(self, image: ObjectImages) -> str:
+        """How a seen pixel's gap is limited at the unseen gap: ``"saturated"`` or
+        ``"clipped"`` (module docstring)."""
+        return "saturated"
+
     @staticmethod
     def _need(images, role: str, objective: str) -> list[str]:
         names = [n for n, im in images.items() if im.role == role]
@@ -179,6 +199,12 @@ class _DepthGapObjective(Objective):
         return names
 
     def _check(self, images: Mapping[str, ObjectImages]) -> None:
+        opts = getattr(self, "options", None)
+        if getattr(opts, "seen_gap", "saturated") != "saturated" and \
+                getattr(opts, "unseen_gap", None) is None:
+            raise InputError(f"objective {self.name!r}: seen_gap = {opts.seen_gap!r} limits "
+                             f"seen gaps at unseen_gap, which is not set; add unseen_gap = D "
+                             f"(metres) to the objective's options, or leave seen_gap out")
         if not isinstance(images, Mapping) or not images:
             raise InputError(f"objective {self.name!r} expects a non-empty mapping "
                              f"{{object name: ObjectImages}}, got {type(images).__name__}")
@@ -309,12 +335,19 @@ class _DepthGapObjective(Objective):
             both = xp.astype(xp.logical_and(im.robot_mask, im.object_mask[None, ...]), dtype)
         frames = (xp.ones_like(delta) if keep is None else xp.astype(keep, dtype)
                   * xp.ones_like(delta))
-        saturated = delta * (unseen / (unseen + delta))
         missing = (object_cover - both) * frames
+        if self.seen_limit(im) == "clipped":
+            # s = min(Delta, D): slope 1 below D, 0 from D on (the subgradient 0 at the kink).
+            below = xp.logical_and(positive, delta < unseen)
+            saturated = xp.where(below, delta, xp.zeros_like(delta) + unseen)
+            saturated = xp.where(positive, saturated, xp.zeros_like(delta))
+            slope = xp.astype(below, dtype)
+        else:
+            saturated = delta * (unseen / (unseen + delta))
+            # d s / d Delta = D^2 / (D + Delta)^2 where Delta > 0 (Delta is 0 outside the kept
+            # frames and the covered pixels, where `positive` is false).
+            slope = xp.astype(positive, dtype) * (unseen / (unseen + delta)) ** 2
         term = (xp.sum(both * saturated) + unseen * xp.sum(missing)) * scale
-        # d s / d Delta = D^2 / (D + Delta)^2 where Delta > 0 (Delta is 0 outside the kept
-        # frames and the covered pixels, where `positive` is false).
-        slope = xp.astype(positive, dtype) * (unseen / (unseen + delta)) ** 2
         if not self.fractional(im):
             return term, ((slope, scale, dtype), None)
         # The derivative in c_r: c_s (s - D) on the kept frames.
@@ -401,6 +434,9 @@ class Grip(_DepthGapObjective):
     def unseen(self, image):
         return self.options.unseen_gap if image.role == "target" else None
 
+    def seen_limit(self, image):
+        return self.options.seen_gap
+
     def weights(self, images):
         targets = self._need(images, "target", self.name)
         return {n: 1.0 / len(targets) for n in targets}
@@ -464,6 +500,9 @@ class Combined(_ObstacleMargin, _DepthGapObjective):
 
     def unseen(self, image):
         return self.options.unseen_gap if image.role == "target" else None
+
+    def seen_limit(self, image):
+        return self.options.seen_gap
 
     def weights(self, images):
         targets = self._need(images, "target", self.name)

@@ -51,7 +51,10 @@ CASES = [("grip", {"unseen_gap": GAP}, 1),
          ("reach", {"unseen_gap": GAP}, 1),
          ("combined", {"unseen_gap": GAP, "alpha": 0.4}, 1),
          ("combined", {"unseen_gap": 0.05, "alpha": 0.3, "target_frames": 1, "margin": 0.05,
-                       "push_out": True}, 2)]
+                       "push_out": True}, 2),
+         ("grip", {"unseen_gap": GAP, "seen_gap": "clipped"}, 1),
+         ("combined", {"unseen_gap": 0.05, "alpha": 0.3, "target_frames": 2, "margin": 0.05,
+                       "seen_gap": "clipped"}, 2)]
 
 
 @pytest.mark.parametrize("fractional", [False, True], ids=["hard", "smooth"])
@@ -109,6 +112,11 @@ def test_unseen_pixels_cost_the_gap_and_seen_gaps_saturate(fractional):
     assert float(obj.loss({"t0": t})) < GAP * c_s.mean()
     # Without the option it is the paper's equation 5 (and `combined`'s grip term alike).
     assert float(cg.objective("grip").loss({"t0": t})) == pytest.approx(np.mean(c_r * c_s * gap))
+    # seen_gap = "clipped": the paper's gap up to D, D from there on.
+    clipped = cg.objective("grip", unseen_gap=GAP, seen_gap="clipped")
+    want = np.mean(c_s * (c_r * np.minimum(gap, GAP) + (1 - c_r) * GAP))
+    assert float(clipped.loss({"t0": t})) == pytest.approx(want, rel=1e-12)
+    assert np.any(gap > GAP) and np.any((gap > 0) & (gap < GAP))   # both branches are tested
 
 
 def test_obstacles_are_unchanged_by_the_option():
@@ -125,6 +133,13 @@ def test_bad_unseen_gap_is_a_clear_error():
     for bad in (0.0, -0.01, "far"):
         with pytest.raises(cg.InputError, match="unseen_gap"):
             cg.objective("grip", unseen_gap=bad)
+    for bad in ("soft", "", 1):
+        with pytest.raises(cg.InputError, match="seen_gap"):
+            cg.objective("grip", unseen_gap=GAP, seen_gap=bad)
+    # seen_gap limits seen gaps at unseen_gap: without it there is nothing to limit at.
+    for name in ("grip", "reach", "combined"):
+        with pytest.raises(cg.InputError, match="seen_gap.*unseen_gap"):
+            cg.objective(name, seen_gap="clipped").loss(_images(1, False))
 
 
 # -- generated scenes, real rasterizers --------------------------------------------------------
@@ -215,7 +230,9 @@ def test_leaving_the_view_never_scores_lower_than_touching(target, coverage):
     assert float(obj.sdf(face)[0]) < 0.0, "the beam must touch the target at p = 0"
     objectives = [cg.objective("grip", unseen_gap=g) for g in (0.005, GAP, 0.1)] + [
         cg.objective("combined", alpha=1.0, unseen_gap=GAP), cg.objective("reach", unseen_gap=GAP),
-        cg.objective("grip", unseen_gap=GAP, target_frames=1)]
+        cg.objective("grip", unseen_gap=GAP, target_frames=1)] + [
+        cg.objective("grip", unseen_gap=g, seen_gap="clipped") for g in (0.005, GAP)] + [
+        cg.objective("combined", alpha=1.0, unseen_gap=GAP, seen_gap="clipped")]
     paper = cg.objective("grip")
     paper_fails = False
     for direction in DIRECTIONS:
@@ -253,13 +270,15 @@ def test_smooth_coverage_gradient_points_towards_covering_more():
 
 
 @needs_torch
+@pytest.mark.parametrize("seen_gap", ["saturated", "clipped"])
 @pytest.mark.parametrize("coverage", ["hard", "smooth"])
-def test_fused_path_agrees_with_the_explicit_vjps(coverage):
+def test_fused_path_agrees_with_the_explicit_vjps(coverage, seen_gap):
     """The fused PyTorch path differentiates the new term by autograd; the generic path uses
     its explicit VJPs: they agree (torch simulator and renderer, the test beam)."""
     scene = beam_scene(cells=(2, 6, 2), steps=100, frames=2, resolution=16)
     pipe = cg.Pipeline(scene, simulator="torch", renderer=cg.renderer("torch", coverage=coverage),
-                       objective=cg.objective("grip", unseen_gap=GAP, target_frames=1))
+                       objective=cg.objective("grip", unseen_gap=GAP, target_frames=1,
+                                              seen_gap=seen_gap))
     p = np.array([0.4, 0.1])
     fused, generic = pipe.evaluate(p, path="fused"), pipe.evaluate(p, path="generic")
     assert fused.path == "fused" and generic.path == "generic"

@@ -31,7 +31,8 @@ markdown rows of docs/results.md; ``--json`` keeps every sample's numbers.
 ``--alternatives`` also scores the cached samples with the alternative target terms of
 docs/experiments.md ("Objectives whose minimum is the task"): the paper's, the saturated gap
 (the shipped ``unseen_gap``), a gap clipped at D, and the paper's plus D per pixel not in
-contact; over all loss frames and over the last one.
+contact, and the two-sided gap ``|I_r - I_s|`` (pressing into the target costs too); over all
+loss frames and over the last one.
 
 About 2 to 6 minutes per scene on an idle 2-core CPU (warp simulator, torch renderer).
 """
@@ -350,11 +351,14 @@ def _target_term(im, form: str, D: float | None, frames: int | None) -> float:
         cost = np.where(both, np.minimum(gap, D), 0.0) + unseen * D
     elif form == "contact":      # the paper's term plus D per pixel not within 2 mm
         cost = gap + D * ~(both & (gap <= M.CONTACT_GAP))
+    elif form == "two-sided":    # |I_r - I_s| where both are seen: pressing in costs too
+        cost = np.where(both, np.abs(im.robot_depth - im.object_depth[None]), 0.0)
     return float(cost[-frames:].mean() if frames else cost.mean())
 
 
-ALTERNATIVES = ([("paper", None)] + [("saturated", D) for D in (0.005, 0.02, 0.05, 0.1)]
-                + [("clipped", D) for D in (0.02, 0.05, 0.1, 10.0)]
+ALTERNATIVES = ([("paper", None), ("two-sided", None)]
+                + [("saturated", D) for D in (0.002, 0.005, 0.02, 0.05, 0.1)]
+                + [("clipped", D) for D in (0.005, 0.02, 0.05, 0.1, 10.0)]
                 + [("contact", D) for D in (0.001, 0.01)])
 
 
