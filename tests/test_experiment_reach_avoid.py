@@ -46,14 +46,16 @@ def test_shipped_scene_layout(name, variant):
 
 def test_avoid_paper_variant_keeps_the_papers_objective():
     """`--variant paper` is the full variant with equation 7 as the paper wrote it (alpha 0.7, no
-    objective options, 11 loss frames); the shipped variants use the hinge/push-out options."""
+    objective options, 11 loss frames); the shipped variants use the hinge/push-out options and
+    the far-clip unseen gap (issue 29)."""
     paper = cg.load_scene("avoid", variant="paper")
     assert (paper.objective.name, paper.objective.alpha, paper.objective.options) == \
         ("combined", 0.7, {})
     assert len(paper.simulation.frame_times) == 11 and paper.simulation.dt == 5e-5
     for variant in (None, "quick"):
         options = cg.load_scene("avoid", variant=variant).objective.options
-        assert options == {"margin": 0.01, "push_out": True, "target_frames": 1}
+        assert options == {"margin": 0.01, "push_out": True, "target_frames": 1,
+                           "unseen_gap": 10.0, "seen_gap": "clipped"}
 
 
 def _run_quick(name, tmp_path):
