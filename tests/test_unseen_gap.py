@@ -119,6 +119,29 @@ def test_unseen_pixels_cost_the_gap_and_seen_gaps_saturate(fractional):
     assert np.any(gap > GAP) and np.any((gap > 0) & (gap < GAP))   # both branches are tested
 
 
+@pytest.mark.parametrize("name", ["grip", "combined"])
+def test_clipped_past_every_gap_has_the_papers_hard_gradient(name):
+    """seen_gap = "clipped" with D beyond every seen gap (10 m, the far clip; the gaps here are
+    below 0.15 m): with hard coverage the depth VJP is the paper's exactly, and the loss is the
+    paper's plus D times each target's share of unseen pixels (what Egg and Avoidance ship)."""
+    for seed in (7, 8):
+        images = _images(seed, False)
+        if name == "grip":
+            images = {k: v for k, v in images.items() if v.role == "target"}
+        options = {"alpha": 0.3, "margin": 0.05, "push_out": True} if name == "combined" else {}
+        paper = cg.objective(name, **options)
+        clipped = cg.objective(name, unseen_gap=10.0, seen_gap="clipped", **options)
+        (l0, r0), (l1, r1) = paper.forward(images), clipped.forward(images)
+        g0, g1 = paper.vjp(r0, 1.0), clipped.vjp(r1, 1.0)
+        assert set(g0) == set(g1)
+        for key in g0:
+            np.testing.assert_array_equal(to_numpy(g0[key]), to_numpy(g1[key]))
+        t = images["t0"]
+        unseen = np.mean(t.object_mask[None] & ~np.asarray(t.robot_mask))
+        weight = 0.3 if name == "combined" else 1.0
+        assert float(l1) == pytest.approx(float(l0) + weight * 10.0 * unseen, rel=1e-12)
+
+
 def test_obstacles_are_unchanged_by_the_option():
     images = _images(6, False)
     base = cg.objective("combined", alpha=0.4, margin=0.05)
