@@ -44,23 +44,40 @@ def profile(distance, width: float = SOFT_WIDTH):
     return np.where(x < 1, 1 - 0.5 * x * x, 0.5 * (2 - x) ** 2)
 
 
-#: The most silhouette edges one pixel composites (the nearest in the image are kept).
-MAX_EDGES = 16
+#: Faces whose projected height (smallest, in pixels) is below this count as partly turned
+#: away in the depth compositing (:func:`thinness`): as a face turns edge-on, the outline moves
+#: from its far edge to its near one, and this hands the depth over continuously.
+THIN_HEIGHT = 1.0
+
+
+def thinness(height, thin: float = THIN_HEIGHT):
+    """How far a face counts as turned away: 1 for a face facing away (``height <= 0``), 0 for
+    one facing the camera at least `thin` pixels high, linear between."""
+    return np.clip(1 - np.asarray(height, np.float64) / thin, 0.0, 1.0)
 
 
 class Records(NamedTuple):
-    """The soft pixels of one rasterization: ``P`` pixels, each with up to ``K`` silhouette
-    edges sorted front to back (numpy arrays).
+    """The soft pixels of one rasterization: ``P`` pixels, each with up to ``K`` half-edges
+    sorted front to back (numpy arrays).
+
+    A half-edge is a mesh edge seen from one of its faces (the *inner* face; the other is the
+    *outer* face, none for a boundary edge): it stands for the outline the edge makes when the
+    inner face faces the camera and the outer one does not, and it weighs
+    ``(1 - thinness(inner)) thinness(outer)`` (1 for a boundary edge).
 
     **Fields:**
 
     - `pixel`: ``(P,)`` flat index ``image * H * W + row * W + col``.
     - `image`: ``(P,)`` its image ``b * V + v``.
     - `covered`: ``(P,)`` whether the hard rasterization covers it.
-    - `start`, `end`: ``(P, K)`` vertex indices of its edges, nearest to the camera first.
-    - `valid`: ``(P, K)`` which of the ``K`` slots hold an edge.
+    - `start`, `end`: ``(P, K)`` vertex indices of its half-edges, nearest to the camera first.
+    - `inner`: ``(P, K)`` the inner face's third corner; `outer`: the outer face's third
+      corner, ``-1`` for a boundary edge.
+    - `valid`: ``(P, K)`` which of the ``K`` slots hold a half-edge.
     - `outer_sign`: ``(P, K)`` +1 or -1: the sign that makes the signed distance from the
-      edge's line positive on its outer side (away from its faces).
+      edge's line positive on its outer side (away from its inner face).
+    - `orientation`: +1 or -1, the sign that makes :func:`face_heights` positive for the faces
+      the pixels see (the mesh's faces may be oriented outward or inward).
     """
 
     pixel: np.ndarray
@@ -68,17 +85,33 @@ class Records(NamedTuple):
     covered: np.ndarray
     start: np.ndarray
     end: np.ndarray
+    inner: np.ndarray
+    outer: np.ndarray
     valid: np.ndarray
     outer_sign: np.ndarray
+    orientation: np.ndarray
 
     @staticmethod
     def empty() -> Records:
         z = np.zeros(0, np.int64)
         e = np.zeros((0, 1), np.int64)
-        return Records(z, z, np.zeros(0, bool), e, e, np.zeros((0, 1), bool), np.ones((0, 1)))
+        return Records(z, z, np.zeros(0, bool), e, e, e, e, np.zeros((0, 1), bool),
+                       np.ones((0, 1)), np.float64(1.0))
 
     def __len__(self) -> int:  # type: ignore[override]
         return int(self.pixel.shape[0])
+
+
+def face_heights(pixels: np.ndarray) -> np.ndarray:
+    """Signed smallest height (pixels) of projected triangles ``(..., 3, 2)``: twice the area
+    over the longest side, of the sign of ``v0 . (v1 x v2)`` of their view-space corners."""
+    p0, p1, p2 = pixels[..., 0, :], pixels[..., 1, :], pixels[..., 2, :]
+    a, b = p1 - p0, p2 - p0
+    area2 = a[..., 1] * b[..., 0] - a[..., 0] * b[..., 1]
+    sides = [p1 - p0, p2 - p1, p0 - p2]
+    longest = np.maximum(np.maximum(*(np.sqrt((s * s).sum(-1)) for s in sides[:2])),
+                         np.sqrt((sides[2] * sides[2]).sum(-1)))
+    return area2 / np.where(longest > 0, longest, 1.0)
 
 
 def edge_neighbours(faces: np.ndarray) -> np.ndarray:
@@ -101,12 +134,6 @@ def edge_neighbours(faces: np.ndarray) -> np.ndarray:
     return out.reshape(F, 3)
 
 
-def _cross(a, b):
-    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
-                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
-                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
-
-
 def to_pixels(view_points: np.ndarray, resolution: int, tan_half_fov: float) -> np.ndarray:
     """``(..., 2)`` (column, row) pixel coordinates of view-space points (pixel centres are at
     integers, as ``Cameras.pixel_rays``)."""
@@ -116,14 +143,31 @@ def to_pixels(view_points: np.ndarray, resolution: int, tan_half_fov: float) -> 
                      (1 - y / z / tan_half_fov) * half - 0.5], axis=-1)
 
 
+def half_edges(faces: np.ndarray, neighbours: np.ndarray) -> np.ndarray:
+    """``(4, 3 F)`` every half-edge of the faces: its start and end vertex, its inner face's
+    third corner and its outer face's third corner (``-1`` for a boundary edge); half-edge
+    ``3 f + k`` is face ``f``'s edge opposite corner ``k``."""
+    faces = np.asarray(faces, np.int64)
+    F = faces.shape[0]
+    start = faces[:, [1, 2, 0]].reshape(-1)
+    end = faces[:, [2, 0, 1]].reshape(-1)
+    inner = faces.reshape(-1)
+    nb = np.asarray(neighbours, np.int64).reshape(-1)
+    across = faces[np.maximum(nb, 0)].sum(1) - start - end
+    outer = np.where(nb >= 0, across, -1)
+    return np.stack([start, end, inner, outer]) if F else np.zeros((4, 0), np.int64)
+
+
 def find_records(face_ids: np.ndarray, depth: np.ndarray, vertices: np.ndarray,
                  faces: np.ndarray, neighbours: np.ndarray, cameras,
                  width: float = SOFT_WIDTH) -> Records:
     """The soft-coverage records of one hard rasterization.
 
-    A pixel gets the silhouette edges within `width` of its centre on whose outer side it lies
-    (away from the edge's faces) and, where the pixel is covered, that are in front of its hard
-    depth (an occluding contour of the robot over itself).
+    A pixel gets the half-edges within `width` of its centre whose inner face faces the camera
+    and whose outer face is thin or faces away (:func:`thinness` above 0, or none), on whose
+    outer side it lies (away from the inner face) and, where the pixel is covered, that are in
+    front of its hard depth (an occluding contour of the robot over itself). Every such
+    half-edge is kept (no cap: a cut by rank would change the set discretely).
 
     **Arguments:**
 
@@ -134,8 +178,9 @@ def find_records(face_ids: np.ndarray, depth: np.ndarray, vertices: np.ndarray,
     - `cameras`: the :class:`cablegrad.Cameras` (resolution, field of view, near plane).
     - `width`: the soft width in pixels.
 
-    **Returns:** the :class:`Records`. Edges with an end in front of the near plane are left
-    out (their projection is unbounded; the interior rigs keep the robot beyond it).
+    **Returns:** the :class:`Records`. Half-edges with a corner of either face in front of the
+    near plane are left out (their projection is unbounded; the interior rigs keep the robot
+    beyond it).
     """
     B, V, H, W = face_ids.shape
     faces = np.asarray(faces, np.int64)
@@ -151,29 +196,45 @@ def find_records(face_ids: np.ndarray, depth: np.ndarray, vertices: np.ndarray,
     rcol = cameras.rotations.astype(np.float64)[None, :, None]  # [..., j]: column j
     vv = (rcol[..., 0] * rel[..., 0:1] + rcol[..., 1] * rel[..., 1:2]
           + rcol[..., 2] * rel[..., 2:3]).reshape(n_img, -1, 3)
+    n, t = cameras.resolution, cameras.tan_half_fov
+    with np.errstate(divide="ignore", invalid="ignore"):  # corners behind the camera
+        pix = to_pixels(vv, n, t)  # (I, Nv, 2)
+        height = face_heights(pix[:, faces])  # (I, F)
+    # A face reaching in front of the near plane has no bounded projection: it counts as seen
+    # well or facing away by the sign of v0 . (v1 x v2) (negative: facing the camera).
     tri = vv[:, faces]  # (I, F, 3, 3)
-    d = tri[:, :, 0] * _cross(tri[:, :, 1], tri[:, :, 2])
-    facing = np.sign(d[..., 0] + d[..., 1] + d[..., 2])
-    # Silhouette edges: one face, or two faces facing opposite ways. Each edge once.
-    f_idx = np.repeat(np.arange(F), 3)
-    k_idx = np.tile(np.arange(3), F)
-    nb = neighbours.reshape(-1)
-    once = (nb < 0) | (f_idx < nb)
-    f_idx, k_idx, nb = f_idx[once], k_idx[once], nb[once]
-    va = faces[f_idx, (k_idx + 1) % 3]
-    vb = faces[f_idx, (k_idx + 2) % 3]
-    vc = faces[f_idx, k_idx]  # the face's third corner: its side of the edge
-    sil = (nb[None] < 0) | (facing[:, f_idx] != facing[:, np.maximum(nb, 0)])  # (I, E)
-    img, e = np.nonzero(sil)
-    a, b, c3 = va[e], vb[e], vc[e]
-    pa3, pb3, pc3 = vv[img, a], vv[img, b], vv[img, c3]
-    near = cameras.near
-    front = (pa3[:, 2] >= near) & (pb3[:, 2] >= near) & (pc3[:, 2] >= near)
-    img, a, b, pa3, pb3, pc3 = (x[front] for x in (img, a, b, pa3, pb3, pc3))
+    det = (tri[..., 0, 0] * (tri[..., 1, 1] * tri[..., 2, 2] - tri[..., 1, 2] * tri[..., 2, 1])
+           + tri[..., 0, 1] * (tri[..., 1, 2] * tri[..., 2, 0] - tri[..., 1, 0] * tri[..., 2, 2])
+           + tri[..., 0, 2] * (tri[..., 1, 0] * tri[..., 2, 1] - tri[..., 1, 1] * tri[..., 2, 0]))
+    in_front = (tri[..., 2] >= cameras.near).all(-1)
+    # The mesh's orientation (outward or inward faces), from the faces the pixels see.
+    ids = face_ids.reshape(n_img, -1)
+    seen = np.take_along_axis(np.where(in_front, np.sign(det), 0.0), np.maximum(ids, 0), 1)
+    orientation = 1.0 if (seen * (ids >= 0)).sum() >= 0 else -1.0
+    height = np.where(in_front, orientation * height,
+                      np.where(det * orientation > 0, np.inf, -1.0))
+    start, end, inner, outer = half_edges(faces, neighbours)
+    face = np.repeat(np.arange(F), 3)
+    across = np.repeat(np.asarray(neighbours, np.int64).reshape(-1)[None], n_img, 0)
+    h_outer = np.where(across >= 0, height[np.arange(n_img)[:, None], np.maximum(across, 0)],
+                       -1.0)
+    ahead = vv[..., 2] >= cameras.near  # (I, Nv)
+    ok = ahead[:, start] & ahead[:, end]
+    cand = ok & (height[:, face] > 0) & (h_outer < THIN_HEIGHT)  # (I, 3F)
+    img, e = np.nonzero(cand)
     if img.size == 0:
         return Records.empty()
-    n, t = cameras.resolution, cameras.tan_half_fov
-    pa, pb, pc = to_pixels(pa3, n, t), to_pixels(pb3, n, t), to_pixels(pc3, n, t)
+    a, b, c3, o3 = start[e], end[e], inner[e], outer[e]
+    pa, pb = pix[img, a], pix[img, b]
+    # The inner face's side of the edge: its third corner, or where that is in front of the
+    # near plane the point of the face towards it at depth 2 near (a point of the face).
+    mid = 0.5 * (vv[img, a] + vv[img, b])
+    corner = vv[img, c3]
+    s = np.clip((mid[:, 2] - 2 * cameras.near) / np.maximum(mid[:, 2] - corner[:, 2], 1e-300),
+                0.0, 1.0)
+    pc = to_pixels(np.where((corner[:, 2] >= cameras.near)[:, None], corner,
+                            mid + s[:, None] * (corner - mid)), n, t)
+    za, zb = vv[img, a, 2], vv[img, b, 2]
     lo = np.floor(np.minimum(pa, pb) - width).clip(0, n - 1).astype(np.int64)
     hi = np.ceil(np.maximum(pa, pb) + width).clip(0, n - 1).astype(np.int64)
     cols, rows = hi[:, 0] - lo[:, 0] + 1, hi[:, 1] - lo[:, 1] + 1
@@ -186,45 +247,36 @@ def find_records(face_ids: np.ndarray, depth: np.ndarray, vertices: np.ndarray,
     d, u = point_segment_distance(px.astype(np.float64), pa[owner], pb[owner], parameter=True)
     keep = d < width
     owner, px, d, u = owner[keep], px[keep], d[keep], u[keep]
-    # The outer side: the pixel and the edge's face on opposite sides of the edge's line.
+    # The outer side: the pixel and the inner face on opposite sides of the edge's line.
     ab = pb[owner] - pa[owner]
     side_p = ab[:, 0] * (px[:, 1] - pa[owner, 1]) - ab[:, 1] * (px[:, 0] - pa[owner, 0])
     side_c = ab[:, 0] * (pc[owner, 1] - pa[owner, 1]) - ab[:, 1] * (pc[owner, 0] - pa[owner, 0])
     ids = face_ids.reshape(n_img, H, W)
     covered = ids[img[owner], px[:, 1], px[:, 0]] >= 0
-    z_edge = 1 / ((1 - u) / pa3[owner, 2] + u / pb3[owner, 2])
+    z_edge = 1 / ((1 - u) / za[owner] + u / zb[owner])
     z_hard = depth.reshape(n_img, H, W)[img[owner], px[:, 1], px[:, 0]]
-    outer = side_p * side_c < 0
-    keep = outer & (~covered | (z_edge < z_hard * (1 - 1e-6)))
+    outer_side = side_p * side_c < 0
+    keep = outer_side & (~covered | (z_edge < z_hard * (1 - 1e-6)))
     sign = np.where(side_c > 0, -1.0, 1.0)  # makes the outer side's line distance positive
-    owner, px, z_edge, covered, d, sign = (x[keep] for x in (owner, px, z_edge, covered, d,
-                                                             sign))
+    owner, px, z_edge, covered, sign = (x[keep] for x in (owner, px, z_edge, covered, sign))
     if owner.size == 0:
         return Records.empty()
     pixel = (img[owner] * H + px[:, 1]) * W + px[:, 0]
-
-    def grouped(*keys):
-        order = np.lexsort(keys)
-        first = np.ones(order.size, bool)
-        first[1:] = pixel[order][1:] != pixel[order][:-1]
-        group = np.cumsum(first) - 1
-        return order, group, np.arange(order.size) - np.flatnonzero(first)[group]
-
-    # Each pixel's MAX_EDGES nearest edges (in the image), then sorted front to back.
-    order, _, slot = grouped(d, pixel)
-    order = order[slot < MAX_EDGES]
-    pixel, owner, covered, z_edge, sign = (x[order] for x in (pixel, owner, covered, z_edge,
-                                                             sign))
-    order, group, slot = grouped(z_edge, pixel)
+    # Per pixel, sorted front to back (ties in half-edge order).
+    order = np.lexsort((z_edge, pixel))
     pixel, owner, covered, sign = pixel[order], owner[order], covered[order], sign[order]
+    first = np.ones(order.size, bool)
+    first[1:] = pixel[1:] != pixel[:-1]
+    group = np.cumsum(first) - 1
+    slot = np.arange(order.size) - np.flatnonzero(first)[group]
     P, K = int(group[-1]) + 1, int(slot.max()) + 1
-    start, end = np.zeros((P, K), np.int64), np.zeros((P, K), np.int64)
+    table = np.zeros((4, P, K), np.int64)
+    table[:, group, slot] = np.stack([a[owner], b[owner], c3[owner], o3[owner]])
     valid, outer_sign = np.zeros((P, K), bool), np.ones((P, K))
-    start[group, slot], end[group, slot], valid[group, slot] = a[owner], b[owner], True
+    valid[group, slot] = True
     outer_sign[group, slot] = sign
-    heads = slot == 0
-    return Records(pixel[heads].astype(np.int64), img[owner[heads]].astype(np.int64),
-                   covered[heads], start, end, valid, outer_sign)
+    return Records(pixel[first].astype(np.int64), img[owner[first]].astype(np.int64),
+                   covered[first], *table, valid, outer_sign, np.float64(orientation))
 
 
 def point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray, *,

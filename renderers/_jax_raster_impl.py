@@ -335,7 +335,27 @@ def _depth_vjp(vertices, faces, rotations, centers, face_index, depth, inv_den, 
     return pull(d_planes.reshape(B, V, F, 4))[0]
 
 
-def _smooth_terms(vertices, rotations, centers, depth, hard, rec, tan_half, width, resolution):
+def _face_height(p0, p1, p2):
+    """:func:`cablegrad.renderers._coverage.face_heights` of the triangles with projected
+    corners ``p0, p1, p2`` (``(..., 2)`` each), differentiably."""
+    a, b = p1 - p0, p2 - p0
+    area2 = a[..., 1] * b[..., 0] - a[..., 0] * b[..., 1]
+    c, d = p2 - p1, p0 - p2
+    longest = jnp.sqrt(jnp.maximum(jnp.maximum(jnp.maximum(jnp.sum(a * a, -1),
+                                                           jnp.sum(c * c, -1)),
+                                               jnp.sum(d * d, -1)), 1e-30))
+    return area2 / longest
+
+
+def _thinness(height):
+    """:func:`cablegrad.renderers._coverage.thinness`."""
+    from cablegrad.renderers._coverage import THIN_HEIGHT
+
+    return jnp.clip(1 - height / THIN_HEIGHT, 0.0, 1.0)
+
+
+def _smooth_terms(vertices, rotations, centers, depth, hard, rec, tan_half, near, width,
+                  resolution):
     """Smooth mode's depth and coverage ``(B, V, H, W)``, differentiable in the vertices (and
     in the hard `depth`), from the soft-coverage records `rec` (padded arrays; see
     :func:`cablegrad.renderers._coverage.find_records`) and the hard mask `hard`.
@@ -343,20 +363,37 @@ def _smooth_terms(vertices, rotations, centers, depth, hard, rec, tan_half, widt
     The same arithmetic as ``smooth_coverage`` of the PyTorch rasterizer (see there): each
     pixel's edges are composited front to back with opacities ``profile(d_e)``.
     """
-    pixel, image, covered, start, end, valid, outer_sign = rec
+    pixel, image, covered, start, end, inner, outer, valid, outer_sign, facing = rec
     B, V, H, W = hard.shape
     n = resolution
     view = _rotate(rotations[None, :, None], vertices[:, None] - centers[None, :, None, :])
     flat = view.reshape(B * V, -1, 3)
-    pa3, pb3 = flat[image[:, None], start], flat[image[:, None], end]  # (P, K, 3)
-    one = jnp.ones((), pa3.dtype)
+    has_outer = outer >= 0
+    one = jnp.ones((), vertices.dtype)
 
-    def to_pixels(p):
-        z = jnp.where(valid, p[..., 2], one)
+    def to_pixels(index):
+        p = flat[image[:, None], index]  # (P, K, 3)
+        z = jnp.where(valid & (p[..., 2] >= near), p[..., 2], one)  # see in_front below
         return jnp.stack([(p[..., 0] / z / tan_half + 1) * (n / 2) - 0.5,
-                          (1 - p[..., 1] / z / tan_half) * (n / 2) - 0.5], axis=-1), z
+                          (1 - p[..., 1] / z / tan_half) * (n / 2) - 0.5], axis=-1), z, p
 
-    (pa, za), (pb, zb) = to_pixels(pa3), to_pixels(pb3)
+    (pa, za, va), (pb, zb, vb) = to_pixels(start), to_pixels(end)
+    pc, _, vc = to_pixels(inner)
+    po, _, vo = to_pixels(jnp.maximum(outer, 0))
+
+    def height(p0, p1, p2, v0, v1, v2):
+        # A face reaching in front of the near plane has no bounded projection: seen well or
+        # facing away by the sign of v0 . (v1 x v2), as the finder decides.
+        det = jax.lax.stop_gradient(jnp.sum(v0 * jnp.cross(v1, v2), -1))
+        in_front = (v0[..., 2] >= near) & (v1[..., 2] >= near) & (v2[..., 2] >= near)
+        return jnp.where(in_front, facing * _face_height(p0, p1, p2),
+                         jnp.where(det * facing > 0, jnp.inf, -1.0).astype(p0.dtype))
+
+    # The half-edge's weight (1 - thinness(inner)) thinness(outer), as the torch rasterizer's.
+    thin_in = _thinness(height(pc, pa, pb, vc, va, vb))
+    h_out = height(po, pb, pa, vo, vb, va)
+    weight_edge = (1 - thin_in) * jnp.where(has_outer, _thinness(h_out), 1.0)
+    fold = valid & (~has_outer | (h_out < 0))  # the outline proper: coverage's edges
     local = pixel % (H * W)
     centre = jnp.stack([local % W, local // W], axis=-1).astype(pa.dtype)[:, None, :]
     ab = pb - pa
@@ -370,7 +407,7 @@ def _smooth_terms(vertices, rotations, centers, depth, hard, rec, tan_half, widt
         jnp.where(den > 0, den, 1.0))
     fade = jnp.clip(side / dist, 0.0, 1.0)  # 1 wherever the nearest point is inside the edge
     reach = jnp.where(valid, jnp.where(x < 1, 1 - 0.5 * x * x, 0.5 * (2 - x) * (2 - x)), 0.0)
-    alpha = reach * fade
+    alpha = reach * fade * weight_edge
     z = 1 / ((1 - u) / za + u / zb)  # 1 / z is linear along the projected edge
     through = jnp.cumprod(1 - alpha, axis=1)
     before = jnp.concatenate([jnp.ones_like(through[:, :1]), through[:, :-1]], axis=1)
@@ -385,7 +422,7 @@ def _smooth_terms(vertices, rotations, centers, depth, hard, rec, tan_half, widt
     new_depth = jnp.where(covered, rest * flat_depth[jnp.where(row_ok, pixel, 0)] + front,
                           front / jnp.where(opacity > 0, opacity, 1.0))
     # The profile of the distance to the projection: the nearest edge's unfaded opacity.
-    new_cov = jnp.where(covered, 1.0, jnp.max(reach, axis=1))
+    new_cov = jnp.where(covered, 1.0, jnp.max(jnp.where(fold, reach, 0.0), axis=1))
     shape = (B, V, H, W)
     out_depth = flat_depth.at[target].set(new_depth, mode="drop").reshape(shape)
     out_cov = hard.reshape(-1).astype(alpha.dtype).at[target].set(new_cov, mode="drop")
@@ -393,18 +430,19 @@ def _smooth_terms(vertices, rotations, centers, depth, hard, rec, tan_half, widt
 
 
 @partial(jax.jit, static_argnames=("width", "resolution"))
-def _smooth_forward(vertices, rotations, centers, depth, hard, rec, tan_half, *, width,
+def _smooth_forward(vertices, rotations, centers, depth, hard, rec, tan_half, near, *, width,
                     resolution):
-    return _smooth_terms(vertices, rotations, centers, depth, hard, rec, tan_half, width,
+    return _smooth_terms(vertices, rotations, centers, depth, hard, rec, tan_half, near, width,
                          resolution)
 
 
 @partial(jax.jit, static_argnames=("width", "resolution"))
-def _smooth_vjp(vertices, rotations, centers, depth, hard, rec, tan_half, d_depth, d_coverage,
+def _smooth_vjp(vertices, rotations, centers, depth, hard, rec, tan_half, near, d_depth,
+                d_coverage,
                 *, width, resolution):
     """The VJP of :func:`_smooth_terms` in the vertices and in the hard depth."""
     _, pull = jax.vjp(lambda v, d: _smooth_terms(v, rotations, centers, d, hard, rec, tan_half,
-                                                 width, resolution), vertices, depth)
+                                                 near, width, resolution), vertices, depth)
     return pull((d_depth, d_coverage))
 
 
@@ -566,11 +604,12 @@ class Rasterizer:
                                             rx, ry)
         rec = self._records(v, rot, cen, face_index, depth, np.asarray(faces_j), cameras)
         tan_half = self.dtype.type(cameras.tan_half_fov)
-        smooth_depth, coverage = _smooth_forward(v, rot, cen, depth, mask, rec, tan_half,
+        near = self.dtype.type(cameras.near)
+        smooth_depth, coverage = _smooth_forward(v, rot, cen, depth, mask, rec, tan_half, near,
                                                  width=SOFT_WIDTH, resolution=cameras.resolution)
         return ((smooth_depth, coverage),
                 Residuals(v, faces_j, rot, cen, face_index, depth, inv_den, rx, ry,
-                          (rec, tan_half, cameras.resolution)))
+                          (rec, tan_half, near, cameras.resolution)))
 
     def _records(self, v, rot, cen, face_index, depth, faces, cameras):
         """Smooth mode's records (:func:`cablegrad.renderers._coverage.find_records`) as device
@@ -590,8 +629,9 @@ class Rasterizer:
             return self._put(np.concatenate([a, np.zeros((pad,) + a.shape[1:], dtype)]))
 
         return (put(rec.pixel, np.int32), put(rec.image, np.int32), put(rec.covered, bool),
-                put(rec.start, np.int32), put(rec.end, np.int32), put(rec.valid, bool),
-                put(rec.outer_sign, self.dtype))
+                put(rec.start, np.int32), put(rec.end, np.int32), put(rec.inner, np.int32),
+                put(rec.outer, np.int32), put(rec.valid, bool), put(rec.outer_sign, self.dtype),
+                self._put(np.asarray(rec.orientation, self.dtype)))
 
     def face_ids(self, vertices, faces, cameras):
         v, _, _, _, _, _, _, face_index = self._stage_one(vertices, faces, cameras)
@@ -642,12 +682,13 @@ class Rasterizer:
         r = residuals
         if r.smooth is not None:
             # The smooth images depend on the hard depth and directly on the vertices.
-            rec, tan_half, resolution = r.smooth
+            rec, tan_half, near, resolution = r.smooth
             gc = (jnp.zeros_like(g) if d_coverage is None else
                   to_framework(np.asarray(d_coverage) if framework_of(d_coverage) == "numpy"
                                else d_coverage, "jax", self.device).astype(self.dtype))
             direct, g = _smooth_vjp(r.vertices, r.rotations, r.centers, r.depth,
-                                    r.face_index >= 0, rec, tan_half, g, gc, width=SOFT_WIDTH,
+                                    r.face_index >= 0, rec, tan_half, near, g, gc,
+                                    width=SOFT_WIDTH,
                                     resolution=resolution)
         grad = _depth_vjp(r.vertices, r.faces, r.rotations, r.centers, r.face_index, r.depth,
                           r.inv_den, r.rx, r.ry, g)

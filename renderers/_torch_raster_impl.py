@@ -601,39 +601,35 @@ class Records(NamedTuple):
     covered: torch.Tensor
     start: torch.Tensor
     end: torch.Tensor
+    inner: torch.Tensor
+    outer: torch.Tensor
     valid: torch.Tensor
     outer_sign: torch.Tensor
+    orientation: torch.Tensor
 
     def __len__(self) -> int:  # type: ignore[override]
         return int(self.pixel.shape[0])
 
 
 class SilhouetteEdges(NamedTuple):
-    """The mesh's edges as smooth coverage tests them (each once), device tensors ``(E,)``:
-    their ends, the third corner of their face and that face, and the face across (``-1``:
-    none)."""
+    """The mesh's half-edges as smooth coverage tests them, device tensors ``(3 F,)``
+    (:func:`cablegrad.renderers._coverage.half_edges`): their ends, the third corner of their
+    inner face and of their outer face (``-1``: none), and the outer face (``-1``: none)."""
 
     start: torch.Tensor
     end: torch.Tensor
-    third: torch.Tensor
-    face: torch.Tensor
+    inner: torch.Tensor
+    outer: torch.Tensor
     across: torch.Tensor
 
     @staticmethod
     def of(faces: np.ndarray, device) -> SilhouetteEdges:
-        """The edges of an ``(F, 3)`` face list (numpy), as
-        :func:`cablegrad.renderers._coverage.find_records` enumerates them."""
-        from cablegrad.renderers._coverage import edge_neighbours
+        """The half-edges of an ``(F, 3)`` face list (numpy)."""
+        from cablegrad.renderers._coverage import edge_neighbours, half_edges
 
         faces = np.asarray(faces, np.int64)
-        F = faces.shape[0]
-        f_idx = np.repeat(np.arange(F), 3)
-        k_idx = np.tile(np.arange(3), F)
-        nb = edge_neighbours(faces).reshape(-1)
-        once = (nb < 0) | (f_idx < nb)
-        f_idx, k_idx, nb = f_idx[once], k_idx[once], nb[once]
-        table = np.stack([faces[f_idx, (k_idx + 1) % 3], faces[f_idx, (k_idx + 2) % 3],
-                          faces[f_idx, k_idx], f_idx, nb])
+        nb = edge_neighbours(faces)
+        table = np.concatenate([half_edges(faces, nb), nb.reshape(1, -1)])
         return SilhouetteEdges(*torch.as_tensor(table).to(device).unbind(0))
 
 
@@ -658,16 +654,18 @@ def _groups(sorted_pixel: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 def _no_records(device, dtype) -> Records:
     z = torch.zeros(0, dtype=torch.int64, device=device)
     e = torch.zeros((0, 1), dtype=torch.int64, device=device)
-    return Records(z, z, torch.zeros(0, dtype=torch.bool, device=device), e, e,
+    return Records(z, z, torch.zeros(0, dtype=torch.bool, device=device), e, e, e, e,
                    torch.zeros((0, 1), dtype=torch.bool, device=device),
-                   torch.ones((0, 1), dtype=torch.float64, device=device))
+                   torch.ones((0, 1), dtype=torch.float64, device=device),
+                   torch.ones((), dtype=torch.float64, device=device))
 
 
 def find_records(covered: torch.Tensor, depth: torch.Tensor, vertices: torch.Tensor,
                  faces: torch.Tensor, edges: SilhouetteEdges, cameras,
-                 width: float) -> Records:
+                 width: float, faces_seen: torch.Tensor) -> Records:
     """:func:`cablegrad.renderers._coverage.find_records` on the device: the same records from
-    the same float64 arithmetic (the numpy function is the reference; a test holds them equal).
+    the same float64 arithmetic (the numpy function is the reference; a test holds them equal),
+    with no copy to the host but a few scalar sizes.
 
     **Arguments:**
 
@@ -675,15 +673,17 @@ def find_records(covered: torch.Tensor, depth: torch.Tensor, vertices: torch.Ten
     - `vertices`: ``(B, Nv, 3)`` world positions (``I = B V``); `faces`: ``(F, 3)`` int64.
     - `edges`: the faces' :class:`SilhouetteEdges`.
     - `cameras`, `width`: the cameras and the soft width in pixels.
+    - `faces_seen`: ``(I, H, W)`` int64 winning face of each pixel, ``-1`` where none.
 
     **Returns:** :class:`Records` (int64, bool and float64 tensors on the device).
     """
-    from cablegrad.renderers._coverage import MAX_EDGES
+    from cablegrad.renderers._coverage import THIN_HEIGHT
 
     I, H, W = covered.shape
     device = covered.device
     f64 = torch.float64
-    if faces.shape[0] == 0 or I == 0:
+    F = faces.shape[0]
+    if F == 0 or I == 0:
         return _no_records(device, f64)
     # The view transform in float64, from the world positions, as the numpy code does.
     world = vertices.detach().to(f64)
@@ -693,42 +693,62 @@ def find_records(covered: torch.Tensor, depth: torch.Tensor, vertices: torch.Ten
     vv = (rcol[..., 0] * rel[..., 0:1] + rcol[..., 1] * rel[..., 1:2]
           + rcol[..., 2] * rel[..., 2:3]).reshape(I, -1, 3)
     Nv = vv.shape[1]
-    flat = vv.reshape(-1, 3)
-    columns = flat.t().contiguous()  # (3, I Nv)
-    base = torch.arange(0, I * Nv, Nv, device=device)
-    # Which way each face faces, in each image (the sign of v0 . (v1 x v2)).
-    corner = (faces.t()[:, None, :] + base[None, :, None]).reshape(-1)
-    tri = columns.index_select(1, corner).reshape(3, 3, -1)  # (coordinate, corner, I F)
-    d = tri[:, 0] * cross(tri[:, 1], tri[:, 2], dim=0)
-    facing = torch.sign(d[0] + d[1] + d[2]).reshape(I, -1)
-    # Silhouette edges (one face, or two facing opposite ways) with every end in front.
-    sil = (edges.across < 0) | (facing.index_select(1, edges.face)
-                                != facing.index_select(1, edges.across.clamp(min=0)))
-    ahead = vv[..., 2] >= cameras.near  # (I, Nv)
-    front = ahead.index_select(1, edges.start) & ahead.index_select(1, edges.end) & \
-        ahead.index_select(1, edges.third)
-    img, e = (sil & front).nonzero().unbind(1)
+    n, t = cameras.resolution, cameras.tan_half_fov
+    half = n / 2
+    x, y, z = vv.unbind(-1)
+    pix = torch.stack([(x / z / t + 1) * half - 0.5, (1 - y / z / t) * half - 0.5], -1)
+    tri = pix[:, faces]  # (I, F, 3, 2)
+    height = _face_height_np_order(tri)  # (I, F)
+    # A face reaching in front of the near plane has no bounded projection: it counts as seen
+    # well or facing away by the sign of v0 . (v1 x v2) (negative: facing the camera).
+    t3 = vv[:, faces]  # (I, F, 3, 3)
+    det = (t3[..., 0, 0] * (t3[..., 1, 1] * t3[..., 2, 2] - t3[..., 1, 2] * t3[..., 2, 1])
+           + t3[..., 0, 1] * (t3[..., 1, 2] * t3[..., 2, 0] - t3[..., 1, 0] * t3[..., 2, 2])
+           + t3[..., 0, 2] * (t3[..., 1, 0] * t3[..., 2, 1] - t3[..., 1, 1] * t3[..., 2, 0]))
+    in_front = (t3[..., 2] >= cameras.near).all(-1)
+    # The mesh's orientation (outward or inward faces), from the faces the pixels see.
+    winner = faces_seen.reshape(I, -1)
+    seen = torch.where(in_front, torch.sign(det), 0.0).gather(1, winner.clamp(min=0))
+    orientation = torch.where((seen * (winner >= 0)).sum() >= 0, 1.0, -1.0).to(f64)
+    height = torch.where(in_front, orientation * height,
+                         torch.where(det * orientation > 0, float("inf"), -1.0))
+    face = torch.arange(F, device=device).repeat_interleave(3)
+    h_outer = torch.where(edges.across >= 0, height.index_select(1, edges.across.clamp(min=0)),
+                          -1.0)
+    ahead = z >= cameras.near  # (I, Nv)
+    ok = ahead.index_select(1, edges.start) & ahead.index_select(1, edges.end)
+    cand = ok & (height.index_select(1, face) > 0) & (h_outer < THIN_HEIGHT)
+    img, e = cand.nonzero().unbind(1)
     if img.numel() == 0:
         return _no_records(device, f64)
     a, b = edges.start.index_select(0, e), edges.end.index_select(0, e)
-    ends = torch.stack([a, b, edges.third.index_select(0, e)]) + img * Nv
-    x, y, z = columns.index_select(1, ends.reshape(-1)).reshape(3, 3, -1)  # (corner, M) each
-    n, t = cameras.resolution, cameras.tan_half_fov
-    half = n / 2
-    px_x, px_y = (x / z / t + 1) * half - 0.5, (1 - y / z / t) * half - 0.5  # (3, M) each
-    lo_x = torch.floor(torch.minimum(px_x[0], px_x[1]) - width).clamp(0, n - 1).to(torch.int64)
-    lo_y = torch.floor(torch.minimum(px_y[0], px_y[1]) - width).clamp(0, n - 1).to(torch.int64)
-    hi_x = torch.ceil(torch.maximum(px_x[0], px_x[1]) + width).clamp(0, n - 1).to(torch.int64)
-    hi_y = torch.ceil(torch.maximum(px_y[0], px_y[1]) + width).clamp(0, n - 1).to(torch.int64)
-    cols = hi_x - lo_x + 1  # lo <= hi always
-    area = cols * (hi_y - lo_y + 1)
+    c3, o3 = edges.inner.index_select(0, e), edges.outer.index_select(0, e)
+    flat_pix = pix.reshape(-1, 2)
+    pa = flat_pix.index_select(0, a + img * Nv)
+    pb = flat_pix.index_select(0, b + img * Nv)
+    # The inner face's side of the edge (as the numpy finder): its third corner, or a point of
+    # the face towards it at depth 2 near where the corner is in front of the near plane.
+    flat_vv = vv.reshape(-1, 3)
+    mid = 0.5 * (flat_vv.index_select(0, a + img * Nv) + flat_vv.index_select(0, b + img * Nv))
+    corner = flat_vv.index_select(0, c3 + img * Nv)
+    s = ((mid[:, 2] - 2 * cameras.near) / torch.clamp(mid[:, 2] - corner[:, 2], min=1e-300)
+         ).clamp(0.0, 1.0)
+    q = torch.where((corner[:, 2] >= cameras.near)[:, None], corner,
+                    mid + s[:, None] * (corner - mid))
+    pc = torch.stack([(q[:, 0] / q[:, 2] / t + 1) * half - 0.5,
+                      (1 - q[:, 1] / q[:, 2] / t) * half - 0.5], -1)
+    flat_z = z.reshape(-1)
+    za, zb = flat_z.index_select(0, a + img * Nv), flat_z.index_select(0, b + img * Nv)
+    lo = torch.floor(torch.minimum(pa, pb) - width).clamp(0, n - 1).to(torch.int64)
+    hi = torch.ceil(torch.maximum(pa, pb) + width).clamp(0, n - 1).to(torch.int64)
+    cols = hi[:, 0] - lo[:, 0] + 1  # lo <= hi always
+    area = cols * (hi[:, 1] - lo[:, 1] + 1)
     owner = torch.repeat_interleave(torch.arange(img.numel(), device=device), area)
     if owner.numel() == 0:
         return _no_records(device, f64)
-    # Per candidate (edge, pixel of its box): the edge's numbers, gathered as rows.
-    edge_ints = torch.stack([lo_x, lo_y, cols, img, torch.cumsum(area, 0) - area], dim=1)
-    edge_floats = torch.stack([px_x[0], px_y[0], px_x[1], px_y[1], px_x[2], px_y[2],
-                               z[0], z[1]], dim=1)
+    # Per candidate (half-edge, pixel of its box): the half-edge's numbers, gathered as rows.
+    edge_ints = torch.stack([lo[:, 0], lo[:, 1], cols, img, torch.cumsum(area, 0) - area], 1)
+    edge_floats = torch.cat([pa, pb, pc, za[:, None], zb[:, None]], 1)
     lx, ly, cols, img_o, first = edge_ints.index_select(0, owner).unbind(1)
     pa0, pa1, pb0, pb1, pc0, pc1, za, zb = edge_floats.index_select(0, owner).unbind(1)
     local = torch.arange(owner.numel(), device=device) - first
@@ -741,7 +761,7 @@ def find_records(covered: torch.Tensor, depth: torch.Tensor, vertices: torch.Ten
     u = ((r0 * ab0 + r1 * ab1) / torch.where(den > 0, den, 1.0)).clamp(0.0, 1.0)
     g0, g1 = p0 - (pa0 + u * ab0), p1 - (pa1 + u * ab1)
     dist = torch.sqrt(g0 * g0 + g1 * g1)
-    # The outer side: the pixel and the edge's face on opposite sides of the edge's line.
+    # The outer side: the pixel and the inner face on opposite sides of the edge's line.
     side_p = ab0 * r1 - ab1 * r0
     side_c = ab0 * (pc1 - pa1) - ab1 * (pc0 - pa0)
     pixel = (img_o * H + px1) * W + px0
@@ -752,23 +772,18 @@ def find_records(covered: torch.Tensor, depth: torch.Tensor, vertices: torch.Ten
     kept = keep.nonzero().squeeze(1)
     if kept.numel() == 0:
         return _no_records(device, f64)
-    pixel, owner, hit, z_edge, dist = (v.index_select(0, kept) for v in
-                                       (pixel, owner, hit, z_edge, dist))
+    pixel, owner, hit, z_edge = (v.index_select(0, kept) for v in (pixel, owner, hit, z_edge))
     sign = torch.where(side_c.index_select(0, kept) > 0, -1.0, 1.0).to(f64)
-    # Each pixel's MAX_EDGES nearest edges (in the image), then sorted front to back.
-    order = _stable_lexsort(dist, pixel)
-    _, slot = _groups(pixel.index_select(0, order))
-    order = order[slot < MAX_EDGES]
-    pixel, owner, hit, z_edge, sign = (v.index_select(0, order) for v in
-                                       (pixel, owner, hit, z_edge, sign))
+    # Per pixel, sorted front to back (ties in half-edge order).
     order = _stable_lexsort(z_edge, pixel)
     pixel, owner, hit, sign = (v.index_select(0, order) for v in (pixel, owner, hit, sign))
     group, slot = _groups(pixel)
     P, K = (int(v) + 1 for v in torch.stack([group[-1], slot.max()]).tolist())
     at = (group, slot)
-    start = torch.zeros((P, K), dtype=torch.int64, device=device).index_put_(
-        at, a.index_select(0, owner))
-    end = torch.zeros_like(start).index_put_(at, b.index_select(0, owner))
+    ints = torch.stack([a, b, c3, o3]).index_select(1, owner)
+    table = torch.zeros((4, P, K), dtype=torch.int64, device=device)
+    for k in range(4):
+        table[k].index_put_(at, ints[k])
     valid = torch.zeros((P, K), dtype=torch.bool, device=device).index_put_(
         at, torch.ones_like(hit))
     outer_sign = torch.ones((P, K), dtype=f64, device=device).index_put_(at, sign)
@@ -777,7 +792,49 @@ def find_records(covered: torch.Tensor, depth: torch.Tensor, vertices: torch.Ten
         (group,), torch.arange(group.numel(), device=device))
     head_pixel = pixel.index_select(0, head)
     return Records(head_pixel, torch.div(head_pixel, H * W, rounding_mode="floor"),
-                   hit.index_select(0, head), start, end, valid, outer_sign)
+                   hit.index_select(0, head), *table.unbind(0), valid, outer_sign, orientation)
+
+
+def _face_height_np_order(tri: torch.Tensor) -> torch.Tensor:
+    """:func:`cablegrad.renderers._coverage.face_heights` of ``(..., 3, 2)`` corners, with
+    its arithmetic (so the records match the numpy reference's)."""
+    p0, p1, p2 = tri[..., 0, :], tri[..., 1, :], tri[..., 2, :]
+    a, b = p1 - p0, p2 - p0
+    area2 = a[..., 1] * b[..., 0] - a[..., 0] * b[..., 1]
+    s0, s1, s2 = p1 - p0, p2 - p1, p0 - p2
+    longest = torch.maximum(torch.maximum(torch.sqrt((s0 * s0).sum(-1)),
+                                          torch.sqrt((s1 * s1).sum(-1))),
+                            torch.sqrt((s2 * s2).sum(-1)))
+    return area2 / torch.where(longest > 0, longest, 1.0)
+
+
+def _face_height(p0: torch.Tensor, p1: torch.Tensor, p2: torch.Tensor) -> torch.Tensor:
+    """:func:`cablegrad.renderers._coverage.face_heights` of the triangles with projected
+    corners ``p0, p1, p2`` (``(..., 2)`` each), differentiably."""
+    a, b = p1 - p0, p2 - p0
+    area2 = a[..., 1] * b[..., 0] - a[..., 0] * b[..., 1]
+    c = p0 - p2
+    longest = torch.sqrt(torch.stack([(a * a).sum(-1), ((p2 - p1) ** 2).sum(-1), (c * c).sum(-1)]
+                                     ).amax(0).clamp(min=1e-30))
+    return area2 / longest
+
+
+def _outer_height(po, pb, pa, p3, near: float, facing) -> torch.Tensor:
+    """:func:`_face_height` of the face with projected corners ``po, pb, pa`` and view-space
+    corners ``p3`` (``(..., 3, 3)``), or where it reaches in front of the near plane (no
+    bounded projection) +inf or -1 by the sign of its ``v0 . (v1 x v2)`` (as the finder)."""
+    vo, vb, va = p3[..., 0, :], p3[..., 1, :], p3[..., 2, :]
+    det = (vo * torch.linalg.cross(vb, va)).sum(-1).detach()
+    in_front = (vo[..., 2] >= near) & (vb[..., 2] >= near) & (va[..., 2] >= near)
+    far_side = facing * torch.where(det * facing > 0, float("inf"), -1.0).to(po.dtype)
+    return torch.where(in_front, _face_height(po, pb, pa), far_side)
+
+
+def _thinness(height: torch.Tensor) -> torch.Tensor:
+    """:func:`cablegrad.renderers._coverage.thinness`."""
+    from cablegrad.renderers._coverage import THIN_HEIGHT
+
+    return (1 - height / THIN_HEIGHT).clamp(0.0, 1.0)
 
 
 def smooth_coverage(view_vertices: torch.Tensor, depth: torch.Tensor, covered: torch.Tensor,
@@ -810,14 +867,26 @@ def smooth_coverage(view_vertices: torch.Tensor, depth: torch.Tensor, covered: t
     Nv = view_vertices.shape[2]
     flat = view_vertices.reshape(-1, 3)
     valid = records.valid
-    ends = torch.stack([records.start, records.end], -1) + (records.image * Nv)[:, None, None]
-    p3 = flat.index_select(0, ends.reshape(-1)).reshape(*ends.shape, 3)  # (P, K, 2, 3)
+    has_outer = records.outer >= 0
+    corners = torch.stack([records.start, records.end, records.inner,
+                           records.outer.clamp(min=0)], -1) + (records.image * Nv)[:, None, None]
+    p3 = flat.index_select(0, corners.reshape(-1)).reshape(*corners.shape, 3)  # (P, K, 4, 3)
     n, tan = cameras.resolution, cameras.tan_half_fov
-    z = torch.where(valid[..., None], p3[..., 2], 1.0)
+    # (An outer corner in front of the near plane is not projected: see _outer_height.)
+    z = torch.where(valid[..., None] & (p3[..., 2] >= cameras.near), p3[..., 2], 1.0)
     pix = torch.stack([(p3[..., 0] / z / tan + 1) * (n / 2) - 0.5,
-                       (1 - p3[..., 1] / z / tan) * (n / 2) - 0.5], dim=-1)  # (P, K, 2, 2)
-    pa, pb = pix[:, :, 0], pix[:, :, 1]
-    za, zb = z.unbind(-1)
+                       (1 - p3[..., 1] / z / tan) * (n / 2) - 0.5], dim=-1)  # (P, K, 4, 2)
+    pa, pb, pc, po = pix.unbind(2)
+    za, zb = z[..., 0], z[..., 1]
+    # The half-edge's weight (1 - thinness(inner)) thinness(outer): 1 for an outline edge
+    # between faces seen well, handed over continuously as a face turns edge-on.
+    facing = records.orientation.to(dtype)
+    thin_in = _thinness(facing * _outer_height(pc, pa, pb, p3[..., [2, 0, 1], :], cameras.near,
+                                               facing))
+    h_out = facing * _outer_height(po, pb, pa, p3[..., [3, 1, 0], :], cameras.near, facing)
+    thin_out = torch.where(has_outer, _thinness(h_out), 1.0)
+    weight_edge = (1 - thin_in) * thin_out
+    fold = valid & (~has_outer | (h_out < 0))  # the outline proper: coverage's edges
     pix_index = records.pixel
     local = pix_index % (H * W)
     centre = torch.stack([local % W, torch.div(local, W, rounding_mode="floor")], -1)
@@ -838,7 +907,7 @@ def smooth_coverage(view_vertices: torch.Tensor, depth: torch.Tensor, covered: t
     # ends there): the factor is 1 wherever the nearest point is inside the edge.
     side = records.outer_sign.to(dtype) * (ab[..., 0] * to_a[..., 1] - ab[..., 1] * to_a[..., 0]
                                           ) / torch.sqrt(den_safe)
-    alpha = reach * (side / dist).clamp(0.0, 1.0)
+    alpha = reach * (side / dist).clamp(0.0, 1.0) * weight_edge
     z_edge = 1 / ((1 - u) / za + u / zb)  # 1 / z is linear along the projected edge
     through = torch.cumprod(1 - alpha, dim=1)
     before = torch.cat([torch.ones_like(through[:, :1]), through[:, :-1]], dim=1)
@@ -853,7 +922,7 @@ def smooth_coverage(view_vertices: torch.Tensor, depth: torch.Tensor, covered: t
     # unfaded opacity. Faded opacities would dip where a pixel beyond a corner has two edges
     # with the same nearest point (the corner), and their max kink where the fades cross; the
     # composite 1 - T would count those two edges twice.
-    new_cov = torch.where(records.covered, 1.0, reach.amax(1))
+    new_cov = torch.where(records.covered, 1.0, torch.where(fold, reach, 0.0).amax(1))
     shape = (B, V, H, W)
     return (flat_depth.index_put((pix_index,), new_depth).reshape(shape),
             hard.reshape(-1).index_put((pix_index,), new_cov).reshape(shape))

@@ -62,13 +62,17 @@ def test_smooth_keeps_hard_pixels_exact_and_only_adds_near_the_outline(name):
     sd, sm = _render(name, "smooth", v, f, cams)
     assert hm.dtype == bool and sm.dtype.kind == "f"
     assert np.all((sm >= 0) & (sm <= 1))
-    # Where the hard mask covers, coverage is 1 and depth is exactly the hard depth.
+    from scipy.ndimage import binary_dilation, binary_erosion
+
+    # Where the hard mask covers, coverage is 1; farther than the soft width from the outline
+    # (where faces are seen well, not edge-on) depth is exactly the hard depth.
     np.testing.assert_array_equal(sm[hm], 1.0)
-    np.testing.assert_array_equal(sd[hm], hd[hm])
+    inside = binary_erosion(hm[0], iterations=3)[None]
+    assert inside.sum() > 0.3 * hm.sum()
+    np.testing.assert_array_equal(sd[inside], hd[inside])
     soft = (~hm) & (sm > 0)
     assert soft.any()
     # Only pixels next to the outline (within the soft width of 2 px) gain coverage.
-    from scipy.ndimage import binary_dilation
 
     assert not (soft & ~binary_dilation(hm, iterations=3)).any()
     # Their depth is that of the outline's nearest point: between the sphere's near and far.
@@ -277,3 +281,52 @@ def test_a_smooth_run_writes_its_artifacts_and_metrics(tmp_path):
     assert "ball" in summary["metrics"] and "contact_fraction" in summary["metrics"]["ball"]
     assert any(f.startswith("distance_maps/") for f in result.summary["files"])
     assert any(f.startswith("snapshots/") for f in result.summary["files"])
+
+
+def _turning_beam(angle):
+    """A box beam (20 mm square, 3 x 12 x 3 cells) turned by `angle` about its axis, in front
+    of a ball: as a flat side turns edge-on the outline moves from its far edge to its near
+    one (issue 25's self-occlusion jump)."""
+    from cablegrad.scene.generators import box_tet_mesh
+
+    m = box_tet_mesh((-0.01, -0.05, -0.01), (0.01, 0.05, 0.01), (3, 12, 3))
+    bv, bf = m.nodes[m.surface_nodes], m.surface_triangles
+    sv, sf = sphere_mesh(0.02, center=(0.0, 0.0, -0.04), subdivisions=2)
+    c, s = np.cos(angle), np.sin(angle)
+    turn = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+    return (np.concatenate([bv @ turn.T, np.asarray(sv)]),
+            np.concatenate([bf, np.asarray(sf) + len(bv)]))
+
+
+@pytest.mark.parametrize("name", ["torch", "jax"])
+def test_a_face_turning_edge_on_does_not_make_the_loss_jump(name):
+    """A scan of a loss through a face turning edge-on: every step's change within a small
+    factor of the trapezoid of its two end gradients. The version before issue 25 stepped by
+    90 to 103 times the median step here (the far edge's depth swapped for the near one's)."""
+    import jax
+
+    n = 24
+    cams = look_at((0.03, 0.02, 0.12), (0, 0, -0.02), resolution=n, fov=40)
+    rng = np.random.default_rng(3)
+    w_cov, w_depth = rng.normal(size=(1, 1, n, n)), rng.normal(size=(1, 1, n, n))
+    # Two windows of 1e-3 rad steps around the two angles where the old version jumped.
+    h = 1e-3
+    angles = np.concatenate([0.155 + h * np.arange(16), 0.318 + h * np.arange(16)])
+    with jax.enable_x64(True):
+        ren = renderer(name, coverage="smooth", dtype="float64")
+        values, slopes = [], []
+        for a in angles:
+            v, f = _turning_beam(a)
+            (d, m), res = ren.forward(v[None], f, cams)
+            d, m = to_numpy(d), to_numpy(m)
+            values.append(float((m * w_cov + d * m * w_depth).sum()))
+            g = to_numpy(ren.vjp(res, m * w_depth, w_cov + d * w_depth))[0]
+            # d v / d angle for the beam's vertices (the ball does not move).
+            va, _ = _turning_beam(a + 1e-7)
+            slopes.append(float((g * (va - v) / 1e-7).sum()))
+    steps, slopes = np.diff(values), np.asarray(slopes)
+    predicted = 0.5 * (slopes[1:] + slopes[:-1]) * h
+    steps, predicted = np.delete(steps, 15), np.delete(predicted, 15)  # between the windows
+    scale = np.median(np.abs(steps))
+    excess = np.abs(steps - predicted) / (np.abs(predicted) + scale)
+    assert excess.max() < 3, (excess.max(), int(np.argmax(excess)))

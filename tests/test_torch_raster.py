@@ -574,7 +574,8 @@ def test_torch_smooth_records_equal_the_numpy_records(dtype):
                                 depth.reshape(images, *depth.shape[2:]),
                                 torch.as_tensor(verts), torch.as_tensor(faces),
                                 impl.SilhouetteEdges.of(faces, "cpu"), cams,
-                                _coverage.SOFT_WIDTH)
+                                _coverage.SOFT_WIDTH,
+                                torch.as_tensor(ids).reshape(images, *ids.shape[2:]))
         assert len(want) > 0
         for name, a, b in zip(want._fields, want, got, strict=True):
             np.testing.assert_array_equal(to_numpy(b), a, err_msg=name)
