@@ -298,11 +298,12 @@ def _turning_beam(angle):
             np.concatenate([bf, np.asarray(sf) + len(bv)]))
 
 
-@pytest.mark.parametrize("name", ["torch", "jax"])
+@pytest.mark.parametrize("name", ["torch", pytest.param("jax", marks=pytest.mark.slow)])
 def test_a_face_turning_edge_on_does_not_make_the_loss_jump(name):
     """A scan of a loss through a face turning edge-on: every step's change within a small
     factor of the trapezoid of its two end gradients. The version before issue 25 stepped by
-    90 to 103 times the median step here (the far edge's depth swapped for the near one's)."""
+    90 to 103 times the median step here (the far edge's depth swapped for the near one's;
+    its excess here measured 5.0)."""
     import jax
 
     n = 24
@@ -330,3 +331,24 @@ def test_a_face_turning_edge_on_does_not_make_the_loss_jump(name):
     scale = np.median(np.abs(steps))
     excess = np.abs(steps - predicted) / (np.abs(predicted) + scale)
     assert excess.max() < 3, (excess.max(), int(np.argmax(excess)))
+
+
+def test_smooth_torch_forward_copies_nothing_to_the_host(monkeypatch):
+    """Smooth mode's edge finding runs in torch on the renderer's device: with the face list
+    cached, a forward and VJP call neither ``.cpu()`` nor ``.numpy()`` on any tensor."""
+    import torch
+
+    v, f = _sphere()
+    cams = look_at((0.02, 0.01, 0.3), (0, 0, 0), resolution=24, fov=30)
+    ren = renderer("torch", coverage="smooth", dtype="float32")
+    vt, ft = torch.as_tensor(v[None], dtype=torch.float32), torch.as_tensor(f)
+    ren.forward(vt, ft, cams)  # fills the face cache (its one copy of the faces)
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("a tensor was copied to the host in smooth mode")
+
+    monkeypatch.setattr(torch.Tensor, "cpu", refuse)
+    monkeypatch.setattr(torch.Tensor, "numpy", refuse)
+    (d, m), res = ren.forward(vt, ft, cams)
+    ren.vjp(res, torch.ones_like(d), torch.ones_like(m))
+    assert float((m > 0).sum()) > float((m == 1).sum())  # a scalar read, not a copy
