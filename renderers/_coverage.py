@@ -2,12 +2,15 @@
 robot's silhouette edges, and which edges (no framework; numpy only).
 
 docs/rendering.md describes and argues the method: a soft rasterizer of width ``w`` pixels
-over the silhouette edges (edges with one face, or whose two faces face the camera on opposite
-sides). Each edge near a pixel, on its outer side, has an opacity ``profile(d)`` of its screen
-distance ``d`` (:func:`profile`, a C1 fall from 1 to 0) and the depth of its nearest point; an
-uncovered pixel composites all of them, a covered pixel those in front of its hard depth
-(occluding contours of the robot over itself), front to back. The loss is then continuous and
-piecewise smooth in the vertices.
+over half-edges (a mesh edge seen from one of its faces, the inner one) whose inner face faces
+the camera and whose outer face faces away or is thin. Each such half-edge near a pixel, on its
+outer side, has an opacity ``s profile(d)`` of its screen distance ``d`` (:func:`profile`, a
+C1 fall from 1 to 0), with the weight ``s = (1 - thinness(inner)) thinness(outer)``
+(:func:`thinness`: how far a face is turned away, continuous as it turns edge-on), and the
+depth of its nearest point; an uncovered pixel composites all of them, a covered pixel those
+in front of its hard depth (occluding contours of the robot over itself), front to back. The
+loss is then continuous in the vertices, also where a face turns edge-on (the outline moving
+from its far edge to its near one), with the limits docs/rendering.md lists.
 
 This module decides (which edges, in which order, without gradient); each rasterizer recomputes
 distances, opacities and depths from those records in its own framework, differentiably. Both

@@ -114,7 +114,7 @@ def test_scan_of_a_shipped_quick_scene_has_no_jump(name):
     rng = np.random.default_rng(7)
     C = len(scene.cables)
     p0 = rng.uniform(0.0, 0.4, C)
-    direction = rng.normal(size=C)
+    direction = np.abs(rng.normal(size=C))  # pulling more: the line stays at p >= 0
     direction /= np.linalg.norm(direction)
     from pipeline_doubles import register_doubles
 
@@ -124,4 +124,5 @@ def test_scan_of_a_shipped_quick_scene_has_no_jump(name):
     with jax.enable_x64(True):
         values, slopes = scan(pipe, p0, direction, 200, 2e-3)
     e = excess(values, slopes, 2e-3)
+    print(name, e.max())
     assert e.max() < 1.0, (name, e.max(), int(np.argmax(e)))
