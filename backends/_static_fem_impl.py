@@ -33,9 +33,16 @@ for _i, _j, _k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
     _EPS[_i, _j, _k], _EPS[_i, _k, _j] = 1.0, -1.0
 _DIAG = np.arange(9)
 # The 36 nonzero terms of d cof_kl / dF_KL = eps_kKb eps_lLd F_bd: (3k+l, 3K+L, sign, b, d).
-_HJ_TERMS = [(3 * k + l, 3 * K + L, _EPS[k, K, b] * _EPS[l, L, d], b, d)
-             for k in range(3) for K in range(3) for b in range(3) if _EPS[k, K, b]
-             for l in range(3) for L in range(3) for d in range(3) if _EPS[l, L, d]]
+_HJ = np.zeros((9, 9, 9))          # [3k+l, 3K+L, 3b+d] = eps_kKb eps_lLd
+for _k in range(3):
+    for _K in range(3):
+        for _b in range(3):
+            for _l in range(3):
+                for _L in range(3):
+                    for _d in range(3):
+                        _HJ[3 * _k + _l, 3 * _K + _L, 3 * _b + _d] = (_EPS[_k, _K, _b]
+                                                                      * _EPS[_l, _L, _d])
+_HJ = _HJ.reshape(81, 9).T.copy()   # (9, 81): (b F) @ _HJ is the J-term of dP/dF
 
 
 def neo_hookean(F: np.ndarray, mu: float, lam: float, alpha: float, hessian: bool,
@@ -70,8 +77,7 @@ def neo_hookean(F: np.ndarray, mu: float, lam: float, alpha: float, hessian: boo
     fg = np.stack([c2[:, None] * f, math.sqrt(lam) * g], 2)                   # (M, 9, 2)
     D = np.matmul(fg, fg.transpose(0, 2, 1))
     D[:, _DIAG, _DIAG] += a[:, None]
-    for row, col, sign, b_, d_ in _HJ_TERMS:
-        D[:, row, col] += sign * b * F[:, b_, d_]
+    D += ((b[:, None] * f) @ _HJ).reshape(M, 9, 9)
     clipped = 0
     if project:
         neg = _not_positive_definite(D, 1e-8 * mu)
@@ -106,6 +112,30 @@ class Solution:
     load_steps: int
     residual: float               # ||r|| / reference load
     cache: dict = field(default_factory=dict, repr=False)
+
+
+class Factor:
+    """A sparse LU of a Newton matrix in the fill-reducing order, solving in free-dof order.
+
+    :meth:`solve` checks ``|K d - b| <= 1e-8 |b|``; a factor without partial pivoting that
+    fails it (a tiny pivot of an indefinite matrix) raises :class:`InaccurateSolve`."""
+
+    def __init__(self, lu, Kn, order):
+        self.lu, self.Kn, self.order = lu, Kn, order
+
+    def solve(self, b, trans: str = "N"):
+        bn = np.empty_like(b)
+        bn[self.order] = b
+        dn = self.lu.solve(np.ascontiguousarray(bn), trans=trans)
+        Kop = self.Kn.T if trans == "T" else self.Kn
+        err = np.linalg.norm(Kop @ dn - bn, axis=0)
+        if np.any(~np.isfinite(dn)) or np.any(err > 1e-8 * np.linalg.norm(bn, axis=0)):
+            raise InaccurateSolve(f"sparse solve residual {float(np.max(err)):.3g}")
+        return dn[self.order]
+
+
+class InaccurateSolve(RuntimeError):
+    """A factorisation whose solve misses its residual test (a fallback is due)."""
 
 
 class StaticFEM:
@@ -146,24 +176,61 @@ class StaticFEM:
         self.force_scale = self.mu * float(np.mean(self.V)) ** (2 / 3) * math.sqrt(self.nfree)
         self._build_assembly()
         self._build_cables(scene)
+        self._build_pattern()
         self.contacts = [o for o in scene.objects if o.contact.enabled]
         self._torch_contacts = None
 
     # --- constants -----------------------------------------------------------------------
     def _build_assembly(self):
-        """The element-to-matrix scatter of the free-dof Hessian, computed once: each of the
-        144 entries per element lands on one CSR slot (or none, for fixed dofs)."""
+        """The element-to-matrix scatter, computed once: the dof map ``G`` of each element
+        (``vec F = G x_e``, so its Hessian is ``V G^T dP/dF G``) and the slot in the CSR data of
+        the free-dof Hessian of each of the 144 entries per element (-1: a fixed dof)."""
+        G = np.zeros((self.M, 9, 12))
+        for k in range(3):
+            for l in range(3):
+                G[:, 3 * k + l, k::3] = self.B[:, :, l]
+        self._G = G
         edofs = (3 * self.tets[:, :, None] + np.arange(3)).reshape(self.M, 12)
+        self._node_dof = edofs
         fe = self.dof_to_free[edofs]                                          # (M, 12)
         rows = np.repeat(fe, 12, axis=1).reshape(-1)
         cols = np.tile(fe, (1, 12)).reshape(-1)
-        keep = (rows >= 0) & (cols >= 0)
-        key = rows[keep] * self.nfree + cols[keep]
-        uniq, inverse = np.unique(key, return_inverse=True)
-        self._keep, self._slot = keep, inverse
-        r, c = np.divmod(uniq, self.nfree)
-        self._pattern = (r, c)
-        self._nnz = len(uniq)
+        self._keep = (rows >= 0) & (cols >= 0)
+        self._elem_rc = (rows[self._keep], cols[self._keep])
+
+    def _build_pattern(self):
+        """The one sparsity pattern of every Newton matrix (elements, every cable's block,
+        whatever p is, and the nodes' diagonal blocks that contact adds), in a fill-reducing
+        order computed once from the pattern alone (COLAMD), and the slot of every
+        contribution in its CSC data: each Newton matrix is assembled by ``bincount`` into a
+        fixed array, with no sparse sums or conversions, and factored without reordering."""
+        n = self.nfree
+        coo = [sp.coo_matrix(A) for A in self.A_ff]
+        r_all = np.concatenate([self._elem_rc[0]] + [c.row for c in coo])
+        c_all = np.concatenate([self._elem_rc[1]] + [c.col for c in coo])
+        # The fill-reducing order: structural, so any values with this pattern give it.
+        probe = sp.csc_matrix((np.ones(len(r_all)), (r_all, c_all)), shape=(n, n))
+        probe = probe + sp.identity(n, format="csc") * (probe.sum(0).max() + 1.0)
+        order = spla.splu(probe.tocsc(), permc_spec="COLAMD").perm_c          # old -> new
+        self._order = np.asarray(order, dtype=np.int64)
+        key_of = lambda r, c: order[c] * n + order[r]                          # noqa: E731
+        keys = np.unique(key_of(r_all, c_all))
+        cols_new, rows_new = np.divmod(keys, n)
+        self._indices = rows_new.astype(np.int32)
+        self._indptr = np.searchsorted(cols_new, np.arange(n + 1)).astype(np.int32)
+        self._nnz = len(keys)
+        self._slot = np.searchsorted(keys, key_of(*self._elem_rc))
+        self._cable_data = []
+        for c in coo:
+            self._cable_data.append(np.bincount(np.searchsorted(keys, key_of(c.row, c.col)),
+                                                weights=c.data, minlength=self._nnz))
+        node_dofs = self.dof_to_free.reshape(self.N, 3)
+        rr = np.repeat(node_dofs, 3, axis=1).reshape(self.N, 3, 3)
+        cc = np.tile(node_dofs, (1, 3)).reshape(self.N, 3, 3)
+        ok = (rr >= 0) & (cc >= 0)
+        slots = np.full((self.N, 3, 3), -1, np.int64)
+        slots[ok] = np.searchsorted(keys, key_of(rr[ok], cc[ok]))
+        self._node_slot = slots
 
     def _build_cables(self, scene):
         cm = scene.cable_model
@@ -250,7 +317,8 @@ class StaticFEM:
 
     # --- energy, forces, Hessian ---------------------------------------------------------
     def deformation_gradients(self, x):
-        return np.einsum("mak,mal->mkl", x[self.tets] - self.X0[self.tets], self.B) + np.eye(3)
+        u = x[self.tets] - self.X0[self.tets]                                 # (M, 4, 3)
+        return np.matmul(u.transpose(0, 2, 1), self.B) + np.eye(3)
 
     def conservative_energy(self, x, load: float = 1.0) -> float:
         """Elastic + `load` x gravity + contact energy (J) at positions `x` ``(N, 3)``."""
@@ -270,9 +338,9 @@ class StaticFEM:
     def _forces(self, x, P, p, load, contact_force=None):
         """The free-dof forces from first Piola stresses `P`; `contact_force` ``(N, 3)`` where
         the caller has it already (None: evaluated here)."""
-        fe = -self.V[:, None, None] * np.einsum("mkl,mal->mak", P, self.B)   # (M, 4, 3)
-        f = np.stack([np.bincount(self.tets.reshape(-1), weights=fe[:, :, k].reshape(-1),
-                                  minlength=self.N) for k in range(3)], 1)
+        fe = -self.V[:, None, None] * np.matmul(self.B, P.transpose(0, 2, 1))  # (M, 4, 3)
+        f = np.bincount(self._node_dof.reshape(-1), weights=fe.reshape(-1),
+                        minlength=3 * self.N).reshape(self.N, 3)
         if self.contacts:
             f = f + (self.contact(x, False)[1] if contact_force is None else contact_force)
         r = f.reshape(-1)[self.free_dofs] + load * self.f_gravity
@@ -281,46 +349,64 @@ class StaticFEM:
         return r
 
     def stiffness(self, x, p, load: float = 1.0, project: bool = False):
-        """``(r, K)``: the free-dof forces and ``K = -dr/dx`` (CSC), element (and contact)
-        blocks projected to PSD with `project`; with `project` False, the exact Jacobian."""
+        """``(r, K, clipped)``: the free-dof forces and ``K = -dr/dx`` (CSC, free-dof order),
+        element (and contact) blocks projected to PSD with `project`; with `project` False,
+        the exact Jacobian. (The solver works on :meth:`newton_matrix`, the same matrix in the
+        fill-reducing order.)"""
+        r, Kn, clipped = self.newton_matrix(x, p, load, project)
+        return r, Kn[self._order][:, self._order].tocsc(), clipped
+
+    def newton_matrix(self, x, p, load: float = 1.0, project: bool = False):
+        """:meth:`stiffness` with ``K`` symmetrically permuted to the fill-reducing order
+        (``K_new[order[i], order[j]] = K[i, j]``), assembled into the fixed CSC pattern."""
         F = self.deformation_gradients(x)
         _, P, D, clipped = neo_hookean(F, self.mu, self.lam, self.alpha, True, project)
         # Contact once per call: its forces enter r, its Jacobians K.
         contact_force, (nodes, jac) = self.contact(x, True)[1:] if self.contacts else \
             (None, (None, None))
         r = self._forces(x, P, p, load, contact_force)
-        B, V = self.B, self.V
-        # He[a, k, b, K] = V sum_lL B[a, l] D[k, l, K, L] B[b, L], as 3 x 3 blocks per (k, K).
-        Dt = (V[:, None, None] * D).reshape(-1, 3, 3, 3, 3).transpose(0, 1, 3, 2, 4)
-        Bb = B[:, None, None]
-        He = np.matmul(np.matmul(Bb, Dt), Bb.transpose(0, 1, 2, 4, 3))        # [m, k, K, a, b]
-        He = He.transpose(0, 3, 1, 4, 2)                                        # [m, a, k, b, K]
+        G = self._G
+        He = np.matmul(np.matmul(G.transpose(0, 2, 1), self.V[:, None, None] * D), G)
         data = np.bincount(self._slot, weights=He.reshape(-1)[self._keep], minlength=self._nnz)
-        K = sp.csr_matrix((data, self._pattern), shape=(self.nfree, self.nfree))
-        if self.num_cables:
-            K = K + load * self.cable_matrix(p)
-        if self.contacts:
-            if len(nodes):
-                blocks = -jac
-                if project:
-                    sym = 0.5 * (blocks + np.transpose(blocks, (0, 2, 1)))
-                    w, Q = np.linalg.eigh(sym)
-                    blocks = np.einsum("nij,nj,nkj->nik", Q, np.clip(w, 0.0, None), Q)
-                dofs = self.dof_to_free[3 * nodes[:, None] + np.arange(3)]       # (n, 3)
-                rr = np.repeat(dofs, 3, axis=1).reshape(-1)
-                cc = np.tile(dofs, (1, 3)).reshape(-1)
-                K = K + sp.csr_matrix((blocks.reshape(-1), (rr, cc)),
-                                      shape=(self.nfree, self.nfree))
-        return r, K.tocsc(), clipped
+        for c, pc in enumerate(p):
+            if pc:
+                data += (load * float(pc)) * self._cable_data[c]
+        if self.contacts and len(nodes):
+            blocks = -jac
+            if project:
+                sym = 0.5 * (blocks + np.transpose(blocks, (0, 2, 1)))
+                w, Q = np.linalg.eigh(sym)
+                blocks = np.einsum("nij,nj,nkj->nik", Q, np.clip(w, 0.0, None), Q)
+            np.add.at(data, self._node_slot[nodes].reshape(-1), blocks.reshape(-1))
+        K = sp.csc_matrix((data, self._indices, self._indptr), shape=(self.nfree, self.nfree))
+        return r, K, clipped
 
-    def factorize(self, K):
-        """A factorisation of `K` with ``solve(b, trans)``, by the configured solver."""
-        if self.options.solver == "superlu-symmetric":
-            # SuperLU in symmetric mode: minimum degree on A^T + A and diagonal pivots, the
-            # fast path for (nearly) symmetric positive definite matrices.
-            return spla.splu(K, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                             options={"SymmetricMode": True})
-        return spla.splu(K, permc_spec="COLAMD")
+    def factorize(self, Kn, solver: str | None = None):
+        """A factorisation of the :meth:`newton_matrix` `Kn` by `solver` (default: the
+        configured one), as a :class:`Factor` that solves in free-dof order."""
+        solver = solver or self.options.solver
+        if solver == "superlu-symmetric":
+            # The fixed fill-reducing order, diagonal pivots: no ordering or pivot search per
+            # factorisation (Newton matrices of a stable pose are nearly symmetric and
+            # positive definite). Factor.solve checks the residual of every solve.
+            lu = spla.splu(Kn, permc_spec="NATURAL", diag_pivot_thresh=0.0,
+                           options={"SymmetricMode": True})
+        else:
+            lu = spla.splu(Kn, permc_spec="COLAMD")
+        return Factor(lu, Kn, self._order)
+
+    def factor_and_solve(self, Kn, b, trans: str = "N"):
+        """``(factor, K^-1 b)`` (or ``K^-T b``) by the configured solver, falling back to
+        SuperLU with partial pivoting where a diagonal-pivot factor is singular or its solve
+        misses the residual test. **Raises:** RuntimeError where that fails too (singular)."""
+        try:
+            fac = self.factorize(Kn)
+            return fac, fac.solve(b, trans)
+        except RuntimeError:            # singular pivot, or InaccurateSolve
+            if self.options.solver == "superlu":
+                raise
+        fac = self.factorize(Kn, "superlu")
+        return fac, fac.solve(b, trans)
 
     # --- Newton --------------------------------------------------------------------------
     def reference_force(self, p) -> float:
@@ -362,9 +448,9 @@ class StaticFEM:
         """One Newton direction (projected or exact) and a backtracking (Armijo) search on the
         merit of the module docstring. **Returns:** ``(x, r, |r|, E)`` after the accepted step,
         or None (no descent direction, or no acceptable step)."""
-        _, K, _ = self.stiffness(x, p, load, project=project)
+        _, Kn, _ = self.newton_matrix(x, p, load, project=project)
         try:
-            d = self.factorize(K).solve(r)
+            d = self.factor_and_solve(Kn, r)[1]
         except RuntimeError:            # singular
             return None
         slope = float(r @ d)            # -phi'(0)
@@ -461,13 +547,18 @@ class StaticFEM:
         ``K^T lambda = g``, ``dl/dp_c = -lambda . A_c x`` with the exact (unprojected)
         Jacobian ``K = -dr/dx`` at the equilibrium (factorised once per solution, kept in its
         cache)."""
-        lu = sol.cache.get("lu")
-        if lu is None:
-            _, K, _ = self.stiffness(sol.x, sol.p, 1.0, project=False)
-            lu = spla.splu(K, permc_spec="COLAMD")
-            sol.cache["lu"] = lu
-        g = G.reshape(len(G), -1)[:, self.free_dofs].T                       # (nfree, R)
-        lam_ = lu.solve(np.ascontiguousarray(g), trans="T")
+        g = np.ascontiguousarray(G.reshape(len(G), -1)[:, self.free_dofs].T)  # (nfree, R)
+        fac = sol.cache.get("factor")
+        lam_ = None
+        if fac is not None:
+            try:
+                lam_ = fac.solve(g, trans="T")
+            except RuntimeError:
+                fac = None
+        if fac is None:
+            _, Kn, _ = self.newton_matrix(sol.x, sol.p, 1.0, project=False)
+            fac, lam_ = self.factor_and_solve(Kn, g, trans="T")
+            sol.cache["factor"] = fac
         if lam_.ndim == 1:
             lam_ = lam_[:, None]
         cols = self.cable_force_columns(sol.x)                               # (nfree, C)

@@ -42,7 +42,7 @@ class StaticOptions:
     contact_step: float = option(2e-3, kind="positive",
                                  doc="with contact: the largest node displacement of one Newton "
                                      "step (m), so that no step jumps through an object")
-    solver: str = option("superlu", kind="str", choices=SOLVERS,
+    solver: str = option("superlu-symmetric", kind="str", choices=SOLVERS,
                          doc="sparse factorisation of the Newton systems: SuperLU with COLAMD "
                              "(superlu) or in symmetric mode (superlu-symmetric)")
 
