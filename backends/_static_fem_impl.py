@@ -283,6 +283,26 @@ class StaticFEM:
                                     for o in self.contacts]
         return self._torch_contacts
 
+    def clearance(self, x) -> np.ndarray:
+        """``(N,)`` a lower bound of each node's distance to the nearest contact object's
+        margin surface (0 inside): 0.9 x the SDF for the analytic shapes (the ellipsoid's is
+        first-order), and for a sampled SDF outside its grid the distance to the grid's box,
+        which contains the object."""
+        import torch
+
+        xt = torch.as_tensor(x, dtype=torch.float64)
+        out = np.full(len(x), np.inf)
+        for obj in self._contact_objects():
+            with torch.no_grad():
+                phi = obj.sdf(xt)[0].numpy() - obj.margin
+            if obj.kind == "grid":
+                lo = obj.origin.numpy()
+                hi = lo + (np.asarray(obj.grid_shape) - 1) * obj.spacing
+                box = np.linalg.norm(np.maximum(np.maximum(lo - x, x - hi), 0.0), axis=1)
+                phi = np.where(np.isfinite(phi), phi, box - obj.margin)
+            out = np.minimum(out, 0.9 * np.maximum(phi, 0.0))
+        return out
+
     def contact(self, x, jacobian: bool):
         """Contact energy (``k pen^2 / 2`` summed), forces ``(N, 3)`` and, with `jacobian`,
         the nodes in contact and their ``(n, 3, 3)`` force Jacobians ``d f_i / d x_i``."""
@@ -431,20 +451,32 @@ class StaticFEM:
         r = self.residual(x, p, load)
         rn = float(np.linalg.norm(r))
         E = self.conservative_energy(x, load)
+        # Stagnation control. Under the pinv map the cable load is not conservative: each
+        # line's merit is a potential, but no function of x is, so steps that each descend
+        # their line's merit can cycle (the Cylinder trunk at p = (0, 1.84, 0.05, 0.08, 1.72)
+        # went round between |r| = 0.02 and 0.5 of the gravity load for hundreds of
+        # iterations, out of contact). Where the best |r| has not halved in `window`
+        # iterations, the search switches to the merit |r|^2, for which the (exact) Newton
+        # direction always descends: quadratic convergence, no cycle.
+        window, on_residual, best, best_it = 12, False, rn, 0
         for it in range(opts.max_iterations):
             if rn <= tol:
                 return x, True, it, rn
+            if not on_residual and it - best_it >= window:
+                on_residual = True
             step = None
             for project in ((True,) if opts.projection == "always" else (False, True)):
-                step = self._line_search(x, r, rn, E, p, load, project)
+                step = self._line_search(x, r, rn, E, p, load, project, on_residual)
                 if step is not None:
                     break
             if step is None:
                 return x, False, it + 1, rn
             x, r, rn, E = step
+            if rn <= 0.5 * best:
+                best, best_it = rn, it + 1
         return x, rn <= tol, opts.max_iterations, rn
 
-    def _line_search(self, x, r, rn, E, p, load, project):
+    def _line_search(self, x, r, rn, E, p, load, project, on_residual: bool = False):
         """One Newton direction (projected or exact) and a backtracking (Armijo) search on the
         merit of the module docstring. **Returns:** ``(x, r, |r|, E)`` after the accepted step,
         or None (no descent direction, or no acceptable step)."""
@@ -458,17 +490,35 @@ class StaticFEM:
             return None
         xf = x.reshape(-1)
         if self.contacts:
-            # A Newton step may jump through a thin object and settle on its far side; no node
-            # moves more than contact_step in one step (the direction keeps its descent).
-            longest = float(np.sqrt((d.reshape(-1, 3) ** 2).sum(1).max())) if len(d) else 0.0
-            if longest > self.options.contact_step:
-                d = d * (self.options.contact_step / longest)
+            # A Newton step may jump through a thin object and settle on its far side: no node
+            # moves further than its clearance to the objects plus contact_step in one step,
+            # so none goes deeper than contact_step into an object (the direction keeps its
+            # descent; nodes far from every object are not held back).
+            move = np.zeros(self.N)
+            move[self.free_nodes] = np.sqrt((d.reshape(-1, 3) ** 2).sum(1))
+            allowed = self.options.contact_step + self.clearance(x)
+            over = move > allowed
+            if over.any():
+                d = d * float(np.min(allowed[over] / move[over]))
                 slope = float(r @ d)
         lin = quad = 0.0
         if self.num_cables:
             lin = float(d @ (load * (self.cable_force_columns(x) @ p)))
             quad = float(d @ (self.cable_matrix(p) @ d)) * load
         a = 1.0
+        if on_residual:
+            # Armijo on |r|^2 / 2, whose slope along d is -r.K d = -|r|^2 for the exact
+            # Newton direction (and -r.r_scaled where the contact cap shortened it).
+            for _ in range(40):
+                xn = xf.copy()
+                xn[self.free_dofs] += a * d
+                xn = xn.reshape(-1, 3)
+                rnew = self.residual(xn, p, load)
+                rn_new = float(np.linalg.norm(rnew))
+                if rn_new <= (1.0 - 1e-4 * a) * rn:
+                    return xn, rnew, rn_new, self.conservative_energy(xn, load)
+                a *= 0.5
+            return None
         for _ in range(40):
             xn = xf.copy()
             xn[self.free_dofs] += a * d
