@@ -179,6 +179,9 @@ class StaticFEM:
         self._build_pattern()
         self.contacts = [o for o in scene.objects if o.contact.enabled]
         self._torch_contacts = None
+        # Newton iterations without halving |r| before the search switches to the merit |r|^2
+        # (newton); 12 leaves the Reach trunk's 28-iteration solve from rest untouched.
+        self.stall_window = 12
 
     # --- constants -----------------------------------------------------------------------
     def _build_assembly(self):
@@ -458,7 +461,7 @@ class StaticFEM:
         # iterations, out of contact). Where the best |r| has not halved in `window`
         # iterations, the search switches to the merit |r|^2, for which the (exact) Newton
         # direction always descends: quadratic convergence, no cycle.
-        window, on_residual, best, best_it = 12, False, rn, 0
+        window, on_residual, best, best_it = self.stall_window, False, rn, 0
         for it in range(opts.max_iterations):
             if rn <= tol:
                 return x, True, it, rn

@@ -241,3 +241,46 @@ def test_simulate_cli_prints_and_writes_the_resting_pose(tmp_path, capsys):
     distance = summary["metrics"]["ball"]["target_distance"]
     assert f"target_distance {distance}" in printed
     assert list((out / "snapshots").glob("*.png"))
+
+
+def test_contact_step_is_held_to_each_nodes_clearance():
+    """Only nodes near an object are held back: each moves at most its clearance plus
+    contact_step in one Newton step, while nodes far from the wall move further."""
+    scene = beam_scene(contact=True)
+    model = StaticSimulator(scene).model
+    p = np.array([0.0, 4.0])           # bends the beam away from the wall
+    x = model.X0.copy()
+    r = model.residual(x, p)
+    step = model._line_search(x, r, float(np.linalg.norm(r)), model.conservative_energy(x), p,
+                              1.0, False)
+    assert step is not None
+    moved = np.linalg.norm(step[0] - x, axis=1)
+    allowed = model.clearance(x) + model.options.contact_step
+    assert np.all(moved <= allowed + 1e-12)
+    assert moved.max() > 1.5 * model.options.contact_step, "the whole-mesh cap would bind"
+
+
+@pytest.mark.parametrize("mapping", ["pinv", "transpose"])
+def test_residual_merit_reaches_the_same_equilibrium(mapping):
+    """The stall fallback (merit |r|^2 from the first iteration) converges to the equilibrium
+    the line merit finds."""
+    scene = beam_scene(mapping=mapping)
+    p = np.array([1.0, 0.5])
+    ref = StaticSimulator(scene).simulate(p)[-1]
+    sim = StaticSimulator(scene)
+    sim.model.stall_window = 0
+    X = sim.simulate(p)[-1]
+    np.testing.assert_allclose(X, ref, rtol=0, atol=1e-9)
+    r = sim.model.residual(X, p)
+    assert np.linalg.norm(r) <= 1e-8 * np.linalg.norm(sim.model.f_gravity)
+
+
+@pytest.mark.parametrize("solver", ["superlu", "superlu-symmetric"])
+def test_solvers_give_the_newton_direction(solver):
+    scene = beam_scene(contact=True)
+    model = StaticSimulator(scene, solver=solver).model
+    p = np.array([1.0, 0.5])
+    x = _perturbed(scene)
+    r, K, _ = model.stiffness(x, p)
+    d = model.factor_and_solve(model.newton_matrix(x, p)[1], r)[1]
+    np.testing.assert_allclose(K @ d, r, rtol=0, atol=1e-9 * np.linalg.norm(r))
