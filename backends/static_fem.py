@@ -40,11 +40,15 @@ class StaticOptions:
     max_bisections: int = option(8, kind="count",
                                  doc="how many times a failing load step may be halved")
     contact_step: float = option(2e-3, kind="positive",
-                                 doc="with contact: the largest node displacement of one Newton "
-                                     "step (m), so that no step jumps through an object")
+                                 doc="with contact: how far past its clearance to the objects a "
+                                     "node may move in one Newton step (m), so that no step "
+                                     "jumps through an object")
     solver: str = option("superlu-symmetric", kind="str", choices=SOLVERS,
-                         doc="sparse factorisation of the Newton systems: SuperLU with COLAMD "
-                             "(superlu) or in symmetric mode (superlu-symmetric)")
+                         doc="sparse factorisation of the Newton systems: SuperLU in "
+                             "symmetric mode in a fill-reducing order fixed per scene, with "
+                             "diagonal pivots and a residual check that falls back to partial "
+                             "pivoting (superlu-symmetric), or SuperLU with COLAMD and partial "
+                             "pivoting every time (superlu)")
 
 
 class StaticResiduals(NamedTuple):
@@ -90,10 +94,12 @@ class StaticSimulator(Simulator):
       Newton throughout).
     - `load_steps`: first number of load steps (default 1: the whole load at once).
     - `max_bisections`: halvings of a failing load step before giving up (default 8).
-    - `contact_step`: in scenes with contact, the longest node displacement of one Newton step
-      (m, default 2e-3): a longer step could carry nodes through an object thinner than it to
-      an equilibrium on its far side that no motion reaches.
-    - `solver`: ``"superlu"`` (default) or ``"superlu-symmetric"``.
+    - `contact_step`: in scenes with contact, how far past its clearance to the nearest object
+      (a lower bound of its distance) a node may move in one Newton step (m, default 2e-3): a
+      longer step could carry nodes through an object thinner than it to an equilibrium on its
+      far side that no motion reaches. Nodes far from every object are not held back.
+    - `solver`: ``"superlu-symmetric"`` (default) or ``"superlu"`` (docs/physics.md "Static
+      equilibrium", linear algebra).
 
     **Raises:** :class:`cablegrad.SimulationError` from :meth:`forward` naming the frame, its
     pull ratios and the residual when no equilibrium is found.
