@@ -1,5 +1,6 @@
 """Resting poses of a scene over a grid of constant pull ratios, with the static simulator: how
-close the robot's nodes come to each target object at rest (docs/results.md "At rest").
+close the robot's nodes come to each target object (and to each obstacle, negative inside) at
+rest (docs/results.md "At rest").
 
     python docs/results/static_scan.py reach [--variant quick] [--values 0,1,2] [--out scan.json]
 
@@ -34,6 +35,7 @@ def main() -> None:
     sim = StaticSimulator(scene)
     values = [float(v) for v in args.values.split(",")]
     targets = [o for o in scene.objects if o.role == "target"]
+    obstacles = [o for o in scene.objects if o.role == "obstacle"]
     rows = []
     for p in itertools.product(values, repeat=scene.num_cables):
         p = np.array(p)
@@ -48,7 +50,7 @@ def main() -> None:
             continue
         row = {"p": p.tolist(), "seconds": time.perf_counter() - t,
                "iterations": res.solutions[0].iterations}
-        for obj in targets:
+        for obj in targets + obstacles:   # obstacles: negative where a node is inside
             row[f"{obj.name}_mm"] = 1e3 * float(np.min(obj.shape.sdf(X[-1])))
         rows.append(row)
         print(json.dumps(row), flush=True)
