@@ -17,7 +17,10 @@ entry off edges.
 The quick entries of scenes whose shipped objective changed on purpose (issue 29: the
 ``unseen_gap`` option, docs/experiments.md) were re-recorded with today's code at the same pull
 ratios, deliberately, since their loss is a different function: ``cylinder-quick`` and
-``reach-quick``.
+``reach-quick``; then ``egg-quick`` and ``avoid-quick`` (``unseen_gap = 10`` with ``seen_gap =
+"clipped"``), whose loss changed (0.0046654 -> 7.5867, 5.849e-5 -> 0.24471) but whose gradient
+did not, as that form predicts under hard coverage: the re-recorded gradients differ from the
+old ones by at most 1.2e-6 of their largest component (float rounding of the sums).
 """
 
 from __future__ import annotations
