@@ -26,7 +26,7 @@ the task result of the lowest-loss sample, and how many samples achieve the task
 markdown rows of docs/results.md; ``--json`` keeps every sample's numbers.
 
     python docs/results/alignment.py [--scenes reach avoid cylinder egg] [--random 6]
-        [--json PATH] [--progress PATH] [--cache DIR [--alternatives]]
+        [--json PATH] [--progress PATH] [--cache DIR [--alternatives] [--samples]]
 
 ``--alternatives`` also scores the cached samples with the alternative target terms of
 docs/experiments.md ("Objectives whose minimum is the task"): the paper's, the saturated gap
@@ -395,6 +395,28 @@ def alternatives(name: str, cache: Path) -> list[str]:
     return lines
 
 
+def sample_rows(name: str, cache: Path) -> list[str]:
+    """Markdown rows, one per cached sample: its losses, deficit, whether it achieves the task,
+    and per target the share of its pixels the robot covers at the last loss frame and how many
+    of those pixels show the robot inside the target (``I_r < I_s``), with the deepest."""
+    result = rescore(name, cache)
+    rows = [r for r in result["samples"] if not r.get("unstable")]
+    lines = []
+    for r, ims in zip(rows, cached_images(name, cache), strict=True):
+        seen = []
+        for obj, im in ims.items():
+            if im.role != "target":
+                continue
+            both = im.robot_mask[-1] & im.object_mask
+            signed = np.where(both, im.robot_depth[-1] - im.object_depth, 0.0)
+            seen.append(f"{obj}: {100 * both.sum() / max(im.object_mask.sum(), 1):.1f} %, "
+                        f"{int((signed < 0).sum())} inside (deepest {-1e3 * signed.min():.1f} mm)")
+        losses = ", ".join(f"{k} {v:.6g}" for k, v in r["loss"].items())
+        lines.append(f"| {name} | {r['label']} | {losses} | {1e3 * r['deficit']:.1f} | "
+                     f"{'yes' if r['achieved'] else 'no'} | {'; '.join(seen)} |")
+    return lines
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenes", nargs="+", default=list(TASKS), choices=list(TASKS))
@@ -407,6 +429,9 @@ def main(argv=None) -> None:
                          "kept, score those instead of simulating again (hard coverage)")
     ap.add_argument("--alternatives", action="store_true",
                     help="with --cache: also print the alternative target terms' rows")
+    ap.add_argument("--samples", action="store_true",
+                    help="with --cache: also print every sample's row (losses, deficit, the "
+                         "share of each target's pixels the robot covers at the last frame)")
     args = ap.parse_args(argv)
 
     def log(line):
@@ -426,6 +451,11 @@ def main(argv=None) -> None:
               "| achieves? |\n| --- | --- | --- | --- | --- | --- | --- |")
         for name in args.scenes:
             print("\n".join(alternatives(name, args.cache)))
+    if args.samples and args.cache:
+        print("\n| scene | sample | losses | deficit (mm) | achieves? | target pixels covered at "
+              "the last frame, seen inside |\n| --- | --- | --- | --- | --- | --- |")
+        for name in args.scenes:
+            print("\n".join(sample_rows(name, args.cache)))
 
 
 if __name__ == "__main__":
