@@ -105,6 +105,14 @@ class Records(NamedTuple):
         return int(self.pixel.shape[0])
 
 
+def corner_triple_product(tri):
+    """``v0 . (v1 x v2)`` of each triangle's view-space corners ``tri`` (..., 3, 3), written
+    with indexing and arithmetic only so numpy and torch arrays give the same bits."""
+    return (tri[..., 0, 0] * (tri[..., 1, 1] * tri[..., 2, 2] - tri[..., 1, 2] * tri[..., 2, 1])
+            + tri[..., 0, 1] * (tri[..., 1, 2] * tri[..., 2, 0] - tri[..., 1, 0] * tri[..., 2, 2])
+            + tri[..., 0, 2] * (tri[..., 1, 0] * tri[..., 2, 1] - tri[..., 1, 1] * tri[..., 2, 0]))
+
+
 def face_heights(pixels: np.ndarray) -> np.ndarray:
     """Signed smallest height (pixels) of projected triangles ``(..., 3, 2)``: twice the area
     over the longest side, of the sign of ``v0 . (v1 x v2)`` of their view-space corners."""
@@ -206,9 +214,7 @@ def find_records(face_ids: np.ndarray, depth: np.ndarray, vertices: np.ndarray,
     # A face reaching in front of the near plane has no bounded projection: it counts as seen
     # well or facing away by the sign of v0 . (v1 x v2) (negative: facing the camera).
     tri = vv[:, faces]  # (I, F, 3, 3)
-    det = (tri[..., 0, 0] * (tri[..., 1, 1] * tri[..., 2, 2] - tri[..., 1, 2] * tri[..., 2, 1])
-           + tri[..., 0, 1] * (tri[..., 1, 2] * tri[..., 2, 0] - tri[..., 1, 0] * tri[..., 2, 2])
-           + tri[..., 0, 2] * (tri[..., 1, 0] * tri[..., 2, 1] - tri[..., 1, 1] * tri[..., 2, 0]))
+    det = corner_triple_product(tri)
     in_front = (tri[..., 2] >= cameras.near).all(-1)
     # The mesh's orientation (outward or inward faces), from the faces the pixels see.
     ids = face_ids.reshape(n_img, -1)

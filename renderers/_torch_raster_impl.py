@@ -677,7 +677,7 @@ def find_records(covered: torch.Tensor, depth: torch.Tensor, vertices: torch.Ten
 
     **Returns:** :class:`Records` (int64, bool and float64 tensors on the device).
     """
-    from cablegrad.renderers._coverage import THIN_HEIGHT
+    from cablegrad.renderers._coverage import THIN_HEIGHT, corner_triple_product
 
     I, H, W = covered.shape
     device = covered.device
@@ -702,9 +702,7 @@ def find_records(covered: torch.Tensor, depth: torch.Tensor, vertices: torch.Ten
     # A face reaching in front of the near plane has no bounded projection: it counts as seen
     # well or facing away by the sign of v0 . (v1 x v2) (negative: facing the camera).
     t3 = vv[:, faces]  # (I, F, 3, 3)
-    det = (t3[..., 0, 0] * (t3[..., 1, 1] * t3[..., 2, 2] - t3[..., 1, 2] * t3[..., 2, 1])
-           + t3[..., 0, 1] * (t3[..., 1, 2] * t3[..., 2, 0] - t3[..., 1, 0] * t3[..., 2, 2])
-           + t3[..., 0, 2] * (t3[..., 1, 0] * t3[..., 2, 1] - t3[..., 1, 1] * t3[..., 2, 0]))
+    det = corner_triple_product(t3)
     in_front = (t3[..., 2] >= cameras.near).all(-1)
     # The mesh's orientation (outward or inward faces), from the faces the pixels see.
     winner = faces_seen.reshape(I, -1)
