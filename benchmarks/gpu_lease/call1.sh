@@ -1,16 +1,20 @@
-# Call 1: Warp part 0 stashed; the rasterizers timed and tested on CUDA.
+# Call 1: Warp part 0 stashed; the PyTorch simulator timed on CUDA (eager, its per-step and batch
+# rows in two pytest runs, so one that runs long loses only its own JSON), and its 40,000-step
+# peak-memory case started detached (it takes minutes; collect.sh brings its JSON back).
 . benchmarks/gpu_lease/common.sh
 cp .warpwhl/0/* /tmp/w/
 log gpu; nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv
 python3 -c "import cablegrad, torch, jax; print('torch', torch.__version__, 'jax', jax.__version__, jax.devices())"
-log raster benchmarks
-timeout 240 python3 -m pytest -q -p no:cacheprovider benchmarks/bench_torch_raster.py \
-    benchmarks/bench_jax_raster.py -k "cuda and 256 and not scaling" --benchmark-only \
-    --benchmark-json="$OUT/gpu-raster.json" 2>&1 | tail -30
-log raster tests on cuda
-timeout 150 python3 -m pytest -q -p no:cacheprovider tests/test_torch_raster.py \
-    tests/test_jax_raster.py tests/test_renderer_agreement.py -k cuda 2>&1 | tail -15
-log renderer conformance on cuda
-CABLEGRAD_TEST_DEVICE=cuda:0 timeout 120 python3 -m pytest -q -p no:cacheprovider \
-    tests/conformance/test_renderers.py 2>&1 | tail -15
+mkdir -p /tmp/out
+setsid nohup timeout 1500 python3 -m pytest -q -p no:cacheprovider benchmarks/bench_torch_sim.py \
+    -k "peak_memory and cuda" --benchmark-only --benchmark-json=/tmp/out/gpu-torch-sim-peak.json \
+    > /tmp/out/peak.log 2>&1 < /dev/null &
+log torch simulator per step on cuda, eager
+timeout 200 python3 -m pytest -q -p no:cacheprovider benchmarks/bench_torch_sim.py --durations=0 \
+    -k "cuda and eager and 1thread and per_step and not batch" --benchmark-only \
+    --benchmark-json="$OUT/gpu-torch-sim-step.json" 2>&1 | tail -25
+log torch simulator batches on cuda, eager
+timeout 250 python3 -m pytest -q -p no:cacheprovider benchmarks/bench_torch_sim.py --durations=0 \
+    -k "cuda and eager and 1thread and batch" --benchmark-only \
+    --benchmark-json="$OUT/gpu-torch-sim-batch.json" 2>&1 | tail -25
 log done

@@ -11,4 +11,5 @@ for d in */; do d=${d%/}; echo "--- $d"; head -c 2500 "$d/summary.json" 2>/dev/n
 tar czf "$OUT/runs-summaries.tar.gz" --exclude='trajectory' --exclude='*.gif' --exclude='snapshots' */ *.log
 tar czf /tmp/pictures.tar.gz --exclude='trajectory' */
 split -b 15M -d /tmp/pictures.tar.gz "$OUT/runs-pictures.tar.gz.part"
+cp /tmp/out/*.json "$OUT/" 2>/dev/null; tail -n 25 /tmp/out/peak.log 2>/dev/null
 ls -la "$OUT"
