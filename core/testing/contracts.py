@@ -523,6 +523,44 @@ class RendererContract:
         assert not np.allclose(to_numpy(g_both), to_numpy(g_depth)), (
             "d_coverage does not change the VJP")
 
+    def test_smooth_gradient_matches_finite_differences(self, make_renderer):
+        """With ``coverage="smooth"``, a loss of depth *and* coverage over a sphere seen from
+        outside (its outline crosses pixels) moved rigidly: the VJP with both cotangents
+        equals central differences. Smooth coverage is there to make this loss differentiable
+        across the outline, so a VJP that drops or mis-weights the coverage (or the outline
+        pixels' depth) term fails here while the hard-coverage checks pass."""
+        if "smooth" not in type(make_renderer()).coverages:
+            pytest.skip("coverages = ('hard',)")
+        v, f = sphere_mesh(0.05, center=(0.012, -0.004, 0.3), subdivisions=2)
+        cams = look_at([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], resolution=16, fov=40)
+        rng = np.random.default_rng(3)
+        u = np.broadcast_to(rng.normal(size=3) * 0.01, v.shape)  # m per unit step
+        with self.float64():
+            ren = make_renderer(coverage="smooth", **self.float64_options)
+
+            def loss_parts(vertices):
+                (depth, coverage), residuals = ren.forward(_hand_over(vertices[None], ren), f,
+                                                           cams)
+                return to_numpy(depth).astype(np.float64), \
+                    to_numpy(coverage).astype(np.float64), residuals
+
+            depth, coverage, residuals = loss_parts(v)
+            w_depth = rng.normal(size=depth.shape)
+            w_coverage = rng.normal(size=coverage.shape) * 0.05  # m, the depths' scale
+            g = to_numpy(ren.vjp(residuals, _hand_over(w_depth.astype(depth.dtype), ren),
+                                 _hand_over(w_coverage.astype(depth.dtype), ren)))
+            h = 1e-4   # 1e-6 m: a thousandth of a pixel, far below the outline's width
+            values = []
+            for sign in (1.0, -1.0):
+                d, c, _ = loss_parts(v + sign * h * u)
+                values.append(float((w_depth * d).sum() + (w_coverage * c).sum()))
+        fd = (values[0] - values[1]) / (2 * h)
+        analytic = float((g[0].astype(np.float64) * u).sum())
+        assert 0 < coverage.sum() < coverage.size and np.any((coverage > 0) & (coverage < 1))
+        np.testing.assert_allclose(analytic, fd, rtol=1e-3, err_msg=(
+            "the smooth-coverage VJP (d_depth and d_coverage) differs from central "
+            "differences of the same loss"))
+
     def test_shapes_dtypes_and_uncovered_pixels(self, make_renderer):
         v, f = sphere_mesh(0.05, center=(0.01, 0.0, 0.3), subdivisions=1)
         batch = np.stack([v, v + np.array([0.02, 0.01, 0.05])])
