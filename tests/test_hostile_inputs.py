@@ -1022,6 +1022,8 @@ def test_a_scene_file_that_is_binary_or_not_utf8_is_one_line(tmp_path, content, 
     assert rc == 3, err
     assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
     assert "is not UTF-8 text" in err or "is not valid TOML" in err
+    assert err.count(str(path)) == 1, f"the file is named more than once: {err}"
+    assert "error: scene: scene file" not in err, err
 
 
 @pytest.mark.parametrize("make, fragment", [

@@ -134,7 +134,10 @@ def _cmd_scene_check(args) -> int:
         return EXIT_OK
     for label, errors in report["errors_by_variant"].items():
         for e in errors:
-            print(f"cablegrad: error: {label}: {e}", file=sys.stderr)
+            # A scene-level message names its file already ("scene file X: ..."); say it once.
+            named = label == "scene" and e.startswith(("scene file ", "scene '"))
+            prefix = "" if named else f"{label}: "
+            print(f"cablegrad: error: {prefix}{e}", file=sys.stderr)
     return EXIT_INPUT
 
 
