@@ -1116,6 +1116,22 @@ def test_a_failed_simulate_leaves_no_folder_behind(tmp_path, existing):
         assert list(out.iterdir()) == []
 
 
+@pytest.mark.parametrize("depth", [1, 3])
+def test_a_failed_simulate_removes_the_parent_folders_it_made(tmp_path, depth):
+    from cablegrad.cli.simulate import simulate_to_folder
+
+    (tmp_path / "kept").mkdir()    # an existing parent stays, with what it holds
+    (tmp_path / "kept" / "note.txt").write_text("x")
+    out = tmp_path / "kept" / Path(*[f"new{i}" for i in range(depth)]) / "sim"
+    with pytest.raises(cg.SimulationError):
+        simulate_to_folder(pipeline(nan_above=0.5), np.array([1.0, 1.0]), out, frames=2,
+                           resolution=8)
+    assert sorted(p.name for p in (tmp_path / "kept").iterdir()) == ["note.txt"]
+    # and a successful one keeps the folders it made
+    summary = simulate_to_folder(pipeline(), np.array([0.1, 0.1]), out, frames=2, resolution=8)
+    assert summary["status"] == "simulated" and (out / "summary.json").is_file()
+
+
 def test_a_simulate_whose_writer_fails_leaves_no_folder_behind(tmp_path, monkeypatch):
     import cablegrad.run.artifacts as artifacts
     from cablegrad.cli.simulate import simulate_to_folder

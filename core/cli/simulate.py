@@ -172,7 +172,8 @@ def simulate_to_folder(pipe, p: np.ndarray, out: Path, *, frames: int = 24,
 
     **Returns:** the summary written to ``summary.json``.
 
-    **Raises:** what the simulation raises; `out` is then not created.
+    **Raises:** what the simulation raises; `out` is then not created, nor are the parent
+    folders this call would have made.
     """
     p = pipe.simulator.check_pull_ratios(p)
     out = Path(out)
@@ -185,9 +186,15 @@ def simulate_to_folder(pipe, p: np.ndarray, out: Path, *, frames: int = 24,
 
     from cablegrad.run.folder import NEW_PREFIX
 
+    parent = out.absolute().parent
+    created = []  # the parent folders this call makes, removed again if it fails
+    for folder in (parent, *parent.parents):
+        if folder.exists():
+            break
+        created.append(folder)
     try:
-        out.absolute().parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=NEW_PREFIX, dir=out.absolute().parent))
+        parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=NEW_PREFIX, dir=parent))
     except OSError as exc:
         raise InputError(f"--out {out}: cannot create it: {exc.strerror}; choose an --out you "
                          f"can write to") from None
@@ -199,6 +206,11 @@ def simulate_to_folder(pipe, p: np.ndarray, out: Path, *, frames: int = 24,
             raise InputError(f"--out {out}: cannot create it: {exc.strerror}") from None
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
+        for folder in created:   # innermost first; one that something else filled stays
+            try:
+                folder.rmdir()
+            except OSError:
+                break
         raise
     return summary
 
