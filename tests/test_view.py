@@ -348,6 +348,31 @@ def test_a_run_folder_plays_its_trajectory(tmp_path, served_scene):
     assert np.abs(v.playback.positions[-1] - scene.robot.nodes).max() > 1e-3
 
 
+@pytest.mark.parametrize("summary, state, shown", [
+    ({"status": "complete", "final": {"p": [0.3]}, "best": {"p": [0.1]}}, {"p": [0.5]}, [0.3]),
+    ({"status": "failed", "best": {"p": [0.2], "iteration": 3}}, {"p": [0.9]}, [0.2]),
+    ({"status": "running"}, {"p": [0.4]}, [0.4]),
+    ({}, {}, [0.0]),
+])
+def test_a_run_without_a_result_shows_its_best_iterate(tmp_path, capsys, served_scene, summary,
+                                                       state, shown):
+    """A failed run (its failing iterate may not even simulate) shows its best iterate; a run
+    still going shows its latest state; the rollout says it is running before the address."""
+    scene_path = tiny_scene(tmp_path)
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "scene.toml").write_text(scene_path.read_text())
+    (run / "run.json").write_text(json.dumps({"scene": "example", "scene_file": "scene.toml",
+                                              "simulator": "warp", "renderer": "torch",
+                                              "objective": "reach", "device": "cpu"}))
+    (run / "summary.json").write_text(json.dumps(summary))
+    (run / "state.json").write_text(json.dumps(state))
+    s = served_scene(run)
+    assert s.viewer.playback.p.tolist() == shown
+    err = capsys.readouterr().err
+    assert "kept no trajectory; rolling out its result with the warp simulator" in err
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["example", "gradcheck", "reach", "avoid", "cylinder", "egg"])
 def test_every_shipped_scene_opens_with_one_slider_per_cable_and_keyframe(name, served_scene):

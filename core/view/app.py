@@ -309,9 +309,18 @@ def show_run(viewer: Viewer, run) -> None:
              f"{run.info.get('simulator')} / {run.info.get('renderer')} / "
              f"{run.info.get('objective')}"]
     final = s.get("final") if isinstance(s.get("final"), dict) else None
-    if final:
-        lines.append(f"result ({final.get('result', 'last')}): loss {final['loss']:.6g}, "
-                     f"p = {np.round(np.asarray(final['p']), 4).tolist()}")
+    best = s.get("best") if isinstance(s.get("best"), dict) else None
+
+    def described(entry: dict) -> str:
+        loss = entry.get("loss")
+        loss = f"loss {loss:.6g}" if isinstance(loss, (int, float)) else "loss unknown"
+        return f"{loss}, p = {np.round(np.asarray(entry.get('p', [])), 4).tolist()}"
+
+    if final and "p" in final:
+        lines.append(f"result ({final.get('result', 'last')}): {described(final)}")
+    elif best and "p" in best:   # failed or still going: what the viewer shows instead
+        lines.append(f"no result; shown: the best iterate ({best.get('iteration', '?')}): "
+                     f"{described(best)}")
     if run.playback is None:
         lines.append("no trajectory: the run wrote none yet (`cablegrad run --resume` finishes "
                      "it)")

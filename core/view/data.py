@@ -122,10 +122,13 @@ def read_paraview_series(pvd: Path, num_nodes: int) -> tuple[np.ndarray, np.ndar
 
 
 def run_pull_ratios(summary: dict, state: dict) -> np.ndarray | None:
-    """The run's result (``summary.json`` ``final``), else its latest state's pull ratios."""
-    final = summary.get("final")
-    if isinstance(final, dict) and "p" in final:
-        return np.asarray(final["p"], dtype=np.float64)
+    """The run's result (``summary.json`` ``final``); for a run that failed or is still going,
+    its best iterate so far (``best``: the failing iterate itself may not simulate), else its
+    latest state's pull ratios."""
+    for key in ("final", "best"):
+        entry = summary.get(key)
+        if isinstance(entry, dict) and "p" in entry:
+            return np.asarray(entry["p"], dtype=np.float64)
     if "p" in state:
         return np.asarray(state["p"], dtype=np.float64)
     return None

@@ -11,6 +11,7 @@ import errno
 import io
 import logging
 import socket
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -128,6 +129,9 @@ def open_viewer(target: str | Path, *, variant: str | None = None, simulator: st
             pipe = Pipeline(scene, simulator=simulator or info.get("simulator"),
                             renderer=renderer or info.get("renderer"),
                             objective=info.get("objective"), device=device or info.get("device"))
+            # Before the address is printed, so say why nothing shows yet.
+            print(f"cablegrad view: {path} kept no trajectory; rolling out its result with "
+                  f"the {pipe.simulator_name} simulator first", file=sys.stderr, flush=True)
             times, positions = dense_rollout(pipe, pipe.simulator.check_pull_ratios(p),
                                              PLAYBACK_FRAMES)
             return Playback(times, positions, p)
