@@ -9,7 +9,7 @@ python3 -c "import warp, newton; warp.init(); print('warp', warp.__version__, 'n
 log starting the full-fidelity runs
 bash benchmarks/gpu_lease/runs.sh
 log simulator conformance kit on cuda
-CABLEGRAD_TEST_DEVICE=cuda:0 timeout 200 python3 -m pytest -q -p no:cacheprovider \
+CABLEGRAD_TEST_DEVICE=cuda:0 timeout 120 python3 -m pytest -q -p no:cacheprovider \
     tests/conformance/test_simulators.py 2>&1 | tail -8
 tail -n 2 /tmp/runs/*.log
 log done
