@@ -124,6 +124,15 @@ def test_trial_scene_files_read_back_equal_to_their_documents():
         assert tomllib.loads(sw.dump_toml(doc, "a header\nof two lines")) == doc
 
 
+def test_trial_pictures_follow_the_scene_unless_the_sweep_sets_their_size(tmp_path):
+    """[run] render_resolution: by default None, so each trial's optimize() takes the scene's
+    [render] snapshot_resolution (as `cablegrad run` does); set, it wins."""
+    bare = _sweep_file(tmp_path, '"optimizer.lr" = { grid = [1.0, 2.0] }', name="bare", extra="")
+    assert sw.load_sweep(bare).run["render_resolution"] is None
+    sized = _sweep_file(tmp_path, '"optimizer.lr" = { grid = [1.0, 2.0] }', name="sized")
+    assert sw.load_sweep(sized).run["render_resolution"] == 16
+
+
 def test_ray_missing_names_the_extra(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` raises ImportError
     path = _sweep_file(tmp_path, '"optimizer.lr" = { grid = [50.0, 100.0] }')

@@ -118,7 +118,8 @@ SWEEP_SCHEMA: dict[str, dict[str, Key]] = {
                               "when the device is cuda"),
         "artifacts": Key("bool", True, "write each run's plots, snapshots, GIF and metrics "
                          "(task metrics need them)"),
-        "render_resolution": Key("posint", 128, "size of each run's snapshots and GIF"),
+        "render_resolution": Key("posint", None, "size of each run's snapshots and GIF "
+                                 "(default: the scene's [render] snapshot_resolution)"),
         "trajectory_frames": Key("posint", 24, "frames of each run's final trajectory"),
     },
 }
