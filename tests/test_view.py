@@ -373,6 +373,62 @@ def test_a_run_without_a_result_shows_its_best_iterate(tmp_path, capsys, served_
     assert "kept no trajectory; rolling out its result with the warp simulator" in err
 
 
+def _tiny_run(tmp_path, trajectory=False, **info) -> Path:
+    tmp_path.mkdir(parents=True, exist_ok=True)
+    scene_path = tiny_scene(tmp_path)
+    run = tmp_path / "run"
+    run.mkdir()
+    if trajectory:
+        from cablegrad.run.artifacts import write_paraview_series
+
+        scene = cg.load_scene(scene_path)
+        write_paraview_series(run, scene, np.linspace(0, 0.02, 3),
+                              np.repeat(scene.robot.nodes[None], 3, axis=0))
+    (run / "scene.toml").write_text(scene_path.read_text())
+    (run / "run.json").write_text(json.dumps({"scene": "example", "scene_file": "scene.toml",
+                                              "simulator": "warp", "renderer": "torch",
+                                              "objective": "reach", "device": "cpu", **info}))
+    (run / "summary.json").write_text(json.dumps({"status": "complete",
+                                                  "final": {"p": [0.2], "loss": 1e-3}}))
+    return run
+
+
+def test_a_gpu_run_on_a_machine_without_one_is_shown_on_the_cpu(tmp_path, capsys, monkeypatch,
+                                                                 served_scene):
+    import cablegrad.frameworks as frameworks
+
+    monkeypatch.setattr(frameworks, "cuda_available", lambda: False)
+    s = served_scene(_tiny_run(tmp_path, device="cuda:0"))
+    assert s.viewer.device == "cpu" and s.viewer.playback.p.tolist() == [0.2]
+    assert "ran on cuda:0, which this machine lacks; showing it on the CPU" in \
+        capsys.readouterr().err
+    # --device given: the user's choice stands, and is refused if it cannot be had
+    from cablegrad.view.server import open_viewer
+
+    with pytest.raises(cg.CablegradError, match="cuda"):
+        open_viewer(_tiny_run(tmp_path / "again", device="cpu"), device="cuda:0", port=0)
+
+
+def test_a_run_whose_renderer_is_missing_opens_without_depth_images(tmp_path, capsys,
+                                                                    monkeypatch, served_scene):
+    import cablegrad.plugin.registry as registry
+    from cablegrad.errors import MissingFrameworkError
+
+    def missing(name, **options):
+        raise MissingFrameworkError(f"renderer {name!r} needs JAX, which is not installed")
+
+    monkeypatch.setattr(registry, "renderer", missing)
+    run = _tiny_run(tmp_path, trajectory=True)
+    s = served_scene(run)
+    assert s.viewer.renderer is None and s.viewer.depth_image is None
+    assert s.viewer.playback is not None
+    assert "warning: no depth images: renderer 'torch' needs JAX" in capsys.readouterr().err
+    from cablegrad.view.server import open_viewer
+
+    with pytest.raises(MissingFrameworkError):   # asked for by name: refused
+        open_viewer(run, renderer="torch", port=0)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["example", "gradcheck", "reach", "avoid", "cylinder", "egg"])
 def test_every_shipped_scene_opens_with_one_slider_per_cable_and_keyframe(name, served_scene):

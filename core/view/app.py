@@ -476,7 +476,6 @@ class SceneControls:
 
         state = scene_rollout(self.pipe, p, self.rest_images, tell)
         self.state = state
-        self.evaluations += 1
         self.progress.visible = False
         self.status.content = (f"p = {np.round(p, 3).tolist()}: **loss {state.loss:.6g}** "
                                f"({state.seconds:.2f} s)")
@@ -486,6 +485,8 @@ class SceneControls:
         else:
             viewer.set_playback(state.playback, frame=0)
             viewer.toggle_play(True)
+        # Counted once the pose is on the page (a test that waits on it then sees that pose).
+        self.evaluations += 1
 
 
 def _metrics_markdown(metrics: dict) -> str:

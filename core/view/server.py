@@ -89,6 +89,10 @@ def _import_viser():
     return viser
 
 
+def _warn(message: str) -> None:
+    print(f"cablegrad view: warning: {message}", file=sys.stderr, flush=True)
+
+
 def open_viewer(target: str | Path, *, variant: str | None = None, simulator: str | None = None,
                 renderer: str | None = None, device: str | None = None,
                 host: str = "127.0.0.1", port: int = 8080) -> Served:
@@ -141,6 +145,14 @@ def open_viewer(target: str | Path, *, variant: str | None = None, simulator: st
 
             with contextlib.suppress(OSError, ValueError):
                 info.update(json.loads((path / "run.json").read_text()))
+        if device is None and str(info.get("device", "cpu")).startswith("cuda"):
+            from cablegrad.frameworks import cuda_available
+
+            if not cuda_available():
+                # A run made on a GPU machine, looked at on a laptop: the viewer needs no GPU.
+                _warn(f"{path} ran on {info['device']}, which this machine lacks; showing it "
+                      f"on the CPU (--device cpu)")
+                device = "cpu"
         run = load_run(path, simulate=simulate)
         scene = run.scene
         renderer_name = renderer or run.info.get("renderer")
@@ -161,8 +173,15 @@ def open_viewer(target: str | Path, *, variant: str | None = None, simulator: st
 
         name = resolve_name("renderers", renderer_name or scene.backends.renderer)
         options = run.info.get("renderer_options") if name == run.info.get("renderer") else {}
-        ren = make_renderer(name, device=device, **(options or {}))
-        fw = ren.framework
+        try:
+            ren = make_renderer(name, device=device, **(options or {}))
+            fw = ren.framework
+        except MissingFrameworkError as exc:
+            if renderer is not None:   # asked for by name: the user wants to know
+                raise
+            # The run's renderer is only for the rigs' depth images; the rest still shows.
+            _warn(f"no depth images: {exc} (or pass --renderer NAME)")
+            ren, fw = None, "numpy"
 
     from cablegrad.view.app import SceneControls, Viewer, show_run
 
