@@ -348,31 +348,6 @@ def test_a_run_folder_plays_its_trajectory(tmp_path, served_scene):
     assert np.abs(v.playback.positions[-1] - scene.robot.nodes).max() > 1e-3
 
 
-@pytest.mark.parametrize("summary, state, shown", [
-    ({"status": "complete", "final": {"p": [0.3]}, "best": {"p": [0.1]}}, {"p": [0.5]}, [0.3]),
-    ({"status": "failed", "best": {"p": [0.2], "iteration": 3}}, {"p": [0.9]}, [0.2]),
-    ({"status": "running"}, {"p": [0.4]}, [0.4]),
-    ({}, {}, [0.0]),
-])
-def test_a_run_without_a_result_shows_its_best_iterate(tmp_path, capsys, served_scene, summary,
-                                                       state, shown):
-    """A failed run (its failing iterate may not even simulate) shows its best iterate; a run
-    still going shows its latest state; the rollout says it is running before the address."""
-    scene_path = tiny_scene(tmp_path)
-    run = tmp_path / "run"
-    run.mkdir()
-    (run / "scene.toml").write_text(scene_path.read_text())
-    (run / "run.json").write_text(json.dumps({"scene": "example", "scene_file": "scene.toml",
-                                              "simulator": "warp", "renderer": "torch",
-                                              "objective": "reach", "device": "cpu"}))
-    (run / "summary.json").write_text(json.dumps(summary))
-    (run / "state.json").write_text(json.dumps(state))
-    s = served_scene(run)
-    assert s.viewer.playback.p.tolist() == shown
-    err = capsys.readouterr().err
-    assert "kept no trajectory; rolling out its result with the warp simulator" in err
-
-
 def _tiny_run(tmp_path, trajectory=False, **info) -> Path:
     tmp_path.mkdir(parents=True, exist_ok=True)
     scene_path = tiny_scene(tmp_path)
@@ -391,6 +366,25 @@ def _tiny_run(tmp_path, trajectory=False, **info) -> Path:
     (run / "summary.json").write_text(json.dumps({"status": "complete",
                                                   "final": {"p": [0.2], "loss": 1e-3}}))
     return run
+
+
+@pytest.mark.parametrize("summary, state, shown", [
+    ({"status": "complete", "final": {"p": [0.3]}, "best": {"p": [0.1]}}, {"p": [0.5]}, [0.3]),
+    ({"status": "failed", "best": {"p": [0.2], "iteration": 3}}, {"p": [0.9]}, [0.2]),
+    ({"status": "running"}, {"p": [0.4]}, [0.4]),
+    ({}, {}, [0.0]),
+])
+def test_a_run_without_a_result_shows_its_best_iterate(tmp_path, capsys, served_scene, summary,
+                                                       state, shown):
+    """A failed run (its failing iterate may not even simulate) shows its best iterate; a run
+    still going shows its latest state; the rollout says it is running before the address."""
+    run = _tiny_run(tmp_path)
+    (run / "summary.json").write_text(json.dumps(summary))
+    (run / "state.json").write_text(json.dumps(state))
+    s = served_scene(run)
+    assert s.viewer.playback.p.tolist() == shown
+    err = capsys.readouterr().err
+    assert "kept no trajectory; rolling out its result with the warp simulator" in err
 
 
 def test_a_gpu_run_on_a_machine_without_one_is_shown_on_the_cpu(tmp_path, capsys, monkeypatch,
