@@ -18,6 +18,7 @@ whenever one exists (docs/physics.md "Static equilibrium").
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, field
 
@@ -26,6 +27,8 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from cablegrad.errors import MissingFrameworkError, SimulationError
+
+logger = logging.getLogger(__name__)
 
 # Levi-Civita symbol, for d cof(F) / dF.
 _EPS = np.zeros((3, 3, 3))
@@ -112,6 +115,7 @@ class Solution:
     load_steps: int
     residual: float               # ||r|| / reference load
     cache: dict = field(default_factory=dict, repr=False)
+    warm_start: np.ndarray | None = None   # pull ratios of the equilibrium it started from
 
 
 class Factor:
@@ -171,6 +175,7 @@ class StaticFEM:
         g = np.asarray(scene.simulation.gravity, dtype=np.float64)
         m = scene.node_masses()
         self.f_gravity = (m[:, None] * g[None, :] * free[:, None]).reshape(-1)[self.free_dofs]
+        self.mass_free = np.repeat(np.asarray(m, dtype=np.float64), 3)[self.free_dofs]
         # The force a unit strain of a mean element makes, times sqrt(unknowns): the scale of
         # rounding errors in the residual.
         self.force_scale = self.mu * float(np.mean(self.V)) ** (2 / 3) * math.sqrt(self.nfree)
@@ -179,8 +184,9 @@ class StaticFEM:
         self._build_pattern()
         self.contacts = [o for o in scene.objects if o.contact.enabled]
         self._torch_contacts = None
-        # Newton iterations without halving |r| before the search switches to the merit |r|^2
-        # (newton); 12 leaves the Reach trunk's 28-iteration solve from rest untouched.
+        # Newton iterations without halving |r| before the solve switches to pseudo-transient
+        # continuation (newton); 12 leaves the Reach trunk's 28-iteration solve from rest
+        # untouched.
         self.stall_window = 12
 
     # --- constants -----------------------------------------------------------------------
@@ -438,48 +444,98 @@ class StaticFEM:
         g = float(np.linalg.norm(self.f_gravity))
         return g if g > 0 else float(np.linalg.norm(self.residual(self.X0, p)))
 
-    def newton(self, x, p, load: float, tol: float):
+    def newton(self, x, p, load: float, tol: float, merit: str = "energy",
+               max_iterations: int | None = None):
         """Newton with a backtracking line search from `x` for the load (`load` gravity, pull
-        ratios `load p`). Option ``projection = "fallback"``: each iteration tries the exact
-        Jacobian and, where its direction does not descend the merit or no step along it is
-        acceptable, redoes the iteration with element and contact Hessians projected to PSD
-        (projected Newton); ``"always"``: projected throughout (linear convergence wherever
-        the projection is active at the equilibrium).
+        ratios `load p`).
+
+        `merit` ``"energy"``: Armijo on the line merit of the module docstring, which is the
+        total potential energy where one exists. Option ``projection = "fallback"``: each
+        iteration tries the exact Jacobian and, where its direction does not descend the merit
+        or no step along it is acceptable, redoes the iteration with element and contact
+        Hessians projected to PSD (projected Newton); ``"always"``: projected throughout
+        (linear convergence wherever the projection is active at the equilibrium). Gives up
+        where the best ``|r|`` has not halved in ``stall_window`` iterations: under the pinv
+        map the cable load is not conservative, the symmetric part of ``K`` can be indefinite
+        while ``K`` is regular, and then the line merit no longer ranks Newton steps
+        (docs/physics.md "Static equilibrium", stalls).
+
+        `merit` ``"residual"``: Armijo on ``|r|^2 / 2`` along the exact Newton direction (its
+        slope there is ``-|r|^2``, a descent direction whatever the symmetry of ``K``); the
+        projected Jacobian only where the exact one is singular. For the continuation steps of
+        :meth:`solve`, which start near the equilibrium sought.
 
         **Returns:** ``(x, converged, iterations, residual norm)``.
         """
         opts = self.options
+        max_iterations = max_iterations or opts.max_iterations
         p = np.asarray(p, dtype=np.float64)
         x = x.copy()
         r = self.residual(x, p, load)
         rn = float(np.linalg.norm(r))
-        E = self.conservative_energy(x, load)
-        # Stagnation control. Under the pinv map the cable load is not conservative: each
-        # line's merit is a potential, but no function of x is, so steps that each descend
-        # their line's merit can cycle (the Cylinder trunk at p = (0, 1.84, 0.05, 0.08, 1.72)
-        # went round between |r| = 0.02 and 0.5 of the gravity load for hundreds of
-        # iterations, out of contact). Where the best |r| has not halved in `window`
-        # iterations, the search switches to the merit |r|^2, for which the (exact) Newton
-        # direction always descends: quadratic convergence, no cycle.
-        window, on_residual, best, best_it = self.stall_window, False, rn, 0
-        for it in range(opts.max_iterations):
+        E = self.conservative_energy(x, load) if merit == "energy" else None
+        best, best_it = rn, 0
+        projections = (True,) if opts.projection == "always" else (False, True)
+        for it in range(max_iterations):
             if rn <= tol:
                 return x, True, it, rn
-            if not on_residual and it - best_it >= window:
-                on_residual = True
+            if merit == "energy" and it - best_it >= self.stall_window:
+                return x, False, it, rn
             step = None
-            for project in ((True,) if opts.projection == "always" else (False, True)):
-                step = self._line_search(x, r, rn, E, p, load, project, on_residual)
+            for project in projections:
+                if merit == "energy":
+                    step = self._line_search(x, r, rn, E, p, load, project)
+                else:
+                    step = self._residual_line_search(x, r, rn, p, load, project)
                 if step is not None:
                     break
             if step is None:
                 return x, False, it + 1, rn
             x, r, rn, E = step
+            logger.debug("newton (%s) %d load %.4g |r| %.3g", merit, it, load, rn)
             if rn <= 0.5 * best:
                 best, best_it = rn, it + 1
-        return x, rn <= tol, opts.max_iterations, rn
+        return x, rn <= tol, max_iterations, rn
 
-    def _line_search(self, x, r, rn, E, p, load, project, on_residual: bool = False):
+    def _residual_line_search(self, x, r, rn, p, load, project):
+        """One Newton direction and a backtracking (Armijo) search on ``|r|^2 / 2``.
+        **Returns:** ``(x, r, |r|, None)`` after the accepted step, or None."""
+        _, Kn, _ = self.newton_matrix(x, p, load, project=project)
+        try:
+            d = self.factor_and_solve(Kn, r)[1]
+        except RuntimeError:            # singular
+            return None
+        if not np.all(np.isfinite(d)):
+            return None
+        if self.contacts:
+            d = self._cap_contact_step(x, d)
+        xf = x.reshape(-1)
+        a = 1.0
+        for _ in range(30):
+            xn = xf.copy()
+            xn[self.free_dofs] += a * d
+            xn = xn.reshape(-1, 3)
+            rnew = self.residual(xn, p, load)
+            rn_new = float(np.linalg.norm(rnew))
+            if rn_new <= (1.0 - 1e-4 * a) * rn:
+                return xn, rnew, rn_new, None
+            a *= 0.5
+        return None
+
+    def _cap_contact_step(self, x, d):
+        """`d` scaled so that no node moves further than its clearance to the objects plus
+        contact_step: a Newton step may jump through a thin object and settle on its far side,
+        and with this cap none goes deeper than contact_step into an object (the direction
+        keeps its descent; nodes far from every object are not held back)."""
+        move = np.zeros(self.N)
+        move[self.free_nodes] = np.sqrt((d.reshape(-1, 3) ** 2).sum(1))
+        allowed = self.options.contact_step + self.clearance(x)
+        over = move > allowed
+        if over.any():
+            d = d * float(np.min(allowed[over] / move[over]))
+        return d
+
+    def _line_search(self, x, r, rn, E, p, load, project):
         """One Newton direction (projected or exact) and a backtracking (Armijo) search on the
         merit of the module docstring. **Returns:** ``(x, r, |r|, E)`` after the accepted step,
         or None (no descent direction, or no acceptable step)."""
@@ -493,35 +549,13 @@ class StaticFEM:
             return None
         xf = x.reshape(-1)
         if self.contacts:
-            # A Newton step may jump through a thin object and settle on its far side: no node
-            # moves further than its clearance to the objects plus contact_step in one step,
-            # so none goes deeper than contact_step into an object (the direction keeps its
-            # descent; nodes far from every object are not held back).
-            move = np.zeros(self.N)
-            move[self.free_nodes] = np.sqrt((d.reshape(-1, 3) ** 2).sum(1))
-            allowed = self.options.contact_step + self.clearance(x)
-            over = move > allowed
-            if over.any():
-                d = d * float(np.min(allowed[over] / move[over]))
-                slope = float(r @ d)
+            d = self._cap_contact_step(x, d)
+            slope = float(r @ d)
         lin = quad = 0.0
         if self.num_cables:
             lin = float(d @ (load * (self.cable_force_columns(x) @ p)))
             quad = float(d @ (self.cable_matrix(p) @ d)) * load
         a = 1.0
-        if on_residual:
-            # Armijo on |r|^2 / 2, whose slope along d is -r.K d = -|r|^2 for the exact
-            # Newton direction (and -r.r_scaled where the contact cap shortened it).
-            for _ in range(40):
-                xn = xf.copy()
-                xn[self.free_dofs] += a * d
-                xn = xn.reshape(-1, 3)
-                rnew = self.residual(xn, p, load)
-                rn_new = float(np.linalg.norm(rnew))
-                if rn_new <= (1.0 - 1e-4 * a) * rn:
-                    return xn, rnew, rn_new, self.conservative_energy(xn, load)
-                a *= 0.5
-            return None
         for _ in range(40):
             xn = xf.copy()
             xn[self.free_dofs] += a * d
@@ -544,8 +578,10 @@ class StaticFEM:
         return None
 
     def solve(self, p, start: Solution | None, frame: int, time: float) -> Solution:
-        """The equilibrium under pull ratios `p` by load continuation from `start` (the last
-        frame's equilibrium) or from the rest shape.
+        """The equilibrium under pull ratios `p` from `start` (an equilibrium under other pull
+        ratios: the last frame's, or a warm start) or from the rest shape: first Newton on the
+        energy merit under the whole load at once; where that does not converge, load
+        continuation on the residual merit.
 
         **Raises:** :class:`SimulationError` naming the frame and the residual when Newton
         does not converge even in the smallest load step allowed.
@@ -557,42 +593,81 @@ class StaticFEM:
         tol = max(opts.rtol * ref, 1e-12 * self.force_scale)
         loose = max(tol, opts.step_rtol * ref)
         if start is None:
-            x0, p0, s0 = self.X0, np.zeros_like(p), 0.0    # rest shape: zero load
+            x0, p0 = self.X0, np.zeros_like(p)    # rest shape: zero load
         else:
-            x0, p0, s0 = start.x, start.p, 1.0
+            x0, p0 = start.x, np.asarray(start.p, dtype=np.float64)
 
-        def load_at(s):  # (gravity factor, pull ratios) at continuation parameter s in [0, 1]
+        def load_at(s):  # (pull ratios, gravity factor) at continuation parameter s in [0, 1]
             if start is None:
-                return s, p
-            return 1.0, p0 + s * (p - p0)
+                return p, s     # newton scales the pull ratios by the gravity factor
+            return p0 + s * (p - p0), 1.0
 
+        # 1. The whole load at once (the fast path: 28 iterations from rest on the Reach trunk).
+        xn, ok, total_it, rn = self.newton(x0, *load_at(1.0), tol)
+        if ok:
+            return Solution(x=xn, p=p, iterations=total_it, load_steps=1,
+                            residual=rn / ref if ref else 0.0)
+        logger.debug("whole load failed after %d iterations (|r| %.3g): continuation",
+                     total_it, rn)
+        # 2. Load continuation: steps of the load parameter s from the start, each solved by
+        # Newton on the residual merit from a secant prediction of the last two equilibria;
+        # a step that fails is halved, one that converges quickly is doubled.
         x, s, ds = x0, 0.0, 1.0 / opts.load_steps
-        total_it, steps, last = 0, 0, math.inf
+        x_prev = s_prev = None
+        steps, last = 0, rn
         min_ds = 1.0 / (opts.load_steps * 2 ** opts.max_bisections)
         while s < 1.0:
             s_try = min(1.0, s + ds)
-            g, pt = load_at(s_try)
             final = s_try >= 1.0
-            xn, ok, it, rn = self.newton(x, pt, g, tol if final else loose)
+            guess = x
+            if x_prev is not None:
+                guess = x + (s_try - s) / (s - s_prev) * (x - x_prev)
+                if self.contacts:    # no prediction that carries nodes into an object
+                    d = (guess - x).reshape(-1)[self.free_dofs]
+                    d = self._cap_contact_step(x, d)
+                    guess = x.reshape(-1).copy()
+                    guess[self.free_dofs] += d
+                    guess = guess.reshape(-1, 3)
+            xn, ok, it, rn = self.newton(guess, *load_at(s_try), tol if final else loose,
+                                         "residual", opts.step_iterations)
             total_it += it
             last = rn
+            logger.debug("load step %.4g -> %.4g: %s after %d (|r| %.3g)", s, s_try,
+                         "converged" if ok else "failed", it, rn)
             if ok:
-                x, s, steps = xn, s_try, steps + 1
-                ds = min(2 * ds, 1.0)
+                x_prev, s_prev, x, s, steps = x, s, xn, s_try, steps + 1
+                if it <= opts.step_iterations // 3:
+                    ds *= 2.0
                 continue
             ds *= 0.5
             if ds < min_ds:
+                at_x, at_0 = self.smallest_eigenvalue(x, *load_at(s)), \
+                    self.smallest_eigenvalue(x0, *load_at(0.0))
                 raise SimulationError(
                     f"the static simulator found no equilibrium for frame {frame} (t = "
                     f"{time:.6g} s, p = {np.round(p, 6).tolist()}): Newton stopped at "
                     f"|residual| = {rn:.3g} N = {rn / ref:.3g} of the load (asked: "
                     f"{opts.rtol:g}) at load step {s:.4g} -> {s_try:.4g} after {total_it} "
-                    f"iterations in {steps} load steps. The pose may be unstable (buckling) or "
-                    f"contact too stiff; raise max_iterations or max_bisections, or lower the "
-                    f"pull ratios")
-        del s0
+                    f"iterations in {steps} load steps. At the last equilibrium (load "
+                    f"{s:.4g}) the smallest eigenvalue of the Jacobian is {at_x:.3g} N/m "
+                    f"({at_0:.3g} at the start): near zero, the equilibrium path has a limit "
+                    f"point there and the pose snaps through (no resting pose follows by "
+                    f"quasi-static loading); otherwise raise step_iterations or "
+                    f"max_bisections. Lower or change the pull ratios")
         return Solution(x=x, p=p, iterations=total_it, load_steps=steps,
                         residual=last / ref if ref else 0.0)
+
+    def smallest_eigenvalue(self, x, p, load) -> complex | float:
+        """The eigenvalue of the exact Jacobian ``K`` at `x` nearest 0 (shift-invert
+        ARPACK), for the limit-point diagnosis of :meth:`solve`'s error; nan where ARPACK
+        fails."""
+        _, Kn, _ = self.newton_matrix(x, p, load, project=False)
+        try:
+            val = complex(spla.eigs(Kn, k=1, sigma=0.0, which="LM",
+                                    return_eigenvectors=False)[0])
+        except (RuntimeError, spla.ArpackError, ValueError):
+            return math.nan
+        return val.real if abs(val.imag) <= 1e-9 * abs(val) else val
 
     # --- adjoint -------------------------------------------------------------------------
     def adjoint(self, sol: Solution, G: np.ndarray) -> np.ndarray:

@@ -9,13 +9,14 @@ equilibrium" is the formulation and its adjoint.
 
 from __future__ import annotations
 
+import threading
 import warnings
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
 
-from cablegrad.errors import InputError
+from cablegrad.errors import InputError, SimulationError
 from cablegrad.plugin.interfaces import Simulator
 from cablegrad.settings import option
 
@@ -31,18 +32,28 @@ class StaticOptions:
     step_rtol: float = option(1e-4, kind="positive",
                               doc="the same test for the intermediate load steps")
     max_iterations: int = option(60, kind="posint",
-                                 doc="Newton iterations per load step before it is halved")
+                                 doc="Newton iterations under the whole load at once before "
+                                     "load continuation takes over")
+    step_iterations: int = option(15, kind="posint",
+                                  doc="Newton iterations per load-continuation step before "
+                                      "it is halved")
     projection: str = option("fallback", kind="str", choices=("fallback", "always"),
                              doc="PSD projection of the element Hessians: where the exact "
                                  "Newton direction fails (fallback) or in every iteration")
-    load_steps: int = option(1, kind="posint",
-                             doc="load steps tried first (halved on failure, doubled on success)")
-    max_bisections: int = option(8, kind="count",
+    load_steps: int = option(4, kind="posint",
+                             doc="load-continuation steps tried first (halved on failure, "
+                                 "doubled on quick success)")
+    max_bisections: int = option(10, kind="count",
                                  doc="how many times a failing load step may be halved")
     contact_step: float = option(2e-3, kind="positive",
                                  doc="with contact: how far past its clearance to the objects a "
                                      "node may move in one Newton step (m), so that no step "
                                      "jumps through an object")
+    warm_start: str = option("nearest", kind="str", choices=("nearest", "rest"),
+                             doc="first frame's start: the kept equilibrium with the nearest "
+                                 "pull ratios (nearest), or the rest shape (rest)")
+    warm_start_cache: int = option(8, kind="posint",
+                                   doc="equilibria kept for warm starts")
     solver: str = option("superlu-symmetric", kind="str", choices=SOLVERS,
                          doc="sparse factorisation of the Newton systems: SuperLU in "
                              "symmetric mode in a fill-reducing order fixed per scene, with "
@@ -88,12 +99,20 @@ class StaticSimulator(Simulator):
     - `rtol`: convergence: ``|r| <= rtol |f_gravity|`` (2-norms over the free nodes; with
       gravity off, relative to the residual at the rest shape; default 1e-8).
     - `step_rtol`: the same test for intermediate load steps (default 1e-4).
-    - `max_iterations`: Newton iterations per load step (default 60).
+    - `max_iterations`: Newton iterations under the whole load at once (default 60), before
+      load continuation takes over.
+    - `step_iterations`: Newton iterations per load-continuation step before it is halved
+      (default 15).
     - `projection`: ``"fallback"`` (default: the exact Hessian, projected to PSD element by
       element in an iteration where the exact direction fails) or ``"always"`` (projected
       Newton throughout).
-    - `load_steps`: first number of load steps (default 1: the whole load at once).
-    - `max_bisections`: halvings of a failing load step before giving up (default 8).
+    - `load_steps`: first number of load-continuation steps (default 4).
+    - `max_bisections`: halvings of a failing load step before giving up (default 10).
+    - `warm_start`: ``"nearest"`` (default): the first frame's solve starts from the
+      equilibrium, among the last `warm_start_cache` this instance found, whose pull ratios are
+      nearest; ``"rest"``: every forward starts from the rest shape (docs/physics.md "Static
+      equilibrium", warm start).
+    - `warm_start_cache`: how many equilibria are kept for warm starts (default 8).
     - `contact_step`: in scenes with contact, how far past its clearance to the nearest object
       (a lower bound of its distance) a node may move in one Newton step (m, default 2e-3): a
       longer step could carry nodes through an object thinner than it to an equilibrium on its
@@ -123,6 +142,11 @@ class StaticSimulator(Simulator):
         from cablegrad.backends._static_fem_impl import StaticFEM
 
         self.model = StaticFEM(scene, self.options)
+        # Warm starts: (p, x) of the last equilibria found, newest last. Only ever a starting
+        # point of Newton, so a forward's result is its equilibrium to the solver tolerance
+        # wherever that equilibrium is unique; the lock keeps concurrent forwards re-entrant.
+        self._equilibria: list[tuple[np.ndarray, np.ndarray]] = []
+        self._lock = threading.Lock()
 
     @classmethod
     def check_scene(cls, scene) -> None:
@@ -174,13 +198,44 @@ class StaticSimulator(Simulator):
         times = self.scene.simulation.frame_times
         solutions, frame_solution, last = [], [], None
         for k, pk in enumerate(P):
-            if last is None or not np.array_equal(pk, last.p):
+            if last is None:
+                last = self._solve_first(pk, float(times[k]))
+                solutions.append(last)
+            elif not np.array_equal(pk, last.p):
                 last = self.model.solve(pk, last, k, float(times[k]))
                 solutions.append(last)
             frame_solution.append(len(solutions) - 1)
         frame_solution = np.asarray(frame_solution)
         X = np.stack([solutions[j].x for j in frame_solution])
         return X, StaticResiduals(solutions, frame_solution, w, tuple(p.shape))
+
+    def _solve_first(self, p: np.ndarray, time: float):
+        """The first frame's equilibrium: from the kept equilibrium with the nearest pull
+        ratios (option ``warm_start = "nearest"``; from the rest shape where that solve fails,
+        or none is kept), then kept for later warm starts."""
+        from cablegrad.backends._static_fem_impl import Solution
+
+        start = None
+        if self.options.warm_start == "nearest":
+            with self._lock:
+                kept = list(self._equilibria)
+            if kept:
+                pk, xk = min(kept, key=lambda e: float(np.linalg.norm(e[0] - p)))
+                start = Solution(x=xk, p=pk, iterations=0, load_steps=0, residual=0.0)
+        sol = None
+        if start is not None:
+            try:
+                sol = self.model.solve(p, start, 0, time)
+                sol.warm_start = start.p
+            except SimulationError:
+                sol = None
+        if sol is None:
+            sol = self.model.solve(p, None, 0, time)
+        with self._lock:
+            self._equilibria = [e for e in self._equilibria if not np.array_equal(e[0], p)]
+            self._equilibria.append((p.copy(), sol.x.copy()))
+            del self._equilibria[:-self.options.warm_start_cache]
+        return sol
 
     def vjp(self, residuals: StaticResiduals, dX: Any) -> np.ndarray:
         """``dl/dp`` for ``dl/dX`` = `dX` ``(T, N, 3)`` of the forward that returned

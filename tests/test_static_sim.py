@@ -148,8 +148,8 @@ def test_keyframed_path_frames_are_the_equilibria_of_their_pull_ratios():
 
 
 def test_no_equilibrium_is_a_clear_error():
-    # One Newton iteration and no halving cannot reach 1e-8 from the rest shape.
-    sim = StaticSimulator(beam_scene(), max_iterations=1, max_bisections=0)
+    # One Newton iteration per solve and no halving cannot reach 1e-8 from the rest shape.
+    sim = StaticSimulator(beam_scene(), max_iterations=1, step_iterations=1, max_bisections=0)
     with pytest.raises(SimulationError, match=r"no equilibrium for frame 0 .* p = \[2\.0, "
                                               r"0\.0\].*residual"):
         sim.forward(np.array([2.0, 0.0]))
@@ -262,8 +262,8 @@ def test_contact_step_is_held_to_each_nodes_clearance():
 
 @pytest.mark.parametrize("mapping", ["pinv", "transpose"])
 def test_residual_merit_reaches_the_same_equilibrium(mapping):
-    """The stall fallback (merit |r|^2 from the first iteration) converges to the equilibrium
-    the line merit finds."""
+    """The stall fallback (load continuation on the merit |r|^2, here from the first
+    iteration) converges to the equilibrium the line merit finds under the whole load."""
     scene = beam_scene(mapping=mapping)
     p = np.array([1.0, 0.5])
     ref = StaticSimulator(scene).simulate(p)[-1]
