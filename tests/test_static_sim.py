@@ -284,3 +284,79 @@ def test_solvers_give_the_newton_direction(solver):
     r, K, _ = model.stiffness(x, p)
     d = model.factor_and_solve(model.newton_matrix(x, p)[1], r)[1]
     np.testing.assert_allclose(K @ d, r, rtol=0, atol=1e-9 * np.linalg.norm(r))
+
+
+def test_continuation_solves_where_the_whole_load_newton_stalls():
+    """The stall class (docs/physics.md "Static equilibrium", stalls): on the beam at p = (20,
+    20) under the pinv map, Newton on the energy merit under the whole load gives up, and load
+    continuation on the residual merit reaches the equilibrium, the same one that a
+    quasi-static path of warm starts reaches."""
+    scene = beam_scene()
+    p = np.array([20.0, 20.0])
+    sim = StaticSimulator(scene, warm_start="rest")
+    model = sim.model
+    ref = model.reference_force(p)
+    _, ok, _, rn = model.newton(model.X0, p, 1.0, 1e-8 * ref)
+    assert not ok and rn > 1e-3 * ref, "the case no longer stalls: pick another"
+    X, res = sim.forward(p)
+    sol = res.solutions[0]
+    assert sol.load_steps > 1 and sol.residual <= 1e-8
+    assert np.linalg.norm(model.residual(X[-1], p)) <= 1e-8 * ref
+    path = StaticSimulator(scene)          # warm starts along p = (5, 5), (10, 10), ...
+    for q in (5.0, 10.0, 15.0, 20.0):
+        Xq = path.simulate(np.array([q, q]))
+    np.testing.assert_allclose(Xq, X, rtol=0, atol=1e-9)
+
+
+def _two_forwards(scene, p_first, p, **options):
+    sim = StaticSimulator(scene, rtol=1e-11, **options)
+    sim.forward(p_first)
+    return sim, *sim.forward(p)
+
+
+@pytest.mark.parametrize("contact", [False, True], ids=["free", "contact"])
+def test_warm_start_changes_neither_the_equilibrium_nor_its_gradient(contact):
+    """A forward warm-started from another equilibrium returns the equilibrium solved from
+    rest, to the solver tolerance, and the same gradient; it takes fewer iterations."""
+    scene = beam_scene(contact=contact, frames=2)
+    p_first, p = (np.array([3.0, 0.2]), np.array([2.6, 0.5])) if contact else \
+        (np.array([1.0, 0.5]), np.array([1.3, 0.3]))
+    warm, X, res = _two_forwards(scene, p_first, p)
+    cold, Xc, resc = _two_forwards(scene, p_first, p, warm_start="rest")
+    sol, solc = res.solutions[0], resc.solutions[0]
+    np.testing.assert_array_equal(sol.warm_start, p_first)
+    assert solc.warm_start is None and sol.iterations < solc.iterations
+    np.testing.assert_allclose(X, Xc, rtol=0, atol=1e-10)
+    w = np.random.default_rng(3).standard_normal(X.shape)
+    np.testing.assert_allclose(warm.vjp(res, w), cold.vjp(resc, w), rtol=1e-7, atol=0)
+
+
+def test_warm_start_of_the_same_pull_ratios_returns_the_same_equilibrium():
+    scene = beam_scene()
+    sim = StaticSimulator(scene, warm_start_cache=2)
+    p = np.array([1.0, 0.5])
+    X1 = sim.simulate(p)
+    X2, res = sim.forward(p)
+    assert res.solutions[0].iterations == 0
+    np.testing.assert_array_equal(X1, X2)
+    for q in ([0.5, 0.5], [0.2, 0.1], [0.3, 0.1]):
+        sim.simulate(np.array(q))
+    assert [e[0].tolist() for e in sim._equilibria] == [[0.2, 0.1], [0.3, 0.1]]
+
+
+def test_a_failing_warm_start_falls_back_to_the_rest_shape(monkeypatch):
+    scene = beam_scene()
+    sim = StaticSimulator(scene)
+    sim.simulate(np.array([1.0, 0.5]))
+    solve = sim.model.solve
+
+    def fail_from_a_start(p, start, frame, time):
+        if start is not None:
+            raise SimulationError("no equilibrium from this start")
+        return solve(p, start, frame, time)
+
+    monkeypatch.setattr(sim.model, "solve", fail_from_a_start)
+    X, res = sim.forward(np.array([1.2, 0.4]))
+    assert res.solutions[0].warm_start is None
+    ref = StaticSimulator(scene, warm_start="rest").simulate(np.array([1.2, 0.4]))
+    np.testing.assert_allclose(X, ref, rtol=0, atol=1e-10)
