@@ -628,8 +628,20 @@ class StaticFEM:
                     guess = x.reshape(-1).copy()
                     guess[self.free_dofs] += d
                     guess = guess.reshape(-1, 3)
+                # The prediction only where it lowers the residual.
+                pt, gt = load_at(s_try)
+                if np.linalg.norm(self.residual(guess, pt, gt)) >= \
+                        np.linalg.norm(self.residual(x, pt, gt)):
+                    guess = x
+            # The energy merit first: where it works it keeps to the branch that descends the
+            # energy (|r|^2 has every equilibrium, stable or not, as a minimum); the residual
+            # merit where it gives up.
             xn, ok, it, rn = self.newton(guess, *load_at(s_try), tol if final else loose,
-                                         "residual", opts.step_iterations)
+                                         "energy", opts.step_iterations)
+            if not ok:
+                xn, ok, it2, rn = self.newton(guess, *load_at(s_try), tol if final else loose,
+                                              "residual", opts.step_iterations)
+                it += it2
             total_it += it
             last = rn
             logger.debug("load step %.4g -> %.4g: %s after %d (|r| %.3g)", s, s_try,
