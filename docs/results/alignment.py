@@ -32,7 +32,9 @@ markdown rows of docs/results.md; ``--json`` keeps every sample's numbers.
 docs/experiments.md ("Objectives whose minimum is the task"): the paper's, the saturated gap
 (the shipped ``unseen_gap``), a gap clipped at D, and the paper's plus D per pixel not in
 contact, and the two-sided gap ``|I_r - I_s|`` (pressing into the target costs too); over all
-loss frames and over the last one.
+loss frames and over the last one; and ``inside``, the clipped gap with every pixel where the
+robot is seen more than 0.5 mm inside the target costing D as well (pressing in costs as much
+as missing).
 
 About 2 to 6 minutes per scene on an idle 2-core CPU (warp simulator, torch renderer).
 """
@@ -338,6 +340,12 @@ def table(results: list[dict]) -> str:
     return "\n".join(lines)
 
 
+#: The ``inside`` alternative: a pixel where the robot is seen more than this deep inside the
+#: target (m) costs as much as an unseen one (pressing in is not gripping; the checks allow 1 mm
+#: of penetration, and the penalty contact gives some wherever the robot touches).
+INSIDE_TOLERANCE = 5e-4
+
+
 def _target_term(im, form: str, D: float | None, frames: int | None) -> float:
     """One target's mean cost per pixel under an alternative form (hard coverage, numpy)."""
     both = im.robot_mask & im.object_mask[None]
@@ -353,13 +361,17 @@ def _target_term(im, form: str, D: float | None, frames: int | None) -> float:
         cost = gap + D * ~(both & (gap <= M.CONTACT_GAP))
     elif form == "two-sided":    # |I_r - I_s| where both are seen: pressing in costs too
         cost = np.where(both, np.abs(im.robot_depth - im.object_depth[None]), 0.0)
+    elif form == "inside":       # clipped, and a pixel seen over 0.5 mm inside costs D too
+        inside = both & (im.robot_depth - im.object_depth[None] < -INSIDE_TOLERANCE)
+        cost = np.where(both & ~inside, np.minimum(gap, D), 0.0) + (unseen | inside) * D
     return float(cost[-frames:].mean() if frames else cost.mean())
 
 
 ALTERNATIVES = ([("paper", None), ("two-sided", None)]
                 + [("saturated", D) for D in (0.002, 0.005, 0.02, 0.05, 0.1)]
                 + [("clipped", D) for D in (0.005, 0.02, 0.05, 0.1, 10.0)]
-                + [("contact", D) for D in (0.001, 0.01)])
+                + [("contact", D) for D in (0.001, 0.01)]
+                + [("inside", D) for D in (0.005, 0.02, 10.0)])
 
 
 def alternatives(name: str, cache: Path) -> list[str]:
