@@ -67,15 +67,6 @@ def _run_quick(name, tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=(
-    "known regression (2026-12-17): the quick Cylinder run is chaotic in p, and since the "
-    "PyTorch rasterizer's VJP changed at float rounding its Adam path no longer reaches the "
-    "201-degree wrap (0 degrees; 8 starts: 0 degrees too; docs/results/cylinder.md). With the "
-    "unseen_gap objective (issue 29) the loss ranks the wrap first, but Adam's path from p = 0 "
-    "still misses it (best iterate: 29 degrees, 1.6 mm from the shaft; with --starts 8 the "
-    "chosen start wraps 182 degrees but presses 1.59 mm into the shaft, docs/results.md). "
-    "Strict: when a change makes the task pass again, this fails, so the marker is removed "
-    "then."))
 def test_cylinder_quick_grips(tmp_path):
     s = _run_quick("cylinder", tmp_path)
     assert s["status"] == "complete"

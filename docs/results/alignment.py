@@ -18,15 +18,15 @@ objective of :func:`objectives`: ``before``, the scene file's objective before i
 task metric (``deficit``, lower is better) and whether it achieves the task are those of the
 slow tests' quick-variant checks (``TASKS`` below), computed with
 :mod:`cablegrad.run.metrics` at the last frame; penetration is checked on the loss frames, and
-for every sample that passes the other checks again on the frames ``summary.json`` checks (a
-target: 24 frames over the rollout and the loss frames; an obstacle: a frame every 1 ms).
+for every sample that passes the other checks again on the frames ``summary.json`` checks (24
+frames over the rollout, a frame every 1 ms and the loss frames, for targets and obstacles).
 
 Per scene and objective the script prints the Spearman rank correlation of loss and deficit,
 the task result of the lowest-loss sample, and how many samples achieve the task, as the
 markdown rows of docs/results.md; ``--json`` keeps every sample's numbers.
 
     python docs/results/alignment.py [--scenes reach avoid cylinder egg] [--random 6]
-        [--json PATH] [--progress PATH] [--cache DIR [--alternatives] [--samples]]
+        [--json PATH] [--progress PATH] [--cache DIR [--recheck] [--alternatives] [--samples]]
 
 ``--alternatives`` also scores the cached samples with the alternative target terms of
 docs/experiments.md ("Objectives whose minimum is the task"): the paper's, the saturated gap
@@ -181,8 +181,16 @@ def task_metrics(scene, X: np.ndarray, images: dict, X_obstacles: np.ndarray | N
     return out
 
 
-def evaluate_scene(name: str, n_random: int, log, cache: Path | None = None) -> dict:
+def summary_frames(pipe, p: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """The frames on which ``summary.json`` checks penetration of targets and obstacles alike:
+    24 over the rollout, one every 1 ms (:func:`cablegrad.run.artifacts.penetration_rollout`)
+    and the loss frames `X`."""
     from cablegrad.run.artifacts import dense_rollout, penetration_rollout
+
+    return np.concatenate([dense_rollout(pipe, p, 24)[1], penetration_rollout(pipe, p), X])
+
+
+def evaluate_scene(name: str, n_random: int, log, cache: Path | None = None) -> dict:
 
     if cache is not None and (cache / f"{name}.json").exists():
         return rescore(name, cache)
@@ -215,9 +223,7 @@ def evaluate_scene(name: str, n_random: int, log, cache: Path | None = None) -> 
             m = task_metrics(scene, X, images)
             deficit, ok = check(scene, m)
             if ok:   # confirm the penetration on the frames summary.json checks
-                m = task_metrics(scene, np.concatenate([dense_rollout(pipe, P[i], 24)[1], X]),
-                                 images, np.concatenate([penetration_rollout(pipe, P[i]), X])
-                                 if any(o.role == "obstacle" for o in scene.objects) else None)
+                m = task_metrics(scene, summary_frames(pipe, P[i], X), images)
                 deficit, ok = check(scene, m)
             rows.append({"label": labels[i], "p": P[i].tolist(), "metrics": m,
                          "deficit": float(deficit), "achieved": bool(ok),
@@ -242,8 +248,6 @@ def evaluate_scene(name: str, n_random: int, log, cache: Path | None = None) -> 
 def recheck(name: str, cache: Path) -> None:
     """Redo the penetration check of every cached sample that passes the other checks (each
     one's penetration as summary.json checks it), keeping the cache's other numbers."""
-    from cablegrad.run.artifacts import dense_rollout, penetration_rollout
-
     scene = cg.load_scene(name, "quick")
     pipe = cg.Pipeline(scene, simulator="warp", renderer="torch")
     check = TASKS[name][2]
@@ -260,10 +264,7 @@ def recheck(name: str, cache: Path) -> None:
             continue
         p = np.asarray(r["p"])
         X = pipe.evaluate(p, grad=False).positions().astype(np.float64)
-        r["metrics"] = task_metrics(
-            scene, np.concatenate([dense_rollout(pipe, p, 24)[1], X]), images,
-            np.concatenate([penetration_rollout(pipe, p), X])
-            if any(o.role == "obstacle" for o in scene.objects) else None)
+        r["metrics"] = task_metrics(scene, summary_frames(pipe, p, X), images)
         deficit, ok = check(scene, r["metrics"])
         r["deficit"], r["achieved"] = float(deficit), bool(ok)
     path.write_text(json.dumps(result))
@@ -444,6 +445,9 @@ def main(argv=None) -> None:
     ap.add_argument("--samples", action="store_true",
                     help="with --cache: also print every sample's row (losses, deficit, the "
                          "share of each target's pixels the robot covers at the last frame)")
+    ap.add_argument("--recheck", action="store_true",
+                    help="with --cache: first redo the penetration check of the cached samples "
+                         "that pass the other checks, on the frames summary.json checks")
     args = ap.parse_args(argv)
 
     def log(line):
@@ -452,6 +456,10 @@ def main(argv=None) -> None:
             with open(args.progress, "a") as f:
                 f.write(line + "\n")
 
+    if args.recheck and args.cache:
+        for name in args.scenes:
+            if (args.cache / f"{name}.json").exists():
+                recheck(name, args.cache)
     results = []
     for name in args.scenes:
         results.append(evaluate_scene(name, args.random, log, args.cache))
