@@ -58,6 +58,26 @@ def test_starfish_fingers_are_parts_and_part_distance():
     assert all(d2[f] == pytest.approx(d[f]) for f in d if f != "finger3")
 
 
+@pytest.mark.parametrize("name", ["cylinder", "egg"])
+@pytest.mark.parametrize("variant", [None, "quick"])
+def test_contact_is_within_the_explicit_integration_bounds(name, variant):
+    """The bounds the scene files quote (docs/physics.md) for the lightest free surface node:
+    dt^2 k / m < 4, dt c / m < 2 and dt mu f_n / (m v_f) < 2 with f_n the force 1 mm deep (the
+    quick Cylinder's stiffer contact of issue 29 relies on its smaller dt)."""
+    scene = cg.load_scene(name, variant=variant)
+    surface = np.zeros(scene.robot.num_nodes, bool)
+    surface[scene.robot.surface_nodes] = True
+    m = scene.node_masses()[surface & ~scene.fixed_mask].min()
+    dt = scene.simulation.dt
+    for obj in scene.objects:
+        c = obj.contact
+        if not c.enabled:
+            continue
+        assert dt ** 2 * c.stiffness / m < 4
+        assert dt * c.damping / m < 2
+        assert dt * c.friction * c.stiffness * 1e-3 / (m * c.friction_velocity) < 2
+
+
 def _run_quick(name, tmp_path):
     from cablegrad.cli.main import main
 
