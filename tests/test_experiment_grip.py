@@ -58,6 +58,26 @@ def test_starfish_fingers_are_parts_and_part_distance():
     assert all(d2[f] == pytest.approx(d[f]) for f in d if f != "finger3")
 
 
+@pytest.mark.parametrize("name", ["cylinder", "egg"])
+@pytest.mark.parametrize("variant", [None, "quick"])
+def test_contact_is_within_the_explicit_integration_bounds(name, variant):
+    """The bounds the scene files quote (docs/physics.md) for the lightest free surface node:
+    dt^2 k / m < 4, dt c / m < 2 and dt mu f_n / (m v_f) < 2 with f_n the force 1 mm deep (the
+    quick Cylinder's stiffer contact of issue 29 relies on its smaller dt)."""
+    scene = cg.load_scene(name, variant=variant)
+    surface = np.zeros(scene.robot.num_nodes, bool)
+    surface[scene.robot.surface_nodes] = True
+    m = scene.node_masses()[surface & ~scene.fixed_mask].min()
+    dt = scene.simulation.dt
+    for obj in scene.objects:
+        c = obj.contact
+        if not c.enabled:
+            continue
+        assert dt ** 2 * c.stiffness / m < 4
+        assert dt * c.damping / m < 2
+        assert dt * c.friction * c.stiffness * 1e-3 / (m * c.friction_velocity) < 2
+
+
 def _run_quick(name, tmp_path):
     from cablegrad.cli.main import main
 
@@ -67,15 +87,6 @@ def _run_quick(name, tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=(
-    "known regression (2026-12-17): the quick Cylinder run is chaotic in p, and since the "
-    "PyTorch rasterizer's VJP changed at float rounding its Adam path no longer reaches the "
-    "201-degree wrap (0 degrees; 8 starts: 0 degrees too; docs/results/cylinder.md). With the "
-    "unseen_gap objective (issue 29) the loss ranks the wrap first, but Adam's path from p = 0 "
-    "still misses it (best iterate: 29 degrees, 1.6 mm from the shaft; with --starts 8 the "
-    "chosen start wraps 182 degrees but presses 1.59 mm into the shaft, docs/results.md). "
-    "Strict: when a change makes the task pass again, this fails, so the marker is removed "
-    "then."))
 def test_cylinder_quick_grips(tmp_path):
     s = _run_quick("cylinder", tmp_path)
     assert s["status"] == "complete"
