@@ -130,3 +130,49 @@ def test_scan_of_a_shipped_quick_scene_has_no_jump(name):
         values, slopes = scan(pipe, p0, direction, 200, 2e-3)
     e = excess(values, slopes, 2e-3)
     assert e.max() < 1.0, (name, e.max(), int(np.argmax(e)))
+
+
+def mean_gradient(pipe, p, step: float, points: int = 17) -> np.ndarray:
+    """Per component ``c``, the mean of the analytic ``dl/dp_c`` along ``p + t e_c`` over
+    ``t`` in ``[-step, step]`` (the trapezoid rule on `points` points, each a batched forward
+    and VJP). A central difference of step `step` is exactly this mean of the derivative, so
+    the two agree wherever the analytic gradient is the loss's derivative, however much the
+    derivative itself changes over the step."""
+    ts = np.linspace(-step, step, points)
+    out = np.zeros(len(p))
+    for c in range(len(p)):
+        P = p[None] + np.outer(ts, np.eye(len(p))[c])
+        _, residuals = pipe.forward_batch(P)
+        g = np.asarray(pipe.vjp_batch(residuals)).reshape(points, -1)[:, c]
+        out[c] = np.sum(0.5 * (g[1:] + g[:-1]) * np.diff(ts)) / (2 * step)
+    return out
+
+
+@pytest.mark.parametrize("renderer", ["torch", "jax"])
+@pytest.mark.parametrize("seed", [0, 1, 2, pytest.param(3, marks=pytest.mark.xfail(
+    strict=True, reason="the loss jumps where the near plane clips a face (measured 1.6e-2)"))])
+def test_gradcheck_fd_of_a_random_scene(seed, renderer):
+    """``cablegrad.gradcheck(..., coverage smooth, fd=True)`` on generated scenes at the
+    issue's three steps: within 1e-2 of the analytic gradient at 1e-3, and at every step
+    within 1e-2 of the analytic gradient's mean over the step (what a central difference
+    measures). The plain 1e-2 at 5e-3 and 2e-2 is not asked: on these scenes the gradient
+    itself changes by more than that over such steps (docs/rendering.md, "Finite differences
+    at wide steps"), and that curvature does not shrink with the resolution."""
+    from pipeline_doubles import register_doubles
+
+    from cablegrad.chain.gradcheck import relative_difference
+
+    register_doubles()
+    scene, rng = random_scene(seed)
+    p = rng.uniform(0.05, 0.5, 2)
+    pipe = cg.Pipeline(scene, simulator="test-linear", renderer=renderer, objective="reach")
+    report = []
+    for step in (1e-3, 5e-3, 2e-2):
+        out = cg.gradcheck(scene, simulators=["test-linear"], renderers=[renderer], fd=True,
+                           p=p, eps=step, objective="reach")
+        fd = np.asarray(out["fd"])
+        to_mean = relative_difference(fd, mean_gradient(pipe, p, step))
+        report.append((step, out["fd_rel_diff"], to_mean))
+        assert to_mean < 1e-2, (seed, renderer, report)
+    assert report[0][1] < 1e-2, (seed, renderer, report)
+    print(seed, renderer, scene.objects[0].rig.resolution, report)
