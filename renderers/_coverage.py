@@ -75,7 +75,11 @@ class Records(NamedTuple):
     - `covered`: ``(P,)`` whether the hard rasterization covers it.
     - `start`, `end`: ``(P, K)`` vertex indices of its half-edges, nearest to the camera first.
     - `inner`: ``(P, K)`` the inner face's third corner; `outer`: the outer face's third
-      corner, ``-1`` for a boundary edge.
+      corner, ``-1`` for a boundary edge, ``CLIP_LINE`` (-2) for a near-plane clip line: the
+      segment where a face with corners on both sides of the near plane crosses it (the end
+      of its drawn part, an outline of weight 1 whichever way the face faces); its face is
+      ``(inner, start, end)`` with ``inner`` the corner alone on its side, and its ends lie on
+      the edges ``inner start`` and ``inner end`` (:func:`segment_ends`).
     - `valid`: ``(P, K)`` which of the ``K`` slots hold a half-edge.
     - `outer_sign`: ``(P, K)`` +1 or -1: the sign that makes the signed distance from the
       edge's line positive on its outer side (away from its inner face).
@@ -111,6 +115,33 @@ def corner_triple_product(tri):
     return (tri[..., 0, 0] * (tri[..., 1, 1] * tri[..., 2, 2] - tri[..., 1, 2] * tri[..., 2, 1])
             + tri[..., 0, 1] * (tri[..., 1, 2] * tri[..., 2, 0] - tri[..., 1, 0] * tri[..., 2, 2])
             + tri[..., 0, 2] * (tri[..., 1, 0] * tri[..., 2, 1] - tri[..., 1, 1] * tri[..., 2, 0]))
+
+
+#: ``Records.outer`` of a near-plane clip line (see :class:`Records`).
+CLIP_LINE = -2
+
+
+def toward_near(p, q, move, near: float, where=np.where):
+    """``p`` moved along the segment ``p q`` to ``z = near`` where `move` (``(...,)`` bool) or
+    where ``p`` is in front of the near plane, else ``p`` itself (view-space points
+    ``(..., 3)``). Written with `where` and arithmetic only, so that numpy, torch and jax
+    arrays give the same bits (pass ``torch.where`` or ``jnp.where``)."""
+    zp, zq = p[..., 2], q[..., 2]
+    den = zq - zp
+    s = where(move | (zp < near), (near - zp) / where(den != 0, den, 1.0), 0.0)
+    return p + s[..., None] * (q - p)
+
+
+def segment_ends(va, vb, vc, clip, near: float, where=np.where):
+    """The view-space ends of each record's segment: a half-edge ``va vb`` with an end in
+    front of the near plane moved along the edge to ``z = near``; for a clip line (`clip`),
+    where the inner face's edges from its lone corner ``vc`` to ``va`` and to ``vb`` cross
+    ``z = near``. Both ends lie at ``z >= near`` (up to rounding)."""
+    qa = toward_near(where(clip[..., None], vc, va), where(clip[..., None], va, vb), clip, near,
+                     where)
+    qb = toward_near(where(clip[..., None], vc, vb), where(clip[..., None], vb, va), clip, near,
+                     where)
+    return qa, qb
 
 
 def face_heights(pixels: np.ndarray) -> np.ndarray:
@@ -189,9 +220,11 @@ def find_records(face_ids: np.ndarray, depth: np.ndarray, vertices: np.ndarray,
     - `cameras`: the :class:`cablegrad.Cameras` (resolution, field of view, near plane).
     - `width`: the soft width in pixels.
 
-    **Returns:** the :class:`Records`. Half-edges with a corner of either face in front of the
-    near plane are left out (their projection is unbounded; the interior rigs keep the robot
-    beyond it).
+    **Returns:** the :class:`Records`. Where the near plane cuts the mesh, what is drawn ends
+    there: a half-edge with an end in front of it is cut at it, a half-edge with both ends in
+    front of it is left out, and each face that it cuts adds its clip line
+    (``outer = CLIP_LINE``), so coverage and depth stay continuous as the robot passes through
+    the near plane.
     """
     B, V, H, W = face_ids.shape
     faces = np.asarray(faces, np.int64)
@@ -216,10 +249,16 @@ def find_records(face_ids: np.ndarray, depth: np.ndarray, vertices: np.ndarray,
     tri = vv[:, faces]  # (I, F, 3, 3)
     det = corner_triple_product(tri)
     in_front = (tri[..., 2] >= cameras.near).all(-1)
-    # The mesh's orientation (outward or inward faces), from the faces the pixels see.
+    # The mesh's orientation (outward or inward faces): for a closed mesh from its signed
+    # volume (sum of det, 6 V: a face facing a camera outside has det of the other sign),
+    # which holds also where the near plane cuts a hole and the pixels see its inside;
+    # otherwise from the faces the pixels see.
     ids = face_ids.reshape(n_img, -1)
     seen = np.take_along_axis(np.where(in_front, np.sign(det), 0.0), np.maximum(ids, 0), 1)
-    orientation = 1.0 if (seen * (ids >= 0)).sum() >= 0 else -1.0
+    if (np.asarray(neighbours) >= 0).all():
+        orientation = -1.0 if det[0].sum() > 0 else 1.0
+    else:
+        orientation = 1.0 if (seen * (ids >= 0)).sum() >= 0 else -1.0
     height = np.where(in_front, orientation * height,
                       np.where(det * orientation > 0, np.inf, -1.0))
     start, end, inner, outer = half_edges(faces, neighbours)
@@ -227,23 +266,46 @@ def find_records(face_ids: np.ndarray, depth: np.ndarray, vertices: np.ndarray,
     across = np.repeat(np.asarray(neighbours, np.int64).reshape(-1)[None], n_img, 0)
     h_outer = np.where(across >= 0, height[np.arange(n_img)[:, None], np.maximum(across, 0)],
                        -1.0)
-    ahead = vv[..., 2] >= cameras.near  # (I, Nv)
-    ok = ahead[:, start] & ahead[:, end]
+    near = cameras.near
+    ahead = vv[..., 2] >= near  # (I, Nv)
+    # A half-edge with an end in front of the near plane is cut there (segment_ends).
+    ok = ahead[:, start] | ahead[:, end]
     cand = ok & (height[:, face] > 0) & (h_outer < THIN_HEIGHT)  # (I, 3F)
     img, e = np.nonzero(cand)
+    a, b, c3, o3 = start[e], end[e], inner[e], outer[e]
+    # Near-plane clip lines: a face with corners on both sides of the near plane is cut there,
+    # and the cut is an outline of what is drawn (the hard rasterizer draws z >= near only),
+    # whichever way the face faces (through the hole the near plane cuts, the pixels see the
+    # mesh's inside), and nothing drawn lies in front of it: record it as a half-edge of
+    # weight 1 (inner = the corner alone on its side).
+    front = ~ahead[:, faces]  # (I, F, 3)
+    n_front = front.sum(-1)
+    ci, cf = np.nonzero((n_front > 0) & (n_front < 3))
+    lone = np.where(n_front[ci, cf] == 1, np.argmax(front[ci, cf], -1),
+                    np.argmin(front[ci, cf], -1))
+    cut = faces[cf]
+    rows = np.arange(cf.size)
+    img = np.concatenate([img, ci])
+    a = np.concatenate([a, cut[rows, (lone + 1) % 3]])
+    b = np.concatenate([b, cut[rows, (lone + 2) % 3]])
+    c3 = np.concatenate([c3, cut[rows, lone]])
+    o3 = np.concatenate([o3, np.full(cf.size, CLIP_LINE, np.int64)])
     if img.size == 0:
         return Records.empty()
-    a, b, c3, o3 = start[e], end[e], inner[e], outer[e]
-    pa, pb = pix[img, a], pix[img, b]
-    # The inner face's side of the edge: its third corner, or where that is in front of the
-    # near plane the point of the face towards it at depth 2 near (a point of the face).
-    mid = 0.5 * (vv[img, a] + vv[img, b])
-    corner = vv[img, c3]
-    s = np.clip((mid[:, 2] - 2 * cameras.near) / np.maximum(mid[:, 2] - corner[:, 2], 1e-300),
-                0.0, 1.0)
-    pc = to_pixels(np.where((corner[:, 2] >= cameras.near)[:, None], corner,
+    clip = o3 == CLIP_LINE
+    va, vb, vc = vv[img, a], vv[img, b], vv[img, c3]
+    qa, qb = segment_ends(va, vb, vc, clip, near)
+    pa, pb = to_pixels(qa, n, t), to_pixels(qb, n, t)
+    # The inner face's side of the segment: a point of the face's drawn part off it (the
+    # third corner; where that is in front of the near plane, the point towards it halfway
+    # from the segment's middle to the near plane; for a clip line whose lone corner is in
+    # front, the middle of the other two).
+    mid = 0.5 * (qa + qb)
+    corner = np.where(clip[:, None] & (vc[:, 2] < near)[:, None], 0.5 * (va + vb), vc)
+    s = (0.5 * (mid[:, 2] - near)) / np.maximum(mid[:, 2] - corner[:, 2], 1e-300)
+    pc = to_pixels(np.where((corner[:, 2] >= near)[:, None], corner,
                             mid + s[:, None] * (corner - mid)), n, t)
-    za, zb = vv[img, a, 2], vv[img, b, 2]
+    za, zb = qa[:, 2], qb[:, 2]
     lo = np.floor(np.minimum(pa, pb) - width).clip(0, n - 1).astype(np.int64)
     hi = np.ceil(np.maximum(pa, pb) + width).clip(0, n - 1).astype(np.int64)
     cols, rows = hi[:, 0] - lo[:, 0] + 1, hi[:, 1] - lo[:, 1] + 1

@@ -40,7 +40,7 @@ import numpy as np
 
 from cablegrad.errors import InputError
 from cablegrad.frameworks import framework_of, to_framework, to_numpy
-from cablegrad.renderers._coverage import SOFT_WIDTH
+from cablegrad.renderers._coverage import CLIP_LINE, SOFT_WIDTH, segment_ends
 
 # Relative width of the band accepted around a triangle's edges (barycentric units of the edge
 # functions' magnitude): far above float32 rounding of the edge functions, far below a pixel.
@@ -377,9 +377,18 @@ def _smooth_terms(vertices, rotations, centers, depth, hard, rec, tan_half, near
         return jnp.stack([(p[..., 0] / z / tan_half + 1) * (n / 2) - 0.5,
                           (1 - p[..., 1] / z / tan_half) * (n / 2) - 0.5], axis=-1), z, p
 
-    (pa, za, va), (pb, zb, vb) = to_pixels(start), to_pixels(end)
+    (pa, _, va), (pb, _, vb) = to_pixels(start), to_pixels(end)
     pc, _, vc = to_pixels(inner)
     po, _, vo = to_pixels(jnp.maximum(outer, 0))
+    # The segment's ends (_coverage.segment_ends), as the torch rasterizer's.
+    qa, qb = segment_ends(va, vb, vc, outer == CLIP_LINE, near, jnp.where)
+
+    def project(q):
+        zq = jnp.where(valid & (q[..., 2] > 0), q[..., 2], one)
+        return jnp.stack([(q[..., 0] / zq / tan_half + 1) * (n / 2) - 0.5,
+                          (1 - q[..., 1] / zq / tan_half) * (n / 2) - 0.5], axis=-1), zq
+
+    (ea, za), (eb, zb) = project(qa), project(qb)
 
     def height(p0, p1, p2, v0, v1, v2):
         # A face reaching in front of the near plane has no bounded projection: seen well or
@@ -392,18 +401,19 @@ def _smooth_terms(vertices, rotations, centers, depth, hard, rec, tan_half, near
     # The half-edge's weight (1 - thinness(inner)) thinness(outer), as the torch rasterizer's.
     thin_in = _thinness(height(pc, pa, pb, vc, va, vb))
     h_out = height(po, pb, pa, vo, vb, va)
-    weight_edge = (1 - thin_in) * jnp.where(has_outer, _thinness(h_out), 1.0)
+    weight_edge = jnp.where(outer == CLIP_LINE, 1.0,  # a near-plane cut: weight 1
+                            (1 - thin_in) * jnp.where(has_outer, _thinness(h_out), 1.0))
     fold = valid & (~has_outer | (h_out < 0))  # the outline proper: coverage's edges
     local = pixel % (H * W)
     centre = jnp.stack([local % W, local // W], axis=-1).astype(pa.dtype)[:, None, :]
-    ab = pb - pa
+    ab = eb - ea
     den = jnp.sum(ab * ab, -1)
-    u = jnp.clip(jnp.sum((centre - pa) * ab, -1) / jnp.where(den > 0, den, 1.0), 0.0, 1.0)
-    gap = centre - (pa + u[..., None] * ab)
+    u = jnp.clip(jnp.sum((centre - ea) * ab, -1) / jnp.where(den > 0, den, 1.0), 0.0, 1.0)
+    gap = centre - (ea + u[..., None] * ab)
     dist = jnp.sqrt(jnp.maximum(jnp.sum(gap * gap, -1), 1e-30))
     x = jnp.clip(dist * (2 / width), 0.0, 2.0)  # the profile of _coverage.profile
-    side = outer_sign * (ab[..., 0] * (centre[..., 1] - pa[..., 1])
-                         - ab[..., 1] * (centre[..., 0] - pa[..., 0])) / jnp.sqrt(
+    side = outer_sign * (ab[..., 0] * (centre[..., 1] - ea[..., 1])
+                         - ab[..., 1] * (centre[..., 0] - ea[..., 0])) / jnp.sqrt(
         jnp.where(den > 0, den, 1.0))
     fade = jnp.clip(side / dist, 0.0, 1.0)  # 1 wherever the nearest point is inside the edge
     reach = jnp.where(valid, jnp.where(x < 1, 1 - 0.5 * x * x, 0.5 * (2 - x) * (2 - x)), 0.0)

@@ -677,7 +677,12 @@ def find_records(covered: torch.Tensor, depth: torch.Tensor, vertices: torch.Ten
 
     **Returns:** :class:`Records` (int64, bool and float64 tensors on the device).
     """
-    from cablegrad.renderers._coverage import THIN_HEIGHT, corner_triple_product
+    from cablegrad.renderers._coverage import (
+        CLIP_LINE,
+        THIN_HEIGHT,
+        corner_triple_product,
+        segment_ends,
+    )
 
     I, H, W = covered.shape
     device = covered.device
@@ -707,36 +712,56 @@ def find_records(covered: torch.Tensor, depth: torch.Tensor, vertices: torch.Ten
     # The mesh's orientation (outward or inward faces), from the faces the pixels see.
     winner = faces_seen.reshape(I, -1)
     seen = torch.where(in_front, torch.sign(det), 0.0).gather(1, winner.clamp(min=0))
-    orientation = torch.where((seen * (winner >= 0)).sum() >= 0, 1.0, -1.0).to(f64)
+    # (For a closed mesh from its signed volume, as the numpy finder.)
+    voted = torch.where((seen * (winner >= 0)).sum() >= 0, 1.0, -1.0)
+    orientation = torch.where((edges.across >= 0).all(),
+                              torch.where(det[0].sum() > 0, -1.0, 1.0), voted).to(f64)
     height = torch.where(in_front, orientation * height,
                          torch.where(det * orientation > 0, float("inf"), -1.0))
     face = torch.arange(F, device=device).repeat_interleave(3)
     h_outer = torch.where(edges.across >= 0, height.index_select(1, edges.across.clamp(min=0)),
                           -1.0)
-    ahead = z >= cameras.near  # (I, Nv)
-    ok = ahead.index_select(1, edges.start) & ahead.index_select(1, edges.end)
+    near = cameras.near
+    ahead = z >= near  # (I, Nv)
+    # A half-edge with an end in front of the near plane is cut there (segment_ends).
+    ok = ahead.index_select(1, edges.start) | ahead.index_select(1, edges.end)
     cand = ok & (height.index_select(1, face) > 0) & (h_outer < THIN_HEIGHT)
     img, e = cand.nonzero().unbind(1)
-    if img.numel() == 0:
-        return _no_records(device, f64)
     a, b = edges.start.index_select(0, e), edges.end.index_select(0, e)
     c3, o3 = edges.inner.index_select(0, e), edges.outer.index_select(0, e)
-    flat_pix = pix.reshape(-1, 2)
-    pa = flat_pix.index_select(0, a + img * Nv)
-    pb = flat_pix.index_select(0, b + img * Nv)
-    # The inner face's side of the edge (as the numpy finder): its third corner, or a point of
-    # the face towards it at depth 2 near where the corner is in front of the near plane.
+    # Near-plane clip lines (as the numpy finder): inner = the corner alone on its side.
+    front = ~ahead[:, faces]  # (I, F, 3)
+    n_front = front.sum(-1)
+    ci, cf = ((n_front > 0) & (n_front < 3)).nonzero().unbind(1)
+    fr = front[ci, cf].to(torch.int8)
+    lone = torch.where(n_front[ci, cf] == 1, fr.argmax(-1), (1 - fr).argmax(-1))
+    cut = faces.index_select(0, cf)
+    rows = torch.arange(cf.numel(), device=device)
+    img = torch.cat([img, ci])
+    a = torch.cat([a, cut[rows, (lone + 1) % 3]])
+    b = torch.cat([b, cut[rows, (lone + 2) % 3]])
+    c3 = torch.cat([c3, cut[rows, lone]])
+    o3 = torch.cat([o3, torch.full_like(cf, CLIP_LINE)])
+    if img.numel() == 0:
+        return _no_records(device, f64)
+    clip = o3 == CLIP_LINE
     flat_vv = vv.reshape(-1, 3)
-    mid = 0.5 * (flat_vv.index_select(0, a + img * Nv) + flat_vv.index_select(0, b + img * Nv))
-    corner = flat_vv.index_select(0, c3 + img * Nv)
-    s = ((mid[:, 2] - 2 * cameras.near) / torch.clamp(mid[:, 2] - corner[:, 2], min=1e-300)
-         ).clamp(0.0, 1.0)
-    q = torch.where((corner[:, 2] >= cameras.near)[:, None], corner,
-                    mid + s[:, None] * (corner - mid))
-    pc = torch.stack([(q[:, 0] / q[:, 2] / t + 1) * half - 0.5,
-                      (1 - q[:, 1] / q[:, 2] / t) * half - 0.5], -1)
-    flat_z = z.reshape(-1)
-    za, zb = flat_z.index_select(0, a + img * Nv), flat_z.index_select(0, b + img * Nv)
+    va, vb = flat_vv.index_select(0, a + img * Nv), flat_vv.index_select(0, b + img * Nv)
+    vc = flat_vv.index_select(0, c3 + img * Nv)
+    qa, qb = segment_ends(va, vb, vc, clip, near, torch.where)
+
+    def to_pix(q):
+        return torch.stack([(q[:, 0] / q[:, 2] / t + 1) * half - 0.5,
+                            (1 - q[:, 1] / q[:, 2] / t) * half - 0.5], -1)
+
+    pa, pb = to_pix(qa), to_pix(qb)
+    # The inner face's side of the segment (as the numpy finder).
+    mid = 0.5 * (qa + qb)
+    corner = torch.where(clip[:, None] & (vc[:, 2] < near)[:, None], 0.5 * (va + vb), vc)
+    s = (0.5 * (mid[:, 2] - near)) / torch.clamp(mid[:, 2] - corner[:, 2], min=1e-300)
+    pc = to_pix(torch.where((corner[:, 2] >= near)[:, None], corner,
+                            mid + s[:, None] * (corner - mid)))
+    za, zb = qa[:, 2], qb[:, 2]
     lo = torch.floor(torch.minimum(pa, pb) - width).clamp(0, n - 1).to(torch.int64)
     hi = torch.ceil(torch.maximum(pa, pb) + width).clamp(0, n - 1).to(torch.int64)
     cols = hi[:, 0] - lo[:, 0] + 1  # lo <= hi always
@@ -875,7 +900,19 @@ def smooth_coverage(view_vertices: torch.Tensor, depth: torch.Tensor, covered: t
     pix = torch.stack([(p3[..., 0] / z / tan + 1) * (n / 2) - 0.5,
                        (1 - p3[..., 1] / z / tan) * (n / 2) - 0.5], dim=-1)  # (P, K, 4, 2)
     pa, pb, pc, po = pix.unbind(2)
-    za, zb = z[..., 0], z[..., 1]
+    # The segment's ends (_coverage.segment_ends): cut at the near plane where an end is in
+    # front of it; a clip line's ends on its face's edges from the lone corner.
+    from cablegrad.renderers._coverage import CLIP_LINE, segment_ends
+
+    qa, qb = segment_ends(p3[..., 0, :], p3[..., 1, :], p3[..., 2, :],
+                          records.outer == CLIP_LINE, cameras.near, torch.where)
+
+    def project(q):
+        zq = torch.where(valid & (q[..., 2] > 0), q[..., 2], 1.0)
+        return torch.stack([(q[..., 0] / zq / tan + 1) * (n / 2) - 0.5,
+                            (1 - q[..., 1] / zq / tan) * (n / 2) - 0.5], dim=-1), zq
+
+    (ea, za), (eb, zb) = project(qa), project(qb)
     # The half-edge's weight (1 - thinness(inner)) thinness(outer): 1 for an outline edge
     # between faces seen well, handed over continuously as a face turns edge-on.
     facing = records.orientation.to(dtype)
@@ -883,18 +920,19 @@ def smooth_coverage(view_vertices: torch.Tensor, depth: torch.Tensor, covered: t
                                                facing))
     h_out = facing * _outer_height(po, pb, pa, p3[..., [3, 1, 0], :], cameras.near, facing)
     thin_out = torch.where(has_outer, _thinness(h_out), 1.0)
-    weight_edge = (1 - thin_in) * thin_out
+    clip = records.outer == CLIP_LINE  # a near-plane cut: weight 1 (_coverage.Records)
+    weight_edge = torch.where(clip, 1.0, (1 - thin_in) * thin_out)
     fold = valid & (~has_outer | (h_out < 0))  # the outline proper: coverage's edges
     pix_index = records.pixel
     local = pix_index % (H * W)
     centre = torch.stack([local % W, torch.div(local, W, rounding_mode="floor")], -1)
     centre = centre.to(dtype)[:, None, :]
-    ab = pb - pa
+    ab = eb - ea
     den = (ab * ab).sum(-1)
     den_safe = torch.where(den > 0, den, 1.0)
-    to_a = centre - pa
+    to_a = centre - ea
     u = ((to_a * ab).sum(-1) / den_safe).clamp(0.0, 1.0)
-    gap = centre - (pa + u[..., None] * ab)
+    gap = centre - (ea + u[..., None] * ab)
     dist = torch.sqrt((gap * gap).sum(-1).clamp(min=1e-30))
     # The quadratic B-spline profile (_coverage.profile): C1, and its slopes at pixel spacing
     # sum to 1, so the covered area grows at a constant rate as an edge crosses the pixels.

@@ -352,3 +352,37 @@ def test_smooth_torch_forward_copies_nothing_to_the_host(monkeypatch):
     (d, m), res = ren.forward(vt, ft, cams)
     ren.vjp(res, torch.ones_like(d), torch.ones_like(m))
     assert float((m > 0).sum()) > float((m == 1).sum())  # a scalar read, not a copy
+
+
+@pytest.mark.parametrize("name", ["torch", "jax"])
+def test_a_mesh_passing_through_the_near_plane_does_not_make_the_loss_jump(name):
+    """A closed mesh moving through the camera's near plane: what is drawn ends at the cut,
+    and the pixels in the hole see the mesh's inside. A scan of a loss along the motion: every
+    step's change within a small factor of the trapezoid of its two end gradients (measured
+    at most 0.40; before the clip lines and the volume-based orientation of issue 25, 170: a
+    pixel covered or uncovered at once at the cut, and the orientation, voted by the pixels,
+    flipping as the hole grew)."""
+    import jax
+
+    v, f = sphere_mesh(0.03, subdivisions=2)
+    v, f = np.asarray(v, np.float64), np.asarray(f)
+    n = 24
+    cams = look_at((0, 0, 0), (0, 0, 1), resolution=n, fov=60, near=0.02)
+    rng = np.random.default_rng(4)
+    w_cov, w_depth = rng.normal(size=(1, 1, n, n)), rng.normal(size=(1, 1, n, n))
+    direction, centre = np.array([0.2, 0.1, -1.0]), np.array([0.005, 0.0, 0.06])
+    # The sphere's front from 5 mm behind the near plane (a hole already open) to past it.
+    h = 2.5e-4
+    values, slopes = [], []
+    with jax.enable_x64(True):
+        ren = renderer(name, coverage="smooth", dtype="float64")
+        for x in 0.0125 + h * np.arange(81):
+            (d, m), res = ren.forward((v + centre + x * direction)[None], f, cams)
+            d, m = to_numpy(d), to_numpy(m)
+            values.append(float((m * w_cov + d * m * w_depth).sum()))
+            g = to_numpy(ren.vjp(res, m * w_depth, w_cov + d * w_depth))[0]
+            slopes.append(float((g * direction).sum()))
+    steps, slopes = np.diff(values), np.asarray(slopes)
+    predicted = 0.5 * (slopes[1:] + slopes[:-1]) * h
+    excess = np.abs(steps - predicted) / (np.abs(predicted) + np.median(np.abs(steps)))
+    assert excess.max() < 1.0, (excess.max(), int(np.argmax(excess)))
