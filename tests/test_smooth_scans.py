@@ -148,16 +148,17 @@ def mean_gradient(pipe, p, step: float, points: int = 17) -> np.ndarray:
     return out
 
 
-@pytest.mark.parametrize("renderer", ["torch", "jax"])
-@pytest.mark.parametrize("seed", [0, 1, 2, pytest.param(3, marks=pytest.mark.xfail(
-    strict=True, reason="the loss jumps where the near plane clips a face (measured 1.6e-2)"))])
+@pytest.mark.parametrize("renderer", ["torch", pytest.param("jax", marks=pytest.mark.slow)])
+@pytest.mark.parametrize("seed", range(4))
 def test_gradcheck_fd_of_a_random_scene(seed, renderer):
     """``cablegrad.gradcheck(..., coverage smooth, fd=True)`` on generated scenes at the
     issue's three steps: within 1e-2 of the analytic gradient at 1e-3, and at every step
     within 1e-2 of the analytic gradient's mean over the step (what a central difference
-    measures). The plain 1e-2 at 5e-3 and 2e-2 is not asked: on these scenes the gradient
-    itself changes by more than that over such steps (docs/rendering.md, "Finite differences
-    at wide steps"), and that curvature does not shrink with the resolution."""
+    measures: it found the near-plane jump of seed 3, 1.6e-2 before the clip lines, 2.3e-5
+    after). The plain 1e-2 at 5e-3 and 2e-2 is not asked: on these scenes the gradient itself
+    changes by more than that over such steps (docs/rendering.md, "Finite differences at wide
+    steps"; measured up to 2.2e-2 here). The JAX variants (slower: a compile per pipeline)
+    run with the slow tests."""
     from pipeline_doubles import register_doubles
 
     from cablegrad.chain.gradcheck import relative_difference
