@@ -1,7 +1,7 @@
 """Why ``gradcheck --coverage smooth --fd`` misses 1e-2 at wide steps on generated scenes
 (docs/rendering.md, "Finite differences at wide steps"): the derivative of the smooth loss
 along a line of p, on the generated scenes of ``tests/test_smooth_scans.py`` (their linear
-stand-in simulator, float64 rendering).
+stand-in simulator in float64, float64 rendering).
 
     python docs/results/smooth_fd.py fd SEED [--scale M]
     python docs/results/smooth_fd.py scan SEED COMPONENT
@@ -31,8 +31,17 @@ from cablegrad.chain.gradcheck import relative_difference  # noqa: E402
 
 
 def pipeline(seed: int, scale: int = 1):
-    from pipeline_doubles import register_doubles
+    from pipeline_doubles import LinearSimulator, register_doubles
     from test_smooth_scans import random_scene
+
+    class Float64Linear(LinearSimulator):
+        """The stand-in in float64 (its float32 positions would hide the differences of
+        1e-7 in p by which the jumps below are taken apart)."""
+
+        def forward(self, p):
+            p = self.check_pull_ratios(p)
+            return (self.scene.robot.nodes[None] + np.einsum(
+                "tc,ctnk->tnk", self._weights(p), self.modes64), p.shape)
 
     register_doubles()
     scene, rng = random_scene(seed)
@@ -40,7 +49,11 @@ def pipeline(seed: int, scale: int = 1):
     ball = scene.objects[0]
     rig = dataclasses.replace(ball.rig, resolution=ball.rig.resolution * scale)
     scene = dataclasses.replace(scene, objects=[dataclasses.replace(ball, rig=rig)])
-    pipe = cg.Pipeline(scene, simulator="test-linear", renderer="torch", objective="reach",
+    from pipeline_doubles import bending_modes
+
+    sim = Float64Linear(scene)
+    sim.modes64 = bending_modes(scene)
+    pipe = cg.Pipeline(scene, simulator=sim, renderer="torch", objective="reach",
                        renderer_options={"dtype": "float64"})
     return pipe, p, rig.resolution
 
