@@ -74,7 +74,8 @@ def test_scan_of_a_random_scene_has_no_jump(seed):
     with jax.enable_x64(True):
         values, slopes = scan(_pipeline(scene, "torch"), p0, direction, 150, 2e-3)
     e = excess(values, slopes, 2e-3)
-    # Measured at most 0.39, 0.11 and 0.26 (seeds 0, 1, 2); the version before issue 25
+    # Measured at most 0.39, 0.11 and 0.26 (seeds 0, 1, 2; seed 2 0.044 with the clip
+    # lines); the version before issue 25
     # 7.3, 38 and 0.26, hard coverage 365, 41 and 7.
     assert e.max() < 1.0, (seed, e.max(), int(np.argmax(e)))
 
