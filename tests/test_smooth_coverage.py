@@ -354,7 +354,8 @@ def test_smooth_torch_forward_copies_nothing_to_the_host(monkeypatch):
     assert float((m > 0).sum()) > float((m == 1).sum())  # a scalar read, not a copy
 
 
-@pytest.mark.parametrize("name", ["torch", "jax"])
+# The JAX case takes 74 s on the idle 2-core CPU (torch: 2 s): slow.
+@pytest.mark.parametrize("name", ["torch", pytest.param("jax", marks=pytest.mark.slow)])
 def test_a_mesh_passing_through_the_near_plane_does_not_make_the_loss_jump(name):
     """A closed mesh moving through the camera's near plane: what is drawn ends at the cut,
     and the pixels in the hole see the mesh's inside. A scan of a loss along the motion: every
