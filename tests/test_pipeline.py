@@ -57,6 +57,31 @@ def test_double_pairs_agree_and_match_finite_differences(scene):
     assert result["fd_rel_diff"] < 1e-2
 
 
+def test_pairs_are_compared_within_their_physics(scene):
+    """The static simulator (physics 'cablegrad-static': the resting pose) is another loss
+    than a dynamic rollout: gradcheck compares each simulator's pairs with their own physics'
+    first pair and finite differences, and reports the difference between physics apart."""
+    pytest.importorskip("torch")
+    p = np.array([0.4, 0.1])
+    result = gradcheck(scene, simulators=["static", "torch"], renderers=["torch"], fd=True,
+                       p=p, eps=2e-3)
+    assert [g["physics"] for g in result["groups"]] == ["cablegrad", "cablegrad-static"]
+    assert {q["simulator"]: q["physics"] for q in result["pairs"]} == {
+        "static": "cablegrad-static", "torch": "cablegrad"}
+    assert result["reference"] == {"simulator": "torch", "renderer": "torch"}
+    for g in result["groups"]:   # each physics' gradient is its own loss's derivative
+        assert g["fd_rel_diff"] < 1e-2, g
+        own = next(q for q in result["pairs"] if q["physics"] == g["physics"])
+        alone = gradcheck(scene, simulators=[own["simulator"]], renderers=["torch"],
+                          fd=True, p=p, eps=2e-3)
+        np.testing.assert_allclose(g["fd"], alone["fd"], rtol=1e-12)
+    between = result["between_physics_rel_diff"]["cablegrad-static"]
+    static, dynamic = (np.asarray(next(q["grad"] for q in result["pairs"]
+                                       if q["simulator"] == s)) for s in ("static", "torch"))
+    assert between == pytest.approx(np.abs(static - dynamic).max() / np.abs(dynamic).max())
+    assert result["max_rel_diff"] == max(g["fd_rel_diff"] for g in result["groups"])
+
+
 def test_keyframes_gradient_matches_finite_differences(scene):
     pipe = cg.Pipeline(scene, simulator="test-linear", renderer="test-raycast")
     p = np.array([[0.1, 0.3], [0.5, 0.2], [0.2, 0.4]])

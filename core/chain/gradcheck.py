@@ -44,17 +44,25 @@ def gradcheck(scene, *, simulators=None, renderers=None, fd: bool = False, p=Non
     - `scene`: the :class:`cablegrad.Scene`.
     - `simulators`, `renderers`: lists of registered names (default: every one whose framework
       is installed).
-    - `fd`: also compute central differences of the first pair's loss, step `eps`.
+    - `fd`: also compute central differences, step `eps`, of the loss of the first pair of
+      each physics (the simulator class's ``physics`` label).
     - `p`: the pull ratios to check at (default 0.3 for every cable; ``(C,)`` or ``(K, C)``).
     - `objective`, `device`: as for :class:`cablegrad.Pipeline`.
     - `coverage`: ``"hard"`` or ``"smooth"`` in place of the scene's ``[render] coverage``
       (None: the scene's). Renderers that cannot render it are refused where named and left
       out (listed under ``"skipped"``) where `renderers` is None.
 
-    **Returns:** ``{"p", "coverage", "pairs": [{"simulator", "renderer", "coverage", "loss",
-    "grad"}...], "skipped": [{"renderer", "why"}...], "fd", "reference", "pair_rel_diff",
-    "fd_rel_diff", "max_rel_diff"}``; each pair's coverage is the one its renderer rendered;
-    the relative differences are :func:`relative_difference` against the first pair.
+    **Returns:** ``{"p", "coverage", "pairs": [{"simulator", "renderer", "physics",
+    "coverage", "loss", "grad"}...], "skipped": [{"renderer", "why"}...], "groups":
+    [{"physics", "reference", "pair_rel_diff", "fd", "fd_rel_diff"}...], "fd", "reference",
+    "pair_rel_diff", "fd_rel_diff", "between_physics_rel_diff", "max_rel_diff"}``; each pair's
+    coverage is the one its renderer rendered. Pairs are compared within their physics (a
+    group): against its first pair (``pair_rel_diff``) and its finite differences
+    (``fd_rel_diff``), by :func:`relative_difference`; the top-level ``pair_rel_diff``,
+    ``fd_rel_diff`` and ``max_rel_diff`` are the largest over the groups, ``fd`` and
+    ``reference`` the first group's; ``between_physics_rel_diff`` gives each other physics'
+    first gradient against the first pair's, for information (different physics is a
+    different loss).
     """
     from cablegrad.chain.pipeline import Pipeline, check_coverage
     from cablegrad.plugin.registry import framework_available, lookup, registered
@@ -87,30 +95,65 @@ def gradcheck(scene, *, simulators=None, renderers=None, fd: bool = False, p=Non
     if not (np.isfinite(eps) and eps > 0):
         raise InputError(f"finite-difference step must be > 0, got {eps!r}")
     p = np.full(scene.num_cables, 0.3) if p is None else np.asarray(p, dtype=np.float64)
-    pairs, first = [], None
+    pairs, pipes = [], []
     for s in sims:
+        physics = getattr(lookup("simulators", s), "physics", "cablegrad")
         for r in rens:
             pipe = Pipeline(scene, simulator=s, renderer=r, objective=objective, device=device,
                             **(pipeline_options or {}))
             loss, grad = pipe.value_and_grad(p)
-            pairs.append({"simulator": s, "renderer": r, "coverage": pipe.coverage,
-                          "loss": loss, "grad": grad.tolist()})
-            first = first or pipe
-    ref = np.asarray(pairs[0]["grad"])
-    pair_diff = max([relative_difference(q["grad"], ref) for q in pairs[1:]], default=0.0)
+            pairs.append({"simulator": s, "renderer": r, "physics": physics,
+                          "coverage": pipe.coverage, "loss": loss, "grad": grad.tolist()})
+            pipes.append(pipe)
+    # Pairs are compared within one physics (the simulator class's `physics` label): a
+    # resting pose or another damping model is a different loss, not a wrong gradient.
+    groups = []
+    # docs/physics.md's own model first: the others are read against it.
+    order = sorted(dict.fromkeys(q["physics"] for q in pairs), key=lambda x: x != "cablegrad")
+    for physics in order:
+        members = [i for i, q in enumerate(pairs) if q["physics"] == physics]
+        ref = np.asarray(pairs[members[0]]["grad"])
+        group = {"physics": physics,
+                 "reference": {"simulator": pairs[members[0]]["simulator"],
+                               "renderer": pairs[members[0]]["renderer"]},
+                 "pair_rel_diff": max([relative_difference(pairs[i]["grad"], ref)
+                                       for i in members[1:]], default=0.0),
+                 "fd": None, "fd_rel_diff": None}
+        if fd:
+            g = _central_differences(pipes[members[0]], p, eps)
+            group["fd"] = g.tolist()
+            group["fd_rel_diff"] = max(relative_difference(pairs[i]["grad"], g)
+                                       for i in members)
+        groups.append(group)
+    first = groups[0]
     out = {"p": p.tolist(), "coverage": scene.render.coverage, "pairs": pairs,
-           "skipped": skipped, "fd": None,
-           "reference": {"simulator": pairs[0]["simulator"], "renderer": pairs[0]["renderer"]},
-           "pair_rel_diff": pair_diff, "fd_rel_diff": None}
-    if fd:
-        g = np.zeros_like(p)
-        for i in np.ndindex(p.shape):
-            step = np.zeros_like(p)
-            step[i] = eps
-            lo = np.maximum(p - step, 0.0)  # p stays >= 0: one-sided near 0
-            hi = p + step
-            g[i] = (first.loss(hi) - first.loss(lo)) / float((hi - lo)[i])
-        out["fd"] = g.tolist()
-        out["fd_rel_diff"] = max(relative_difference(q["grad"], g) for q in pairs)
-    out["max_rel_diff"] = max(pair_diff, out["fd_rel_diff"] or 0.0)
+           "skipped": skipped, "groups": groups, "fd": first["fd"],
+           "reference": first["reference"],
+           "pair_rel_diff": max(g["pair_rel_diff"] for g in groups),
+           "fd_rel_diff": (max(g["fd_rel_diff"] for g in groups) if fd else None),
+           # How far the other physics' gradients are from the first's: shown, not checked.
+           "between_physics_rel_diff": {
+               g["physics"]: relative_difference(_reference_grad(pairs, g),
+                                                 _reference_grad(pairs, first))
+               for g in groups[1:]}}
+    out["max_rel_diff"] = max(out["pair_rel_diff"], out["fd_rel_diff"] or 0.0)
     return out
+
+
+def _reference_grad(pairs: list[dict], group: dict) -> list:
+    ref = group["reference"]
+    return next(q["grad"] for q in pairs
+                if (q["simulator"], q["renderer"]) == (ref["simulator"], ref["renderer"]))
+
+
+def _central_differences(pipe, p: np.ndarray, eps: float) -> np.ndarray:
+    """Central differences of `pipe`'s loss at `p`, step `eps` (one-sided where p - eps < 0,
+    so p stays >= 0)."""
+    g = np.zeros_like(p)
+    for i in np.ndindex(p.shape):
+        step = np.zeros_like(p)
+        step[i] = eps
+        lo = np.maximum(p - step, 0.0)
+        hi = p + step
+        g[i] = (pipe.loss(hi) - pipe.loss(lo)) / float((hi - lo)[i])
+    return g

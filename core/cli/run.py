@@ -194,17 +194,28 @@ def _cmd_gradcheck(args) -> int:
     print(f"dl/dp on {scene.name} at p = {result['p']} ({' and '.join(rendered)} coverage)")
     for q in result["skipped"]:
         print(f"  skipped renderer {q['renderer']}: {q['why']}")
-    for q in result["pairs"]:
-        label = f" ({q['coverage']})" if len(rendered) > 1 else ""
-        print(f"  {q['simulator']:>12} + {q['renderer']:<12} loss {q['loss']:.8g}  grad "
-              f"{np.array2string(np.asarray(q['grad']), precision=6)}{label}")
-    if result["fd"] is not None:
-        print(f"  {'finite differences':>27} grad "
-              f"{np.array2string(np.asarray(result['fd']), precision=6)}")
-    print(f"  largest relative difference between pairs: {result['pair_rel_diff']:.3g}")
-    if result["fd_rel_diff"] is not None:
-        print(f"  largest relative difference from finite differences: "
-              f"{result['fd_rel_diff']:.3g}")
+    several = len(result["groups"]) > 1
+    for group in result["groups"]:
+        indent = "    " if several else "  "
+        if several:  # pairs are compared within one physics only
+            print(f"  physics {group['physics']!r}:")
+        for q in result["pairs"]:
+            if q["physics"] != group["physics"]:
+                continue
+            label = f" ({q['coverage']})" if len(rendered) > 1 else ""
+            print(f"{indent}{q['simulator']:>12} + {q['renderer']:<12} loss {q['loss']:.8g}  "
+                  f"grad {np.array2string(np.asarray(q['grad']), precision=6)}{label}")
+        if group["fd"] is not None:
+            print(f"{indent}{'finite differences':>27} grad "
+                  f"{np.array2string(np.asarray(group['fd']), precision=6)}")
+        print(f"{indent}largest relative difference between pairs: "
+              f"{group['pair_rel_diff']:.3g}")
+        if group["fd_rel_diff"] is not None:
+            print(f"{indent}largest relative difference from finite differences: "
+                  f"{group['fd_rel_diff']:.3g}")
+    for physics, diff in result["between_physics_rel_diff"].items():
+        print(f"  physics {physics!r} against {result['groups'][0]['physics']!r} (another "
+              f"model, not checked): relative difference {diff:.3g}")
     print(f"  max_rel_diff {result['max_rel_diff']:.3g}")
     return 0
 
