@@ -107,12 +107,13 @@ def gradcheck(scene, *, simulators=None, renderers=None, fd: bool = False, p=Non
             pipes.append(pipe)
     # Pairs are compared within one physics (the simulator class's `physics` label): a
     # resting pose or another damping model is a different loss, not a wrong gradient.
-    groups = []
+    groups, refs = [], []
     # docs/physics.md's own model first: the others are read against it.
     order = sorted(dict.fromkeys(q["physics"] for q in pairs), key=lambda x: x != "cablegrad")
     for physics in order:
         members = [i for i, q in enumerate(pairs) if q["physics"] == physics]
         ref = np.asarray(pairs[members[0]]["grad"])
+        refs.append(ref)
         group = {"physics": physics,
                  "reference": {"simulator": pairs[members[0]]["simulator"],
                                "renderer": pairs[members[0]]["renderer"]},
@@ -133,17 +134,10 @@ def gradcheck(scene, *, simulators=None, renderers=None, fd: bool = False, p=Non
            "fd_rel_diff": (max(g["fd_rel_diff"] for g in groups) if fd else None),
            # How far the other physics' gradients are from the first's: shown, not checked.
            "between_physics_rel_diff": {
-               g["physics"]: relative_difference(_reference_grad(pairs, g),
-                                                 _reference_grad(pairs, first))
-               for g in groups[1:]}}
+               g["physics"]: relative_difference(ref, refs[0])
+               for g, ref in zip(groups[1:], refs[1:], strict=True)}}
     out["max_rel_diff"] = max(out["pair_rel_diff"], out["fd_rel_diff"] or 0.0)
     return out
-
-
-def _reference_grad(pairs: list[dict], group: dict) -> list:
-    ref = group["reference"]
-    return next(q["grad"] for q in pairs
-                if (q["simulator"], q["renderer"]) == (ref["simulator"], ref["renderer"]))
 
 
 def _central_differences(pipe, p: np.ndarray, eps: float) -> np.ndarray:

@@ -89,8 +89,13 @@ def _import_viser():
     return viser
 
 
+def _tell(message: str) -> None:
+    """A line on stderr before the address is printed (stdout carries only the address)."""
+    print(f"cablegrad view: {message}", file=sys.stderr, flush=True)
+
+
 def _warn(message: str) -> None:
-    print(f"cablegrad view: warning: {message}", file=sys.stderr, flush=True)
+    _tell(f"warning: {message}")
 
 
 def open_viewer(target: str | Path, *, variant: str | None = None, simulator: str | None = None,
@@ -134,8 +139,8 @@ def open_viewer(target: str | Path, *, variant: str | None = None, simulator: st
                             renderer=renderer or info.get("renderer"),
                             objective=info.get("objective"), device=device or info.get("device"))
             # Before the address is printed, so say why nothing shows yet.
-            print(f"cablegrad view: {path} kept no trajectory; rolling out its result with "
-                  f"the {pipe.simulator_name} simulator first", file=sys.stderr, flush=True)
+            _tell(f"{path} kept no trajectory; rolling out its result with the "
+                  f"{pipe.simulator_name} simulator first")
             times, positions = dense_rollout(pipe, pipe.simulator.check_pull_ratios(p),
                                              PLAYBACK_FRAMES)
             return Playback(times, positions, p)
