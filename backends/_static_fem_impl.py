@@ -116,6 +116,7 @@ class Solution:
     residual: float               # ||r|| / reference load
     cache: dict = field(default_factory=dict, repr=False)
     warm_start: np.ndarray | None = None   # pull ratios of the equilibrium it started from
+    linear: dict = field(default_factory=dict)   # LinearSolves.stats() of the solve
 
 
 class Factor:
@@ -140,6 +141,155 @@ class Factor:
 
 class InaccurateSolve(RuntimeError):
     """A factorisation whose solve misses its residual test (a fallback is due)."""
+
+
+class PardisoPool:
+    """Intel MKL PARDISO solvers (through pypardiso) for the one pattern of a scene's Newton
+    matrices, each analysed (ordering, symbolic factorisation: phase 11) once and then only
+    refactorised numerically (phase 22). A :class:`PardisoLU` holds one solver while it
+    lives; the pool keeps the released ones for the next factorisation.
+
+    pypardiso's public API runs the analysis again with every factorisation; the phases are
+    called through its ``set_phase`` and ``_call_pardiso`` (pinned: pypardiso 0.4)."""
+
+    def __init__(self):
+        import threading
+
+        import pypardiso  # noqa: F401  (raises ImportError where it is not installed)
+
+        self._idle, self._lock = [], threading.Lock()
+
+    def acquire(self, A):
+        with self._lock:
+            if self._idle:
+                return self._idle.pop()
+        import pypardiso
+
+        solver = pypardiso.PyPardisoSolver(mtype=11)
+        solver.set_phase(11)
+        solver._call_pardiso(A, np.zeros((A.shape[0], 1)))
+        return solver
+
+    def release(self, solver):
+        with self._lock:
+            if len(self._idle) < 4:
+                self._idle.append(solver)
+                return
+        solver.free_memory(everything=True)
+
+
+class PardisoLU:
+    """PARDISO's LU of one :meth:`StaticFEM.newton_matrix` `Kn`, with SuperLU's ``solve(b,
+    trans)``. The CSC arrays of `Kn` are the CSR arrays of ``Kn^T``, which is what PARDISO
+    factors (no conversion); ``Kn x = b`` is then its transposed solve."""
+
+    def __init__(self, pool: PardisoPool, Kn):
+        import threading
+        import weakref
+
+        self.A = sp.csr_matrix((Kn.data, Kn.indices, Kn.indptr), shape=Kn.shape)
+        self.solver = pool.acquire(self.A)
+        self._lock = threading.Lock()
+        weakref.finalize(self, pool.release, self.solver)
+        self.solver.set_phase(22)
+        self.solver._call_pardiso(self.A, np.zeros((Kn.shape[0], 1)))
+
+    def solve(self, b, trans: str = "N"):
+        with self._lock:
+            self.solver.set_iparm(12, 2 if trans == "N" else 0)
+            self.solver.set_phase(33)
+            return self.solver._call_pardiso(self.A, np.asfortranarray(b, dtype=np.float64))
+
+
+class LinearSolves:
+    """The Newton systems of one equilibrium solve, with factorisations reused.
+
+    Each system ``K d = b`` is first solved by GMRES on the new ``K`` preconditioned by the
+    last factorisation (a neighbouring iterate's, or the warm start's), to the residual test
+    of :meth:`Factor.solve` (``|K d - b| <= 1e-8 |b|``); only where that takes more than
+    `max_krylov` preconditioned iterations is ``K`` factorised afresh. The directions are
+    those of a fresh factorisation to the same test, so Newton's iterates and convergence are
+    unchanged; a Newton matrix changes little between iterations near an equilibrium, and a
+    factorisation costs about 25 GMRES iterations (docs/physics.md "Static equilibrium",
+    linear algebra).
+
+    **Arguments:** the :class:`StaticFEM` and optionally a :class:`Factor` to start from.
+    """
+
+    max_krylov = 6
+    #: GMRES is tried only once the right-hand side (the residual force) has fallen below this
+    #: fraction of the one the factorisation was made for: in Newton's quadratic phase, where
+    #: the iterates, and so the matrices, barely move (earlier, most attempts fail).
+    krylov_below = 0.1
+
+    def __init__(self, model, factor: Factor | None = None, rtol: float = 1e-8):
+        self.model, self.factor, self.rtol = model, factor, rtol
+        self.factor_rhs = math.inf if factor is None else None   # None: always try GMRES
+        self.factorisations = self.krylov_solves = self.krylov_iterations = 0
+
+    def solve(self, Kn, b, trans: str = "N"):
+        """``K^-1 b`` (``K^-T b`` with `trans` "T") in free-dof order for the
+        :meth:`StaticFEM.newton_matrix` `Kn`; `b` ``(n,)`` or ``(n, R)``.
+        **Raises:** RuntimeError where `Kn` is singular."""
+        bnorm = float(np.linalg.norm(b))
+        if self.factor is not None and (self.factor_rhs is None
+                                        or bnorm <= self.krylov_below * self.factor_rhs):
+            d = self._krylov(Kn, b, trans)
+            if d is not None:
+                return d
+        self.factor_rhs = bnorm
+        fac, d = self.model.factor_and_solve(Kn, b, trans)
+        if self.rtol < 1e-8:     # the factor's own check is 1e-8: refine towards the test
+            refined = self._krylov(Kn, b, trans, factor=fac, start=d)
+            d = d if refined is None else refined
+        self.factor = fac
+        self.factorisations += 1
+        return d
+
+    def _krylov(self, Kn, b, trans, factor=None, start=None):
+        """GMRES on `Kn` (or its transpose) preconditioned by `factor` (default: the last),
+        column by column; None where a column misses the residual test."""
+        factor = factor or self.factor
+        order, lu = factor.order, factor.lu
+        bn = np.empty_like(b)
+        bn[order] = b
+        A = Kn.T.tocsr() if trans == "T" else Kn
+        precond = spla.LinearOperator(Kn.shape, matvec=lambda v: lu.solve(v, trans=trans),
+                                      dtype=np.float64)
+        cols = bn.reshape(len(bn), -1)
+        x0 = None
+        if start is not None:
+            x0 = np.empty_like(start)
+            x0[order] = start
+            x0 = x0.reshape(len(bn), -1)
+        out = np.empty_like(cols)
+        its = [0]
+
+        def count(_):
+            its[0] += 1
+
+        for j in range(cols.shape[1]):
+            bj = cols[:, j]
+            bnorm = float(np.linalg.norm(bj))
+            if bnorm == 0.0:
+                out[:, j] = 0.0
+                continue
+            guess = lu.solve(bj, trans=trans) if x0 is None else x0[:, j]
+            dj, _ = spla.gmres(A, bj, x0=guess, rtol=0.2 * self.rtol, atol=0.0, M=precond,
+                               restart=self.max_krylov, maxiter=1, callback=count,
+                               callback_type="pr_norm")
+            err = float(np.linalg.norm(A @ dj - bj))
+            if not (np.all(np.isfinite(dj)) and err <= self.rtol * bnorm):
+                self.krylov_iterations += its[0]
+                return None
+            out[:, j] = dj
+        self.krylov_iterations += its[0]
+        self.krylov_solves += 1
+        return out.reshape(bn.shape)[order]
+
+    def stats(self) -> dict:
+        return {"factorisations": self.factorisations, "krylov_solves": self.krylov_solves,
+                "krylov_iterations": self.krylov_iterations}
 
 
 class StaticFEM:
@@ -184,6 +334,7 @@ class StaticFEM:
         self._build_pattern()
         self.contacts = [o for o in scene.objects if o.contact.enabled]
         self._torch_contacts = None
+        self._pardiso = None
         # Newton iterations without halving |r| before the solve switches to pseudo-transient
         # continuation (newton); 12 leaves the Reach trunk's 28-iteration solve from rest
         # untouched.
@@ -229,6 +380,8 @@ class StaticFEM:
         self._indptr = np.searchsorted(cols_new, np.arange(n + 1)).astype(np.int32)
         self._nnz = len(keys)
         self._slot = np.searchsorted(keys, key_of(*self._elem_rc))
+        self._slot_all = np.full(len(self._keep), len(keys), np.int64)
+        self._slot_all[self._keep] = self._slot
         self._cable_data = []
         for c in coo:
             self._cable_data.append(np.bincount(np.searchsorted(keys, key_of(c.row, c.col)),
@@ -358,6 +511,18 @@ class StaticFEM:
             e += self.contact(x, False)[0]
         return e
 
+    def energy_and_residual(self, x, p, load: float = 1.0):
+        """``(conservative_energy, residual)`` at `x` from one evaluation of the deformation
+        gradients and the contact (what a line-search trial needs)."""
+        psi, P, _, _ = neo_hookean(self.deformation_gradients(x), self.mu, self.lam,
+                                   self.alpha, False, False)
+        e = float(self.V @ psi) - load * float(self.f_gravity @ x.reshape(-1)[self.free_dofs])
+        contact_force = None
+        if self.contacts:
+            ce, contact_force, _ = self.contact(x, False)
+            e += ce
+        return e, self._forces(x, P, p, load, contact_force)
+
     def residual(self, x, p, load: float = 1.0):
         """Free-dof forces ``r`` (N): elastic + `load` (gravity - cables) + contact."""
         F = self.deformation_gradients(x)
@@ -385,18 +550,22 @@ class StaticFEM:
         r, Kn, clipped = self.newton_matrix(x, p, load, project)
         return r, Kn[self._order][:, self._order].tocsc(), clipped
 
-    def newton_matrix(self, x, p, load: float = 1.0, project: bool = False):
+    def newton_matrix(self, x, p, load: float = 1.0, project: bool = False,
+                      forces: bool = True):
         """:meth:`stiffness` with ``K`` symmetrically permuted to the fill-reducing order
-        (``K_new[order[i], order[j]] = K[i, j]``), assembled into the fixed CSC pattern."""
+        (``K_new[order[i], order[j]] = K[i, j]``), assembled into the fixed CSC pattern
+        (``r`` None where `forces` is False: the Newton iteration has it already)."""
         F = self.deformation_gradients(x)
         _, P, D, clipped = neo_hookean(F, self.mu, self.lam, self.alpha, True, project)
         # Contact once per call: its forces enter r, its Jacobians K.
         contact_force, (nodes, jac) = self.contact(x, True)[1:] if self.contacts else \
             (None, (None, None))
-        r = self._forces(x, P, p, load, contact_force)
+        r = self._forces(x, P, p, load, contact_force) if forces else None
         G = self._G
         He = np.matmul(np.matmul(G.transpose(0, 2, 1), self.V[:, None, None] * D), G)
-        data = np.bincount(self._slot, weights=He.reshape(-1)[self._keep], minlength=self._nnz)
+        # Entries of fixed dofs go to the extra last bin (cheaper than masking them out).
+        data = np.bincount(self._slot_all, weights=He.reshape(-1),
+                           minlength=self._nnz + 1)[:self._nnz]
         for c, pc in enumerate(p):
             if pc:
                 data += (load * float(pc)) * self._cable_data[c]
@@ -420,6 +589,16 @@ class StaticFEM:
             # positive definite). Factor.solve checks the residual of every solve.
             lu = spla.splu(Kn, permc_spec="NATURAL", diag_pivot_thresh=0.0,
                            options={"SymmetricMode": True})
+        elif solver == "pardiso":
+            if self._pardiso is None:
+                try:
+                    self._pardiso = PardisoPool()
+                except ImportError as exc:
+                    raise MissingFrameworkError(
+                        f"solver = \"pardiso\" needs pypardiso ({exc}); install it with `pip "
+                        f"install 'cablegrad[pardiso]'`, or choose solver = "
+                        f"\"superlu-symmetric\"") from exc
+            lu = PardisoLU(self._pardiso, Kn)
         else:
             lu = spla.splu(Kn, permc_spec="COLAMD")
         return Factor(lu, Kn, self._order)
@@ -445,7 +624,7 @@ class StaticFEM:
         return g if g > 0 else float(np.linalg.norm(self.residual(self.X0, p)))
 
     def newton(self, x, p, load: float, tol: float, merit: str = "energy",
-               max_iterations: int | None = None):
+               max_iterations: int | None = None, linear: LinearSolves | None = None):
         """Newton with a backtracking line search from `x` for the load (`load` gravity, pull
         ratios `load p`).
 
@@ -465,15 +644,21 @@ class StaticFEM:
         projected Jacobian only where the exact one is singular. For the continuation steps of
         :meth:`solve`, which start near the equilibrium sought.
 
+        `linear`: the :class:`LinearSolves` to solve the Newton systems with (reusing its
+        factorisation; a new one where None).
+
         **Returns:** ``(x, converged, iterations, residual norm)``.
         """
         opts = self.options
+        linear = linear or LinearSolves(self)
         max_iterations = max_iterations or opts.max_iterations
         p = np.asarray(p, dtype=np.float64)
         x = x.copy()
-        r = self.residual(x, p, load)
+        if merit == "energy":
+            E, r = self.energy_and_residual(x, p, load)
+        else:
+            E, r = None, self.residual(x, p, load)
         rn = float(np.linalg.norm(r))
-        E = self.conservative_energy(x, load) if merit == "energy" else None
         best, best_it = rn, 0
         projections = (True,) if opts.projection == "always" else (False, True)
         for it in range(max_iterations):
@@ -484,9 +669,9 @@ class StaticFEM:
             step = None
             for project in projections:
                 if merit == "energy":
-                    step = self._line_search(x, r, rn, E, p, load, project)
+                    step = self._line_search(x, r, rn, E, p, load, project, linear)
                 else:
-                    step = self._residual_line_search(x, r, rn, p, load, project)
+                    step = self._residual_line_search(x, r, rn, p, load, project, linear)
                 if step is not None:
                     break
             if step is None:
@@ -497,12 +682,12 @@ class StaticFEM:
                 best, best_it = rn, it + 1
         return x, rn <= tol, max_iterations, rn
 
-    def _residual_line_search(self, x, r, rn, p, load, project):
+    def _residual_line_search(self, x, r, rn, p, load, project, linear=None):
         """One Newton direction and a backtracking (Armijo) search on ``|r|^2 / 2``.
         **Returns:** ``(x, r, |r|, None)`` after the accepted step, or None."""
-        _, Kn, _ = self.newton_matrix(x, p, load, project=project)
+        Kn = self.newton_matrix(x, p, load, project=project, forces=False)[1]
         try:
-            d = self.factor_and_solve(Kn, r)[1]
+            d = (linear or LinearSolves(self)).solve(Kn, r)
         except RuntimeError:            # singular
             return None
         if not np.all(np.isfinite(d)):
@@ -535,13 +720,13 @@ class StaticFEM:
             d = d * float(np.min(allowed[over] / move[over]))
         return d
 
-    def _line_search(self, x, r, rn, E, p, load, project):
+    def _line_search(self, x, r, rn, E, p, load, project, linear=None):
         """One Newton direction (projected or exact) and a backtracking (Armijo) search on the
         merit of the module docstring. **Returns:** ``(x, r, |r|, E)`` after the accepted step,
         or None (no descent direction, or no acceptable step)."""
-        _, Kn, _ = self.newton_matrix(x, p, load, project=project)
+        Kn = self.newton_matrix(x, p, load, project=project, forces=False)[1]
         try:
-            d = self.factor_and_solve(Kn, r)[1]
+            d = (linear or LinearSolves(self)).solve(Kn, r)
         except RuntimeError:            # singular
             return None
         slope = float(r @ d)            # -phi'(0)
@@ -560,19 +745,14 @@ class StaticFEM:
             xn = xf.copy()
             xn[self.free_dofs] += a * d
             xn = xn.reshape(-1, 3)
-            En = self.conservative_energy(xn, load)
+            En, rnew = self.energy_and_residual(xn, p, load)
+            rn_new = float(np.linalg.norm(rnew))
             merit = En - E + a * lin + 0.5 * a * a * quad
-            rn_new = rnew = None
             accepted = merit <= -1e-4 * a * slope
             if not accepted and abs(merit) <= 1e-12 * (abs(E) + abs(En) + 1e-30):
                 # At rounding level the energy cannot rank the steps: the residual does.
-                rnew = self.residual(xn, p, load)
-                rn_new = float(np.linalg.norm(rnew))
                 accepted = rn_new < rn
             if accepted:
-                if rnew is None:
-                    rnew = self.residual(xn, p, load)
-                    rn_new = float(np.linalg.norm(rnew))
                 return xn, rnew, rn_new, En
             a *= 0.5
         return None
@@ -592,21 +772,32 @@ class StaticFEM:
         # A floor at rounding level for a scene with no load at all (gravity off, p = 0).
         tol = max(opts.rtol * ref, 1e-12 * self.force_scale)
         loose = max(tol, opts.step_rtol * ref)
+        linear = LinearSolves(self)
         if start is None:
             x0, p0 = self.X0, np.zeros_like(p)    # rest shape: zero load
         else:
             x0, p0 = start.x, np.asarray(start.p, dtype=np.float64)
+            # The start's factorisation, if it has one, preconditions the first systems.
+            linear.factor = start.cache.get("factor") or start.cache.get("newton_factor")
 
         def load_at(s):  # (pull ratios, gravity factor) at continuation parameter s in [0, 1]
             if start is None:
                 return p, s     # newton scales the pull ratios by the gravity factor
             return p0 + s * (p - p0), 1.0
 
-        # 1. The whole load at once (the fast path: 28 iterations from rest on the Reach trunk).
-        xn, ok, total_it, rn = self.newton(x0, *load_at(1.0), tol)
+        def solution(x, iterations, load_steps, rn):
+            sol = Solution(x=x, p=p, iterations=iterations, load_steps=load_steps,
+                           residual=rn / ref if ref else 0.0, linear=linear.stats())
+            if linear.factor is not None:    # a neighbour's: preconditions a later warm start
+                sol.cache["newton_factor"] = linear.factor
+            return sol
+
+        # 1. The whole load at once, from the start (the fast path: 28 iterations from rest on
+        # the Reach trunk), or from the start's tangent prediction.
+        x1 = x0 if start is None else self.tangent_prediction(x0, p0, p, linear)
+        xn, ok, total_it, rn = self.newton(x1, *load_at(1.0), tol, linear=linear)
         if ok:
-            return Solution(x=xn, p=p, iterations=total_it, load_steps=1,
-                            residual=rn / ref if ref else 0.0)
+            return solution(xn, total_it, 1, rn)
         logger.debug("whole load failed after %d iterations (|r| %.3g): continuation",
                      total_it, rn)
         # 2. Load continuation: steps of the load parameter s from the start, each solved by
@@ -637,10 +828,10 @@ class StaticFEM:
             # energy (|r|^2 has every equilibrium, stable or not, as a minimum); the residual
             # merit where it gives up.
             xn, ok, it, rn = self.newton(guess, *load_at(s_try), tol if final else loose,
-                                         "energy", opts.step_iterations)
+                                         "energy", opts.step_iterations, linear)
             if not ok:
                 xn, ok, it2, rn = self.newton(guess, *load_at(s_try), tol if final else loose,
-                                              "residual", opts.step_iterations)
+                                              "residual", opts.step_iterations, linear)
                 it += it2
             total_it += it
             last = rn
@@ -666,8 +857,34 @@ class StaticFEM:
                     f"point there and the pose snaps through (no resting pose follows by "
                     f"quasi-static loading); otherwise raise step_iterations or "
                     f"max_bisections. Lower or change the pull ratios")
-        return Solution(x=x, p=p, iterations=total_it, load_steps=steps,
-                        residual=last / ref if ref else 0.0)
+        return solution(x, total_it, steps, last)
+
+    def tangent_prediction(self, x0, p0, p, linear: LinearSolves):
+        """The equilibrium path's first-order prediction from the equilibrium `x0` under `p0`
+        to pull ratios `p`: ``x0 + dx/dp (p - p0)``, ``K dx/dp = dr/dp = -A x0`` (the
+        linearised solve, by `linear`); `x0` where that does not lower the residual (or `K`
+        is singular). With contact, the step is capped like a Newton step."""
+        dp = p - p0
+        if not self.num_cables or not np.any(dp):
+            return x0
+        Kn = self.newton_matrix(x0, p0, 1.0, forces=False)[1]
+        try:
+            d = linear.solve(Kn, -(self.cable_force_columns(x0) @ dp))
+        except RuntimeError:
+            return x0
+        if not np.all(np.isfinite(d)):
+            return x0
+        if self.contacts:
+            d = self._cap_contact_step(x0, d)
+        best, best_rn = x0, float(np.linalg.norm(self.residual(x0, p)))
+        for a in (1.0, 0.5):     # the path curves: half the tangent step where that is better
+            x1 = x0.reshape(-1).copy()
+            x1[self.free_dofs] += a * d
+            x1 = x1.reshape(-1, 3)
+            rn = float(np.linalg.norm(self.residual(x1, p)))
+            if rn < best_rn:
+                best, best_rn = x1, rn
+        return best
 
     def smallest_eigenvalue(self, x, p, load) -> complex | float:
         """The eigenvalue of the exact Jacobian ``K`` at `x` nearest 0 (shift-invert
@@ -688,17 +905,18 @@ class StaticFEM:
         Jacobian ``K = -dr/dx`` at the equilibrium (factorised once per solution, kept in its
         cache)."""
         g = np.ascontiguousarray(G.reshape(len(G), -1)[:, self.free_dofs].T)  # (nfree, R)
-        fac = sol.cache.get("factor")
-        lam_ = None
-        if fac is not None:
-            try:
-                lam_ = fac.solve(g, trans="T")
-            except RuntimeError:
-                fac = None
-        if fac is None:
-            _, Kn, _ = self.newton_matrix(sol.x, sol.p, 1.0, project=False)
-            fac, lam_ = self.factor_and_solve(Kn, g, trans="T")
-            sol.cache["factor"] = fac
+        # The factorisation at this equilibrium where a VJP made one already (a Newton
+        # iteration's, a step back, preconditions GMRES too poorly for the 1e-10 asked here:
+        # measured, it costs more than it saves). The 1e-10 residual (the factor's own check
+        # is 1e-8) keeps the gradient within rounding of a direct solve's.
+        linear = LinearSolves(self, sol.cache.get("factor"), rtol=1e-10)
+        Kn = sol.cache.get("exact_matrix")
+        if Kn is None:
+            Kn = self.newton_matrix(sol.x, sol.p, 1.0, project=False, forces=False)[1]
+            sol.cache["exact_matrix"] = Kn
+        lam_ = linear.solve(Kn, g, trans="T")
+        if linear.factorisations:
+            sol.cache["factor"] = linear.factor
         if lam_.ndim == 1:
             lam_ = lam_[:, None]
         cols = self.cable_force_columns(sol.x)                               # (nfree, C)

@@ -20,7 +20,7 @@ from cablegrad.errors import InputError, SimulationError
 from cablegrad.plugin.interfaces import Simulator
 from cablegrad.settings import option
 
-SOLVERS = ("superlu", "superlu-symmetric")
+SOLVERS = ("superlu", "superlu-symmetric", "pardiso")
 
 
 @dataclass(frozen=True)
@@ -142,10 +142,12 @@ class StaticSimulator(Simulator):
         from cablegrad.backends._static_fem_impl import StaticFEM
 
         self.model = StaticFEM(scene, self.options)
-        # Warm starts: (p, x) of the last equilibria found, newest last. Only ever a starting
-        # point of Newton, so a forward's result is its equilibrium to the solver tolerance
-        # wherever that equilibrium is unique; the lock keeps concurrent forwards re-entrant.
-        self._equilibria: list[tuple[np.ndarray, np.ndarray]] = []
+        # Warm starts: (p, x, cache) of the last equilibria found, newest last; the cache is
+        # the solution's (its factorisations, which precondition the next solve; kept for the
+        # newest two only, for memory). Only ever a starting point of Newton, so a forward's
+        # result is its equilibrium to the solver tolerance wherever that equilibrium is
+        # unique; the lock keeps concurrent forwards re-entrant.
+        self._equilibria: list[tuple[np.ndarray, np.ndarray, dict]] = []
         self._lock = threading.Lock()
 
     @classmethod
@@ -220,8 +222,9 @@ class StaticSimulator(Simulator):
             with self._lock:
                 kept = list(self._equilibria)
             if kept:
-                pk, xk = min(kept, key=lambda e: float(np.linalg.norm(e[0] - p)))
-                start = Solution(x=xk, p=pk, iterations=0, load_steps=0, residual=0.0)
+                pk, xk, cache = min(kept, key=lambda e: float(np.linalg.norm(e[0] - p)))
+                start = Solution(x=xk, p=pk, iterations=0, load_steps=0, residual=0.0,
+                                 cache=cache)
         sol = None
         if start is not None:
             try:
@@ -233,8 +236,9 @@ class StaticSimulator(Simulator):
             sol = self.model.solve(p, None, 0, time)
         with self._lock:
             self._equilibria = [e for e in self._equilibria if not np.array_equal(e[0], p)]
-            self._equilibria.append((p.copy(), sol.x.copy()))
+            self._equilibria.append((p.copy(), sol.x.copy(), sol.cache))
             del self._equilibria[:-self.options.warm_start_cache]
+            self._equilibria[:-2] = [(q, x, {}) for q, x, _ in self._equilibria[:-2]]
         return sol
 
     def vjp(self, residuals: StaticResiduals, dX: Any) -> np.ndarray:
