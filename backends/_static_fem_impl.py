@@ -844,20 +844,62 @@ class StaticFEM:
                 continue
             ds *= 0.5
             if ds < min_ds:
-                at_x, at_0 = self.smallest_eigenvalue(x, *load_at(s)), \
-                    self.smallest_eigenvalue(x0, *load_at(0.0))
                 raise SimulationError(
                     f"the static simulator found no equilibrium for frame {frame} (t = "
                     f"{time:.6g} s, p = {np.round(p, 6).tolist()}): Newton stopped at "
                     f"|residual| = {rn:.3g} N = {rn / ref:.3g} of the load (asked: "
                     f"{opts.rtol:g}) at load step {s:.4g} -> {s_try:.4g} after {total_it} "
-                    f"iterations in {steps} load steps. At the last equilibrium (load "
-                    f"{s:.4g}) the smallest eigenvalue of the Jacobian is {at_x:.3g} N/m "
-                    f"({at_0:.3g} at the start): near zero, the equilibrium path has a limit "
-                    f"point there and the pose snaps through (no resting pose follows by "
-                    f"quasi-static loading); otherwise raise step_iterations or "
-                    f"max_bisections. Lower or change the pull ratios")
+                    f"iterations in {steps} load steps. "
+                    + self._limit_point_diagnosis(x0, x, s, x_prev, s_prev, s_try, load_at))
         return solution(x, total_it, steps, last)
+
+    def _limit_point_diagnosis(self, x0, x, s, x_prev, s_prev, s_try, load_at) -> str:
+        """The part of :meth:`solve`'s error that tells a limit point from a solver failure:
+        the Jacobian's smallest singular value at the last two equilibria of the continuation
+        and at the start. Near a limit point (fold) of the path it falls like
+        ``sqrt(s* - s)``, so ``sigma^2`` is extrapolated linearly to the load ``s*`` where it
+        vanishes (docs/physics.md "Static equilibrium", where it still fails). The smallest
+        *eigenvalue* does not show it: ``K`` is not normal under the pinv map (on the test beam
+        at p = (16, 4) the eigenvalue nearest 0 was 1.46 N/m where the smallest singular value
+        was 1.24 and falling to 0 within 2e-4 of the load)."""
+        sig0 = self.smallest_singular_value(x0, *load_at(0.0))
+        sig = self.smallest_singular_value(x, *load_at(s))
+        sig_prev = math.nan if x_prev is None else \
+            self.smallest_singular_value(x_prev, *load_at(s_prev))
+        head = (f"The Jacobian's smallest singular value is {sig:.3g} N/m at the last "
+                f"equilibrium (load {s:.4g})"
+                + ("" if x_prev is None else f", {sig_prev:.3g} at the one before (load "
+                   f"{s_prev:.4g})") + f" and {sig0:.3g} at the start: ")
+        fold = math.nan
+        if x_prev is not None and sig < sig_prev:
+            fold = s + sig ** 2 * (s - s_prev) / (sig_prev ** 2 - sig ** 2)
+        if fold <= s + 4.0 * (s_try - s):
+            return head + (
+                f"falling as at a limit point, where the equilibrium path folds (sigma^2 "
+                f"extrapolates to 0 at load {fold:.5g}): beyond it no equilibrium follows by "
+                f"quasi-static loading and the pose snaps through. Lower or change the pull "
+                f"ratios, or reach them from another pose (keyframes, a warm start)")
+        return head + ("no sign of a limit point there (it does not fall towards 0), so this "
+                       "is a failure of the solver: raise step_iterations or max_bisections, "
+                       "or lower or change the pull ratios")
+
+    def smallest_singular_value(self, x, p, load) -> float:
+        """The smallest singular value of the exact Jacobian ``K`` at `x`: ``1 / |K^-1|_2``,
+        by Lanczos (ARPACK) on ``K^-T K^-1`` with one factorisation (for :meth:`solve`'s
+        error); 0 where ``K`` is singular, nan where ARPACK fails."""
+        Kn = self.newton_matrix(x, p, load, project=False, forces=False)[1]
+        v0 = np.random.default_rng(0).standard_normal(self.nfree)
+        try:
+            fac, _ = self.factor_and_solve(Kn, v0)
+            op = spla.LinearOperator((self.nfree, self.nfree), dtype=np.float64,
+                                     matvec=lambda v: fac.solve(fac.solve(v), trans="T"))
+            lam = float(spla.eigsh(op, k=1, which="LA", v0=v0, tol=1e-6,
+                                   return_eigenvectors=False)[0])
+        except InaccurateSolve:
+            return 0.0
+        except (RuntimeError, spla.ArpackError, ValueError):
+            return math.nan
+        return 1.0 / math.sqrt(lam)
 
     def tangent_prediction(self, x0, p0, p, linear: LinearSolves):
         """The equilibrium path's first-order prediction from the equilibrium `x0` under `p0`

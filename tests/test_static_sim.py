@@ -5,6 +5,7 @@ equilibrium")."""
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import warnings
 
 import numpy as np
@@ -275,7 +276,9 @@ def test_residual_merit_reaches_the_same_equilibrium(mapping):
     assert np.linalg.norm(r) <= 1e-8 * np.linalg.norm(sim.model.f_gravity)
 
 
-@pytest.mark.parametrize("solver", ["superlu", "superlu-symmetric"])
+@pytest.mark.parametrize("solver", ["superlu", "superlu-symmetric", pytest.param(
+    "pardiso", marks=pytest.mark.skipif(importlib.util.find_spec("pypardiso") is None,
+                                        reason="pypardiso not installed"))])
 def test_solvers_give_the_newton_direction(solver):
     scene = beam_scene(contact=True)
     model = StaticSimulator(scene, solver=solver).model
@@ -360,3 +363,95 @@ def test_a_failing_warm_start_falls_back_to_the_rest_shape(monkeypatch):
     assert res.solutions[0].warm_start is None
     ref = StaticSimulator(scene, warm_start="rest").simulate(np.array([1.2, 0.4]))
     np.testing.assert_allclose(X, ref, rtol=0, atol=1e-10)
+
+
+@pytest.mark.parametrize("mapping", ["pinv", "transpose"])
+def test_a_reused_factorisation_gives_the_newton_direction(mapping):
+    """LinearSolves: GMRES preconditioned by a neighbouring iterate's factorisation meets the
+    same residual test as a fresh factorisation; far from it, it factorises afresh."""
+    from cablegrad.backends._static_fem_impl import LinearSolves
+
+    scene = beam_scene(mapping=mapping)
+    model = StaticSimulator(scene).model
+    p = np.array([1.0, 0.5])
+    x = StaticSimulator(scene).simulate(p)[-1]
+    factor = model.factorize(model.newton_matrix(x, p)[1])
+    near = x + _perturbed(scene, scale=1e-6) - scene.robot.nodes
+    r, K, _ = model.stiffness(near, p)
+    linear = LinearSolves(model, factor)
+    d = linear.solve(model.newton_matrix(near, p)[1], r)
+    np.testing.assert_allclose(K @ d, r, rtol=0, atol=1e-8 * np.linalg.norm(r))
+    assert linear.krylov_solves == 1 and linear.factorisations == 0
+    far = _perturbed(scene, scale=3e-3, seed=1)
+    r, K, _ = model.stiffness(far, 5 * p)
+    linear = LinearSolves(model, factor)
+    d = linear.solve(model.newton_matrix(far, 5 * p)[1], r)
+    np.testing.assert_allclose(K @ d, r, rtol=0, atol=1e-8 * np.linalg.norm(r))
+    assert linear.factorisations == 1
+
+
+def test_tangent_prediction_is_first_order():
+    """The warm start's predictor ``x0 + dx/dp (p - p0)`` leaves a residual quadratic in the
+    change of pull ratios."""
+    from cablegrad.backends._static_fem_impl import LinearSolves
+
+    scene = beam_scene()
+    sim = StaticSimulator(scene)
+    p0, dp = np.array([1.0, 0.5]), np.array([0.4, -0.3])
+    x0 = sim.simulate(p0)[-1]
+    model = sim.model
+    res = []
+    for eps in (1e-2, 1e-3):
+        x1 = model.tangent_prediction(x0, p0, p0 + eps * dp, LinearSolves(model))
+        assert not np.array_equal(x1, x0)
+        res.append(np.linalg.norm(model.residual(x1, p0 + eps * dp)))
+    assert 60 < res[0] / res[1] < 140
+
+
+def test_a_warm_start_reuses_the_vjps_factorisation():
+    """After forward and VJP, the next forward's first linear system (the tangent prediction)
+    is solved by GMRES on the VJP's factorisation, and its equilibrium is the one from rest."""
+    scene = beam_scene()
+    sim = StaticSimulator(scene)
+    X, res = sim.forward(np.array([1.0, 0.5]))
+    sim.vjp(res, np.ones_like(X))
+    assert "factor" in res.solutions[0].cache
+    X2, res2 = sim.forward(np.array([1.2, 0.4]))
+    assert res2.solutions[0].linear["krylov_solves"] >= 1
+    ref = StaticSimulator(scene, warm_start="rest").simulate(np.array([1.2, 0.4]))
+    np.testing.assert_allclose(X2, ref, rtol=0, atol=1e-10)
+
+
+def test_smallest_singular_value_matches_a_dense_svd():
+    scene = beam_scene()
+    model = StaticSimulator(scene).model
+    p = np.array([3.0, 1.0])
+    x = _perturbed(scene)
+    K = model.stiffness(x, p)[1].toarray()
+    sigma = np.linalg.svd(K, compute_uv=False)[-1]
+    assert model.smallest_singular_value(x, p, 1.0) == pytest.approx(sigma, rel=1e-5)
+
+
+def test_a_failure_without_a_limit_point_says_so():
+    scene = beam_scene()
+    model = StaticSimulator(scene).model
+    p = np.array([1.0, 0.5])
+    x = StaticSimulator(scene).simulate(p)[-1]
+    text = model._limit_point_diagnosis(model.X0, x, 1.0, None, None, 1.0,
+                                        lambda s: (p, s))
+    assert "no sign of a limit point" in text and "raise step_iterations" in text
+
+
+@pytest.mark.slow
+def test_the_beams_limit_point_is_diagnosed():
+    """The beam at p = (16, 4) from rest (gravity and pull ratios scaled together) meets a
+    limit point at about 95.4 % of the load, where the Jacobian's smallest singular value
+    falls to 0 while its eigenvalue nearest 0 does not (docs/physics.md "Static equilibrium",
+    where it still fails): the error says so and where."""
+    import re
+
+    sim = StaticSimulator(beam_scene(), warm_start="rest")
+    with pytest.raises(SimulationError, match="falling as at a limit point") as info:
+        sim.forward(np.array([16.0, 4.0]))
+    fold = float(re.search(r"extrapolates to 0 at load ([0-9.]+)", str(info.value)).group(1))
+    assert 0.95 < fold < 0.96
