@@ -58,8 +58,10 @@ class StaticOptions:
                          doc="sparse factorisation of the Newton systems: SuperLU in "
                              "symmetric mode in a fill-reducing order fixed per scene, with "
                              "diagonal pivots and a residual check that falls back to partial "
-                             "pivoting (superlu-symmetric), or SuperLU with COLAMD and partial "
-                             "pivoting every time (superlu)")
+                             "pivoting (superlu-symmetric), SuperLU with COLAMD and partial "
+                             "pivoting every time (superlu), or MKL PARDISO analysed once per "
+                             "scene (pardiso; needs pypardiso: pip install "
+                             "'cablegrad[pardiso]')")
 
 
 class StaticResiduals(NamedTuple):
@@ -117,8 +119,8 @@ class StaticSimulator(Simulator):
       (a lower bound of its distance) a node may move in one Newton step (m, default 2e-3): a
       longer step could carry nodes through an object thinner than it to an equilibrium on its
       far side that no motion reaches. Nodes far from every object are not held back.
-    - `solver`: ``"superlu-symmetric"`` (default) or ``"superlu"`` (docs/physics.md "Static
-      equilibrium", linear algebra).
+    - `solver`: ``"superlu-symmetric"`` (default), ``"superlu"`` or ``"pardiso"`` (needs
+      pypardiso; docs/physics.md "Static equilibrium", linear algebra).
 
     **Raises:** :class:`cablegrad.SimulationError` from :meth:`forward` naming the frame, its
     pull ratios and the residual when no equilibrium is found.
