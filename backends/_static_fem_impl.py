@@ -163,9 +163,15 @@ class PardisoPool:
         with self._lock:
             if self._idle:
                 return self._idle.pop()
+        import os
+
         import pypardiso
 
         solver = pypardiso.PyPardisoSolver(mtype=11)
+        # Where ctypes cannot find mkl_rt (a virtual environment), each new solver searches
+        # the whole of sys.prefix for it (about 40 ms a solver here); its own variable makes
+        # the later ones load the library the first one found.
+        os.environ.setdefault("PYPARDISO_MKL_RT", solver.libmkl._name)
         solver.set_phase(11)
         solver._call_pardiso(A, np.zeros((A.shape[0], 1)))
         return solver
