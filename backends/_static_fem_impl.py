@@ -46,6 +46,11 @@ for _k in range(3):
                         _HJ[3 * _k + _l, 3 * _K + _L, 3 * _b + _d] = (_EPS[_k, _K, _b]
                                                                       * _EPS[_l, _L, _d])
 _HJ = _HJ.reshape(81, 9).T.copy()   # (9, 81): (b F) @ _HJ is the J-term of dP/dF
+# Its 36 nonzeros (one per entry of dP/dF it touches): entry _HJ_DST of the flattened 9 x 9 gets
+# _HJ_SIGN x (b F)[_HJ_SRC]; a gather, where the dense product did 20x the work (8 ms against
+# about 2 ms for the Reach trunk's 10,368 elements).
+_HJ_SRC, _HJ_DST = np.nonzero(_HJ)
+_HJ_SIGN = _HJ[_HJ_SRC, _HJ_DST]
 
 
 def neo_hookean(F: np.ndarray, mu: float, lam: float, alpha: float, hessian: bool,
@@ -80,7 +85,7 @@ def neo_hookean(F: np.ndarray, mu: float, lam: float, alpha: float, hessian: boo
     fg = np.stack([c2[:, None] * f, math.sqrt(lam) * g], 2)                   # (M, 9, 2)
     D = np.matmul(fg, fg.transpose(0, 2, 1))
     D[:, _DIAG, _DIAG] += a[:, None]
-    D += ((b[:, None] * f) @ _HJ).reshape(M, 9, 9)
+    D.reshape(M, 81)[:, _HJ_DST] += (b[:, None] * f)[:, _HJ_SRC] * _HJ_SIGN
     clipped = 0
     if project:
         neg = _not_positive_definite(D, 1e-8 * mu)
