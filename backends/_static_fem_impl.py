@@ -783,13 +783,14 @@ class StaticFEM:
         # A floor at rounding level for a scene with no load at all (gravity off, p = 0).
         tol = max(opts.rtol * ref, 1e-12 * self.force_scale)
         loose = max(tol, opts.step_rtol * ref)
-        linear = LinearSolves(self)
         if start is None:
             x0, p0 = self.X0, np.zeros_like(p)    # rest shape: zero load
+            linear = LinearSolves(self)
         else:
             x0, p0 = start.x, np.asarray(start.p, dtype=np.float64)
             # The start's factorisation, if it has one, preconditions the first systems.
-            linear.factor = start.cache.get("factor") or start.cache.get("newton_factor")
+            linear = LinearSolves(self, start.cache.get("factor")
+                                  or start.cache.get("newton_factor"))
 
         def load_at(s):  # (pull ratios, gravity factor) at continuation parameter s in [0, 1]
             if start is None:
