@@ -48,6 +48,9 @@ class LinearOptions:
     nan_above: float | None = option(None, kind="number", optional=True,
                                      doc="forward returns NaN when any p exceeds this (a "
                                      "blow-up stand-in)")
+    fail_above: float | None = option(None, kind="number", optional=True,
+                                      doc="forward raises SimulationError when any p exceeds "
+                                      "this (a stand-in for a pose with no equilibrium)")
 
 
 class LinearSimulator(cg.Simulator):
@@ -80,6 +83,9 @@ class LinearSimulator(cg.Simulator):
         X = self.x0[None] + np.einsum("tc,ctnk->tnk", w, self.modes)
         if np.any(p > self.nan_above):
             X = X * np.nan
+        if self.options.fail_above is not None and np.any(p > self.options.fail_above):
+            raise cg.SimulationError(f"no equilibrium (test double: a pull ratio above "
+                                     f"{self.options.fail_above:g}; p = {p.tolist()})")
         return X, p.shape
 
     def vjp(self, residuals, dX):

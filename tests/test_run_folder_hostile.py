@@ -564,7 +564,9 @@ def test_a_blow_up_resumes_with_a_lower_learning_rate_recorded(tmp_path):
     with pytest.raises(cg.SimulationError, match="non-finite .*at iteration 1, p = .*learning "
                                                  "rate 5000 is probably too large.*cablegrad "
                                                  "run --resume .* --lr 500"):
-        run(out, pipeline(nan_above=1.0), lr=5000.0)
+        # max_step_halvings = 0: the first failure ends the run (the halvings have their own
+        # tests in test_optimize.py).
+        run(out, pipeline(nan_above=1.0), lr=5000.0, max_step_halvings=0)
     r = cg.resume(out, progress=False, lr=0.05)
     assert r.summary["status"] == "complete" and len(r.history) == ITER
     info = json.loads((out / "run.json").read_text())
@@ -677,7 +679,7 @@ def test_cli_failed_run_is_one_line_exit_1_and_resumes_with_lower_lr(tmp_path):
     scene = tmp_path / "blowup.toml"
     scene.write_text(cg.load_scene("gradcheck").source_text.replace(
         "[objective]", f'[backends]\nsimulator = "{SIM}"\nsimulator_options = {{nan_above = 1.0}}'
-                       f'\n\n[objective]', 1))
+                       f'\n\n[optimizer]\nmax_step_halvings = 0\n\n[objective]', 1))
     out = tmp_path / "run"
     proc = subprocess.run(cli(["run", scene, "--renderer", REN,
                                "--iterations", 4, "--lr", 5000, "--no-progress",
@@ -1013,7 +1015,9 @@ def test_a_loss_that_overflows_ends_the_run_failed_never_complete(tmp_path, monk
     out, pipe = tmp_path / "run", pipeline()
     overflowing(pipe, monkeypatch, final=final, penalty=penalty)
     with pytest.raises(cg.SimulationError, match="not finite|non-finite"):
-        run(out, pipe)
+        # max_step_halvings = 0: an overflow in the loop is not stepped around (see
+        # test_optimize.py for the halvings).
+        run(out, pipe, max_step_halvings=0)
     s = json.loads((out / "summary.json").read_text())
     assert s["status"] == "failed" and ("not finite" in s["error"] or
                                         "non-finite" in s["error"])

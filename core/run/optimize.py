@@ -71,7 +71,7 @@ class OptimizeResult:
 
 
 def _check_settings(method, lr, iterations, tolerance, upper, keyframes, n_cables,
-                    result="last", starts=1, seed=0):
+                    result="last", starts=1, seed=0, max_step_halvings=None):
     # The declarations of OptimizerSettings are the ones the scene file and the command line
     # check against: one set of checks, one set of messages.
     given = {"method": method, "lr": lr, "iterations": iterations, "tolerance": tolerance,
@@ -79,6 +79,8 @@ def _check_settings(method, lr, iterations, tolerance, upper, keyframes, n_cable
              "upper": upper if upper is None or np.ndim(upper) == 0
              else np.asarray(upper).tolist(),
              "keyframes": keyframes, "result": result, "starts": starts, "seed": seed}
+    if max_step_halvings is not None:
+        given["max_step_halvings"] = max_step_halvings
     check_table(schema_of(OptimizerSettings), given, "optimizer settings", error=InputError)
     if upper is not None:
         u = np.asarray(upper, dtype=np.float64)
@@ -259,7 +261,7 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
              method: str | None = None, upper=None, tolerance: float | None = None,
              out: str | Path | None = None, keyframes: int | None = None,
              result: str | None = None, starts: int | None = None, seed: int | None = None,
-             snapshot_times=None, progress: bool = True,
+             max_step_halvings: int | None = None, snapshot_times=None, progress: bool = True,
              artifacts: bool = True,
              render_resolution: int | None = None, trajectory_frames: int = 24,
              cable_interval: float = 1e-3, callback=None,
@@ -276,7 +278,9 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
       pull ratios after the last step; ``"best"``: the evaluated iterate of lowest loss),
       `starts` (multi-start: p = 0 and ``starts - 1`` points drawn inside ``[0, upper]``
       with `seed`, see :func:`draw_starts`, optimised in lockstep by one batched evaluation
-      per iteration): default to the scene's ``[optimizer]`` table.
+      per iteration), `max_step_halvings` (how often a step whose forward fails is halved back
+      toward the last good iterate before the run ends, see below): default to the scene's
+      ``[optimizer]`` table.
     - `out`: the run folder (created atomically with its first state; it may exist if empty).
       Default ``runs/<scene>-<date>-<time>``.
     - `snapshot_times`: times (s) of the exterior snapshots (default: start, middle, end).
@@ -299,9 +303,22 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
     the start whose final loss (``result = "last"``) or best iterate (``"best"``) is lowest,
     named in ``summary.json``'s ``starts``.
 
+    A failed forward at a trial p (a :class:`SimulationError`: no equilibrium, a rollout that
+    blows up; or a non-finite loss or gradient) does not end a single-start run: the trial is
+    rejected and the step from the last good iterate halved (gd, adam: p moves to the midpoint
+    of the last good p and the trial; lbfgs: its step along the search direction is halved, as
+    for a failed Armijo test), at most `max_step_halvings` times. A rejected trial updates no
+    optimiser state (Adam's moments hold only the gradients of evaluated iterates), is warned
+    about, kept in ``state.json`` (``retry``) until the iteration succeeds and then in that
+    iteration's ``log.jsonl`` row (``rejected``: each trial's p, error and seconds). Past the
+    bound, or when the starting point itself fails, the run ends with the error below. (With
+    ``starts > 1`` a failing start is dropped instead.)
+
     **Returns:** an :class:`OptimizeResult`.
 
-    **Raises:** :class:`SimulationError` when the loss or its gradient is not finite,
+    **Raises:** :class:`SimulationError` when the forward fails (or the loss or its gradient
+    is not finite) at the starting point or after `max_step_halvings` halvings, naming the
+    iteration, p and the cause,
     :class:`RunFailed` when anything else fails once the folder exists (disk full, the final
     evaluation, the artifacts), both after ``summary.json`` records ``failed`` and why (the run
     folder keeps the iterations before it, and :func:`resume` finishes the run once the cause is
@@ -319,11 +336,12 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
     result = s.result if result is None else result
     starts = s.starts if starts is None else starts
     seed = s.seed if seed is None else seed
+    max_step_halvings = s.max_step_halvings if max_step_halvings is None else max_step_halvings
     if render_resolution is None:
         render_resolution = pipe.scene.render.snapshot_resolution
     n_cables = pipe.num_cables
     _check_settings(method, lr, iterations, tolerance, upper, keyframes, n_cables, result,
-                    starts, seed)
+                    starts, seed, max_step_halvings)
     if starts > 1:
         check_batch(pipe.scene, starts)   # before the run folder, not at iteration 0
     if _resume is None:
@@ -360,7 +378,8 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
                           "tolerance": tolerance,
                           "upper": None if upper is None else np.asarray(upper).tolist(),
                           "keyframes": int(keyframes), "result": result,
-                          "starts": int(starts), "seed": int(seed)},
+                          "starts": int(starts), "seed": int(seed),
+                          "max_step_halvings": int(max_step_halvings)},
             "outputs": {"artifacts": bool(artifacts),
                         "snapshot_times": [float(t) for t in snapshot_times],
                         "render_resolution": render_resolution,
@@ -399,10 +418,33 @@ def optimize(pipe, *, iterations: int | None = None, lr: float | None = None,
     try:
         return _run(pipe, out, info, state, history, iterations=iterations, lr=lr,
                     method=method, upper=upper, tolerance=tolerance, result=result,
-                    starts=starts,
+                    starts=starts, max_step_halvings=max_step_halvings,
                     progress=progress, artifacts=artifacts, callback=callback)
     finally:
         lock.release()
+
+
+class StepRejected(UserWarning):
+    """A trial p whose forward failed was rejected and the step halved (see :func:`optimize`)."""
+
+
+def _failure_message(cause: str, k: int, p, good, halvings: int, bound: int, lr: float,
+                     out: Path) -> str:
+    """The one-line error that ends a run whose forward failed: the cause, the iteration, the
+    failing p, the halvings done, and how to go on."""
+    msg = f"{cause} at iteration {k}, p = {_short(p)}"
+    if good is None:
+        return (msg + (" (the starting point: there is no earlier iterate to step back to)"
+                       if k == 0 else "") +
+                f". The run folder {out} keeps the {k} iterations before it")
+    if halvings:
+        msg += (f", after the step from iteration {k - 1}'s p = {_short(good)} was halved "
+                f"{halvings} times, every trial failing (max_step_halvings = {bound}; the "
+                f"trials are in state.json's retry)")
+    return (msg + f": the learning rate {lr:g} is probably too large for this scene; resume "
+            f"with a lower one ({resume_command(out, lr=f'{lr / 10:g}')}), bound p with "
+            f"[optimizer] upper or raise [optimizer] max_step_halvings. The run folder {out} "
+            f"keeps the {k} iterations before it")
 
 
 def _one_line(text) -> str:
@@ -491,7 +533,7 @@ def _with_none(a: np.ndarray) -> list:
 
 def _run(pipe, out: Path, info: dict, state: dict, history: list[dict], *, iterations, lr,
          method, upper, tolerance, result, progress, artifacts, callback=None,
-         starts=1) -> OptimizeResult:
+         starts=1, max_step_halvings=0) -> OptimizeResult:
     """The loop and the end of a run whose folder is created and locked."""
     log_path = inside(out, "log.jsonl")
     p = np.asarray(state["p"], dtype=np.float64)
@@ -504,31 +546,59 @@ def _run(pipe, out: Path, info: dict, state: dict, history: list[dict], *, itera
             if state["stopped"]:
                 break
             phase = f"iteration {k}"
-            t_start = time.perf_counter()
-            failed = dict(state.get("failed_starts", {}))
-            try:
-                loss, grad, fields = _evaluate(pipe, p, starts, failed)
-            except CablegradError as exc:
-                hint = (f" The learning rate {lr:g} is probably too large for this scene; "
-                        f"resume with a lower one: {resume_command(out, lr=f'{lr / 10:g}')}."
-                        if isinstance(exc, SimulationError) and k > 0 else "")
-                msg = (f"{_one_line(exc)} (at iteration {k}, p = {_short(p)})."
-                       f"{hint} The run folder {out} keeps the {k} iterations before it")
-                raise _fail(out, info, history, msg, type(exc), exc) from exc
-            live = [i for i in range(starts) if str(i) not in failed] if starts > 1 else \
-                slice(None)
-            if not (np.all(np.isfinite(np.atleast_1d(loss)[live])) and
-                    np.all(np.isfinite(np.atleast_1d(grad)[live]))):
-                msg = (f"the loss became non-finite at iteration {k} (loss "
-                       f"{_short(loss)}, gradient {_short(grad)}, "
-                       f"p = {_short(p)}): the "
-                       f"learning rate {lr:g} is probably too large for this scene; resume "
-                       f"with a lower one ({resume_command(out, lr=f'{lr / 10:g}')}) or bound "
-                       f"p with [optimizer] upper. The run folder {out} keeps the {k} "
-                       f"iterations before it")
-                raise _fail(out, info, history, msg, SimulationError)
+            while True:  # until the trial p evaluates, or the step cannot be halved again
+                t_start = time.perf_counter()
+                failed = dict(state.get("failed_starts", {}))
+                cause = None
+                try:
+                    loss, grad, fields = _evaluate(pipe, p, starts, failed)
+                except SimulationError as exc:
+                    if starts > 1:  # every start failed (a failing start alone is dropped)
+                        raise _fail(out, info, history, _failure_message(
+                            _one_line(exc), k, p, None, 0, 0, lr, out), type(exc),
+                            exc) from exc
+                    cause = _one_line(exc)
+                except CablegradError as exc:
+                    msg = (f"{_one_line(exc)} (at iteration {k}, p = {_short(p)}). The run "
+                           f"folder {out} keeps the {k} iterations before it")
+                    raise _fail(out, info, history, msg, type(exc), exc) from exc
+                live = [i for i in range(starts) if str(i) not in failed] if starts > 1 \
+                    else slice(None)
+                if cause is None and not (np.all(np.isfinite(np.atleast_1d(loss)[live])) and
+                                          np.all(np.isfinite(np.atleast_1d(grad)[live]))):
+                    cause = (f"the loss became non-finite (loss {_short(loss)}, gradient "
+                             f"{_short(grad)})")
+                    if starts > 1:
+                        raise _fail(out, info, history, _failure_message(
+                            cause, k, p, None, 0, 0, lr, out), SimulationError)
+                if cause is None:
+                    break
+                retry = state.get("retry") or {"halvings": 0, "rejected": []}
+                good = np.asarray(history[-1]["p"], np.float64) if history else None
+                if good is None or retry["halvings"] >= max_step_halvings:
+                    raise _fail(out, info, history, _failure_message(
+                        cause, k, p, good, retry["halvings"], max_step_halvings, lr, out),
+                        SimulationError)
+                # Rejected: back toward the last good iterate. No gradient came of the trial,
+                # so the optimiser's memory is left as the last good iterate's step made it.
+                rejected = retry["rejected"] + [{"p": p.tolist(), "error": cause,
+                                                 "seconds": time.perf_counter() - t_start}]
+                warnings.warn(f"iteration {k}: the forward at p = {_short(p)} failed ({cause});"
+                              f" step halved ({retry['halvings'] + 1} of at most "
+                              f"{max_step_halvings})", StepRejected, stacklevel=2)
+                if method == "lbfgs":
+                    # As a failed Armijo test: half the step along the direction, from the
+                    # last accepted point.
+                    p, adam = _lbfgs_step(p, np.zeros_like(p), np.inf, lr, adam, upper)
+                else:
+                    p = good + (p - good) / 2
+                state = {**state, "p": p.tolist(), "adam": adam,
+                         "retry": {"halvings": retry["halvings"] + 1, "rejected": rejected}}
+                write_json(inside(out, "state.json"), state)
             row = {"iteration": k, "loss": float(np.nanmin(loss)), **fields,
                    "seconds": time.perf_counter() - t_start}
+            if state.get("retry"):
+                row["rejected"] = state["retry"]["rejected"]
             new_failures = {i: why for i, why in failed.items()
                             if i not in state.get("failed_starts", {})}
             if new_failures:
@@ -554,6 +624,7 @@ def _run(pipe, out: Path, info: dict, state: dict, history: list[dict], *, itera
             # can redo the step (see resume).
             state = {**state, "iteration": k + 1, "p": p.tolist(), "prev_loss": row["loss"],
                      "adam": adam, "adam_before": adam_before, "stopped": stopped}
+            state.pop("retry", None)
             if starts > 1:
                 state["prev_losses"] = _with_none(np.asarray(loss, float))
                 state["failed_starts"] = failed
@@ -575,7 +646,15 @@ def _run(pipe, out: Path, info: dict, state: dict, history: list[dict], *, itera
         else:
             if result == "best" and history:
                 p = np.asarray(summary["best"]["p"], dtype=np.float64)
-            final = pipe.evaluate(p, grad=False)
+                final = pipe.evaluate(p, grad=False)
+            elif max_step_halvings and history:
+                # The last step's p was never evaluated: it may fail like any trial.
+                p, final, rejected = _evaluate_last(pipe, p, history, method, lr, adam, upper,
+                                                    max_step_halvings)
+                if rejected:
+                    summary["final_rejected"] = rejected
+            else:
+                final = pipe.evaluate(p, grad=False)
         final_loss = final.loss
         if not (np.isfinite(final_loss) and np.isfinite(float(final.penalty))):
             raise SimulationError(
@@ -626,6 +705,42 @@ def _run(pipe, out: Path, info: dict, state: dict, history: list[dict], *, itera
     finally:
         bar.close()
     return OptimizeResult(p, final_loss, history, out, stopped, summary)
+
+
+def _evaluate_last(pipe, p, history, method, lr, memory, upper, bound: int):
+    """The final evaluation of ``result = "last"``: the p after the last step, whose forward
+    may fail like any trial's. A failed one is halved back toward the last logged iterate as in
+    the loop; past `bound` halvings the result is that iterate (evaluated, so it holds).
+
+    **Returns:** ``(p, its Evaluation, the rejected trials: p, error, seconds)``.
+    """
+    rejected = []
+    good = np.asarray(history[-1]["p"], np.float64)
+    while True:
+        t_start = time.perf_counter()
+        try:
+            ev = pipe.evaluate(p, grad=False)
+            if np.isfinite(ev.loss) and np.isfinite(float(ev.penalty)):
+                return p, ev, rejected
+            cause = (f"the loss became non-finite (loss {ev.loss}, cable-limit penalty "
+                     f"{float(ev.penalty)})")
+        except SimulationError as exc:
+            cause = _one_line(exc)
+        rejected.append({"p": p.tolist(), "error": cause,
+                         "seconds": time.perf_counter() - t_start})
+        last = len(rejected) > bound
+        warnings.warn(f"the final evaluation: the forward at p = {_short(p)} (after the last "
+                      f"step) failed ({cause}); " + (
+                          f"after {bound} halvings the result is the last iterate, p = "
+                          f"{_short(good)}" if last else
+                          f"step halved ({len(rejected)} of at most {bound})"),
+                      StepRejected, stacklevel=3)
+        if last:
+            return good, pipe.evaluate(good, grad=False), rejected
+        if method == "lbfgs":
+            p, memory = _lbfgs_step(p, np.zeros_like(p), np.inf, lr, memory, upper)
+        else:
+            p = good + (p - good) / 2
 
 
 def _pick_start(pipe, P: np.ndarray, history: list[dict], result: str, failed: dict):
@@ -702,6 +817,10 @@ def _summary(info, history, *, status, stopped=None, error=None) -> dict:
         "gradients": [r["grad"] for r in history],
         "timings": timings,
         "seconds_per_iteration": [r["seconds"] for r in history],
+        # Trials whose forward failed, rejected and the step halved (each in its row's
+        # "rejected"): [iteration, how many].
+        "rejected_steps": [[r["iteration"], len(r["rejected"])] for r in history
+                           if r.get("rejected")],
         "best": None if best is None else {"iteration": best, "loss": history[best]["loss"],
                                            "p": history[best]["p"]},
         "metrics": {},
@@ -750,7 +869,8 @@ def _read_resumable(out: Path):
         try:
             _check_settings(opt["method"], opt["lr"], opt["iterations"], opt["tolerance"],
                             opt.get("upper"), opt["keyframes"], len(info["cables"]) or 1,
-                            opt.get("result", "last"), opt.get("starts", 1), opt.get("seed", 0))
+                            opt.get("result", "last"), opt.get("starts", 1), opt.get("seed", 0),
+                            opt.get("max_step_halvings", 0))
         except InputError as exc:
             raise RunFolderError(f"{out / 'run.json'}: {exc}; {UNCHANGED}") from None
 
@@ -830,12 +950,14 @@ def resume(out: str | Path, *, progress: bool = True, iterations: int | None = N
                                     np.asarray(last["grad"], dtype=np.float64), lr,
                                     state["adam_before"], opt["upper"], last["loss"])
                 state = {**state, "p": p.tolist(), "adam": adam}
+                state.pop("retry", None)  # a fresh step at the new rate: nothing rejected yet
         if artifacts is not None and bool(artifacts) != o.get("artifacts", True):
             changes["artifacts"] = bool(artifacts)
         _check_settings(opt["method"], changes.get("lr", opt["lr"]),
                         changes.get("iterations", opt["iterations"]), opt["tolerance"],
                         opt["upper"], opt["keyframes"], len(info.get("cables", [])) or 1,
-                        opt.get("result", "last"), opt.get("starts", 1), opt.get("seed", 0))
+                        opt.get("result", "last"), opt.get("starts", 1), opt.get("seed", 0),
+                        opt.get("max_step_halvings", 0))
         if scene is None:
             raise InputError(f"{out}: the run's scene was built in Python and not stored as a "
                              f"file; resume it with cablegrad.run.optimize on the same pipeline")
@@ -863,7 +985,8 @@ def resume(out: str | Path, *, progress: bool = True, iterations: int | None = N
         return optimize(pipe, iterations=opt["iterations"], lr=opt["lr"], method=opt["method"],
                         upper=opt["upper"], tolerance=opt["tolerance"],
                         keyframes=opt["keyframes"], result=opt.get("result", "last"),
-                        starts=opt.get("starts", 1), seed=opt.get("seed", 0), out=out,
+                        starts=opt.get("starts", 1), seed=opt.get("seed", 0),
+                        max_step_halvings=opt.get("max_step_halvings", 0), out=out,
                         snapshot_times=o["snapshot_times"], progress=progress,
                         artifacts=o.get("artifacts", True),
                         render_resolution=o["render_resolution"],

@@ -153,6 +153,15 @@ def check_state(out: Path, state: Any, info: dict) -> None:
     elif not isinstance(memory, dict | list):
         raise RunFolderError(f"{where}: adam must hold the L-BFGS memory (a table or a list), "
                              f"got {type(memory).__name__}; {UNCHANGED}")
+    retry = state.get("retry")
+    if retry is not None and not (
+            isinstance(retry, dict) and isinstance(retry.get("halvings"), int) and
+            not isinstance(retry["halvings"], bool) and retry["halvings"] > 0 and
+            isinstance(retry.get("rejected"), list) and
+            len(retry["rejected"]) == retry["halvings"] and k > 0):
+        raise RunFolderError(f"{where}: retry must hold halvings (an integer > 0, after the first "
+                             f"iteration) and rejected (that many trials), got {retry!r}; "
+                             f"{UNCHANGED}")
     if not isinstance(state.get("failed_starts", {}), dict):
         raise RunFolderError(f"{where}: failed_starts must be a table; {UNCHANGED}")
 

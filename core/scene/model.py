@@ -229,6 +229,11 @@ class OptimizerSettings:
       seeded by `seed`), evaluated in one batched rollout per iteration. The run's result is
       the best start's.
     - `seed`: the seed of those starting points.
+    - `max_step_halvings`: how often a step whose forward fails (a :class:`SimulationError`,
+      e.g. no equilibrium or a rollout that blows up, or a non-finite loss or gradient) is
+      halved back toward the last good iterate before the run ends with an error (0: end at
+      the first failure). A rejected trial updates no optimiser state and is recorded in the
+      next logged iteration's ``rejected`` (docs/running.md "Failed steps").
     """
 
     method: str = option("gd", kind="str", choices=OPTIMIZER_METHODS,
@@ -250,6 +255,10 @@ class OptimizerSettings:
                          doc="starting points optimised together in one batched rollout: p = 0 "
                              "and starts - 1 drawn inside [0, upper] (needs upper)")
     seed: int = option(0, kind="count", doc="seed of the drawn starting points")
+    max_step_halvings: int = option(6, kind="count",
+                                    doc="halvings of a step whose forward fails (no equilibrium, "
+                                        "a blow-up, a non-finite loss) before the run ends with "
+                                        "an error; 0: end at the first failure")
 
 
 @dataclass(frozen=True)
