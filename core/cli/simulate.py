@@ -223,6 +223,7 @@ def _simulate_into(pipe, p, out: Path, frames, resolution, snapshot_times) -> di
         dense_rollout,
         exterior_camera,
         penetration_rollout,
+        resting,
         shaded_frames,
         write_paraview_series,
     )
@@ -237,15 +238,27 @@ def _simulate_into(pipe, p, out: Path, frames, resolution, snapshot_times) -> di
     rest = pipe.evaluate(np.zeros_like(p), grad=False)
     times, traj = dense_rollout(pipe, p, frames)
     approach = penetration_rollout(pipe, p, with_times=True)
+    still = resting(pipe, p)
     metrics = task_metrics(scene, ev.positions()[-1],
                            np.concatenate([traj, ev.positions(), approach[1]]),
                            rest.images_as("numpy"), ev.images_as("numpy"), approach)
+    if still:
+        for m in metrics.values():  # one pose: its closest approach has no time
+            m.pop("closest_approach_time", None)
     camera = exterior_camera(scene, traj, resolution)
     rgb = shaded_frames(pipe, traj, camera)
     files = []
     subfolder(out, "snapshots")
     duration = scene.simulation.duration
-    for t in snapshot_times if snapshot_times is not None else (0.0, duration / 2, duration):
+    if still:
+        # The resting pose at p, and at p = 0 (gravity alone) to compare it with.
+        poses = np.stack([ev.positions()[-1], rest.positions()[-1]])
+        for name, image in zip(("snapshots/resting.png", "snapshots/resting_p0.png"),
+                               shaded_frames(pipe, poses, camera), strict=True):
+            iio.imwrite(inside(out, name), image)
+            files.append(name)
+    for t in () if still else snapshot_times if snapshot_times is not None else (
+            0.0, duration / 2, duration):
         i = int(np.argmin(np.abs(times - t)))
         name = f"snapshots/t{times[i]:.4f}s.png"
         iio.imwrite(inside(out, name), rgb[i])
@@ -256,7 +269,7 @@ def _simulate_into(pipe, p, out: Path, frames, resolution, snapshot_times) -> di
     summary = {"status": "simulated", "scene": scene.name, "variant": scene.variant,
                **pipe.names, "device": pipe.device, "p": p.tolist(), "loss": ev.loss,
                "loss_at_rest": rest.loss, "frame_times": scene.simulation.frame_times.tolist(),
-               "metrics": metrics, "seconds": time.time() - started,
+               "resting": still, "metrics": metrics, "seconds": time.time() - started,
                "files": sorted(files + ["summary.json"])}
     write_json(inside(out, "summary.json"), summary)
     return summary
@@ -294,17 +307,31 @@ def _cmd_simulate(args) -> int:
     pipe = Pipeline(scene, simulator=args.simulator or info.get("simulator"),
                     renderer=args.renderer or info.get("renderer"),
                     objective=args.objective or info.get("objective"), device=args.device)
+    source = (f"--p {args.p!r}" if args.p is not None else f"--keyframes {args.keyframes}"
+              if args.keyframes is not None else f"--from-run {args.from_run}")
+    try:  # before the folder: bad pull ratios name the option they came from
+        p = pipe.simulator.check_pull_ratios(p)
+    except InputError as exc:
+        cables = ", ".join(c.name for c in scene.cables)
+        raise InputError(f"{source}: {exc} (give one pull ratio >= 0 per cable: "
+                         f"{len(scene.cables)}, {cables})") from None
     out = args.out or _default_out(scene.name)
     summary = simulate_to_folder(pipe, p, out, frames=args.frames,
                                  resolution=args.resolution)
     if args.json:
         print(json.dumps({**summary, "out": str(out)}, indent=1))
         return 0
-    print(f"simulated {scene.name} at p = {summary['p']}: loss {summary['loss']:.6g} "
-          f"(at rest {summary['loss_at_rest']:.6g})")
+    if summary["resting"]:
+        print(f"resting pose of {scene.name} at p = {summary['p']} ({pipe.names['simulator']}"
+              f" simulator: the equilibrium, the same at every frame): loss "
+              f"{summary['loss']:.6g} (at p = 0 {summary['loss_at_rest']:.6g})")
+    else:
+        print(f"simulated {scene.name} at p = {summary['p']}: loss {summary['loss']:.6g} "
+              f"(at rest {summary['loss_at_rest']:.6g})")
     for name, m in summary["metrics"].items():
         print(f"  {name}: " + ", ".join(f"{k} {v}" for k, v in m.items()))
-    print(f"  pictures: {out / 'snapshots'}/, {out / 'trajectory.gif'}")
+    shots = ", ".join(f for f in summary["files"] if f.startswith("snapshots/"))
+    print(f"  pictures: {shots} in {out}; {out / 'trajectory.gif'}")
     print(f"  ParaView: {out / 'trajectory' / 'trajectory.pvd'}")
     print(f"  summary: {out / 'summary.json'}")
     return 0

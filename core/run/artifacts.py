@@ -205,6 +205,18 @@ def write_paraview_series(out: Path, scene, times: np.ndarray, positions: np.nda
     return ["trajectory/trajectory.pvd"] + files
 
 
+#: The physics label of simulators that return resting poses (docs/physics.md "Static
+#: equilibrium"): under constant pull ratios one equilibrium, the same at every frame time.
+STATIC_PHYSICS = "cablegrad-static"
+
+
+def resting(pipe, p) -> bool:
+    """Whether `pipe`'s simulator returns one resting pose for every frame at pull ratios `p`:
+    a static simulator (physics label :data:`STATIC_PHYSICS`) under constant p (keyframed p
+    gives a quasi-static path, which does depend on time)."""
+    return getattr(pipe.simulator, "physics", None) == STATIC_PHYSICS and np.ndim(p) == 1
+
+
 def dense_rollout(pipe, p: np.ndarray, frames: int) -> tuple[np.ndarray, np.ndarray]:
     """Node positions at `frames` evenly spaced times (plus the rest state at t = 0), from a
     second simulator of the pipeline's kind (the pipeline's own keeps its frames).
@@ -216,6 +228,12 @@ def dense_rollout(pipe, p: np.ndarray, frames: int) -> tuple[np.ndarray, np.ndar
     steps = sim.num_steps
     frames = max(1, min(frames, steps))
     times = np.unique(np.round(np.linspace(0, steps, frames + 1)[1:]).astype(np.int64)) * sim.dt
+    if resting(pipe, p):
+        # One equilibrium for every frame: the pipeline's own simulator solves it (warm-started
+        # from the equilibria it keeps) instead of a new instance solving from rest per call.
+        X = to_numpy(pipe.simulator.simulate(p)).astype(np.float64)[-1]
+        return np.concatenate([[0.0], times]), np.concatenate(
+            [scene.robot.nodes[None], np.broadcast_to(X, (len(times),) + X.shape)])
     dense = dataclasses.replace(scene, simulation=dataclasses.replace(sim, frame_times=times))
     simulator = type(pipe.simulator)(dense, device=pipe.device, **pipe.simulator_options)
     X = to_numpy(simulator.simulate(p)).astype(np.float64)
@@ -234,6 +252,8 @@ def penetration_rollout(pipe, p: np.ndarray, with_times: bool = False):
     ``(times (F,), positions)``."""
     sim = pipe.scene.simulation
     frames = min(sim.num_steps, int(np.ceil(sim.duration / PENETRATION_CHECK_INTERVAL)))
+    if resting(pipe, p):
+        frames = 1  # the one resting pose (and the rest shape at t = 0)
     times, X = dense_rollout(pipe, p, frames)
     return (times, X) if with_times else X
 
@@ -252,6 +272,8 @@ def cable_rollout(pipe, p: np.ndarray, interval: float = CABLE_INTERVAL):
 
     sim = pipe.scene.simulation
     frames = min(sim.num_steps, max(1, int(np.ceil(sim.duration / interval))))
+    if resting(pipe, p):
+        frames = 1  # the one resting pose
     times, X = dense_rollout(pipe, p, frames)
     return cable_readout(pipe.scene, X, times, p)
 
