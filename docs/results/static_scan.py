@@ -4,6 +4,7 @@ rest (docs/results.md "At rest").
 
     python docs/results/static_scan.py reach [--variant quick] [--values 0,1,2] [--out scan.json]
     python docs/results/static_scan.py cylinder --variant quick --cables 1,4 --values 0,1,2,3,4,5
+    python docs/results/static_scan.py cylinder --variant quick --points 0,5,0.7,0,4.04 --limit 300
 
 With --cables only those cables are scanned (the others held at 0). For a cylinder or capsule
 target the row also has the resting pose's wrap angle (degrees, ``cablegrad.run.metrics.
@@ -48,6 +49,7 @@ def main() -> None:
     ap.add_argument("--limit", type=float, default=0.0,
                     help="seconds allowed per equilibrium (0: no limit); a solve past it is "
                          "recorded as timed out, not as without equilibrium")
+    ap.add_argument("--points", help="instead of a grid: these pull ratios, P1,P2,...;P1,...")
     ap.add_argument("--cables", help="scan only these cables (0-based, comma-separated); the "
                                      "others stay at 0")
     args = ap.parse_args()
@@ -62,9 +64,14 @@ def main() -> None:
     scanned = list(range(scene.num_cables)) if args.cables is None else \
         [int(c) for c in args.cables.split(",")]
     rows = []
-    for sub in itertools.product(values, repeat=len(scanned)):
-        p = np.zeros(scene.num_cables)
-        p[scanned] = sub
+    if args.points:
+        grid = [np.array([float(v) for v in q.split(",")]) for q in args.points.split(";")]
+    else:
+        grid = []
+        for sub in itertools.product(values, repeat=len(scanned)):
+            grid.append(np.zeros(scene.num_cables))
+            grid[-1][scanned] = sub
+    for p in grid:
         if not p.any():
             continue
         t = time.perf_counter()
@@ -92,16 +99,18 @@ def main() -> None:
         rows.append(row)
         print(json.dumps(row), flush=True)
     done = [r for r in rows if "error" not in r and "timed_out" not in r]
-    for obj in targets:
+    if args.out:   # first: every row, those without an answer too
+        with open(args.out, "w") as fh:
+            json.dump(rows, fh, indent=1)
+    if not done:
+        print(f"none of the {len(rows)} pull ratios gave an equilibrium")
+    for obj in targets if done else ():
         best = min(done, key=lambda r: r[f"{obj.name}_mm"])
         print(f"closest to {obj.name}: {best[f'{obj.name}_mm']:.1f} mm at p = {best['p']}")
         if f"{obj.name}_wrap_deg" in best:
             most = max(done, key=lambda r: r[f"{obj.name}_wrap_deg"])
             print(f"largest wrap round {obj.name}: {most[f'{obj.name}_wrap_deg']:.0f} degrees "
                   f"at p = {most['p']}")
-    if args.out:
-        with open(args.out, "w") as fh:
-            json.dump(rows, fh, indent=1)
 
 
 if __name__ == "__main__":
