@@ -6,6 +6,7 @@ an error naming the iteration, p and the cause (docs/running.md "Failed steps").
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -187,3 +188,26 @@ def test_a_damaged_retry_in_state_json_is_refused(tmp_path):
         with pytest.raises(RunFolderError, match="retry must hold halvings"):
             cg.resume(out, progress=False)
         assert path.read_bytes() == before
+
+
+def test_a_blown_up_rollout_and_a_non_finite_loss_are_stepped_around_too(tmp_path):
+    """Every simulator's failure: a rollout returning NaN (the pipeline's SimulationError, as a
+    dynamic simulator that blows up) and a loss that overflows (no exception at all)."""
+    r = run(tmp_path / "nan", pipe=pipeline(fail_above=None, nan_above=FAIL_ABOVE))
+    rejected = [t for row in r.history for t in row.get("rejected", [])]
+    assert rejected and all("non-finite node positions" in t["error"] for t in rejected)
+    assert r.summary["status"] == "complete"
+    pipe = pipeline(fail_above=None)
+    calls = []
+
+    def overflowing(p, **kw):
+        calls.append(1)
+        ev = type(pipe).evaluate(pipe, p, **kw)
+        return dataclasses.replace(ev, loss=float("inf")) if len(calls) == 3 else ev
+
+    pipe.evaluate = overflowing
+    with pytest.warns(StepRejected, match="iteration 2: .*the loss became non-finite"):
+        r = run(tmp_path / "inf", pipe=pipe)
+    assert len(r.history[2]["rejected"]) == 1
+    assert r.history[2]["rejected"][0]["error"].startswith("the loss became non-finite (loss inf")
+    assert np.isfinite([row["loss"] for row in r.history]).all()
