@@ -853,15 +853,22 @@ class StaticFEM:
                 x_prev, s_prev, x, s, steps = x, s, xn, s_try, steps + 1
                 if it <= opts.step_iterations // 3:
                     ds *= 2.0
-                continue
-            ds *= 0.5
-            if ds < min_ds:
+            else:
+                ds *= 0.5
+            # Without a budget, halving failed steps and doubling quick ones can creep on for
+            # minutes (seen on the full Cylinder); an error lets the optimiser reject the p.
+            over_budget = s < 1.0 and total_it >= opts.max_total_iterations
+            if ds < min_ds or over_budget:
+                why = (f"gave up after {total_it} Newton iterations in all (max_total_iterations"
+                       f" = {opts.max_total_iterations}: raise it to let the continuation go "
+                       f"on)" if over_budget else
+                       f"stopped at the smallest load step after {total_it} iterations")
                 raise SimulationError(
                     f"the static simulator found no equilibrium for frame {frame} (t = "
                     f"{time:.6g} s, p = {np.round(p, 6).tolist()}): Newton stopped at "
                     f"|residual| = {rn:.3g} N = {rn / ref:.3g} of the load (asked: "
-                    f"{opts.rtol:g}) at load step {s:.4g} -> {s_try:.4g} after {total_it} "
-                    f"iterations in {steps} load steps. "
+                    f"{opts.rtol:g}) at load step {s:.4g} -> {s_try:.4g}: {why}, "
+                    f"{steps} load steps converged. "
                     + self._limit_point_diagnosis(x0, x, s, x_prev, s_prev, s_try, load_at))
         return solution(x, total_it, steps, last)
 

@@ -34,6 +34,11 @@ class StaticOptions:
     max_iterations: int = option(60, kind="posint",
                                  doc="Newton iterations under the whole load at once before "
                                      "load continuation takes over")
+    max_total_iterations: int = option(1000, kind="posint",
+                                       doc="Newton iterations of one equilibrium in all (the "
+                                           "whole load and every load step) before it is "
+                                           "given up with an error, so that continuation "
+                                           "cannot creep on in ever smaller steps")
     step_iterations: int = option(15, kind="posint",
                                   doc="Newton iterations per load-continuation step before "
                                       "it is halved")
@@ -103,6 +108,11 @@ class StaticSimulator(Simulator):
     - `step_rtol`: the same test for intermediate load steps (default 1e-4).
     - `max_iterations`: Newton iterations under the whole load at once (default 60), before
       load continuation takes over.
+    - `max_total_iterations`: Newton iterations of one equilibrium in all, the whole load and
+      every load step (default 1000; about 2 minutes on the full Reach trunk): past it the
+      solve raises :class:`cablegrad.SimulationError` instead of creeping on in ever smaller
+      load steps, so an optimiser can reject the trial p and halve its step
+      (``[optimizer] max_step_halvings``).
     - `step_iterations`: Newton iterations per load-continuation step before it is halved
       (default 15).
     - `projection`: ``"fallback"`` (default: the exact Hessian, projected to PSD element by

@@ -455,3 +455,22 @@ def test_the_beams_limit_point_is_diagnosed():
         sim.forward(np.array([16.0, 4.0]))
     fold = float(re.search(r"extrapolates to 0 at load ([0-9.]+)", str(info.value)).group(1))
     assert 0.95 < fold < 0.96
+
+
+def test_continuation_is_bounded_by_max_total_iterations():
+    """Load continuation halves a failing step and doubles a quick one, so without a budget it
+    can creep on for minutes in ever smaller steps (seen on the full Cylinder); past
+    `max_total_iterations` it raises a SimulationError, which the optimiser's step rejection
+    can act on. The beam at p = (20, 20) needs continuation (40 iterations measured)."""
+    p = np.array([20.0, 20.0])
+    budgeted = StaticSimulator(beam_scene(), warm_start="rest", max_total_iterations=30)
+    with pytest.raises(SimulationError, match=r"gave up after \d+ Newton iterations in all "
+                                              r"\(max_total_iterations = 30"):
+        budgeted.forward(p)
+    X, res = StaticSimulator(beam_scene(), warm_start="rest").forward(p)
+    assert res.solutions[0].iterations > 30 and res.solutions[0].residual <= 1e-8
+
+
+def test_max_total_iterations_must_be_positive():
+    with pytest.raises(InputError, match="max_total_iterations"):
+        StaticSimulator(beam_scene(), max_total_iterations=0)
