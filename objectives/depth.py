@@ -95,6 +95,11 @@ _SEEN_GAP_DOC = ("with unseen_gap D: how a seen target pixel's gap is limited at
                  "(D gap / (D + gap), smooth, weighing far pixels less) or 'clipped' (min(gap, "
                  "D): the paper's gap and gradient up to D, nothing beyond)")
 
+_INSIDE_WEIGHT_DOC = ("weight k (per metre of depth) of the target pixels where the robot "
+                      "is seen inside the target: each costs k times the depth inside, "
+                      "(I_s - I_r), so pressing into the target costs; leave it out for the "
+                      "paper's equation 4 (pressing in costs nothing)")
+
 _TARGET_FRAMES_DOC = ("how many of the last loss frames the grip term averages, where the robot "
                       "should have arrived; leave it out to use every frame")
 
@@ -109,6 +114,8 @@ class GripOptions:
                                        doc=_TARGET_FRAMES_DOC)
     seen_gap: str = option("saturated", kind="str", choices=("saturated", "clipped"),
                            doc=_SEEN_GAP_DOC)
+    inside_weight: float | None = option(None, kind="positive", optional=True,
+                                         doc=_INSIDE_WEIGHT_DOC)
 
 
 @dataclass(frozen=True)
@@ -134,6 +141,8 @@ class CombinedOptions:
                                       doc=_UNSEEN_GAP_DOC)
     seen_gap: str = option("saturated", kind="str", choices=("saturated", "clipped"),
                            doc=_SEEN_GAP_DOC)
+    inside_weight: float | None = option(None, kind="positive", optional=True,
+                                         doc=_INSIDE_WEIGHT_DOC)
 
 
 @dataclass(frozen=True)
@@ -180,6 +189,11 @@ class _DepthGapObjective(Objective):
     def unseen(self, image: ObjectImages) -> float | None:
         """The gap ``D`` a pixel of this object costs where the robot is not seen, at which
         seen gaps saturate (None: the paper's term, unseen pixels cost 0)."""
+        return None
+
+    def inside_weight(self, image: ObjectImages) -> float | None:
+        """The weight ``k`` of the depth at which the robot is seen inside this object (a
+        pixel costs ``k (I_s - I_r)`` there; None: nothing, as the paper)."""
         return None
 
     def seen_limit(self, image: ObjectImages) -> str:
@@ -302,24 +316,51 @@ class _DepthGapObjective(Objective):
                 count = count // T * n_last
             unseen = self.unseen(images[name])
             if unseen is not None:
-                term, residual = self._unseen_term(images[name], delta, positive, keep, unseen,
-                                                   w / count)
-                loss = term if loss is None else loss + term
-                terms[name], cov = residual
-                if cov is not None:
-                    coverage[name] = cov
-                continue
-            if fractional:
+                term, (entry, cov) = self._unseen_term(images[name], delta, positive, keep,
+                                                       unseen, w / count)
+            elif fractional:
                 # Equation 4 with coverage fractions: each pixel's gap weighs c_r c_s.
                 im = images[name]
                 weight = self.coverage_weight(im)
                 term = xp.sum(delta * weight) * (w / count)
-                coverage[name] = (weight, delta * xp.astype(im.object_mask, delta.dtype)[None])
+                entry = (positive, w / count, delta.dtype)
+                cov = (weight, delta * xp.astype(im.object_mask, delta.dtype)[None])
             else:
                 term = xp.sum(delta) * (w / count)
+                entry, cov = (positive, w / count, delta.dtype), None
+            k = self.inside_weight(images[name])
+            if k is not None:
+                extra, entry, cov = self._inside_term(images[name], signed, covered, keep, k,
+                                                      w / count, entry, cov)
+                term = term + extra
             loss = term if loss is None else loss + term
-            terms[name] = (positive, w / count, delta.dtype)
+            terms[name] = entry
+            if cov is not None:
+                coverage[name] = cov
         return loss, _GapResiduals(terms, coverage or None)
+
+    def _inside_term(self, im: ObjectImages, signed, covered, keep, k: float, scale: float,
+                     entry, cov):
+        """The inside term ``k c_r c_s max(I_s - I_r, 0)`` summed over the (kept) pixels, times
+        `scale`, and the object's residuals `entry` and `cov` with its derivatives added: in
+        the robot's depth ``-k`` (times ``c_r c_s``), in its coverage ``k c_s (I_s - I_r)``."""
+        xp = _namespace(signed)
+        dtype = signed.dtype
+        inside = xp.logical_and(covered, signed < 0)
+        if keep is not None:
+            inside = xp.logical_and(inside, keep)
+        depth_in = xp.where(inside, -signed, xp.zeros_like(signed))
+        both = (self.coverage_weight(im) if self.fractional(im) else xp.astype(
+            xp.logical_and(im.robot_mask, im.object_mask[None, ...]), dtype))
+        term = k * xp.sum(both * depth_in) * scale
+        slope, entry_scale, _ = entry
+        # The entries' slopes are per unit of `entry_scale`; the inside term's is -k per `scale`.
+        slope = xp.astype(slope, dtype) - xp.astype(inside, dtype) * (k * scale / entry_scale)
+        if cov is not None:
+            weight, d_cover = cov
+            cov = (weight, d_cover + xp.astype(im.object_mask, dtype)[None] * depth_in
+                   * (k * scale / entry_scale))
+        return term, (slope, entry_scale, dtype), cov
 
     def _unseen_term(self, im: ObjectImages, delta, positive, keep, unseen: float,
                      scale: float):
@@ -437,6 +478,9 @@ class Grip(_DepthGapObjective):
     def seen_limit(self, image):
         return self.options.seen_gap
 
+    def inside_weight(self, image):
+        return self.options.inside_weight if image.role == "target" else None
+
     def weights(self, images):
         targets = self._need(images, "target", self.name)
         return {n: 1.0 / len(targets) for n in targets}
@@ -503,6 +547,9 @@ class Combined(_ObstacleMargin, _DepthGapObjective):
 
     def seen_limit(self, image):
         return self.options.seen_gap
+
+    def inside_weight(self, image):
+        return self.options.inside_weight if image.role == "target" else None
 
     def weights(self, images):
         targets = self._need(images, "target", self.name)

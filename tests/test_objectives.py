@@ -78,12 +78,14 @@ def test_avoid_needs_an_obstacle():
 
 def test_unknown_option_and_bad_shapes():
     with pytest.raises(cg.InputError, match="'grip'.*unknown setting 'alpha'; accepted: "
-                                            "unseen_gap, target_frames, seen_gap"):
+                                            "unseen_gap, target_frames, seen_gap, "
+                                            "inside_weight"):
         cg.objective("grip", alpha=0.5)
     with pytest.raises(cg.InputError, match="unknown setting 'alpha'; accepted: margin, push_out"):
         cg.objective("avoid", alpha=0.5)
     with pytest.raises(cg.InputError, match="unknown setting 'margins'; accepted: alpha, margin, "
-                                            "push_out, target_frames, unseen_gap, seen_gap"):
+                                            "push_out, target_frames, unseen_gap, seen_gap, "
+                                            "inside_weight"):
         cg.objective("combined", margins=0.01)
     bad = flat("ball", "target", 0.05, 0.01)
     bad.object_depth = bad.object_depth[:, :2]
@@ -99,7 +101,8 @@ def test_options_are_the_declared_dataclass():
                                                                           "push_out": True}
     assert options_dict(cg.objective("grip").options) == {"unseen_gap": None,
                                                           "target_frames": None,
-                                                          "seen_gap": "saturated"}
+                                                          "seen_gap": "saturated",
+                                                          "inside_weight": None}
     assert cg.objective("combined").options.alpha == 0.7
 
 

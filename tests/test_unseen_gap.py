@@ -54,7 +54,14 @@ CASES = [("grip", {"unseen_gap": GAP}, 1),
                        "push_out": True}, 2),
          ("grip", {"unseen_gap": GAP, "seen_gap": "clipped"}, 1),
          ("combined", {"unseen_gap": 0.05, "alpha": 0.3, "target_frames": 2, "margin": 0.05,
-                       "seen_gap": "clipped"}, 2)]
+                       "seen_gap": "clipped"}, 2),
+         # inside_weight: the depth the robot is seen inside the target costs (Egg).
+         ("grip", {"inside_weight": 10.0}, 1),
+         ("grip", {"unseen_gap": 0.005, "seen_gap": "clipped", "inside_weight": 10.0}, 2),
+         ("grip", {"unseen_gap": GAP, "inside_weight": 3.0, "target_frames": 2}, 1),
+         ("reach", {"unseen_gap": 10.0, "seen_gap": "clipped", "inside_weight": 100.0}, 1),
+         ("combined", {"unseen_gap": 0.05, "alpha": 0.3, "target_frames": 1, "margin": 0.05,
+                       "push_out": True, "inside_weight": 10.0}, 2)]
 
 
 @pytest.mark.parametrize("fractional", [False, True], ids=["hard", "smooth"])
@@ -117,6 +124,33 @@ def test_unseen_pixels_cost_the_gap_and_seen_gaps_saturate(fractional):
     want = np.mean(c_s * (c_r * np.minimum(gap, GAP) + (1 - c_r) * GAP))
     assert float(clipped.loss({"t0": t})) == pytest.approx(want, rel=1e-12)
     assert np.any(gap > GAP) and np.any((gap > 0) & (gap < GAP))   # both branches are tested
+
+
+@pytest.mark.parametrize("fractional", [False, True], ids=["hard", "smooth"])
+def test_inside_weight_costs_the_depth_inside(fractional):
+    """``inside_weight = k``: each target pixel where the robot is seen inside the target
+    (``I_r < I_s``) adds ``k c_r c_s (I_s - I_r)`` to the term it had; the obstacles' terms and
+    the pixels outside are unchanged."""
+    images = _images(9, fractional)
+    t = images["t0"]
+    c_r = np.asarray(t.robot_mask, float)
+    c_s = np.asarray(t.object_mask, float)[None]
+    signed = np.where(c_r * c_s > 0, t.robot_depth - t.object_depth[None], 0.0)
+    inside = np.mean(c_r * c_s * np.maximum(-signed, 0.0))
+    assert inside > 0   # the images have pixels seen inside
+    for options in ({}, {"unseen_gap": GAP}, {"unseen_gap": 10.0, "seen_gap": "clipped"}):
+        base = cg.objective("grip", **options)
+        new = cg.objective("grip", inside_weight=7.0, **options)
+        assert float(new.loss({"t0": t})) == pytest.approx(
+            float(base.loss({"t0": t})) + 7.0 * inside, rel=1e-12)
+    comb = cg.objective("combined", alpha=0.4, margin=0.05, push_out=True, inside_weight=7.0)
+    _, r0 = cg.objective("combined", alpha=0.4, margin=0.05, push_out=True).forward(images)
+    _, r1 = comb.forward(images)
+    np.testing.assert_array_equal(to_numpy(cg.objective("combined", alpha=0.4, margin=0.05,
+                                                        push_out=True).vjp(r0)["o"]),
+                                  to_numpy(comb.vjp(r1)["o"]))
+    with pytest.raises(cg.InputError, match="inside_weight"):
+        cg.objective("grip", inside_weight=-1.0)
 
 
 @pytest.mark.parametrize("name", ["grip", "combined"])
@@ -255,7 +289,9 @@ def test_leaving_the_view_never_scores_lower_than_touching(target, coverage):
         cg.objective("combined", alpha=1.0, unseen_gap=GAP), cg.objective("reach", unseen_gap=GAP),
         cg.objective("grip", unseen_gap=GAP, target_frames=1)] + [
         cg.objective("grip", unseen_gap=g, seen_gap="clipped") for g in (0.005, GAP)] + [
-        cg.objective("combined", alpha=1.0, unseen_gap=GAP, seen_gap="clipped")]
+        cg.objective("combined", alpha=1.0, unseen_gap=GAP, seen_gap="clipped")] + [
+        cg.objective("grip", unseen_gap=g, seen_gap="clipped", inside_weight=10.0)
+        for g in (GAP, 0.1)] + [cg.objective("grip", unseen_gap=GAP, inside_weight=3.0)]
     paper = cg.objective("grip")
     paper_fails = False
     for direction in DIRECTIONS:
@@ -293,15 +329,16 @@ def test_smooth_coverage_gradient_points_towards_covering_more():
 
 
 @needs_torch
-@pytest.mark.parametrize("seen_gap", ["saturated", "clipped"])
+@pytest.mark.parametrize(("seen_gap", "inside"), [("saturated", None), ("clipped", None),
+                                                   ("clipped", 10.0)])
 @pytest.mark.parametrize("coverage", ["hard", "smooth"])
-def test_fused_path_agrees_with_the_explicit_vjps(coverage, seen_gap):
+def test_fused_path_agrees_with_the_explicit_vjps(coverage, seen_gap, inside):
     """The fused PyTorch path differentiates the new term by autograd; the generic path uses
     its explicit VJPs: they agree (torch simulator and renderer, the test beam)."""
     scene = beam_scene(cells=(2, 6, 2), steps=100, frames=2, resolution=16)
     pipe = cg.Pipeline(scene, simulator="torch", renderer=cg.renderer("torch", coverage=coverage),
                        objective=cg.objective("grip", unseen_gap=GAP, target_frames=1,
-                                              seen_gap=seen_gap))
+                                              seen_gap=seen_gap, inside_weight=inside))
     p = np.array([0.4, 0.1])
     fused, generic = pipe.evaluate(p, path="fused"), pipe.evaluate(p, path="generic")
     assert fused.path == "fused" and generic.path == "generic"

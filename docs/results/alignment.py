@@ -99,10 +99,23 @@ def _deficit_cylinder(scene, m):
     return deficit, ok
 
 
-def _deficit_egg(scene, m):
+def _deficit_egg_before(scene, m):
+    """The Egg deficit of the tables before 2026-12-22's second one: the farthest finger's
+    distance plus penetration past 1 mm (it ranks a grip pressing 1.5 mm in, which fails, ahead
+    of one with a finger 1.4 mm away, which achieves)."""
     e = m["egg"]
     worst = max(e["part_distance"].values())
     return (worst + max(0.0, e["target_penetration"] - 1e-3),
+            worst <= 2e-3 and e["target_penetration"] < 1e-3)
+
+
+def _deficit_egg(scene, m):
+    """The larger of the farthest finger's distance over the 2 mm the check allows and the
+    penetration over its 1 mm: below 1 exactly where the task is achieved, and graded on both
+    sides (a grip pressing less far in, or a finger nearer, is better)."""
+    e = m["egg"]
+    worst = max(e["part_distance"].values())
+    return (max(worst / 2e-3, e["target_penetration"] / 1e-3),
             worst <= 2e-3 and e["target_penetration"] < 1e-3)
 
 
@@ -116,8 +129,13 @@ TASKS = {
                  "target_distance - radius x wrap (rad) + penetration past 1 mm",
                  _deficit_cylinder),
     "egg": ("every finger <= 2 mm, penetration < 1 mm",
-            "farthest finger's distance + penetration past 1 mm", _deficit_egg),
+            "max(farthest finger's distance / 2 mm, penetration / 1 mm), no unit", _deficit_egg),
 }
+
+
+def deficit_text(scene: str, deficit: float) -> str:
+    """A deficit as the tables print it: millimetres, or Egg's ratio (no unit)."""
+    return f"{deficit:.2f}" if scene == "egg" else f"{1e3 * deficit:.1f} mm"
 
 
 #: Each scene file's [objective] before issue 29 (commit 3f33648): name and options.
@@ -292,8 +310,12 @@ def rescore(name: str, cache: Path) -> dict:
     objs = objectives(name, scene)
     result = json.loads((cache / f"{name}.json").read_text())
     stable = [r for r in result["samples"] if not r.get("unstable")]
+    check = TASKS[name][2]
     for r, images in zip(stable, cached_images(name, cache), strict=True):
         r["loss"] = {k: float(o.loss(images)) for k, o in objs.items()}
+        # The deficit from the cached metrics with today's definition (TASKS).
+        deficit, ok = check(scene, r["metrics"])
+        r["deficit"], r["achieved"] = float(deficit), bool(ok)
     result["objective"] = dataclasses.asdict(scene.objective)
     result["objectives"] = list(objs)
     return result
@@ -321,7 +343,7 @@ def summarize(result: dict) -> dict:
 
 def table(results: list[dict]) -> str:
     lines = ["| scene | task (deficit) | objective | samples (achieving) | Spearman rho, loss "
-             "vs deficit | lowest-loss sample | its deficit (mm) | achieves the task? |",
+             "vs deficit | lowest-loss sample | its deficit | achieves the task? |",
              "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for res in results:
         task, deficit_text, _ = TASKS[res["scene"]]
@@ -336,7 +358,7 @@ def table(results: list[dict]) -> str:
             lines.append(
                 f"| {res['scene']} | {task} ({deficit_text}) | {key}: `{name}` "
                 f"{opts} | {v['samples']} ({v['any_achieved']}) | {v['rho']:.2f} | "
-                f"{v['best']} | {1e3 * v['best_deficit']:.1f} | "
+                f"{v['best']} | {deficit_text(res['scene'], v['best_deficit'])} | "
                 f"{'yes' if v['best_achieved'] else 'no'} |")
     return "\n".join(lines)
 
@@ -362,6 +384,10 @@ def _target_term(im, form: str, D: float | None, frames: int | None) -> float:
         cost = gap + D * ~(both & (gap <= M.CONTACT_GAP))
     elif form == "two-sided":    # |I_r - I_s| where both are seen: pressing in costs too
         cost = np.where(both, np.abs(im.robot_depth - im.object_depth[None]), 0.0)
+    elif form.startswith("clipped+inside"):   # clipped, plus k x the depth seen inside
+        k = float(form.split("x")[-1])
+        depth_in = np.where(both, np.maximum(im.object_depth[None] - im.robot_depth, 0.0), 0.0)
+        cost = np.where(both, np.minimum(gap, D), 0.0) + unseen * D + k * depth_in
     elif form == "inside":       # clipped, and a pixel seen over 0.5 mm inside costs D too
         inside = both & (im.robot_depth - im.object_depth[None] < -INSIDE_TOLERANCE)
         cost = np.where(both & ~inside, np.minimum(gap, D), 0.0) + (unseen | inside) * D
@@ -372,7 +398,10 @@ ALTERNATIVES = ([("paper", None), ("two-sided", None)]
                 + [("saturated", D) for D in (0.002, 0.005, 0.02, 0.05, 0.1)]
                 + [("clipped", D) for D in (0.005, 0.02, 0.05, 0.1, 10.0)]
                 + [("contact", D) for D in (0.001, 0.01)]
-                + [("inside", D) for D in (0.005, 0.02, 10.0)])
+                + [("inside", D) for D in (0.005, 0.02, 10.0)]
+                # The shipped option inside_weight = k (k x the depth seen inside the target).
+                + [(f"clipped+inside x{k:g}", D) for D in (0.005, 0.02, 10.0)
+                   for k in (3.0, 10.0)])
 
 
 def alternatives(name: str, cache: Path) -> list[str]:
@@ -382,7 +411,7 @@ def alternatives(name: str, cache: Path) -> list[str]:
     from scipy.stats import spearmanr
 
     scene = cg.load_scene(name, "quick")
-    result = json.loads((cache / f"{name}.json").read_text())
+    result = rescore(name, cache)
     rows = [r for r in result["samples"] if not r.get("unstable")]
     images = cached_images(name, cache)
     deficit = np.array([r["deficit"] for r in rows])
@@ -425,7 +454,7 @@ def sample_rows(name: str, cache: Path) -> list[str]:
             seen.append(f"{obj}: {100 * both.sum() / max(im.object_mask.sum(), 1):.1f} %, "
                         f"{int((signed < 0).sum())} inside (deepest {-1e3 * signed.min():.1f} mm)")
         losses = ", ".join(f"{k} {v:.6g}" for k, v in r["loss"].items())
-        lines.append(f"| {name} | {r['label']} | {losses} | {1e3 * r['deficit']:.1f} | "
+        lines.append(f"| {name} | {r['label']} | {losses} | {deficit_text(name, r['deficit'])} | "
                      f"{'yes' if r['achieved'] else 'no'} | {'; '.join(seen)} |")
     return lines
 
@@ -472,7 +501,7 @@ def main(argv=None) -> None:
         for name in args.scenes:
             print("\n".join(alternatives(name, args.cache)))
     if args.samples and args.cache:
-        print("\n| scene | sample | losses | deficit (mm) | achieves? | target pixels covered at "
+        print("\n| scene | sample | losses | deficit | achieves? | target pixels covered at "
               "the last frame, seen inside |\n| --- | --- | --- | --- | --- | --- |")
         for name in args.scenes:
             print("\n".join(sample_rows(name, args.cache)))
