@@ -100,6 +100,11 @@ _INSIDE_WEIGHT_DOC = ("weight k (per metre of depth) of the target pixels where 
                       "(I_s - I_r), so pressing into the target costs; leave it out for the "
                       "paper's equation 4 (pressing in costs nothing)")
 
+_OBSTACLE_INSIDE_DOC = ("weight k of the obstacle pixels where the robot is seen inside an "
+                        "obstacle: each costs k times the depth inside, (I_s - I_r), on top of "
+                        "the obstacle's term, so passing through an obstacle costs on the scale "
+                        "of the target's unseen_gap; leave it out for the paper's term")
+
 _TARGET_FRAMES_DOC = ("how many of the last loss frames the grip term averages, where the robot "
                       "should have arrived; leave it out to use every frame")
 
@@ -124,6 +129,8 @@ class AvoidOptions:
 
     margin: float | None = option(None, kind="positive", optional=True, doc=_MARGIN_DOC)
     push_out: bool = option(False, kind="bool", doc=_PUSH_OUT_DOC)
+    inside_weight: float | None = option(None, kind="positive", optional=True,
+                                         doc=_OBSTACLE_INSIDE_DOC)
 
 
 @dataclass(frozen=True)
@@ -143,6 +150,8 @@ class CombinedOptions:
                            doc=_SEEN_GAP_DOC)
     inside_weight: float | None = option(None, kind="positive", optional=True,
                                          doc=_INSIDE_WEIGHT_DOC)
+    obstacle_inside_weight: float | None = option(None, kind="positive", optional=True,
+                                                  doc=_OBSTACLE_INSIDE_DOC)
 
 
 @dataclass(frozen=True)
@@ -330,8 +339,10 @@ class _DepthGapObjective(Objective):
                 entry, cov = (positive, w / count, delta.dtype), None
             k = self.inside_weight(images[name])
             if k is not None:
-                extra, entry, cov = self._inside_term(images[name], signed, covered, keep, k,
-                                                      w / count, entry, cov)
+                # A cost whatever the object's sign: an obstacle's weight w is negative.
+                extra, entry, cov = self._inside_term(images[name], signed, covered, keep,
+                                                      k if w >= 0 else -k, w / count, entry,
+                                                      cov)
                 term = term + extra
             loss = term if loss is None else loss + term
             terms[name] = entry
@@ -517,6 +528,9 @@ class Avoid(_ObstacleMargin, _DepthGapObjective):
     name = "avoid"
     Options = AvoidOptions
 
+    def inside_weight(self, image):
+        return self.options.inside_weight if image.role == "obstacle" else None
+
     def weights(self, images):
         obstacles = self._need(images, "obstacle", self.name)
         return {n: -1.0 / len(obstacles) for n in obstacles}
@@ -549,7 +563,8 @@ class Combined(_ObstacleMargin, _DepthGapObjective):
         return self.options.seen_gap
 
     def inside_weight(self, image):
-        return self.options.inside_weight if image.role == "target" else None
+        return (self.options.inside_weight if image.role == "target" else
+                self.options.obstacle_inside_weight)
 
     def weights(self, images):
         targets = self._need(images, "target", self.name)

@@ -81,11 +81,12 @@ def test_unknown_option_and_bad_shapes():
                                             "unseen_gap, target_frames, seen_gap, "
                                             "inside_weight"):
         cg.objective("grip", alpha=0.5)
-    with pytest.raises(cg.InputError, match="unknown setting 'alpha'; accepted: margin, push_out"):
+    with pytest.raises(cg.InputError, match="unknown setting 'alpha'; accepted: margin, push_out, "
+                                            "inside_weight"):
         cg.objective("avoid", alpha=0.5)
     with pytest.raises(cg.InputError, match="unknown setting 'margins'; accepted: alpha, margin, "
                                             "push_out, target_frames, unseen_gap, seen_gap, "
-                                            "inside_weight"):
+                                            "inside_weight, obstacle_inside_weight"):
         cg.objective("combined", margins=0.01)
     bad = flat("ball", "target", 0.05, 0.01)
     bad.object_depth = bad.object_depth[:, :2]
@@ -97,8 +98,8 @@ def test_options_are_the_declared_dataclass():
     comb = cg.objective("combined", alpha=0.25, target_frames=2)
     assert (comb.options.alpha, comb.options.margin, comb.options.push_out,
             comb.options.target_frames) == (0.25, None, False, 2)
-    assert options_dict(cg.objective("avoid", push_out=True).options) == {"margin": None,
-                                                                          "push_out": True}
+    assert options_dict(cg.objective("avoid", push_out=True).options) == {
+        "margin": None, "push_out": True, "inside_weight": None}
     assert options_dict(cg.objective("grip").options) == {"unseen_gap": None,
                                                           "target_frames": None,
                                                           "seen_gap": "saturated",

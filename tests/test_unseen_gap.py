@@ -61,7 +61,14 @@ CASES = [("grip", {"unseen_gap": GAP}, 1),
          ("grip", {"unseen_gap": GAP, "inside_weight": 3.0, "target_frames": 2}, 1),
          ("reach", {"unseen_gap": 10.0, "seen_gap": "clipped", "inside_weight": 100.0}, 1),
          ("combined", {"unseen_gap": 0.05, "alpha": 0.3, "target_frames": 1, "margin": 0.05,
-                       "push_out": True, "inside_weight": 10.0}, 2)]
+                       "push_out": True, "inside_weight": 10.0}, 2),
+         # obstacle_inside_weight (avoid: inside_weight): passing through an obstacle costs.
+         ("combined", {"unseen_gap": 10.0, "seen_gap": "clipped", "alpha": 0.3,
+                       "target_frames": 1, "margin": 0.05, "push_out": True,
+                       "obstacle_inside_weight": 100.0}, 1),
+         ("combined", {"alpha": 0.6, "obstacle_inside_weight": 30.0, "inside_weight": 3.0}, 2),
+         ("avoid", {"margin": 0.05, "push_out": True, "inside_weight": 100.0}, 1),
+         ("avoid", {"inside_weight": 10.0}, 1)]
 
 
 @pytest.mark.parametrize("fractional", [False, True], ids=["hard", "smooth"])
@@ -69,7 +76,7 @@ CASES = [("grip", {"unseen_gap": GAP}, 1),
                          ids=[f"{n}-{i}" for i, (n, _, _) in enumerate(CASES)])
 def test_vjps_match_central_differences(name, options, targets, fractional):
     images = _images(3, fractional, targets=targets)
-    if name != "combined":
+    if name not in ("combined", "avoid"):
         images = {k: v for k, v in images.items() if v.role == "target"}
     obj = cg.objective(name, **options)
     _, residuals = obj.forward(images)
@@ -151,6 +158,30 @@ def test_inside_weight_costs_the_depth_inside(fractional):
                                   to_numpy(comb.vjp(r1)["o"]))
     with pytest.raises(cg.InputError, match="inside_weight"):
         cg.objective("grip", inside_weight=-1.0)
+
+
+@pytest.mark.parametrize("fractional", [False, True], ids=["hard", "smooth"])
+def test_obstacle_inside_weight_costs_the_depth_inside_each_obstacle(fractional):
+    """``obstacle_inside_weight = k`` (``combined``; ``avoid``: ``inside_weight``): each
+    obstacle pixel where the robot is seen inside adds ``(1 - alpha) / |Q| k c_r c_s (I_s -
+    I_r)``, a cost (the obstacle's own term is a reward for distance); targets unchanged."""
+    images = _images(11, fractional)
+    o = images["o"]
+    c = np.asarray(o.robot_mask, float) * np.asarray(o.object_mask, float)[None]
+    inside = np.mean(c * np.maximum(np.where(c > 0, o.object_depth[None] - o.robot_depth, 0), 0))
+    assert inside > 0
+    for options in ({}, {"margin": 0.05, "push_out": True}):
+        base = cg.objective("combined", alpha=0.3, unseen_gap=GAP, **options)
+        new = cg.objective("combined", alpha=0.3, unseen_gap=GAP, obstacle_inside_weight=40.0,
+                           **options)
+        assert float(new.loss(images)) == pytest.approx(
+            float(base.loss(images)) + 0.7 * 40.0 * inside, rel=1e-12)
+        avoid = cg.objective("avoid", inside_weight=40.0, **options)
+        assert float(avoid.loss({"o": o})) == pytest.approx(
+            float(cg.objective("avoid", **options).loss({"o": o})) + 40.0 * inside, rel=1e-12)
+        _, r0 = base.forward(images)
+        _, r1 = new.forward(images)
+        np.testing.assert_array_equal(to_numpy(base.vjp(r0)["t0"]), to_numpy(new.vjp(r1)["t0"]))
 
 
 @pytest.mark.parametrize("name", ["grip", "combined"])

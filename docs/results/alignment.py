@@ -133,7 +133,7 @@ TASKS = {
 }
 
 
-def deficit_text(scene: str, deficit: float) -> str:
+def format_deficit(scene: str, deficit: float) -> str:
     """A deficit as the tables print it: millimetres, or Egg's ratio (no unit)."""
     return f"{deficit:.2f}" if scene == "egg" else f"{1e3 * deficit:.1f} mm"
 
@@ -358,7 +358,7 @@ def table(results: list[dict]) -> str:
             lines.append(
                 f"| {res['scene']} | {task} ({deficit_text}) | {key}: `{name}` "
                 f"{opts} | {v['samples']} ({v['any_achieved']}) | {v['rho']:.2f} | "
-                f"{v['best']} | {deficit_text(res['scene'], v['best_deficit'])} | "
+                f"{v['best']} | {format_deficit(res['scene'], v['best_deficit'])} | "
                 f"{'yes' if v['best_achieved'] else 'no'} |")
     return "\n".join(lines)
 
@@ -454,7 +454,7 @@ def sample_rows(name: str, cache: Path) -> list[str]:
             seen.append(f"{obj}: {100 * both.sum() / max(im.object_mask.sum(), 1):.1f} %, "
                         f"{int((signed < 0).sum())} inside (deepest {-1e3 * signed.min():.1f} mm)")
         losses = ", ".join(f"{k} {v:.6g}" for k, v in r["loss"].items())
-        lines.append(f"| {name} | {r['label']} | {losses} | {deficit_text(name, r['deficit'])} | "
+        lines.append(f"| {name} | {r['label']} | {losses} | {format_deficit(name, r['deficit'])} | "
                      f"{'yes' if r['achieved'] else 'no'} | {'; '.join(seen)} |")
     return lines
 
