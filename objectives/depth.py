@@ -50,6 +50,18 @@ gradient is then exactly the paper's and only the loss's value changes: an unsee
 as if the robot were at distance ``D``. The coverage derivative is ``c_s (min(Delta, D) - D)
 <= 0``, as for the saturated form.
 
+**Inside terms (not in the paper; issue 29).** Equation 4 clips the gap at 0, so a robot seen
+inside an object (``I_r < I_s``: its surface between the camera and the object's) costs what
+touching does. With ``inside_weight = k`` (``grip``, ``reach``, ``combined``: on the targets)
+each such target pixel adds ``k c_r c_s (I_s - I_r)``: pressing into the target costs k per
+metre of depth. ``combined`` takes ``obstacle_inside_weight = k`` and ``avoid`` ``inside_weight
+= k`` for the obstacles: each obstacle pixel where the robot is seen inside adds ``k c_r c_s
+(I_s - I_r)`` times the obstacle's weight ``(1 - alpha) / |Q|`` as a cost (whatever the
+obstacle term's own sign), so passing through an obstacle costs on the scale of the target's
+``unseen_gap`` (``k = unseen_gap / margin`` makes a robot a margin deep inside an obstacle's
+pixel cost what missing the target costs per pixel). The depth derivative is ``-k`` times the
+weight there, the coverage derivative ``k c_s (I_s - I_r)``.
+
 The paper has one target; with several targets, the target term is their mean. ``combined``
 with no obstacle is ``alpha grip`` (the paper's sum over an empty Q is taken as 0), and
 ``avoid`` alone averages over every obstacle.
