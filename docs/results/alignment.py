@@ -34,7 +34,8 @@ docs/experiments.md ("Objectives whose minimum is the task"): the paper's, the s
 contact, and the two-sided gap ``|I_r - I_s|`` (pressing into the target costs too); over all
 loss frames and over the last one; and ``inside``, the clipped gap with every pixel where the
 robot is seen more than 0.5 mm inside the target costing D as well (pressing in costs as much
-as missing).
+as missing); and ``clipped+inside xK``, the clipped gap plus K times the depth the robot is
+seen inside the target (the ``inside_weight`` option of ``grip``).
 
 About 2 to 6 minutes per scene on an idle 2-core CPU (warp simulator, torch renderer).
 """
