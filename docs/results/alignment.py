@@ -435,7 +435,24 @@ def alternatives(name: str, cache: Path) -> list[str]:
                          f"{'last' if frames else 'all'} | "
                          f"{spearmanr(loss, deficit).statistic:.2f} | {rows[best]['label']} | "
                          f"{'yes' if rows[best]['achieved'] else 'no'} |")
+    if s.name == "combined":
+        # The shipped objective with obstacle_inside_weight = K (the depth seen inside an
+        # obstacle costs K per metre).
+        options = dict(s.options, alpha=s.alpha)
+        for k in OBSTACLE_INSIDE:
+            objective = cg.objective("combined", **options, obstacle_inside_weight=k)
+            loss = [float(objective.loss(ims)) for ims in images]
+            best = int(np.argmin(loss))
+            lines.append(f"| {name} | shipped, obstacle_inside_weight = {k:g} | "
+                         f"{options.get('unseen_gap', '')} | "
+                         f"{'last' if options.get('target_frames') == 1 else 'all'} | "
+                         f"{spearmanr(loss, deficit).statistic:.2f} | {rows[best]['label']} | "
+                         f"{'yes' if rows[best]['achieved'] else 'no'} |")
     return lines
+
+
+#: The obstacle_inside_weight values `alternatives` scores beside a combined scene's objective.
+OBSTACLE_INSIDE = (10.0, 100.0, 1000.0)
 
 
 def sample_rows(name: str, cache: Path) -> list[str]:
