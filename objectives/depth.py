@@ -58,8 +58,8 @@ metre of depth. ``combined`` takes ``obstacle_inside_weight = k`` and ``avoid`` 
 = k`` for the obstacles: each obstacle pixel where the robot is seen inside adds ``k c_r c_s
 (I_s - I_r)`` times the obstacle's weight ``(1 - alpha) / |Q|`` as a cost (whatever the
 obstacle term's own sign), so passing through an obstacle costs on the scale of the target's
-``unseen_gap`` (``k = unseen_gap / margin`` makes a robot a margin deep inside an obstacle's
-pixel cost what missing the target costs per pixel). The depth derivative is ``-k`` times the
+``unseen_gap`` (``k = unseen_gap / margin`` charges a pixel seen a margin deep inside ``D``,
+what an unseen target pixel is charged before the terms' weights). The depth derivative is ``-k`` times the
 weight there, the coverage derivative ``k c_s (I_s - I_r)``.
 
 The paper has one target; with several targets, the target term is their mean. ``combined``
@@ -485,6 +485,9 @@ class Grip(_DepthGapObjective):
     - `unseen_gap`: optional; the gap ``D`` (m) a target pixel costs where the robot is not
       seen, seen gaps saturating at it (module docstring); leave it out for equation 5.
     - `target_frames`: optional; the term averages only the last this many loss frames.
+    - `seen_gap`: with `unseen_gap`, ``"saturated"`` or ``"clipped"`` (module docstring).
+    - `inside_weight`: optional; a pixel where the robot is seen inside the target adds this
+      times the depth inside (module docstring, "Inside terms").
 
     Several targets enter with equal weight (their mean).
     """
@@ -535,6 +538,8 @@ class Avoid(_ObstacleMargin, _DepthGapObjective):
     - `margin`: optional; each obstacle's term becomes a hinge penalty within this distance (m),
       see the module docstring.
     - `push_out`: sign each obstacle's gap, so a robot seen inside is pushed out (docstring).
+    - `inside_weight`: optional; a pixel where the robot is seen inside an obstacle costs this
+      times the depth inside (module docstring, "Inside terms").
     """
 
     name = "avoid"
@@ -560,6 +565,10 @@ class Combined(_ObstacleMargin, _DepthGapObjective):
     - `target_frames`: optional; the grip term averages only the last this many loss frames.
     - `unseen_gap`: optional; the grip term's cost ``D`` (m) of a target pixel where the robot
       is not seen, seen gaps saturating at it (module docstring).
+    - `seen_gap`: with `unseen_gap`, ``"saturated"`` or ``"clipped"`` (module docstring).
+    - `inside_weight`, `obstacle_inside_weight`: optional; a pixel where the robot is seen
+      inside a target, or an obstacle, costs this times the depth inside, times the term's
+      weight (module docstring, "Inside terms").
     """
 
     name = "combined"
