@@ -59,8 +59,8 @@ metre of depth. ``combined`` takes ``obstacle_inside_weight = k`` and ``avoid`` 
 (I_s - I_r)`` times the obstacle's weight ``(1 - alpha) / |Q|`` as a cost (whatever the
 obstacle term's own sign), so passing through an obstacle costs on the scale of the target's
 ``unseen_gap`` (``k = unseen_gap / margin`` charges a pixel seen a margin deep inside ``D``,
-what an unseen target pixel is charged before the terms' weights). The depth derivative is ``-k`` times the
-weight there, the coverage derivative ``k c_s (I_s - I_r)``.
+what an unseen target pixel is charged before the terms' weights). The depth derivative is
+``-k`` times the weight there, the coverage derivative ``k c_s (I_s - I_r)``.
 
 The paper has one target; with several targets, the target term is their mean. ``combined``
 with no obstacle is ``alpha grip`` (the paper's sum over an empty Q is taken as 0), and
