@@ -50,6 +50,18 @@ gradient is then exactly the paper's and only the loss's value changes: an unsee
 as if the robot were at distance ``D``. The coverage derivative is ``c_s (min(Delta, D) - D)
 <= 0``, as for the saturated form.
 
+**Inside terms (not in the paper; issue 29).** Equation 4 clips the gap at 0, so a robot seen
+inside an object (``I_r < I_s``: its surface between the camera and the object's) costs what
+touching does. With ``inside_weight = k`` (``grip``, ``reach``, ``combined``: on the targets)
+each such target pixel adds ``k c_r c_s (I_s - I_r)``: pressing into the target costs k per
+metre of depth. ``combined`` takes ``obstacle_inside_weight = k`` and ``avoid`` ``inside_weight
+= k`` for the obstacles: each obstacle pixel where the robot is seen inside adds ``k c_r c_s
+(I_s - I_r)`` times the obstacle's weight ``(1 - alpha) / |Q|`` as a cost (whatever the
+obstacle term's own sign), so passing through an obstacle costs on the scale of the target's
+``unseen_gap`` (``k = unseen_gap / margin`` charges a pixel seen a margin deep inside ``D``,
+what an unseen target pixel is charged before the terms' weights). The depth derivative is
+``-k`` times the weight there, the coverage derivative ``k c_s (I_s - I_r)``.
+
 The paper has one target; with several targets, the target term is their mean. ``combined``
 with no obstacle is ``alpha grip`` (the paper's sum over an empty Q is taken as 0), and
 ``avoid`` alone averages over every obstacle.
@@ -95,6 +107,16 @@ _SEEN_GAP_DOC = ("with unseen_gap D: how a seen target pixel's gap is limited at
                  "(D gap / (D + gap), smooth, weighing far pixels less) or 'clipped' (min(gap, "
                  "D): the paper's gap and gradient up to D, nothing beyond)")
 
+_INSIDE_WEIGHT_DOC = ("weight k (per metre of depth) of the target pixels where the robot "
+                      "is seen inside the target: each costs k times the depth inside, "
+                      "(I_s - I_r), so pressing into the target costs; leave it out for the "
+                      "paper's equation 4 (pressing in costs nothing)")
+
+_OBSTACLE_INSIDE_DOC = ("weight k of the obstacle pixels where the robot is seen inside an "
+                        "obstacle: each costs k times the depth inside, (I_s - I_r), on top of "
+                        "the obstacle's term, so passing through an obstacle costs on the scale "
+                        "of the target's unseen_gap; leave it out for the paper's term")
+
 _TARGET_FRAMES_DOC = ("how many of the last loss frames the grip term averages, where the robot "
                       "should have arrived; leave it out to use every frame")
 
@@ -109,6 +131,8 @@ class GripOptions:
                                        doc=_TARGET_FRAMES_DOC)
     seen_gap: str = option("saturated", kind="str", choices=("saturated", "clipped"),
                            doc=_SEEN_GAP_DOC)
+    inside_weight: float | None = option(None, kind="positive", optional=True,
+                                         doc=_INSIDE_WEIGHT_DOC)
 
 
 @dataclass(frozen=True)
@@ -117,6 +141,8 @@ class AvoidOptions:
 
     margin: float | None = option(None, kind="positive", optional=True, doc=_MARGIN_DOC)
     push_out: bool = option(False, kind="bool", doc=_PUSH_OUT_DOC)
+    inside_weight: float | None = option(None, kind="positive", optional=True,
+                                         doc=_OBSTACLE_INSIDE_DOC)
 
 
 @dataclass(frozen=True)
@@ -134,6 +160,10 @@ class CombinedOptions:
                                       doc=_UNSEEN_GAP_DOC)
     seen_gap: str = option("saturated", kind="str", choices=("saturated", "clipped"),
                            doc=_SEEN_GAP_DOC)
+    inside_weight: float | None = option(None, kind="positive", optional=True,
+                                         doc=_INSIDE_WEIGHT_DOC)
+    obstacle_inside_weight: float | None = option(None, kind="positive", optional=True,
+                                                  doc=_OBSTACLE_INSIDE_DOC)
 
 
 @dataclass(frozen=True)
@@ -180,6 +210,11 @@ class _DepthGapObjective(Objective):
     def unseen(self, image: ObjectImages) -> float | None:
         """The gap ``D`` a pixel of this object costs where the robot is not seen, at which
         seen gaps saturate (None: the paper's term, unseen pixels cost 0)."""
+        return None
+
+    def inside_weight(self, image: ObjectImages) -> float | None:
+        """The weight ``k`` of the depth at which the robot is seen inside this object (a
+        pixel costs ``k (I_s - I_r)`` there; None: nothing, as the paper)."""
         return None
 
     def seen_limit(self, image: ObjectImages) -> str:
@@ -302,24 +337,53 @@ class _DepthGapObjective(Objective):
                 count = count // T * n_last
             unseen = self.unseen(images[name])
             if unseen is not None:
-                term, residual = self._unseen_term(images[name], delta, positive, keep, unseen,
-                                                   w / count)
-                loss = term if loss is None else loss + term
-                terms[name], cov = residual
-                if cov is not None:
-                    coverage[name] = cov
-                continue
-            if fractional:
+                term, (entry, cov) = self._unseen_term(images[name], delta, positive, keep,
+                                                       unseen, w / count)
+            elif fractional:
                 # Equation 4 with coverage fractions: each pixel's gap weighs c_r c_s.
                 im = images[name]
                 weight = self.coverage_weight(im)
                 term = xp.sum(delta * weight) * (w / count)
-                coverage[name] = (weight, delta * xp.astype(im.object_mask, delta.dtype)[None])
+                entry = (positive, w / count, delta.dtype)
+                cov = (weight, delta * xp.astype(im.object_mask, delta.dtype)[None])
             else:
                 term = xp.sum(delta) * (w / count)
+                entry, cov = (positive, w / count, delta.dtype), None
+            k = self.inside_weight(images[name])
+            if k is not None:
+                # A cost whatever the object's sign: an obstacle's weight w is negative.
+                extra, entry, cov = self._inside_term(images[name], signed, covered, keep,
+                                                      k if w >= 0 else -k, w / count, entry,
+                                                      cov)
+                term = term + extra
             loss = term if loss is None else loss + term
-            terms[name] = (positive, w / count, delta.dtype)
+            terms[name] = entry
+            if cov is not None:
+                coverage[name] = cov
         return loss, _GapResiduals(terms, coverage or None)
+
+    def _inside_term(self, im: ObjectImages, signed, covered, keep, k: float, scale: float,
+                     entry, cov):
+        """The inside term ``k c_r c_s max(I_s - I_r, 0)`` summed over the (kept) pixels, times
+        `scale`, and the object's residuals `entry` and `cov` with its derivatives added: in
+        the robot's depth ``-k`` (times ``c_r c_s``), in its coverage ``k c_s (I_s - I_r)``."""
+        xp = _namespace(signed)
+        dtype = signed.dtype
+        inside = xp.logical_and(covered, signed < 0)
+        if keep is not None:
+            inside = xp.logical_and(inside, keep)
+        depth_in = xp.where(inside, -signed, xp.zeros_like(signed))
+        both = (self.coverage_weight(im) if self.fractional(im) else xp.astype(
+            xp.logical_and(im.robot_mask, im.object_mask[None, ...]), dtype))
+        term = k * xp.sum(both * depth_in) * scale
+        slope, entry_scale, _ = entry
+        # The entries' slopes are per unit of `entry_scale`; the inside term's is -k per `scale`.
+        slope = xp.astype(slope, dtype) - xp.astype(inside, dtype) * (k * scale / entry_scale)
+        if cov is not None:
+            weight, d_cover = cov
+            cov = (weight, d_cover + xp.astype(im.object_mask, dtype)[None] * depth_in
+                   * (k * scale / entry_scale))
+        return term, (slope, entry_scale, dtype), cov
 
     def _unseen_term(self, im: ObjectImages, delta, positive, keep, unseen: float,
                      scale: float):
@@ -421,6 +485,9 @@ class Grip(_DepthGapObjective):
     - `unseen_gap`: optional; the gap ``D`` (m) a target pixel costs where the robot is not
       seen, seen gaps saturating at it (module docstring); leave it out for equation 5.
     - `target_frames`: optional; the term averages only the last this many loss frames.
+    - `seen_gap`: with `unseen_gap`, ``"saturated"`` or ``"clipped"`` (module docstring).
+    - `inside_weight`: optional; a pixel where the robot is seen inside the target adds this
+      times the depth inside (module docstring, "Inside terms").
 
     Several targets enter with equal weight (their mean).
     """
@@ -436,6 +503,9 @@ class Grip(_DepthGapObjective):
 
     def seen_limit(self, image):
         return self.options.seen_gap
+
+    def inside_weight(self, image):
+        return self.options.inside_weight if image.role == "target" else None
 
     def weights(self, images):
         targets = self._need(images, "target", self.name)
@@ -468,10 +538,15 @@ class Avoid(_ObstacleMargin, _DepthGapObjective):
     - `margin`: optional; each obstacle's term becomes a hinge penalty within this distance (m),
       see the module docstring.
     - `push_out`: sign each obstacle's gap, so a robot seen inside is pushed out (docstring).
+    - `inside_weight`: optional; a pixel where the robot is seen inside an obstacle costs this
+      times the depth inside (module docstring, "Inside terms").
     """
 
     name = "avoid"
     Options = AvoidOptions
+
+    def inside_weight(self, image):
+        return self.options.inside_weight if image.role == "obstacle" else None
 
     def weights(self, images):
         obstacles = self._need(images, "obstacle", self.name)
@@ -490,6 +565,10 @@ class Combined(_ObstacleMargin, _DepthGapObjective):
     - `target_frames`: optional; the grip term averages only the last this many loss frames.
     - `unseen_gap`: optional; the grip term's cost ``D`` (m) of a target pixel where the robot
       is not seen, seen gaps saturating at it (module docstring).
+    - `seen_gap`: with `unseen_gap`, ``"saturated"`` or ``"clipped"`` (module docstring).
+    - `inside_weight`, `obstacle_inside_weight`: optional; a pixel where the robot is seen
+      inside a target, or an obstacle, costs this times the depth inside, times the term's
+      weight (module docstring, "Inside terms").
     """
 
     name = "combined"
@@ -503,6 +582,10 @@ class Combined(_ObstacleMargin, _DepthGapObjective):
 
     def seen_limit(self, image):
         return self.options.seen_gap
+
+    def inside_weight(self, image):
+        return (self.options.inside_weight if image.role == "target" else
+                self.options.obstacle_inside_weight)
 
     def weights(self, images):
         targets = self._need(images, "target", self.name)
