@@ -503,9 +503,9 @@ class Rasterizer:
         self._caps: dict[tuple, tuple[int, int]] = {}
         self.smooth = coverage == "smooth"
         if self.smooth:
-            from cablegrad.renderers._coverage import NeighbourCache
+            from cablegrad.renderers._jax_coverage import RecordFinder
 
-            self._neighbours = NeighbourCache()
+            self._finder = RecordFinder()
 
     # ---------------------------------------------------------------- input checks
     def _check_dtype(self):
@@ -559,8 +559,9 @@ class Rasterizer:
     def _stage_one(self, vertices, faces, cameras):
         """Checked inputs on the device and stage one's result.
 
-        **Returns:** ``(v, faces_j, rot, cen, rx, ry, data, face_index)``; ``faces_j``, ``data``
-        and ``face_index`` are None when there are no faces.
+        **Returns:** ``(v, faces_j, rot, cen, rx, ry, data, face_index, faces)`` (``faces``:
+        the checked numpy face list); ``faces_j``, ``data`` and ``face_index`` are None when
+        there are no faces.
         """
         from cablegrad.scene.cameras import Cameras
 
@@ -575,7 +576,7 @@ class Rasterizer:
         cen = self._put(cameras.centers.astype(dt))
         rx, ry = (self._put(a) for a in ray_tables(res, cameras.tan_half_fov, dt))
         if len(f_np) == 0:
-            return v, None, rot, cen, rx, ry, None, None
+            return v, None, rot, cen, rx, ry, None, None, f_np
         faces_j = self._put(f_np)
         tan_half, near, far = (dt.type(x) for x in (cameras.tan_half_fov, cameras.near,
                                                      cameras.far))
@@ -597,11 +598,11 @@ class Rasterizer:
                                     resolution=res, tile=self.tile, n_faces=F,
                                     capacity=capacity, chunk=chunk, platform=self.platform)
         face_index = face_index.reshape(B, V, res, res)
-        return v, faces_j, rot, cen, rx, ry, data, face_index
+        return v, faces_j, rot, cen, rx, ry, data, face_index, f_np
 
     def forward(self, vertices, faces, cameras):
-        v, faces_j, rot, cen, rx, ry, data, face_index = self._stage_one(vertices, faces,
-                                                                          cameras)
+        v, faces_j, rot, cen, rx, ry, data, face_index, f_np = self._stage_one(vertices, faces,
+                                                                                cameras)
         if face_index is None:  # nothing to draw: an empty image, and a zero gradient
             res = cameras.resolution
             shape = (v.shape[0], cameras.num_views, res, res)
@@ -612,7 +613,7 @@ class Rasterizer:
         if not self.smooth:
             return (depth, mask), Residuals(v, faces_j, rot, cen, face_index, depth, inv_den,
                                             rx, ry)
-        rec = self._records(v, rot, cen, face_index, depth, np.asarray(faces_j), cameras)
+        rec = self._records(v, rot, cen, face_index, depth, f_np, cameras)
         tan_half = self.dtype.type(cameras.tan_half_fov)
         near = self.dtype.type(cameras.near)
         smooth_depth, coverage = _smooth_forward(v, rot, cen, depth, mask, rec, tan_half, near,
@@ -622,29 +623,16 @@ class Rasterizer:
                           (rec, tan_half, near, cameras.resolution)))
 
     def _records(self, v, rot, cen, face_index, depth, faces, cameras):
-        """Smooth mode's records (:func:`cablegrad.renderers._coverage.find_records`) as device
-        arrays padded to a rounded number of pixels and edges per pixel (the padding marked
-        invalid), so that nearby counts share one compiled program."""
-        from cablegrad.renderers._coverage import find_records
-
-        rec = find_records(np.asarray(face_index), np.asarray(depth), np.asarray(v), faces,
-                           self._neighbours(faces), cameras)
-        n, k = len(rec), rec.start.shape[1]
-        pad, k_cap = pair_capacity(n) - n, 1 << max(0, (k - 1).bit_length())
-
-        def put(a, dtype):
-            a = np.asarray(a, dtype)
-            if a.ndim == 2:
-                a = np.pad(a, ((0, 0), (0, k_cap - a.shape[1])))
-            return self._put(np.concatenate([a, np.zeros((pad,) + a.shape[1:], dtype)]))
-
-        return (put(rec.pixel, np.int32), put(rec.image, np.int32), put(rec.covered, bool),
-                put(rec.start, np.int32), put(rec.end, np.int32), put(rec.inner, np.int32),
-                put(rec.outer, np.int32), put(rec.valid, bool), put(rec.outer_sign, self.dtype),
-                self._put(np.asarray(rec.orientation, self.dtype)))
+        """Smooth mode's records (:func:`cablegrad.renderers._coverage.find_records`), found
+        on the device (:mod:`cablegrad.renderers._jax_coverage`) and padded to its capacities
+        (the padding marked invalid), so that nearby counts share one compiled program."""
+        B, V, H, W = face_index.shape
+        rec, _ = self._finder(face_index.reshape(B * V, H, W), depth.reshape(B * V, H, W), v,
+                              faces, cameras, SOFT_WIDTH, self.jax_device, self.dtype)
+        return rec
 
     def face_ids(self, vertices, faces, cameras):
-        v, _, _, _, _, _, _, face_index = self._stage_one(vertices, faces, cameras)
+        v, _, _, _, _, _, _, face_index, _ = self._stage_one(vertices, faces, cameras)
         if face_index is None:
             res = cameras.resolution
             return jnp.full((v.shape[0], cameras.num_views, res, res), -1, jnp.int32)

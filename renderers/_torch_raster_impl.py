@@ -660,12 +660,74 @@ def _no_records(device, dtype) -> Records:
                    torch.ones((), dtype=torch.float64, device=device))
 
 
+class SoftSet(NamedTuple):
+    """The soft pixels of one rasterization in flat form (what :func:`smooth_coverage`
+    consumes; :func:`find_records` lays it out as :class:`Records`): ``E`` candidate
+    half-edges (and clip lines), ``N`` records (a pixel and one of its half-edges), sorted by
+    pixel and, within a pixel, front to back, and ``P`` pixels of up to ``K`` records.
+
+    **Fields:**
+
+    - `image`, `start`, `end`, `inner`, `outer`: ``(E,)`` the candidates' image and vertices
+      (the fields of :class:`cablegrad.renderers._coverage.Records`).
+    - `owner`: ``(N,)`` each record's candidate; `sign`: ``(N,)`` its ``outer_sign``.
+    - `group`, `slot`: ``(N,)`` its pixel (0 to ``P - 1``) and rank within that pixel.
+    - `pixel`, `covered`: ``(P,)`` flat pixel index and hard coverage; `head`: ``(P,)`` each
+      pixel's first record.
+    - `shape`: ``(P, K)``; `orientation`: as in :class:`Records`.
+    """
+
+    image: torch.Tensor
+    start: torch.Tensor
+    end: torch.Tensor
+    inner: torch.Tensor
+    outer: torch.Tensor
+    owner: torch.Tensor
+    sign: torch.Tensor
+    group: torch.Tensor
+    slot: torch.Tensor
+    pixel: torch.Tensor
+    covered: torch.Tensor
+    head: torch.Tensor
+    shape: tuple[int, int]
+    orientation: torch.Tensor
+
+    def __len__(self) -> int:  # type: ignore[override]
+        return int(self.pixel.shape[0])
+
+
 def find_records(covered: torch.Tensor, depth: torch.Tensor, vertices: torch.Tensor,
                  faces: torch.Tensor, edges: SilhouetteEdges, cameras,
                  width: float, faces_seen: torch.Tensor) -> Records:
     """:func:`cablegrad.renderers._coverage.find_records` on the device: the same records from
     the same float64 arithmetic (the numpy function is the reference; a test holds them equal),
-    with no copy to the host but a few scalar sizes.
+    with no copy to the host but a few scalar sizes. The arguments are :func:`find_soft`'s.
+
+    **Returns:** :class:`Records` (int64, bool and float64 tensors on the device).
+    """
+    soft = find_soft(covered, depth, vertices, faces, edges, cameras, width, faces_seen)
+    if soft is None:
+        return _no_records(covered.device, torch.float64)
+    P, K = soft.shape
+    at = (soft.group, soft.slot)
+    device = covered.device
+    table = torch.zeros((4, P, K), dtype=torch.int64, device=device)
+    ints = torch.stack([soft.start, soft.end, soft.inner, soft.outer]).index_select(1, soft.owner)
+    for k in range(4):
+        table[k].index_put_(at, ints[k])
+    valid = torch.zeros((P, K), dtype=torch.bool, device=device).index_put_(
+        at, torch.ones_like(soft.group, dtype=torch.bool))
+    outer_sign = torch.ones((P, K), dtype=torch.float64, device=device).index_put_(at, soft.sign)
+    return Records(soft.pixel, torch.div(soft.pixel, covered.shape[1] * covered.shape[2],
+                                         rounding_mode="floor"),
+                   soft.covered, *table.unbind(0), valid, outer_sign, soft.orientation)
+
+
+def find_soft(covered: torch.Tensor, depth: torch.Tensor, vertices: torch.Tensor,
+              faces: torch.Tensor, edges: SilhouetteEdges, cameras,
+              width: float, faces_seen: torch.Tensor) -> SoftSet | None:
+    """The soft pixels and their half-edges (:func:`find_records`) in flat form, or None where
+    there are none.
 
     **Arguments:**
 
@@ -675,7 +737,7 @@ def find_records(covered: torch.Tensor, depth: torch.Tensor, vertices: torch.Ten
     - `cameras`, `width`: the cameras and the soft width in pixels.
     - `faces_seen`: ``(I, H, W)`` int64 winning face of each pixel, ``-1`` where none.
 
-    **Returns:** :class:`Records` (int64, bool and float64 tensors on the device).
+    **Returns:** :class:`SoftSet` (int64, bool and float64 tensors on the device) or None.
     """
     from cablegrad.renderers._coverage import (
         CLIP_LINE,
@@ -689,7 +751,7 @@ def find_records(covered: torch.Tensor, depth: torch.Tensor, vertices: torch.Ten
     f64 = torch.float64
     F = faces.shape[0]
     if F == 0 or I == 0:
-        return _no_records(device, f64)
+        return None
     # The view transform in float64, from the world positions, as the numpy code does.
     world = vertices.detach().to(f64)
     rot, cen = camera_tensors(cameras, f64, device)
@@ -743,7 +805,7 @@ def find_records(covered: torch.Tensor, depth: torch.Tensor, vertices: torch.Ten
     c3 = torch.cat([c3, cut[rows, lone]])
     o3 = torch.cat([o3, torch.full_like(cf, CLIP_LINE)])
     if img.numel() == 0:
-        return _no_records(device, f64)
+        return None
     clip = o3 == CLIP_LINE
     flat_vv = vv.reshape(-1, 3)
     va, vb = flat_vv.index_select(0, a + img * Nv), flat_vv.index_select(0, b + img * Nv)
@@ -765,36 +827,58 @@ def find_records(covered: torch.Tensor, depth: torch.Tensor, vertices: torch.Ten
     lo = torch.floor(torch.minimum(pa, pb) - width).clamp(0, n - 1).to(torch.int64)
     hi = torch.ceil(torch.maximum(pa, pb) + width).clamp(0, n - 1).to(torch.int64)
     cols = hi[:, 0] - lo[:, 0] + 1  # lo <= hi always
-    area = cols * (hi[:, 1] - lo[:, 1] + 1)
-    owner = torch.repeat_interleave(torch.arange(img.numel(), device=device), area)
-    if owner.numel() == 0:
-        return _no_records(device, f64)
-    # Per candidate (half-edge, pixel of its box): the half-edge's numbers, gathered as rows.
-    edge_ints = torch.stack([lo[:, 0], lo[:, 1], cols, img, torch.cumsum(area, 0) - area], 1)
-    edge_floats = torch.cat([pa, pb, pc, za[:, None], zb[:, None]], 1)
-    lx, ly, cols, img_o, first = edge_ints.index_select(0, owner).unbind(1)
-    pa0, pa1, pb0, pb1, pc0, pc1, za, zb = edge_floats.index_select(0, owner).unbind(1)
-    local = torch.arange(owner.numel(), device=device) - first
-    px0 = lx + local % cols
-    px1 = ly + torch.div(local, cols, rounding_mode="floor")
-    p0, p1 = px0.to(f64), px1.to(f64)
-    ab0, ab1 = pb0 - pa0, pb1 - pa1
+    rows = hi[:, 1] - lo[:, 1] + 1
+    # The pixels of each half-edge's box, row by row (each row's pixels one run): what the
+    # tests below need of a row is gathered once per row, and per pixel only its column.
+    # Per half-edge, the numbers every pixel of its box shares (the reference's arithmetic:
+    # the same bits as computing them per pixel).
+    ab0, ab1 = pb[:, 0] - pa[:, 0], pb[:, 1] - pa[:, 1]
     den = ab0 * ab0 + ab1 * ab1
-    r0, r1 = p0 - pa0, p1 - pa1
-    u = ((r0 * ab0 + r1 * ab1) / torch.where(den > 0, den, 1.0)).clamp(0.0, 1.0)
+    den = torch.where(den > 0, den, 1.0)
+    side_c = ab0 * (pc[:, 1] - pa[:, 1]) - ab1 * (pc[:, 0] - pa[:, 0])
+    row_edge = torch.repeat_interleave(torch.arange(img.numel(), device=device), rows)
+    if row_edge.numel() == 0:
+        return None
+    row_first = torch.cumsum(rows, 0) - rows
+    y = lo[:, 1].index_select(0, row_edge) + (torch.arange(row_edge.numel(), device=device)
+                                              - row_first.index_select(0, row_edge))
+    p1 = y.to(f64)
+    e_pa0, e_pa1, e_ab0, e_ab1, e_den, e_side_c = torch.stack(
+        [pa[:, 0], pa[:, 1], ab0, ab1, den, side_c], 1).index_select(0, row_edge).unbind(1)
+    r1 = p1 - e_pa1
+    row_cols = cols.index_select(0, row_edge)
+    # Per row: its edge, first column and y, and the row's shares of u and of the side test.
+    row_ints = torch.stack([row_edge, lo[:, 0].index_select(0, row_edge),
+                            torch.cumsum(row_cols, 0) - row_cols, y], 1)
+    row_floats = torch.stack([p1, r1 * e_ab1, e_ab0 * r1, e_pa0, e_pa1, e_ab0, e_ab1, e_den,
+                              e_side_c], 1)
+    owner_row = torch.repeat_interleave(torch.arange(row_edge.numel(), device=device), row_cols)
+    owner, lx, first, px1 = row_ints.index_select(0, owner_row).unbind(1)
+    p1, r1ab1, ab0r1, pa0, pa1, ab0, ab1, den, side_c = row_floats.index_select(
+        0, owner_row).unbind(1)
+    px0 = lx + (torch.arange(owner.numel(), device=device) - first)
+    p0 = px0.to(f64)
+    r0 = p0 - pa0
+    u = ((r0 * ab0 + r1ab1) / den).clamp(0.0, 1.0)
     g0, g1 = p0 - (pa0 + u * ab0), p1 - (pa1 + u * ab1)
     dist = torch.sqrt(g0 * g0 + g1 * g1)
     # The outer side: the pixel and the inner face on opposite sides of the edge's line.
-    side_p = ab0 * r1 - ab1 * r0
-    side_c = ab0 * (pc1 - pa1) - ab1 * (pc0 - pa0)
+    side_p = ab0r1 - ab1 * r0
+    # The geometric tests first, then the pixels' hard coverage and depth for the few left
+    # (the same arithmetic per entry as the reference, in the same order).
+    near_side = ((dist < width) & (side_p * side_c < 0)).nonzero().squeeze(1)
+    if near_side.numel() == 0:
+        return None
+    px0, px1, u, owner, side_c = (v.index_select(0, near_side)
+                                  for v in (px0, px1, u, owner, side_c))
+    img_o, za, zb = (v.index_select(0, owner) for v in (img, za, zb))
     pixel = (img_o * H + px1) * W + px0
     hit = covered.reshape(-1).index_select(0, pixel)
     z_edge = 1 / ((1 - u) / za + u / zb)
     z_hard = depth.reshape(-1).index_select(0, pixel)
-    keep = (dist < width) & (side_p * side_c < 0) & (~hit | (z_edge < z_hard * (1 - 1e-6)))
-    kept = keep.nonzero().squeeze(1)
+    kept = (~hit | (z_edge < z_hard * (1 - 1e-6))).nonzero().squeeze(1)
     if kept.numel() == 0:
-        return _no_records(device, f64)
+        return None
     pixel, owner, hit, z_edge = (v.index_select(0, kept) for v in (pixel, owner, hit, z_edge))
     sign = torch.where(side_c.index_select(0, kept) > 0, -1.0, 1.0).to(f64)
     # Per pixel, sorted front to back (ties in half-edge order).
@@ -802,20 +886,11 @@ def find_records(covered: torch.Tensor, depth: torch.Tensor, vertices: torch.Ten
     pixel, owner, hit, sign = (v.index_select(0, order) for v in (pixel, owner, hit, sign))
     group, slot = _groups(pixel)
     P, K = (int(v) + 1 for v in torch.stack([group[-1], slot.max()]).tolist())
-    at = (group, slot)
-    ints = torch.stack([a, b, c3, o3]).index_select(1, owner)
-    table = torch.zeros((4, P, K), dtype=torch.int64, device=device)
-    for k in range(4):
-        table[k].index_put_(at, ints[k])
-    valid = torch.zeros((P, K), dtype=torch.bool, device=device).index_put_(
-        at, torch.ones_like(hit))
-    outer_sign = torch.ones((P, K), dtype=f64, device=device).index_put_(at, sign)
     # Per pixel: its group's first entry (every entry of a group has its pixel and coverage).
     head = torch.zeros(P, dtype=torch.int64, device=device).index_put_(
         (group,), torch.arange(group.numel(), device=device))
-    head_pixel = pixel.index_select(0, head)
-    return Records(head_pixel, torch.div(head_pixel, H * W, rounding_mode="floor"),
-                   hit.index_select(0, head), *table.unbind(0), valid, outer_sign, orientation)
+    return SoftSet(img, a, b, c3, o3, owner, sign, group, slot, pixel.index_select(0, head),
+                   hit.index_select(0, head), head, (P, K), orientation)
 
 
 def _face_height_np_order(tri: torch.Tensor) -> torch.Tensor:
@@ -861,16 +936,16 @@ def _thinness(height: torch.Tensor) -> torch.Tensor:
 
 
 def smooth_coverage(view_vertices: torch.Tensor, depth: torch.Tensor, covered: torch.Tensor,
-                    records: Records, cameras, width: float
+                    soft: SoftSet | None, cameras, width: float
                     ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Smooth mode: depth and coverage with the soft outline of `records`
-    (:func:`find_records`), differentiable in the vertices.
+    """Smooth mode: depth and coverage with the soft outline of `soft` (:func:`find_soft`),
+    differentiable in the vertices.
 
     **Arguments:**
 
     - `view_vertices`: ``(B, V, Nv, 3)`` view-space vertices (the gradient flows to these).
     - `depth`: ``(B, V, H, W)`` hard depth (stage two).
-    - `covered`: ``(B, V, H, W)`` hard coverage (bool); `records`: the soft-coverage records.
+    - `covered`: ``(B, V, H, W)`` hard coverage (bool); `soft`: the soft pixels (None: none).
     - `cameras`: the cameras; `width`: the soft width in pixels.
 
     **Returns:** ``(depth, coverage)``. Each recorded edge ``e`` of a pixel has opacity
@@ -881,84 +956,95 @@ def smooth_coverage(view_vertices: torch.Tensor, depth: torch.Tensor, covered: t
     front, its hard depth exactly); an uncovered one gets coverage ``profile(min_e d_e)`` (the
     profile of its distance to the mesh's projection, without the opacities' fades) and depth
     ``sum w_e z_e / (1 - T)``.
+
+    What depends on a half-edge only (its projected ends, depths, weight) is computed once per
+    half-edge, what depends on the pixel once per record; only the compositing is laid out as
+    ``(P, K)``.
     """
+    from cablegrad.renderers._coverage import CLIP_LINE, segment_ends
+
     B, V, H, W = covered.shape
     dtype = view_vertices.dtype
     hard = covered.to(dtype)
-    if len(records) == 0:
+    if soft is None or len(soft) == 0:
         return depth, hard
     Nv = view_vertices.shape[2]
     flat = view_vertices.reshape(-1, 3)
-    valid = records.valid
-    has_outer = records.outer >= 0
-    corners = torch.stack([records.start, records.end, records.inner,
-                           records.outer.clamp(min=0)], -1) + (records.image * Nv)[:, None, None]
-    p3 = flat.index_select(0, corners.reshape(-1)).reshape(*corners.shape, 3)  # (P, K, 4, 3)
-    n, tan = cameras.resolution, cameras.tan_half_fov
+    n, tan, near = cameras.resolution, cameras.tan_half_fov, cameras.near
+    # -- per half-edge (E) --
+    has_outer = soft.outer >= 0
+    clip = soft.outer == CLIP_LINE  # a near-plane cut: weight 1 (_coverage.Records)
+    corners = torch.stack([soft.start, soft.end, soft.inner, soft.outer.clamp(min=0)], -1
+                          ) + (soft.image * Nv)[:, None]
+    p3 = flat.index_select(0, corners.reshape(-1)).reshape(*corners.shape, 3)  # (E, 4, 3)
     # (An outer corner in front of the near plane is not projected: see _outer_height.)
-    z = torch.where(valid[..., None] & (p3[..., 2] >= cameras.near), p3[..., 2], 1.0)
+    z = torch.where(p3[..., 2] >= near, p3[..., 2], 1.0)
     pix = torch.stack([(p3[..., 0] / z / tan + 1) * (n / 2) - 0.5,
-                       (1 - p3[..., 1] / z / tan) * (n / 2) - 0.5], dim=-1)  # (P, K, 4, 2)
-    pa, pb, pc, po = pix.unbind(2)
+                       (1 - p3[..., 1] / z / tan) * (n / 2) - 0.5], dim=-1)  # (E, 4, 2)
+    pa, pb, pc, po = pix.unbind(1)
     # The segment's ends (_coverage.segment_ends): cut at the near plane where an end is in
     # front of it; a clip line's ends on its face's edges from the lone corner.
-    from cablegrad.renderers._coverage import CLIP_LINE, segment_ends
-
-    qa, qb = segment_ends(p3[..., 0, :], p3[..., 1, :], p3[..., 2, :],
-                          records.outer == CLIP_LINE, cameras.near, torch.where)
+    qa, qb = segment_ends(p3[:, 0], p3[:, 1], p3[:, 2], clip, near, torch.where)
 
     def project(q):
-        zq = torch.where(valid & (q[..., 2] > 0), q[..., 2], 1.0)
+        zq = torch.where(q[..., 2] > 0, q[..., 2], 1.0)
         return torch.stack([(q[..., 0] / zq / tan + 1) * (n / 2) - 0.5,
                             (1 - q[..., 1] / zq / tan) * (n / 2) - 0.5], dim=-1), zq
 
     (ea, za), (eb, zb) = project(qa), project(qb)
     # The half-edge's weight (1 - thinness(inner)) thinness(outer): 1 for an outline edge
     # between faces seen well, handed over continuously as a face turns edge-on.
-    facing = records.orientation.to(dtype)
-    thin_in = _thinness(facing * _outer_height(pc, pa, pb, p3[..., [2, 0, 1], :], cameras.near,
-                                               facing))
-    h_out = facing * _outer_height(po, pb, pa, p3[..., [3, 1, 0], :], cameras.near, facing)
+    facing = soft.orientation.to(dtype)
+    thin_in = _thinness(facing * _outer_height(pc, pa, pb, p3[:, [2, 0, 1]], near, facing))
+    h_out = facing * _outer_height(po, pb, pa, p3[:, [3, 1, 0]], near, facing)
     thin_out = torch.where(has_outer, _thinness(h_out), 1.0)
-    clip = records.outer == CLIP_LINE  # a near-plane cut: weight 1 (_coverage.Records)
     weight_edge = torch.where(clip, 1.0, (1 - thin_in) * thin_out)
-    fold = valid & (~has_outer | (h_out < 0))  # the outline proper: coverage's edges
-    pix_index = records.pixel
-    local = pix_index % (H * W)
-    centre = torch.stack([local % W, torch.div(local, W, rounding_mode="floor")], -1)
-    centre = centre.to(dtype)[:, None, :]
+    fold = (~has_outer | (h_out < 0)).to(dtype)  # the outline proper: coverage's edges
     ab = eb - ea
     den = (ab * ab).sum(-1)
     den_safe = torch.where(den > 0, den, 1.0)
-    to_a = centre - ea
-    u = ((to_a * ab).sum(-1) / den_safe).clamp(0.0, 1.0)
-    gap = centre - (ea + u[..., None] * ab)
-    dist = torch.sqrt((gap * gap).sum(-1).clamp(min=1e-30))
+    edge_table = torch.cat([ea, ab, den_safe[:, None], torch.sqrt(den_safe)[:, None],
+                            za[:, None], zb[:, None], weight_edge[:, None], fold[:, None]], 1)
+    # -- per record (N) --
+    ea0, ea1, ab0, ab1, den_r, len_r, za_r, zb_r, weight_r, fold_r = edge_table.index_select(
+        0, soft.owner).unbind(1)
+    local = soft.pixel % (H * W)
+    centre = torch.stack([local % W, torch.div(local, W, rounding_mode="floor")], 0).to(dtype)
+    c0, c1 = centre.index_select(1, soft.group).unbind(0)
+    t0, t1 = c0 - ea0, c1 - ea1
+    u = ((t0 * ab0 + t1 * ab1) / den_r).clamp(0.0, 1.0)
+    g0, g1 = t0 - u * ab0, t1 - u * ab1
+    dist = torch.sqrt((g0 * g0 + g1 * g1).clamp(min=1e-30))
     # The quadratic B-spline profile (_coverage.profile): C1, and its slopes at pixel spacing
     # sum to 1, so the covered area grows at a constant rate as an edge crosses the pixels.
     x = (dist * (2 / width)).clamp(0.0, 2.0)
-    reach = torch.where(valid, torch.where(x < 1, 1 - 0.5 * x * x, 0.5 * (2 - x) * (2 - x)),
-                        0.0)
+    reach = torch.where(x < 1, 1 - 0.5 * x * x, 0.5 * (2 - x) * (2 - x))
     # Fade an edge out where the pixel nears its line's extension past an end (the outer side
     # ends there): the factor is 1 wherever the nearest point is inside the edge.
-    side = records.outer_sign.to(dtype) * (ab[..., 0] * to_a[..., 1] - ab[..., 1] * to_a[..., 0]
-                                          ) / torch.sqrt(den_safe)
-    alpha = reach * (side / dist).clamp(0.0, 1.0) * weight_edge
-    z_edge = 1 / ((1 - u) / za + u / zb)  # 1 / z is linear along the projected edge
-    through = torch.cumprod(1 - alpha, dim=1)
+    side = soft.sign.to(dtype) * (ab0 * t1 - ab1 * t0) / len_r
+    alpha = reach * (side / dist).clamp(0.0, 1.0) * weight_r
+    z_edge = 1 / ((1 - u) / za_r + u / zb_r)  # 1 / z is linear along the projected edge
+    # -- per pixel (P, K): front-to-back compositing --
+    at = (soft.group, soft.slot)
+    grid = torch.zeros((3, *soft.shape), dtype=dtype, device=flat.device).index_put(
+        (torch.arange(3, device=flat.device)[:, None], *at),
+        torch.stack([alpha, z_edge, reach * fold_r]))
+    alpha_k, z_k, fold_k = grid.unbind(0)
+    through = torch.cumprod(1 - alpha_k, dim=1)
     before = torch.cat([torch.ones_like(through[:, :1]), through[:, :-1]], dim=1)
-    weight = alpha * before
-    front = (weight * torch.where(valid, z_edge, 0.0)).sum(1)
+    weight = alpha_k * before
+    front = (weight * z_k).sum(1)
     rest = through[:, -1]
     opacity = weight.sum(1)  # = 1 - rest, without its cancellation for faint edges
+    pix_index = soft.pixel
     flat_depth = depth.reshape(-1)
-    new_depth = torch.where(records.covered, rest * flat_depth.index_select(0, pix_index) + front,
+    new_depth = torch.where(soft.covered, rest * flat_depth.index_select(0, pix_index) + front,
                             front / torch.where(opacity > 0, opacity, 1.0))
     # Coverage is the profile of the distance to the mesh's projection: the nearest edge's
     # unfaded opacity. Faded opacities would dip where a pixel beyond a corner has two edges
     # with the same nearest point (the corner), and their max kink where the fades cross; the
     # composite 1 - T would count those two edges twice.
-    new_cov = torch.where(records.covered, 1.0, torch.where(fold, reach, 0.0).amax(1))
+    new_cov = torch.where(soft.covered, 1.0, fold_k.amax(1))
     shape = (B, V, H, W)
     return (flat_depth.index_put((pix_index,), new_depth).reshape(shape),
             hard.reshape(-1).index_put((pix_index,), new_cov).reshape(shape))

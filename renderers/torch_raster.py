@@ -151,11 +151,11 @@ class TorchRasterizer(Renderer):
 
                 image = torch.arange(index.shape[0], device=index.device)[:, None]
                 seen = torch.where(covered, index.long() - image * f.shape[0], -1)
-                records = impl.find_records(covered.reshape(depth.shape), depth.detach(), v, f,
+                soft = impl.find_soft(covered.reshape(depth.shape), depth.detach(), v, f,
                                             self._faces.edges(faces, v.shape[1], self.device),
                                             cameras, SOFT_WIDTH, seen)
                 depth, coverage = impl.smooth_coverage(view, depth.reshape(shape), mask,
-                                                       records, cameras, SOFT_WIDTH)
+                                                       soft, cameras, SOFT_WIDTH)
                 out = ((depth, coverage) if user_graph else
                        (depth.detach(), coverage.detach()))
                 return out, _Residuals(v, depth, coverage)
