@@ -153,3 +153,33 @@ def test_side_by_side_forward_vjp_256_cpu(benchmark, name):
 
     _compile_stats(benchmark, run)
     benchmark.pedantic(run, rounds=20, warmup_rounds=2)
+
+
+def _outside(resolution):
+    eyes = [(0.2, 0.0, 0.0), (0.0, 0.0, 0.2), (-0.14, 0.1, 0.1)]
+    return cg.Cameras.concat([cg.look_at(eye, (0.0, 0.0, 0.0), resolution=resolution, fov=40)
+                              for eye in eyes])
+
+
+@pytest.mark.parametrize("coverage", ["hard", "smooth"])
+@pytest.mark.parametrize("scene", ["inside", "outside"])
+def test_coverage_forward_vjp_256_cpu(benchmark, scene, coverage):
+    """Hard and smooth coverage on the scenes of the torch benchmark (six views from the
+    sphere's centre; three from outside, with its outline in every view), forward + vjp with
+    cotangents for depth and (smooth) coverage, CPU, 256 x 256."""
+    v, f = sphere_mesh(0.05, subdivisions=4)
+    cams = cg.cube_rig(np.zeros(3), resolution=256) if scene == "inside" else _outside(256)
+    ren = cg.renderer("jax", coverage=coverage)
+    cpu = jax.devices("cpu")[0]
+    verts = jax.device_put(np.asarray(v[None], np.float32), cpu)
+    ones = jax.device_put(np.ones((1, cams.num_views, 256, 256), np.float32), cpu)
+    benchmark.group = f"coverage-jax-{scene}"
+
+    def run():
+        _, residuals = ren.forward(verts, f, cams)
+        g = ren.vjp(residuals, ones, ones if coverage == "smooth" else None)
+        g.block_until_ready()
+        return g
+
+    _compile_stats(benchmark, run)
+    benchmark.pedantic(run, rounds=10, warmup_rounds=1)

@@ -10,6 +10,8 @@ smooth mode alike.
 ```
 python -m pytest benchmarks/bench_torch_raster.py --benchmark-only
 ```
+
+Issue 25's smooth/hard ratios (same process, CPU): ``-k "cpu and 256 and not forward_256"``.
 """
 
 from __future__ import annotations

@@ -273,7 +273,8 @@ class RecordFinder:
 
         **Arguments:** `face_ids` ``(I, H, W)``, `depth` ``(I, H, W)``, `vertices`
         ``(B, Nv, 3)`` (device arrays); `faces` ``(F, 3)`` (numpy); the cameras (their
-        float64 rotations and centres, as the reference uses them), the soft width, the JAX device and the records' float dtype.
+        float64 rotations and centres, as the reference uses them), the soft width, the JAX
+        device and the records' float dtype.
         """
         table, faces_j, closed = self._table(np.asarray(faces), device)
         I = face_ids.shape[0]

@@ -621,6 +621,7 @@ class SilhouetteEdges(NamedTuple):
     inner: torch.Tensor
     outer: torch.Tensor
     across: torch.Tensor
+    closed: bool = False  # every edge has two faces (known on the host)
 
     @staticmethod
     def of(faces: np.ndarray, device) -> SilhouetteEdges:
@@ -630,7 +631,8 @@ class SilhouetteEdges(NamedTuple):
         faces = np.asarray(faces, np.int64)
         nb = edge_neighbours(faces)
         table = np.concatenate([half_edges(faces, nb), nb.reshape(1, -1)])
-        return SilhouetteEdges(*torch.as_tensor(table).to(device).unbind(0))
+        return SilhouetteEdges(*torch.as_tensor(table).to(device).unbind(0),
+                               closed=bool((nb >= 0).all()))
 
 
 def _stable_lexsort(minor: torch.Tensor, major: torch.Tensor) -> torch.Tensor:
@@ -772,12 +774,12 @@ def find_soft(covered: torch.Tensor, depth: torch.Tensor, vertices: torch.Tensor
     det = corner_triple_product(t3)
     in_front = (t3[..., 2] >= cameras.near).all(-1)
     # The mesh's orientation (outward or inward faces), from the faces the pixels see.
-    winner = faces_seen.reshape(I, -1)
-    seen = torch.where(in_front, torch.sign(det), 0.0).gather(1, winner.clamp(min=0))
-    # (For a closed mesh from its signed volume, as the numpy finder.)
-    voted = torch.where((seen * (winner >= 0)).sum() >= 0, 1.0, -1.0)
-    orientation = torch.where((edges.across >= 0).all(),
-                              torch.where(det[0].sum() > 0, -1.0, 1.0), voted).to(f64)
+    if edges.closed:  # a closed mesh: from its signed volume, as the numpy finder
+        orientation = torch.where(det[0].sum() > 0, -1.0, 1.0).to(f64)
+    else:  # from the faces the pixels see
+        winner = faces_seen.reshape(I, -1)
+        seen = torch.where(in_front, torch.sign(det), 0.0).gather(1, winner.clamp(min=0))
+        orientation = torch.where((seen * (winner >= 0)).sum() >= 0, 1.0, -1.0).to(f64)
     height = torch.where(in_front, orientation * height,
                          torch.where(det * orientation > 0, float("inf"), -1.0))
     face = torch.arange(F, device=device).repeat_interleave(3)
