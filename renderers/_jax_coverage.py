@@ -43,16 +43,15 @@ class Capacities(NamedTuple):
     per_pixel: int  # records per pixel
 
     def grown(self, counts) -> Capacities:
-        """Room for `counts` (the same fields): each capacity kept where it suffices, else
-        the count rounded up to a power of two. A count past a full buffer undercounts the
-        stages after it (they saw a truncated list), so those grow by the same factor."""
-        out, factor = [], 1.0
-        for cap, count in zip(self, counts, strict=True):
-            need = int(count * factor)
-            if need > cap:
-                factor *= need / cap if count >= cap else 1.0
-                cap = 1 << int(need - 1).bit_length()
-            out.append(cap)
+        """Room for `counts` (the same fields): the capacities up to the first that is too
+        small, that one grown to its count rounded up to a power of two, the rest as they
+        are (a stage after a full buffer saw a truncated list, so its count is a lower
+        bound; the next run counts it again)."""
+        out = list(self)
+        for i, (cap, count) in enumerate(zip(self, counts, strict=True)):
+            if count > cap:
+                out[i] = 1 << int(count - 1).bit_length()
+                break
         return Capacities(*out)
 
 

@@ -98,8 +98,12 @@ def test_the_scan_finds_hard_coverage_jumps():
 @pytest.mark.slow
 @pytest.mark.parametrize("name", [
     "example",
-    # Measured excess 1.04 at one step (issue 25, not yet traced): a known miss, kept visible.
-    pytest.param("reach", marks=pytest.mark.xfail(strict=True, reason="excess 1.04 measured")),
+    # Excess 1.04 at step 112 (issue 25), traced: a real jump of 1.34e-9 in the loss, one
+    # pixel's depth stepping by 0.43 mm as the pixel centre leaves an outline edge whose inner
+    # face is under 1 px high (weight 0.136 < 1): limit (1) of docs/rendering.md. Kept
+    # strict, so that a fix of that limit shows here.
+    pytest.param("reach", marks=pytest.mark.xfail(
+        strict=True, reason="a real jump of limit (1), docs/rendering.md: excess 1.04")),
 ])
 def test_scan_of_a_shipped_quick_scene_has_no_jump(name):
     """The scan on every shipped scene's quick variant (its robot, objects, rigs, resolution
