@@ -44,15 +44,32 @@ class Capacities(NamedTuple):
 
     def grown(self, counts) -> Capacities:
         """Room for `counts` (the same fields): the capacities up to the first that is too
-        small, that one grown to its count rounded up to a power of two, the rest as they
-        are (a stage after a full buffer saw a truncated list, so its count is a lower
-        bound; the next run counts it again)."""
-        out = list(self)
+        small as they are, that one grown to its count rounded up to a power of two, and the
+        later ones (whose counts are lower bounds: they saw a truncated list) at least their
+        counts times the same growth, at most 64 times, rounded up likewise: fewer runs, hence
+        fewer compilations, than growing one at a time, with no compounding."""
+        out, ratio = list(self), None
         for i, (cap, count) in enumerate(zip(self, counts, strict=True)):
-            if count > cap:
-                out[i] = 1 << int(count - 1).bit_length()
-                break
+            if ratio is None and count > cap:
+                ratio = min(count / cap, 64.0)
+                out[i] = _pow2(count)
+            elif ratio is not None:
+                scale = 1.0 if i == len(out) - 1 else ratio  # records per pixel: not scaled
+                out[i] = max(cap, _pow2(count * scale))
         return Capacities(*out)
+
+    @staticmethod
+    def first(images: int, faces: int) -> Capacities:
+        """Starting capacities for `images` images of a mesh of `faces` faces (about a fifth
+        of the half-edges as candidates, 64 box pairs and 10 records each), bounded so that a
+        large batch starts small and grows."""
+        edges = min(_pow2(max(images * faces // 4, 64)), 1 << 16)
+        return Capacities(edges, 64, min(edges * 64, 1 << 20), min(edges * 16, 1 << 18),
+                          min(edges * 8, 1 << 17), 16)
+
+
+def _pow2(count) -> int:
+    return 1 << max(int(np.ceil(count)) - 1, 1).bit_length()
 
 
 def _m(a, b):
@@ -278,7 +295,7 @@ class RecordFinder:
         table, faces_j, closed = self._table(np.asarray(faces), device)
         I = face_ids.shape[0]
         key = (I, face_ids.shape[1], faces.shape[0], vertices.shape[1])
-        caps = self._caps.get(key) or Capacities(256, 16, 1 << 14, 1 << 12, 1 << 11, 8)
+        caps = self._caps.get(key) or Capacities.first(I, faces.shape[0])
         with jax.enable_x64(True):
             tan_half, near = np.float64(cameras.tan_half_fov), np.float64(cameras.near)
             rotations, centers = (jax.device_put(np.asarray(a, np.float64), device)
