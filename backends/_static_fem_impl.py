@@ -908,17 +908,32 @@ class StaticFEM:
         error); 0 where ``K`` is singular, nan where ARPACK fails."""
         Kn = self.newton_matrix(x, p, load, project=False, forces=False)[1]
         v0 = np.random.default_rng(0).standard_normal(self.nfree)
+        # No residual test on these solves: K^-T K^-1 squares K's condition (the full
+        # Cylinder trunk at rest: sigma about 3e-5 N/m against diagonal entries up to 1.2e4),
+        # so the composite misses Factor.solve's 1e-8 test (measured 7.6e-4) where each solve is
+        # as accurate as LU gets; that test once made this report sigma = 0 for a regular K.
         try:
-            fac, _ = self.factor_and_solve(Kn, v0)
-            op = spla.LinearOperator((self.nfree, self.nfree), dtype=np.float64,
-                                     matvec=lambda v: fac.solve(fac.solve(v), trans="T"))
+            fac = self.factorize(Kn)
+        except RuntimeError:                  # an exactly singular factor
+            try:
+                fac = self.factorize(Kn, "superlu")
+            except RuntimeError:
+                return 0.0
+        order, lu = fac.order, fac.lu
+
+        def solve(v, trans):
+            vn = np.empty_like(v)
+            vn[order] = v
+            return lu.solve(np.ascontiguousarray(vn), trans=trans)[order]
+
+        op = spla.LinearOperator((self.nfree, self.nfree), dtype=np.float64,
+                                 matvec=lambda v: solve(solve(v, "N"), "T"))
+        try:
             lam = float(spla.eigsh(op, k=1, which="LA", v0=v0, tol=1e-6,
                                    return_eigenvectors=False)[0])
-        except InaccurateSolve:
-            return 0.0
-        except (RuntimeError, spla.ArpackError, ValueError):
+        except (spla.ArpackError, ValueError):
             return math.nan
-        return 1.0 / math.sqrt(lam)
+        return 1.0 / math.sqrt(lam) if np.isfinite(lam) and lam > 0 else 0.0
 
     def tangent_prediction(self, x0, p0, p, linear: LinearSolves):
         """The equilibrium path's first-order prediction from the equilibrium `x0` under `p0`

@@ -474,3 +474,23 @@ def test_continuation_is_bounded_by_max_total_iterations():
 def test_max_total_iterations_must_be_positive():
     with pytest.raises(InputError, match="max_total_iterations"):
         StaticSimulator(beam_scene(), max_total_iterations=0)
+
+
+def test_smallest_singular_value_of_a_slender_trunk_is_not_rounded_to_zero():
+    """The full Cylinder trunk at rest is regular but ill-conditioned (sigma about 4e-5 N/m
+    against diagonal entries up to 1.2e4): K^-T K^-1 then misses the factor's 1e-8 residual
+    test, which once made the error's diagnosis report sigma = 0 at every equilibrium. K is
+    symmetric there (no load), so sigma is its eigenvalue nearest 0 (shift-invert, an
+    independent route)."""
+    import scipy.sparse.linalg as spla
+
+    from cablegrad.scene.file import load_scene
+
+    scene = load_scene("cylinder", variant="static")
+    model = StaticSimulator(scene).model
+    p = np.zeros(len(scene.cables))
+    sigma = model.smallest_singular_value(model.X0, p, 0.0)
+    Kn = model.newton_matrix(model.X0, p, 0.0, project=False, forces=False)[1]
+    nearest = abs(float(spla.eigsh(Kn.tocsc(), k=1, sigma=0.0, return_eigenvectors=False)[0]))
+    assert 1e-6 < nearest < 1e-3, "the case is no longer ill-conditioned: pick another"
+    assert sigma == pytest.approx(nearest, rel=1e-3)
