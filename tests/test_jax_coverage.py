@@ -94,7 +94,20 @@ class _CountingNumpy:
         return convert
 
 
-def test_a_smooth_forward_and_vjp_copy_no_image_to_the_host(monkeypatch):
+def _jax_devices():
+    """The CPU, and the first GPU where JAX has one (where ``transfer_guard`` itself sees
+    copies to the host)."""
+    params = ["cpu"]
+    try:
+        if jax.devices("gpu"):
+            params.append("gpu")
+    except RuntimeError:         # no GPU backend
+        pass
+    return params
+
+
+@pytest.mark.parametrize("platform", _jax_devices())
+def test_a_smooth_forward_and_vjp_copy_no_image_to_the_host(monkeypatch, platform):
     """With every input on the device, forward + VJP in smooth mode read nothing from the
     device but a few counts: no implicit copy to the host (``transfer_guard``; on a CPU device
     it sees none at all, so the renderer modules' numpy conversions and ``device_get`` calls
@@ -106,9 +119,9 @@ def test_a_smooth_forward_and_vjp_copy_no_image_to_the_host(monkeypatch):
     cams = cg.Cameras.concat([cg.look_at(e, (0.0, 0.0, 0.0), resolution=32, fov=40)
                               for e in [(0.2, 0.0, 0.0), (0.0, -0.15, 0.15)]])
     ren = cg.renderer("jax", coverage="smooth")
-    cpu = jax.devices("cpu")[0]
-    verts = jax.device_put(np.asarray(v[None], np.float32), cpu)
-    ones = jax.device_put(np.ones((1, 2, 32, 32), np.float32), cpu)
+    device = jax.devices(platform)[0]
+    verts = jax.device_put(np.asarray(v[None], np.float32), device)
+    ones = jax.device_put(np.ones((1, 2, 32, 32), np.float32), device)
     ren.vjp(ren.forward(verts, f, cams)[1], ones, ones)  # compiled outside the check
     read: list[int] = []
     device_get = jax.device_get
@@ -127,6 +140,7 @@ def test_a_smooth_forward_and_vjp_copy_no_image_to_the_host(monkeypatch):
     monkeypatch.undo()
     assert read[-1] == depth.size and read[:-1], read
     assert max(read[:-1]) <= 6, read
+    assert depth.devices() == coverage.devices() == grad.devices() == {device}
     assert bool(((coverage > 0) & (coverage < 1)).any())
     assert bool(jax.numpy.isfinite(grad).all()) and float(jax.numpy.abs(grad).max()) > 0
 
