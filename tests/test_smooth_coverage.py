@@ -333,15 +333,28 @@ def test_a_face_turning_edge_on_does_not_make_the_loss_jump(name):
     assert excess.max() < 3, (excess.max(), int(np.argmax(excess)))
 
 
-def test_smooth_torch_forward_copies_nothing_to_the_host(monkeypatch):
+def _torch_devices():
+    import importlib.util
+
+    if importlib.util.find_spec("torch") is None:
+        return ["cpu"]
+    import torch
+
+    return ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+
+
+@pytest.mark.parametrize("device", _torch_devices())
+def test_smooth_torch_forward_copies_nothing_to_the_host(monkeypatch, device):
     """Smooth mode's edge finding runs in torch on the renderer's device: with the face list
-    cached, a forward and VJP call neither ``.cpu()`` nor ``.numpy()`` on any tensor."""
+    cached, a forward and VJP call neither ``.cpu()`` nor ``.numpy()`` on any tensor (on a
+    GPU too, where it would be a copy)."""
     import torch
 
     v, f = _sphere()
     cams = look_at((0.02, 0.01, 0.3), (0, 0, 0), resolution=24, fov=30)
-    ren = renderer("torch", coverage="smooth", dtype="float32")
-    vt, ft = torch.as_tensor(v[None], dtype=torch.float32), torch.as_tensor(f)
+    ren = renderer("torch", coverage="smooth", dtype="float32", device=device)
+    vt = torch.as_tensor(v[None], dtype=torch.float32, device=device)
+    ft = torch.as_tensor(f, device=device)
     ren.forward(vt, ft, cams)  # fills the face cache (its one copy of the faces)
 
     def refuse(*args, **kwargs):
@@ -350,7 +363,8 @@ def test_smooth_torch_forward_copies_nothing_to_the_host(monkeypatch):
     monkeypatch.setattr(torch.Tensor, "cpu", refuse)
     monkeypatch.setattr(torch.Tensor, "numpy", refuse)
     (d, m), res = ren.forward(vt, ft, cams)
-    ren.vjp(res, torch.ones_like(d), torch.ones_like(m))
+    grad = ren.vjp(res, torch.ones_like(d), torch.ones_like(m))
+    assert d.device.type == m.device.type == grad.device.type == device
     assert float((m > 0).sum()) > float((m == 1).sum())  # a scalar read, not a copy
 
 
