@@ -6,26 +6,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from record_scenes import record_scenes
 
 import cablegrad as cg
 from cablegrad.testing import sphere_mesh
 
 jax = pytest.importorskip("jax")
-
-
-def _scenes():
-    """A sphere from outside, a batch of two bumpy spheres in two views, and loose triangles
-    crossing the near plane (the scenes of the PyTorch finder's test)."""
-    rng = np.random.default_rng(5)
-    v, f = sphere_mesh(0.05, subdivisions=3)
-    yield v[None], f, cg.look_at((0.03, 0.1, 0.2), (0.0, 0.0, 0.0), resolution=48, fov=45)
-    bumpy = v * (1 + 0.05 * rng.random((len(v), 1)))
-    cams = cg.Cameras.concat([cg.look_at(e, (0.0, 0.0, 0.0), resolution=32, fov=40)
-                              for e in [(0.2, 0.0, 0.0), (0.0, -0.15, 0.15)]])
-    yield np.stack([bumpy, bumpy * 0.8 + 0.01]), f, cams
-    tris = rng.normal(size=(40, 3)) * 0.2
-    yield tris[None], np.arange(40)[:39].reshape(13, 3), cg.cube_rig(np.zeros(3),
-                                                                       resolution=24, near=0.05)
 
 
 def _device_records(ids, depth, verts, faces, cams, dtype, finder=None):
@@ -50,7 +36,7 @@ def test_jax_records_equal_the_numpy_records(dtype):
     from cablegrad.renderers import _coverage
 
     with jax.enable_x64(dtype == "float64"):
-        for vertices, faces, cams in _scenes():
+        for vertices, faces, cams in record_scenes():
             ren = cg.renderer("jax", dtype=dtype)
             (depth, _), _ = ren.forward(vertices, faces, cams)
             ids = ren.face_ids(vertices, faces, cams)
@@ -151,7 +137,7 @@ def test_the_finder_grows_its_buffers_and_gives_the_same_records():
     finder that had room from the start."""
     from cablegrad.renderers._jax_coverage import Capacities, RecordFinder
 
-    vertices, faces, cams = next(_scenes())
+    vertices, faces, cams = next(record_scenes())
     ren = cg.renderer("jax")
     (depth, _), _ = ren.forward(vertices, faces, cams)
     ids = ren.face_ids(vertices, faces, cams)

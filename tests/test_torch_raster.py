@@ -13,6 +13,7 @@ import contextlib
 
 import numpy as np
 import pytest
+from record_scenes import record_scenes
 
 import cablegrad as cg
 from cablegrad.errors import InputError
@@ -540,21 +541,6 @@ def test_torch_chunking_does_not_change_smooth_images():
     np.testing.assert_array_equal(d1, d2)
 
 
-def _record_scenes():
-    """Scenes with silhouettes for the smooth-coverage records: an outside view of a sphere,
-    a batch of two bumpy spheres, and loose triangles that cross the near plane."""
-    rng = np.random.default_rng(5)
-    v, f = sphere_mesh(0.05, subdivisions=3)
-    yield v[None], f, cg.look_at((0.03, 0.1, 0.2), (0.0, 0.0, 0.0), resolution=48, fov=45)
-    bumpy = v * (1 + 0.05 * rng.random((len(v), 1)))
-    cams = cg.Cameras.concat([cg.look_at(e, (0.0, 0.0, 0.0), resolution=32, fov=40)
-                              for e in [(0.2, 0.0, 0.0), (0.0, -0.15, 0.15)]])
-    yield np.stack([bumpy, bumpy * 0.8 + 0.01]), f, cams
-    tris = rng.normal(size=(40, 3)) * 0.2
-    yield tris[None], np.arange(40)[:39].reshape(13, 3), cg.cube_rig(np.zeros(3),
-                                                                       resolution=24, near=0.05)
-
-
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
 def test_torch_smooth_records_equal_the_numpy_records(dtype):
     """The torch port of find_records makes the choices of the numpy reference, bit for bit."""
@@ -562,7 +548,7 @@ def test_torch_smooth_records_equal_the_numpy_records(dtype):
     from cablegrad.renderers import _coverage
     from cablegrad.renderers import _torch_raster_impl as impl
 
-    for vertices, faces, cams in _record_scenes():
+    for vertices, faces, cams in record_scenes():
         ren = cg.renderer("torch", dtype=dtype)
         (depth, mask), _ = ren.forward(vertices, faces, cams)
         ids = to_numpy(ren.face_ids(vertices, faces, cams))
