@@ -848,10 +848,16 @@ def find_soft(covered: torch.Tensor, depth: torch.Tensor, vertices: torch.Tensor
     e_pa0, e_pa1, e_ab0, e_ab1, e_den, e_side_c = torch.stack(
         [pa[:, 0], pa[:, 1], ab0, ab1, den, side_c], 1).index_select(0, row_edge).unbind(1)
     r1 = p1 - e_pa1
-    row_cols = cols.index_select(0, row_edge)
+    # Each row's pixels that can pass the tests below: within `width` of the part of the
+    # segment in the row's slab |y' - y| <= width, and on the outer side of the edge's line.
+    # The bounds are widened by BAND_SLACK px (float64 rounding is ~1e-13 px here) so they
+    # never cut off a pixel the exact tests keep: the records are those of the whole box.
+    row_lo, row_hi = _row_band(p1, e_pa0, e_pa1, e_ab0, e_ab1, e_side_c, width,
+                               lo[:, 0].index_select(0, row_edge),
+                               hi[:, 0].index_select(0, row_edge))
+    row_cols = (row_hi - row_lo + 1).clamp(min=0)
     # Per row: its edge, first column and y, and the row's shares of u and of the side test.
-    row_ints = torch.stack([row_edge, lo[:, 0].index_select(0, row_edge),
-                            torch.cumsum(row_cols, 0) - row_cols, y], 1)
+    row_ints = torch.stack([row_edge, row_lo, torch.cumsum(row_cols, 0) - row_cols, y], 1)
     row_floats = torch.stack([p1, r1 * e_ab1, e_ab0 * r1, e_pa0, e_pa1, e_ab0, e_ab1, e_den,
                               e_side_c], 1)
     owner_row = torch.repeat_interleave(torch.arange(row_edge.numel(), device=device), row_cols)
@@ -893,6 +899,55 @@ def find_soft(covered: torch.Tensor, depth: torch.Tensor, vertices: torch.Tensor
         (group,), torch.arange(group.numel(), device=device))
     return SoftSet(img, a, b, c3, o3, owner, sign, group, slot, pixel.index_select(0, head),
                    hit.index_select(0, head), head, (P, K), orientation)
+
+
+#: How far (pixels) :func:`_row_band` widens each row's band of candidate pixels beyond its
+#: exact bounds, for rounding: far above float64's error, far below a pixel.
+BAND_SLACK = 1e-6
+
+
+def _row_band(y, pa0, pa1, ab0, ab1, side_c, width: float, box_lo, box_hi):
+    """The columns ``[first, last]`` (int64, ``last < first`` where none) of each row's
+    pixels that can lie within `width` of their half-edge's segment, on the outer side of its
+    line: a superset (by :data:`BAND_SLACK`) of the pixels :func:`find_soft`'s float64 tests
+    keep, within the box ``[box_lo, box_hi]``.
+
+    A pixel centre ``(x, y)`` within `width` of a segment point ``q`` has ``|q_y - y| <
+    width``: ``q`` lies on the part of the segment in that slab, and ``x`` within `width` of
+    that part's x range. The outer side (``side_p side_c < 0``, ``side_p`` linear in ``x``
+    with slope ``-ab1``) is a half-line of the row, bounded where the row meets the line.
+
+    **Arguments:** per row, `y` its centre's y (float64), `pa0`, `pa1` the segment's first end,
+    `ab0`, `ab1` its direction, `side_c` the inner face's side; `width`; `box_lo`, `box_hi`
+    the box's columns.
+
+    **Returns:** ``(first, last)`` int64 column bounds per row.
+    """
+    flat = ab1 == 0
+    safe_ab1 = torch.where(flat, 1.0, ab1)
+    s1 = (y - width - pa1) / safe_ab1
+    s2 = (y + width - pa1) / safe_ab1
+    s_lo = torch.where(flat, 0.0, torch.minimum(s1, s2))
+    s_hi = torch.where(flat, 1.0, torch.maximum(s1, s2))
+    empty = (s_lo > 1) | (s_hi < 0) | (flat & ((y - pa1).abs() > width))
+    x1 = pa0 + s_lo.clamp(0.0, 1.0) * ab0
+    x2 = pa0 + s_hi.clamp(0.0, 1.0) * ab0
+    x_lo = torch.minimum(x1, x2) - (width + BAND_SLACK)
+    x_hi = torch.maximum(x1, x2) + (width + BAND_SLACK)
+    # The outer side: side_p(x) = ab0 (y - pa1) - ab1 (x - pa0) has the sign opposite to
+    # side_c for x beyond the line's crossing x_line, on the side where -ab1 side_c < 0.
+    # The crossing's rounding grows with its distance from pa0 (a line near the horizontal):
+    # its slack is relative.
+    offset = ab0 * (y - pa1) / safe_ab1
+    x_line = pa0 + offset
+    slack = BAND_SLACK * (1 + offset.abs())
+    keep_above = (-safe_ab1 * side_c) < 0  # side_p side_c falls with x: x > x_line
+    x_lo = torch.where(~flat & keep_above, torch.maximum(x_lo, x_line - slack), x_lo)
+    x_hi = torch.where(~flat & ~keep_above, torch.minimum(x_hi, x_line + slack), x_hi)
+    big = 4.0 * 2**40  # keeps the int64 conversion of far bounds defined
+    first = torch.maximum(torch.ceil(x_lo.clamp(-big, big)).to(torch.int64), box_lo)
+    last = torch.minimum(torch.floor(x_hi.clamp(-big, big)).to(torch.int64), box_hi)
+    return first, torch.where(empty, first - 1, last)
 
 
 def _face_height_np_order(tri: torch.Tensor) -> torch.Tensor:

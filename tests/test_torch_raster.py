@@ -581,6 +581,55 @@ def test_torch_smooth_records_equal_the_numpy_records(dtype):
             np.testing.assert_array_equal(to_numpy(b), a, err_msg=name)
 
 
+def _band_scenes():
+    """Scenes for the row bands of the torch finder (each row's candidate pixels cut to the
+    band along its half-edge, on the outer side): edges exactly horizontal and vertical in
+    the image (an axis-aligned quad and octahedron seen head-on), nearly horizontal ones,
+    random triangles at random resolutions, and the benchmark's outside views of an
+    icosphere at 256 px."""
+    rng = np.random.default_rng(11)
+    v, f = quad([0.0, 0.0, 0.5], (0.0, 0.0, -1.0), 0.3)
+    v2, f2 = octahedron([0.0, 0.0, 0.6], 0.2)
+    head_on = cg.look_at([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], resolution=33, fov=60)
+    yield np.concatenate([v, v2])[None], np.concatenate([f, f2 + 4]), head_on
+    tilt = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 1e-7], [0.0, -1e-7, 1.0]])
+    yield (v @ tilt.T)[None], f, head_on  # edges a hair off the horizontal
+    for _ in range(3):
+        tris = rng.normal(size=(60, 3)) * 0.2
+        cams = cg.cube_rig(rng.normal(size=3) * 0.05, resolution=int(rng.integers(16, 65)),
+                           near=0.05)
+        yield tris[None], np.arange(60).reshape(20, 3), cams
+    s, fs = sphere_mesh(0.05, subdivisions=4)
+    eyes = [(0.2, 0.0, 0.0), (0.0, 0.0, 0.2), (-0.14, 0.1, 0.1)]
+    yield s[None], fs, cg.Cameras.concat([cg.look_at(e, (0.0, 0.0, 0.0), resolution=256, fov=40)
+                                          for e in eyes])
+
+
+def test_torch_smooth_records_with_row_bands_equal_the_numpy_records():
+    """Cutting each box row to its band keeps every record of the whole box, bit for bit."""
+    torch = pytest.importorskip("torch")
+    from cablegrad.renderers import _coverage
+    from cablegrad.renderers import _torch_raster_impl as impl
+
+    for vertices, faces, cams in _band_scenes():
+        ren = cg.renderer("torch")
+        (depth, mask), _ = ren.forward(vertices, faces, cams)
+        ids = to_numpy(ren.face_ids(vertices, faces, cams))
+        verts = np.asarray(vertices, np.float32)
+        want = _coverage.find_records(ids, to_numpy(depth), verts, faces,
+                                      _coverage.edge_neighbours(faces), cams)
+        images = depth.shape[0] * depth.shape[1]
+        got = impl.find_records(mask.reshape(images, *mask.shape[2:]),
+                                depth.reshape(images, *depth.shape[2:]),
+                                torch.as_tensor(verts), torch.as_tensor(faces),
+                                impl.SilhouetteEdges.of(faces, "cpu"), cams,
+                                _coverage.SOFT_WIDTH,
+                                torch.as_tensor(ids).reshape(images, *ids.shape[2:]))
+        assert len(want) > 0
+        for name, a, b in zip(want._fields, want, got, strict=True):
+            np.testing.assert_array_equal(to_numpy(b), a, err_msg=name)
+
+
 def test_torch_keys_name_the_nearest_triangle_or_a_spare_plane():
     torch = pytest.importorskip("torch")
     from cablegrad.renderers import _torch_raster_impl as impl
