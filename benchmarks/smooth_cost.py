@@ -4,8 +4,9 @@ The scenes of ``benchmarks/bench_torch_raster.py``: a 5120-triangle icosphere se
 256 x 256 views from its centre (no outline) and by three from outside (its outline in every
 view). Forward + VJP (cotangents for depth, and for coverage in smooth mode), hard and smooth
 interleaved in one process on one thread, timed in process CPU time (the machine is shared:
-a ratio measured in one process is what this reports), with the record finder
-(``find_soft``) timed on its own inside the smooth runs.
+a ratio measured in one process is what this reports), with two stages of the smooth runs
+timed on their own: the record finder (``find_soft``, no gradient) and the differentiable
+smooth forward (``smooth_coverage``).
 
 ```
 python benchmarks/smooth_cost.py            # 10 rounds
@@ -36,16 +37,21 @@ def main() -> None:
     from cablegrad.testing import sphere_mesh
 
     torch.set_num_threads(args.threads)
-    finder_times: list[float] = []
-    find_soft = impl.find_soft
+    stage_times: dict[str, list[float]] = {"find_soft": [], "smooth_coverage": []}
 
-    def timed_find_soft(*a, **k):
-        t0 = time.process_time()
-        out = find_soft(*a, **k)
-        finder_times.append(time.process_time() - t0)
-        return out
+    def timed(name):
+        stage = getattr(impl, name)
 
-    impl.find_soft = timed_find_soft
+        def run_stage(*a, **k):
+            t0 = time.process_time()
+            out = stage(*a, **k)
+            stage_times[name].append(time.process_time() - t0)
+            return out
+
+        setattr(impl, name, run_stage)
+
+    timed("find_soft")  # the record finder (no gradient)
+    timed("smooth_coverage")  # the differentiable smooth forward (its backward is not split)
     v, f = sphere_mesh(0.05, subdivisions=4)
     verts = torch.tensor(v[None], dtype=torch.float32)
     faces = torch.tensor(f)
@@ -72,16 +78,19 @@ def main() -> None:
             run()  # warm-up
             runs[coverage] = run
         times: dict[str, list[float]] = {"hard": [], "smooth": []}
-        finder_times.clear()
+        for stage in stage_times.values():
+            stage.clear()
         for _ in range(args.rounds):
             for coverage, run in runs.items():
                 t0 = time.process_time()
                 run()
                 times[coverage].append(time.process_time() - t0)
         hard, smooth = (1e3 * statistics.median(times[c]) for c in ("hard", "smooth"))
-        finder = 1e3 * statistics.median(finder_times) if finder_times else 0.0
+        finder, forward = (1e3 * statistics.median(stage_times[k]) if stage_times[k] else 0.0
+                           for k in ("find_soft", "smooth_coverage"))
         print(f"{name:8s} {cams.num_views} views: hard {hard:6.1f}  smooth {smooth:6.1f}  "
-              f"(finder {finder:5.1f})  smooth/hard {smooth / hard:.2f}x")
+              f"smooth/hard {smooth / hard:.2f}x  (of smooth: find_soft {finder:5.1f}, "
+              f"smooth_coverage forward {forward:5.1f})")
 
 
 if __name__ == "__main__":

@@ -828,8 +828,7 @@ def find_soft(covered: torch.Tensor, depth: torch.Tensor, vertices: torch.Tensor
     za, zb = qa[:, 2], qb[:, 2]
     lo = torch.floor(torch.minimum(pa, pb) - width).clamp(0, n - 1).to(torch.int64)
     hi = torch.ceil(torch.maximum(pa, pb) + width).clamp(0, n - 1).to(torch.int64)
-    cols = hi[:, 0] - lo[:, 0] + 1  # lo <= hi always
-    rows = hi[:, 1] - lo[:, 1] + 1
+    rows = hi[:, 1] - lo[:, 1] + 1  # lo <= hi always
     # The pixels of each half-edge's box, row by row (each row's pixels one run): what the
     # tests below need of a row is gathered once per row, and per pixel only its column.
     # Per half-edge, the numbers every pixel of its box shares (the reference's arithmetic:
