@@ -913,8 +913,9 @@ def _row_band(y, pa0, pa1, ab0, ab1, side_c, width: float, box_lo, box_hi):
 
     A pixel centre ``(x, y)`` within `width` of a segment point ``q`` has ``|q_y - y| <
     width``: ``q`` lies on the part of the segment in that slab, and ``x`` within `width` of
-    that part's x range. The outer side (``side_p side_c < 0``, ``side_p`` linear in ``x``
-    with slope ``-ab1``) is a half-line of the row, bounded where the row meets the line.
+    that part's x range. It is also within `width` of the segment's line, and on its outer
+    side (``side_p side_c < 0``, ``side_p`` linear in ``x`` with slope ``-ab1``): an interval
+    of the row from where the row meets the line, ``width |ab| / |ab1|`` long.
 
     **Arguments:** per row, `y` its centre's y (float64), `pa0`, `pa1` the segment's first end,
     `ab0`, `ab1` its direction, `side_c` the inner face's side; `width`; `box_lo`, `box_hi`
@@ -937,12 +938,18 @@ def _row_band(y, pa0, pa1, ab0, ab1, side_c, width: float, box_lo, box_hi):
     # side_c for x beyond the line's crossing x_line, on the side where -ab1 side_c < 0.
     # The crossing's rounding grows with its distance from pa0 (a line near the horizontal):
     # its slack is relative.
+    # Within `width` of the segment is within `width` of its line: |side_p| < width |ab|,
+    # a strip of the row `reach` wide on each side of the crossing, of which the outer side
+    # keeps one half.
     offset = ab0 * (y - pa1) / safe_ab1
     x_line = pa0 + offset
-    slack = BAND_SLACK * (1 + offset.abs())
+    reach = width * torch.sqrt(ab0 * ab0 + ab1 * ab1) / safe_ab1.abs()
+    slack = BAND_SLACK * (1 + offset.abs() + reach)
     keep_above = (-safe_ab1 * side_c) < 0  # side_p side_c falls with x: x > x_line
-    x_lo = torch.where(~flat & keep_above, torch.maximum(x_lo, x_line - slack), x_lo)
-    x_hi = torch.where(~flat & ~keep_above, torch.minimum(x_hi, x_line + slack), x_hi)
+    strip_lo = torch.where(keep_above, x_line, x_line - reach) - slack
+    strip_hi = torch.where(keep_above, x_line + reach, x_line) + slack
+    x_lo = torch.where(flat, x_lo, torch.maximum(x_lo, strip_lo))
+    x_hi = torch.where(flat, x_hi, torch.minimum(x_hi, strip_hi))
     big = 4.0 * 2**40  # keeps the int64 conversion of far bounds defined
     first = torch.maximum(torch.ceil(x_lo.clamp(-big, big)).to(torch.int64), box_lo)
     last = torch.minimum(torch.floor(x_hi.clamp(-big, big)).to(torch.int64), box_hi)
