@@ -848,7 +848,7 @@ def find_soft(covered: torch.Tensor, depth: torch.Tensor, vertices: torch.Tensor
         [pa[:, 0], pa[:, 1], ab0, ab1, den, side_c], 1).index_select(0, row_edge).unbind(1)
     r1 = p1 - e_pa1
     # Each row's pixels that can pass the tests below: within `width` of the part of the
-    # segment in the row's slab |y' - y| <= width, and on the outer side of the edge's line.
+    # segment in the row's slab |y' - y| <= width and of the segment's line, on its outer side.
     # The bounds are widened by BAND_SLACK px (float64 rounding is ~1e-13 px here) so they
     # never cut off a pixel the exact tests keep: the records are those of the whole box.
     row_lo, row_hi = _row_band(p1, e_pa0, e_pa1, e_ab0, e_ab1, e_side_c, width,
@@ -925,22 +925,22 @@ def _row_band(y, pa0, pa1, ab0, ab1, side_c, width: float, box_lo, box_hi):
     """
     flat = ab1 == 0
     safe_ab1 = torch.where(flat, 1.0, ab1)
-    s1 = (y - width - pa1) / safe_ab1
-    s2 = (y + width - pa1) / safe_ab1
+    slab = width + BAND_SLACK  # the slab's half-height, widened for rounding as well
+    s1 = (y - slab - pa1) / safe_ab1
+    s2 = (y + slab - pa1) / safe_ab1
     s_lo = torch.where(flat, 0.0, torch.minimum(s1, s2))
     s_hi = torch.where(flat, 1.0, torch.maximum(s1, s2))
-    empty = (s_lo > 1) | (s_hi < 0) | (flat & ((y - pa1).abs() > width))
+    empty = (s_lo > 1) | (s_hi < 0) | (flat & ((y - pa1).abs() > slab))
     x1 = pa0 + s_lo.clamp(0.0, 1.0) * ab0
     x2 = pa0 + s_hi.clamp(0.0, 1.0) * ab0
     x_lo = torch.minimum(x1, x2) - (width + BAND_SLACK)
     x_hi = torch.maximum(x1, x2) + (width + BAND_SLACK)
-    # The outer side: side_p(x) = ab0 (y - pa1) - ab1 (x - pa0) has the sign opposite to
-    # side_c for x beyond the line's crossing x_line, on the side where -ab1 side_c < 0.
-    # The crossing's rounding grows with its distance from pa0 (a line near the horizontal):
-    # its slack is relative.
     # Within `width` of the segment is within `width` of its line: |side_p| < width |ab|,
-    # a strip of the row `reach` wide on each side of the crossing, of which the outer side
-    # keeps one half.
+    # `reach` on either side of the row's crossing x_line with the line. The outer side:
+    # side_p(x) = ab0 (y - pa1) - ab1 (x - pa0) has the sign opposite to side_c beyond
+    # x_line on the side where -ab1 side_c < 0, so one half of the strip is kept. The
+    # crossing's rounding grows with its distance from pa0 (a line near the horizontal):
+    # its slack is relative.
     offset = ab0 * (y - pa1) / safe_ab1
     x_line = pa0 + offset
     reach = width * torch.sqrt(ab0 * ab0 + ab1 * ab1) / safe_ab1.abs()
