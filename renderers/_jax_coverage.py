@@ -58,6 +58,14 @@ class Capacities(NamedTuple):
                 out[i] = max(cap, _pow2(count * scale))
         return Capacities(*out)
 
+    def fitted(self, counts) -> Capacities:
+        """For the next call of the same shapes: each capacity over four times its count (all
+        exact here: no buffer overflowed) cut to twice the count rounded up to a power of two,
+        so that the starting sizes, chosen blind, do not stay (the finder's work and the
+        smooth forward's scale with them); a later overflow grows them again."""
+        return Capacities(*(cap if cap <= 4 * count else max(_pow2(2 * count), 16)
+                            for cap, count in zip(self, counts, strict=True)))
+
     @staticmethod
     def first(images: int, faces: int) -> Capacities:
         """Starting capacities for `images` images of a mesh of `faces` faces (about a fifth
@@ -315,5 +323,5 @@ class RecordFinder:
                 if grown == caps:
                     break
                 caps = grown
-        self._caps[key] = caps
+        self._caps[key] = caps.fitted(counts)
         return recs, (int(counts[4]), int(counts[5]))

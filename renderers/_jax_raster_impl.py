@@ -626,10 +626,19 @@ class Rasterizer:
         """Smooth mode's records (:func:`cablegrad.renderers._coverage.find_records`), found
         on the device (:mod:`cablegrad.renderers._jax_coverage`) and padded to its capacities
         (the padding marked invalid), so that nearby counts share one compiled program."""
+        from cablegrad.renderers._jax_coverage import _pow2
+
         B, V, H, W = face_index.shape
-        rec, _ = self._finder(face_index.reshape(B * V, H, W), depth.reshape(B * V, H, W), v,
-                              faces, cameras, SOFT_WIDTH, self.jax_device, self.dtype)
-        return rec
+        rec, (pixels, per_pixel) = self._finder(face_index.reshape(B * V, H, W),
+                                                depth.reshape(B * V, H, W), v, faces, cameras,
+                                                SOFT_WIDTH, self.jax_device, self.dtype)
+        # The finder's buffers start large and only grow (2^17 pixels x 16 slots for six
+        # 256 px views of a 20k-face mesh); the smooth forward and VJP over all of them cost
+        # 0.8 s where a few thousand pixels are soft. Cut to the counts rounded up to powers
+        # of two: the padding stays marked invalid, and few shapes compile.
+        P = min(_pow2(pixels), rec[0].shape[0])
+        K = min(_pow2(per_pixel), rec[3].shape[1])
+        return (*(a[:P] for a in rec[:3]), *(a[:P, :K] for a in rec[3:9]), *rec[9:])
 
     def face_ids(self, vertices, faces, cameras):
         v, _, _, _, _, _, _, face_index, _ = self._stage_one(vertices, faces, cameras)

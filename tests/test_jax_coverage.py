@@ -150,3 +150,17 @@ def test_the_finder_grows_its_buffers_and_gives_the_same_records():
     assert small._caps[key] != Capacities(8, 1, 64, 16, 8, 1)
     for a, b in zip(big, grown, strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def test_capacities_fit_the_counts_for_the_next_call():
+    """The blind starting sizes are cut for the next call of the same shapes (the finder's work
+    and the smooth forward's scale with them: 0.8 s against 27 ms for six 256 px views), but
+    never below what the counts need, and a capacity near its count is kept."""
+    from cablegrad.renderers._jax_coverage import Capacities
+
+    caps = Capacities(32768, 64, 1 << 20, 1 << 18, 1 << 17, 16)
+    counts = (1000, 3, 40000, 9000, 2100, 14)
+    fitted = caps.fitted(counts)
+    assert fitted == Capacities(2048, 16, 1 << 17, 1 << 15, 8192, 16)
+    assert all(c >= n for c, n in zip(fitted, counts, strict=True))
+    assert fitted.fitted(counts) == fitted          # stable: no recompilation after
