@@ -541,14 +541,15 @@ def test_torch_chunking_does_not_change_smooth_images():
     np.testing.assert_array_equal(d1, d2)
 
 
-@pytest.mark.parametrize("dtype", ["float32", "float64"])
-def test_torch_smooth_records_equal_the_numpy_records(dtype):
-    """The torch port of find_records makes the choices of the numpy reference, bit for bit."""
-    torch = pytest.importorskip("torch")
+def _assert_records_equal_the_reference(scenes, dtype):
+    """For each ``(vertices, faces, cameras)``, the torch finder's records equal the numpy
+    reference's, bit for bit."""
+    import torch
+
     from cablegrad.renderers import _coverage
     from cablegrad.renderers import _torch_raster_impl as impl
 
-    for vertices, faces, cams in record_scenes():
+    for vertices, faces, cams in scenes:
         ren = cg.renderer("torch", dtype=dtype)
         (depth, mask), _ = ren.forward(vertices, faces, cams)
         ids = to_numpy(ren.face_ids(vertices, faces, cams))
@@ -565,6 +566,14 @@ def test_torch_smooth_records_equal_the_numpy_records(dtype):
         assert len(want) > 0
         for name, a, b in zip(want._fields, want, got, strict=True):
             np.testing.assert_array_equal(to_numpy(b), a, err_msg=name)
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_torch_smooth_records_equal_the_numpy_records(dtype):
+    """The torch port of find_records makes the choices of the numpy reference, bit for bit."""
+    pytest.importorskip("torch")
+
+    _assert_records_equal_the_reference(record_scenes(), dtype)
 
 
 def _band_scenes():
@@ -593,27 +602,9 @@ def _band_scenes():
 
 def test_torch_smooth_records_with_row_bands_equal_the_numpy_records():
     """Cutting each box row to its band keeps every record of the whole box, bit for bit."""
-    torch = pytest.importorskip("torch")
-    from cablegrad.renderers import _coverage
-    from cablegrad.renderers import _torch_raster_impl as impl
+    pytest.importorskip("torch")
 
-    for vertices, faces, cams in _band_scenes():
-        ren = cg.renderer("torch")
-        (depth, mask), _ = ren.forward(vertices, faces, cams)
-        ids = to_numpy(ren.face_ids(vertices, faces, cams))
-        verts = np.asarray(vertices, np.float32)
-        want = _coverage.find_records(ids, to_numpy(depth), verts, faces,
-                                      _coverage.edge_neighbours(faces), cams)
-        images = depth.shape[0] * depth.shape[1]
-        got = impl.find_records(mask.reshape(images, *mask.shape[2:]),
-                                depth.reshape(images, *depth.shape[2:]),
-                                torch.as_tensor(verts), torch.as_tensor(faces),
-                                impl.SilhouetteEdges.of(faces, "cpu"), cams,
-                                _coverage.SOFT_WIDTH,
-                                torch.as_tensor(ids).reshape(images, *ids.shape[2:]))
-        assert len(want) > 0
-        for name, a, b in zip(want._fields, want, got, strict=True):
-            np.testing.assert_array_equal(to_numpy(b), a, err_msg=name)
+    _assert_records_equal_the_reference(_band_scenes(), "float32")
 
 
 def test_torch_keys_name_the_nearest_triangle_or_a_spare_plane():
