@@ -586,12 +586,7 @@ def _run(pipe, out: Path, info: dict, state: dict, history: list[dict], *, itera
                 warnings.warn(f"iteration {k}: the forward at p = {_short(p)} failed ({cause});"
                               f" step halved ({retry['halvings'] + 1} of at most "
                               f"{max_step_halvings})", StepRejected, stacklevel=2)
-                if method == "lbfgs":
-                    # As a failed Armijo test: half the step along the direction, from the
-                    # last accepted point.
-                    p, adam = _lbfgs_step(p, np.zeros_like(p), np.inf, lr, adam, upper)
-                else:
-                    p = good + (p - good) / 2
+                p, adam = _step_back(p, good, method, lr, adam, upper)
                 state = {**state, "p": p.tolist(), "adam": adam,
                          "retry": {"halvings": retry["halvings"] + 1, "rejected": rejected}}
                 write_json(inside(out, "state.json"), state)
@@ -707,6 +702,15 @@ def _run(pipe, out: Path, info: dict, state: dict, history: list[dict], *, itera
     return OptimizeResult(p, final_loss, history, out, stopped, summary)
 
 
+def _step_back(p, good, method, lr, memory, upper):
+    """The trial after a rejected one at `p`, and the optimiser's memory: halfway back to the
+    last good iterate `good` (gd, adam: their memory is left as it was), or for lbfgs half
+    the step along its direction, as after a failed Armijo test."""
+    if method == "lbfgs":
+        return _lbfgs_step(p, np.zeros_like(p), np.inf, lr, memory, upper)
+    return good + (p - good) / 2, memory
+
+
 def _evaluate_last(pipe, p, history, method, lr, memory, upper, bound: int):
     """The final evaluation of ``result = "last"``: the p after the last step, whose forward
     may fail like any trial's. A failed one is halved back toward the last logged iterate as in
@@ -737,10 +741,7 @@ def _evaluate_last(pipe, p, history, method, lr, memory, upper, bound: int):
                       StepRejected, stacklevel=3)
         if last:
             return good, pipe.evaluate(good, grad=False), rejected
-        if method == "lbfgs":
-            p, memory = _lbfgs_step(p, np.zeros_like(p), np.inf, lr, memory, upper)
-        else:
-            p = good + (p - good) / 2
+        p, memory = _step_back(p, good, method, lr, memory, upper)
 
 
 def _pick_start(pipe, P: np.ndarray, history: list[dict], result: str, failed: dict):
